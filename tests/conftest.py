@@ -1,0 +1,51 @@
+import os
+import sys
+import zlib
+
+import numpy as np
+import pytest
+import warp as wp
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+wp.config.quiet = True
+wp.init()
+
+
+def _devices():
+    devices = ["cpu"]
+    if wp.is_cuda_available():
+        devices.append("cuda:0")
+    return devices
+
+
+@pytest.fixture(params=_devices())
+def device(request):
+    """Every engine test runs on the CPU and, when present, on CUDA."""
+    return request.param
+
+
+@pytest.fixture(params=["float32", "float64"])
+def precision(request):
+    return request.param
+
+
+@pytest.fixture
+def rng(request):
+    # a fresh, reproducible stream per test
+    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))
+
+
+def tolerance(precision):
+    """Relative tolerance of engine results against the float64 oracle."""
+    return 2e-4 if precision == "float32" else 1e-10
+
+
+def random_packing(rng, n_bubbles=108, gas_fraction=0.9, jitter=0.3, distribution="wide"):
+    """A disordered, overlapping configuration: an FCC start with every
+    bubble displaced at random by up to ``jitter`` mean radii."""
+    from warpfoam.construction import fcc_system
+
+    positions, radii, box_length = fcc_system(n_bubbles, gas_fraction, distribution, int(rng.integers(1 << 30)))
+    positions = positions + rng.uniform(-jitter, jitter, size=positions.shape)
+    return np.mod(positions, box_length), radii, box_length

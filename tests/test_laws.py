@@ -1,0 +1,138 @@
+"""Contact laws: closed forms, clamping outside Table 1, force = −dE/dr."""
+
+import math
+
+import numpy as np
+import pytest
+
+import warpfoam as wf
+from warpfoam.laws import ApproximateLaw, HarmonicLaw, np_alpha_fit, np_c_fit
+
+OBS = wf.ObservableSet(stress=True, energy=True, contacts=True, max_force=True)
+
+
+def two_bubbles(distance, radius_i=1.0, radius_j=0.8, law="approximate", precision="float64", device="cpu"):
+    box = 12.0
+    positions = np.array([[6.0, 6.0, 6.0], [6.0 + distance, 6.0, 6.0]])
+    sim = wf.Simulation(positions, [radius_i, radius_j], box,
+                        wf.EngineConfig(law=law, precision=precision, device=device, observables=OBS))
+    obs = sim.observe()
+    return sim, obs
+
+
+def closed_form_approximate(radius_i, radius_j, distance, n=1):
+    # eq. (9) and its energy, c and α at n clamped to Table 1 (n = 1 -> 2)
+    n_eff = min(max(n, 2), 20)
+    c = 1.68e-3 + 6.74e-4 * n_eff + 5.52e-4 * n_eff**2 - 2.08e-5 * n_eff**3
+    a = 1.96 + 5.20e-2 * n_eff - 9.28e-4 * n_eff**2
+    s = radius_i + radius_j
+    xi = (s - distance) / s
+    g = (1.0 - xi) ** -3 - 1.0
+    force = 6 * math.pi * s * c * a * g ** (a - 1) * (1 - xi) ** -4
+    energy = 2 * math.pi * s**2 * c * g**a
+    return force, energy
+
+
+@pytest.mark.parametrize("distance", [1.79, 1.62, 1.2, 0.5])
+def test_two_bubbles_approximate_closed_form(device, precision, distance):
+    sim, obs = two_bubbles(distance, precision=precision, device=device)
+    force, energy = closed_form_approximate(1.0, 0.8, distance)
+    f = sim.forces()[0]
+    rtol = 1e-4 if precision == "float32" else 1e-12
+    # bubble 0 sits at lower x: it is pushed towards −x
+    np.testing.assert_allclose(f[0], [-force, 0, 0], rtol=rtol, atol=rtol * force)
+    np.testing.assert_allclose(f[1], [force, 0, 0], rtol=rtol, atol=rtol * force)
+    np.testing.assert_allclose(obs["energy_per_bubble"][0] * 2, energy, rtol=rtol)
+    assert sim.contact_numbers().tolist() == [[1, 1]]
+
+
+def test_two_bubbles_harmonic_closed_form(device, precision):
+    sim, obs = two_bubbles(1.5, law="harmonic", precision=precision, device=device)
+    xi = (1.8 - 1.5) / 1.8
+    rtol = 1e-5 if precision == "float32" else 1e-12
+    np.testing.assert_allclose(sim.forces()[0][1], [xi, 0, 0], rtol=rtol, atol=1e-7)
+    np.testing.assert_allclose(obs["energy_per_bubble"][0] * 2, 0.5 * 1.8 * xi**2, rtol=rtol)
+
+
+def test_touching_is_not_a_contact(device):
+    sim, obs = two_bubbles(1.75, radius_i=1.0, radius_j=0.75, device=device)  # exact in binary
+    assert sim.contact_numbers().tolist() == [[0, 0]]
+    assert np.all(sim.forces() == 0.0)
+
+
+@pytest.mark.parametrize("law", ["approximate", "harmonic"])
+@pytest.mark.parametrize("distance", [1.7, 1.4, 0.9])
+def test_force_is_minus_energy_gradient(device, law, distance):
+    # at fixed contact numbers (both n = 1 throughout), |F| = −dE/d(distance)
+    h = 1e-5
+    _, plus = two_bubbles(distance + h, law=law, device=device)
+    _, minus = two_bubbles(distance - h, law=law, device=device)
+    sim, _ = two_bubbles(distance, law=law, device=device)
+    de = (plus["energy_per_bubble"][0] - minus["energy_per_bubble"][0]) * 2 / (2 * h)
+    np.testing.assert_allclose(sim.forces()[0][1][0], -de, rtol=1e-6)
+
+
+def test_wp_law_matches_numpy_law_on_random_inputs(rng):
+    # the kernel path (through two bubbles with given n is awkward) is checked
+    # against np_pair via the engine elsewhere; here np_pair against the formula
+    law = ApproximateLaw()
+    ri, rj = rng.uniform(0.3, 2.0, 50), rng.uniform(0.3, 2.0, 50)
+    ni, nj = rng.integers(0, 40, 50), rng.integers(0, 40, 50)
+    xi = rng.uniform(1e-6, 0.6, 50)
+    f, e = law.np_pair(ri, rj, ni, nj, xi)
+    c = 0.5 * (np_c_fit(np.clip(ni, 2, 20)) + np_c_fit(np.clip(nj, 2, 20)))
+    a = 0.5 * (np_alpha_fit(np.clip(ni, 2, 20)) + np_alpha_fit(np.clip(nj, 2, 20)))
+    g = (1 - xi) ** -3 - 1
+    np.testing.assert_allclose(f, 6 * np.pi * (ri + rj) * c * a * g ** (a - 1) * (1 - xi) ** -4, rtol=1e-9)
+    np.testing.assert_allclose(e, 2 * np.pi * (ri + rj) ** 2 * c * g**a, rtol=1e-9)
+
+
+def test_fits_reproduce_table1_and_the_trap_beyond():
+    # Table 1 values are reproduced to the fit's accuracy …
+    table = {2: (0.007, 2.1), 6: (0.021, 2.2), 8: (0.027, 2.3), 12: (0.055, 2.5), 20: (0.069, 2.6)}
+    for n, (c, a) in table.items():
+        assert abs(np_c_fit(n) - c) < 0.006 and abs(np_alpha_fit(n) - a) < 0.06
+    # … and unclamped, c(n) turns negative past n ≈ 27: why warpfoam clamps
+    assert np_c_fit(26) > 0 > np_c_fit(28)
+    law = ApproximateLaw()
+    assert law.c(30) == pytest.approx(np_c_fit(20)) and law.c(1) == pytest.approx(np_c_fit(2))
+    assert law.alpha(0) == pytest.approx(np_alpha_fit(2))
+
+
+def test_clamp_outside_table1_in_kernels(device):
+    # a bubble with 24 contacts: its c, α are those of n = 20
+    law = ApproximateLaw()
+    centre = np.array([[8.0, 8.0, 8.0]])
+    # 24 small bubbles on a Fibonacci sphere: each touches the centre only
+    k = np.arange(24) + 0.5
+    polar, azimuth = np.arccos(1 - 2 * k / 24), np.pi * (1 + 5**0.5) * k
+    dirs = np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], axis=1)
+    positions = np.concatenate([centre, centre + 1.9 * dirs])
+    radii = np.concatenate([[1.45], np.full(24, 0.6)])
+    sim = wf.Simulation(positions, radii, 16.0, wf.EngineConfig(law=law, precision="float64", device=device))
+    sim.observe()
+    n = sim.contact_numbers()[0]
+    assert n[0] == 24
+    # expected forces by brute force with the law's own NumPy form
+    expected = np.zeros_like(positions)
+    unclamped = ApproximateLaw(n_min=1, n_max=26)
+    expected_unclamped = np.zeros_like(positions)
+    for i in range(len(positions)):
+        for j in range(len(positions)):
+            d = positions[i] - positions[j]
+            dist = np.linalg.norm(d)
+            s = radii[i] + radii[j]
+            if i != j and dist < s:
+                xi = (s - dist) / s
+                expected[i] += law.np_pair(radii[i], radii[j], n[i], n[j], xi)[0] * d / dist
+                expected_unclamped[i] += unclamped.np_pair(radii[i], radii[j], n[i], n[j], xi)[0] * d / dist
+    np.testing.assert_allclose(sim.forces()[0], expected, rtol=1e-10, atol=1e-12)
+    assert np.abs(expected_unclamped - expected).max() > 1e-3 * np.abs(expected).max()
+
+
+def test_law_validation():
+    with pytest.raises(ValueError, match="n_max"):
+        ApproximateLaw(n_max=30)
+    with pytest.raises(ValueError, match="contact law"):
+        wf.EngineConfig(law="hertz")
+    assert HarmonicLaw().needs_contact_numbers is False

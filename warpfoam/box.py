@@ -1,0 +1,139 @@
+"""The Lees–Edwards box: wrapping, minimum image and image velocities.
+
+The box is a cube of side ``L``, periodic in x and z. In y it is sheared: the
+image of the box above (y + L) is displaced in x by the offset
+``Δ(t) = γ̇ L t`` kept modulo ``L``, and moves with an extra x-velocity
+``+γ̇ L``. Every rule that involves the offset lives in this module, as
+``@wp.func`` (for kernels, per precision) and as NumPy functions (for
+construction and host-side checks).
+
+Shapes and units: positions (…, 3) in mean radii; ``L`` and the offset in mean
+radii; shear rate in 1/τ_d.
+"""
+
+
+import functools
+from types import SimpleNamespace
+
+import numpy as np
+import warp as wp
+
+from .device import vec3_type
+
+
+@functools.cache
+def box_funcs(dtype):
+    """Warp functions of the Lees–Edwards box for scalar type ``dtype``."""
+    vec3 = vec3_type(dtype)
+    zero = dtype(0.0)
+
+    @wp.func
+    def le_min_image(d: vec3, box_length: dtype, offset: dtype):
+        """Minimum-image form of the separation ``d = r_i − r_j``."""
+        ky = wp.round(d[1] / box_length)
+        dx = d[0] - ky * offset
+        dy = d[1] - ky * box_length
+        dx = dx - box_length * wp.round(dx / box_length)
+        dz = d[2] - box_length * wp.round(d[2] / box_length)
+        return vec3(dx, dy, dz)
+
+    @wp.func
+    def periodic_xz(d: vec3, box_length: dtype):
+        """Minimum image in x and z only; y is left as it is."""
+        dx = d[0] - box_length * wp.round(d[0] / box_length)
+        dz = d[2] - box_length * wp.round(d[2] / box_length)
+        return vec3(dx, d[1], dz)
+
+    @wp.func
+    def wrap_coordinate(x: dtype, box_length: dtype):
+        # floor-based modulo; the second test catches x = -tiny rounding to L
+        w = x - box_length * wp.floor(x / box_length)
+        if w >= box_length:
+            w = w - box_length
+        if w < zero:
+            w = zero
+        return w
+
+    @wp.func
+    def le_wrap(p: vec3, box_length: dtype, offset: dtype):
+        """Bring ``p`` into [0, L)³; crossing y by k boxes shifts x by −k·Δ."""
+        ky = wp.floor(p[1] / box_length)
+        x = p[0] - ky * offset
+        y = p[1] - ky * box_length
+        return vec3(wrap_coordinate(x, box_length), wrap_coordinate(y, box_length), wrap_coordinate(p[2], box_length))
+
+    @wp.func
+    def streaming_velocity(y: dtype, shear_rate: dtype):
+        """Imposed flow u(r) = γ̇ y x̂."""
+        return vec3(shear_rate * y, zero, zero)
+
+    return SimpleNamespace(
+        le_min_image=le_min_image,
+        periodic_xz=periodic_xz,
+        wrap_coordinate=wrap_coordinate,
+        le_wrap=le_wrap,
+        streaming_velocity=streaming_velocity,
+    )
+
+
+@wp.kernel
+def advance_box_kernel(
+    shear_rate: wp.array(dtype=wp.float64),
+    box_length: wp.array(dtype=wp.float64),
+    dt: wp.float64,
+    strain: wp.array(dtype=wp.float64),
+    offset: wp.array(dtype=wp.float64),
+):
+    # Strain accumulates in float64 on the device (graph-safe); the offset is
+    # derived from it, never accumulated, so it cannot drift.
+    b = wp.tid()
+    s = strain[b] + shear_rate[b] * dt
+    strain[b] = s
+    offset[b] = box_length[b] * (s - wp.floor(s))
+
+
+@functools.cache
+def _cast_kernel(dtype):
+    @wp.kernel
+    def cast_offset(src: wp.array(dtype=wp.float64), dst: wp.array(dtype=dtype)):
+        b = wp.tid()
+        dst[b] = dtype(src[b])
+
+    return cast_offset
+
+
+def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute):
+    """Advance strain γ = γ̇ t by ``γ̇ dt`` per system and refresh the offsets.
+
+    ``strain``, ``offset`` (float64, shape (B,)) and ``offset_compute`` (the
+    same offset in the compute precision) are updated in place.
+    """
+    device = strain.device
+    wp.launch(advance_box_kernel, dim=strain.shape[0], inputs=[shear_rate, box_length, wp.float64(dt)],
+              outputs=[strain, offset], device=device)
+    wp.launch(_cast_kernel(offset_compute.dtype), dim=strain.shape[0], inputs=[offset],
+              outputs=[offset_compute], device=device)
+
+
+# --- NumPy versions, for construction and host-side checks -----------------
+
+def np_le_min_image(d, box_length, offset):
+    """NumPy minimum image of separations ``d`` (…, 3)."""
+    d = np.array(d, dtype=np.float64, copy=True)
+    ky = np.round(d[..., 1] / box_length)
+    d[..., 0] -= ky * offset
+    d[..., 1] -= ky * box_length
+    d[..., 0] -= box_length * np.round(d[..., 0] / box_length)
+    d[..., 2] -= box_length * np.round(d[..., 2] / box_length)
+    return d
+
+
+def np_le_wrap(p, box_length, offset):
+    """NumPy Lees–Edwards wrap of positions ``p`` (…, 3) into [0, L)³."""
+    p = np.array(p, dtype=np.float64, copy=True)
+    ky = np.floor(p[..., 1] / box_length)
+    p[..., 0] -= ky * offset
+    p[..., 1] -= ky * box_length
+    p = np.mod(p, box_length)
+    p[p >= box_length] -= box_length
+    return p

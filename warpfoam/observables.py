@@ -1,0 +1,169 @@
+"""Observables, reduced per system on the device.
+
+Stress (12b) with the pressure-tensor sign of the paper, V = L³, each
+contacting pair once:
+
+    τ = (1/V) [ Σ r_ij ⊗ F_ij  +  b Σ r_ij ⊗ (v_j − v_i) ]
+          contact part            dissipative part
+
+with r_ij by Lees–Edwards minimum image and v_j the velocity of the image of
+j in contact (the image above carries +γ̇L in x). Entry τ[a, b] is
+(r_ij)_a (F_ij)_b. The dissipative part is not symmetric; the full tensor is
+kept. Derived quantities and the entry each uses:
+
+* ``shear_stress``  τ_xy = τ[0, 1] (the paper's; < 0 under positive shear),
+* ``viscosity``     η = −τ_xy / γ̇ (13a),
+* ``n1``            τ[0, 0] − τ[1, 1] (13b),  ``n2`` τ[1, 1] − τ[2, 2] (13c),
+* ``pressure``      trace / 3 (osmotic pressure),
+* ``stress_symmetric``  ½(τ + τᵀ).
+
+Also: energy per bubble (pair energy / N), ⟨n⟩, μ2 = ⟨n²⟩ − ⟨n⟩², P(n),
+max_i |F_i| and the dissipation rate Σ_i b n_i |v_i − u(r_i)|².
+"""
+
+
+import dataclasses
+import functools
+
+import numpy as np
+import warp as wp
+
+from .box import box_funcs
+from .device import mat33_type, vec3_type
+from .forces import widen_funcs
+
+#: contact numbers 0 … HISTOGRAM_BINS−1; larger ones land in the last bin
+HISTOGRAM_BINS = 48
+
+#: scalar per-system sums kept in one float64 array (B, len(SUMS))
+SUMS = ("energy", "contacts", "contacts_squared", "dissipation", "max_force", "rattlers")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ObservableSet:
+    """Which observables to reduce. Those switched off cost nothing."""
+
+    stress: bool = True
+    energy: bool = True
+    contacts: bool = True
+    histogram: bool = False
+    max_force: bool = True
+    dissipation: bool = False
+
+    @property
+    def needs_pair_pass(self) -> bool:
+        return self.stress or self.energy
+
+    @property
+    def needs_bubble_pass(self) -> bool:
+        return self.contacts or self.histogram or self.max_force or self.dissipation
+
+
+@functools.cache
+def observable_kernels(dtype):
+    vec3 = vec3_type(dtype)
+    mat33 = mat33_type(dtype)
+    box = box_funcs(dtype)
+    to_mat33d = widen_funcs(dtype)
+    half, zero = dtype(0.5), dtype(0.0)
+
+    @wp.kernel
+    def dissipative_stress(
+        neighbours: wp.array(dtype=wp.int32),
+        neighbour_count: wp.array(dtype=wp.int32),
+        capacity: int,
+        positions: wp.array(dtype=vec3),
+        radii: wp.array(dtype=dtype),
+        box_length: wp.array(dtype=dtype),
+        offset: wp.array(dtype=dtype),
+        shear_rate: wp.array(dtype=dtype),
+        nonaffine: wp.array(dtype=vec3),
+        drag: dtype,
+        n_per_system: int,
+        system_stress_dissipative: wp.array(dtype=wp.mat33d),
+    ):
+        i = wp.tid()
+        b = i // n_per_system
+        L = box_length[b]
+        off = offset[b]
+        rate = shear_rate[b]
+        p = positions[i]
+        radius_i = radii[i]
+        w_i = nonaffine[i]
+        stress = mat33()
+        for k in range(neighbour_count[i]):
+            j = neighbours[i * capacity + k]
+            d = box.le_min_image(p - positions[j], L, off)
+            s = radius_i + radii[j]
+            if wp.dot(d, d) < s * s:
+                # v_j(image) − v_i = w_j − w_i + γ̇ (y_j,image − y_i) x̂, and y_j,image − y_i = −d_y
+                relative = nonaffine[j] - w_i - vec3(rate * d[1], zero, zero)
+                stress += wp.outer(d, relative * drag)
+        wp.atomic_add(system_stress_dissipative, b, to_mat33d(half * stress))
+
+    @wp.kernel
+    def bubble_sums(
+        contact_number: wp.array(dtype=wp.int32),
+        force: wp.array(dtype=vec3),
+        nonaffine: wp.array(dtype=vec3),
+        drag: dtype,
+        n_per_system: int,
+        want_contacts: int,
+        want_histogram: int,
+        want_max_force: int,
+        want_dissipation: int,
+        sums: wp.array2d(dtype=wp.float64),
+        histogram: wp.array2d(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        b = i // n_per_system
+        n = contact_number[i]
+        if want_contacts != 0:
+            wp.atomic_add(sums, b, 1, wp.float64(n))
+            wp.atomic_add(sums, b, 2, wp.float64(n * n))
+            if n == 0:
+                wp.atomic_add(sums, b, 5, wp.float64(1.0))
+        if want_histogram != 0:
+            wp.atomic_add(histogram, b, wp.min(n, histogram.shape[1] - 1), 1)
+        if want_max_force != 0:
+            wp.atomic_max(sums, b, 4, wp.float64(wp.length(force[i])))
+        if want_dissipation != 0:
+            w = nonaffine[i]
+            wp.atomic_add(sums, b, 3, wp.float64(drag * dtype(n) * wp.dot(w, w)))
+
+    return dissipative_stress, bubble_sums
+
+
+def derive(raw: dict, *, n_per_system: int, box_length: np.ndarray, shear_rate: np.ndarray, wanted: ObservableSet):
+    """Host-side quantities from the raw per-system sums (all float64, (B, …))."""
+    out = {}
+    volume = box_length**3
+    if wanted.stress:
+        contact = raw["stress_contact"] / volume[:, None, None]
+        dissipative = raw["stress_dissipative"] / volume[:, None, None]
+        total = contact + dissipative
+        out["stress_contact"] = contact
+        out["stress_dissipative"] = dissipative
+        out["stress"] = total
+        out["stress_symmetric"] = 0.5 * (total + np.swapaxes(total, -1, -2))
+        out["shear_stress"] = total[:, 0, 1]
+        out["n1"] = total[:, 0, 0] - total[:, 1, 1]
+        out["n2"] = total[:, 1, 1] - total[:, 2, 2]
+        out["pressure"] = np.trace(total, axis1=-2, axis2=-1) / 3.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out["viscosity"] = np.where(shear_rate != 0.0, -total[:, 0, 1] / shear_rate, np.nan)
+    sums = raw["sums"]
+    if wanted.energy:
+        out["energy_per_bubble"] = sums[:, 0] / n_per_system
+    if wanted.contacts:
+        mean = sums[:, 1] / n_per_system
+        out["mean_contacts"] = mean
+        out["contact_variance"] = sums[:, 2] / n_per_system - mean**2
+        out["rattler_fraction"] = sums[:, 5] / n_per_system
+    if wanted.histogram:
+        out["contact_histogram"] = raw["histogram"] / n_per_system
+    if wanted.max_force:
+        out["max_force"] = sums[:, 4]
+    if wanted.dissipation:
+        out["dissipation_rate"] = sums[:, 3]
+    return out

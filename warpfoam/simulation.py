@@ -1,0 +1,332 @@
+"""The engine: B systems of N bubbles advanced by the same launches.
+
+Layout: every per-bubble array is flat, bubble ``i`` of system ``b`` at
+index ``b·N + i``; per-system arrays (box length, offset, shear rate, strain)
+have shape (B,). A step is a readable list of launches (see ``_step``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import warp as wp
+
+from . import box as _box
+from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
+from .device import mat33_type, resolve_device, resolve_precision, vec3_type
+from .dynamics import dynamics_kernels
+from .forces import count_kernel, force_kernel
+from .laws import ApproximateLaw, contact_law
+from .neighbours import NeighbourList
+from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, derive, observable_kernels
+
+INTEGRATORS = ("heun", "euler")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SystemSpec:
+    """One system of a batch, built on an FCC lattice (§2).
+
+    Attributes:
+        n_bubbles: 4k³ (256, 500, 1372, …).
+        gas_fraction: φ in (0, 2].
+        distribution: "wide", "narrow", "monodisperse" or a SizeDistribution.
+        seed: seeds the radii and their assignment to sites.
+        shear_rate: initial γ̇ in 1/τ_d (protocols set it as they go).
+    """
+
+    n_bubbles: int = 256
+    gas_fraction: float = 0.9
+    distribution: str | SizeDistribution = "wide"
+    seed: int = 0
+    shear_rate: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EngineConfig:
+    """Static parameters of the engine (not state).
+
+    Attributes:
+        law: "approximate" (eq. 9), "harmonic", or a law object.
+        integrator: "heun" (the paper's trapezoidal predictor–corrector) or
+            "euler".
+        dt: time step in τ_d (> 0).
+        drag: the drag constant b in units of F0 τ_d/⟨R⟩ (> 0; 1 by the
+            choice of units).
+        skin: extra reach of the neighbour list beyond contact (≥ 0).
+        precision: "float32" or "float64".
+        device: "cpu", "cuda:0", … or "auto" / None.
+        observables: what :meth:`Simulation.observe` reduces.
+    """
+
+    law: object = dataclasses.field(default_factory=ApproximateLaw)
+    integrator: str = "heun"
+    dt: float = 0.01
+    drag: float = 1.0
+    skin: float = 0.0
+    precision: str = "float32"
+    device: str | None = None
+    observables: ObservableSet = dataclasses.field(default_factory=ObservableSet)
+
+    def __post_init__(self):
+        object.__setattr__(self, "law", contact_law(self.law))
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
+        for name in ("dt", "drag"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if isinstance(self.skin, bool) or not isinstance(self.skin, (int, float)) or not (0 <= self.skin < math.inf):
+            raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
+        resolve_precision(self.precision)
+
+
+def _check_steps(n):
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"number of steps must be an integer >= 0, got {n!r}")
+
+
+class Simulation:
+    """B independent systems of N bubbles.
+
+    Build from :class:`SystemSpec` s with :meth:`from_specs`, or from explicit
+    arrays with the constructor.
+
+    Args:
+        positions: (B, N, 3) or (N, 3) bubble centres, in mean radii.
+        radii: (B, N) or (N,) bubble radii (> 0).
+        box_length: (B,) or scalar cube sides L.
+        config: an :class:`EngineConfig`.
+        shear_rate: (B,) or scalar γ̇ in 1/τ_d.
+        strain: (B,) or scalar initial strain γ̇t (sets the offset L·frac(γ)).
+    """
+
+    def __init__(self, positions, radii, box_length, config: EngineConfig | None = None, *,
+                 shear_rate=0.0, strain=0.0):
+        self.config = config or EngineConfig()
+        self.device = resolve_device(self.config.device)
+        self.dtype = resolve_precision(self.config.precision)
+        self.law = self.config.law
+        positions = np.asarray(positions, dtype=np.float64)
+        if positions.ndim == 2:
+            positions = positions[None]
+        radii = np.asarray(radii, dtype=np.float64)
+        if radii.ndim == 1:
+            radii = radii[None]
+        if positions.ndim != 3 or positions.shape[2] != 3 or radii.shape != positions.shape[:2]:
+            raise ValueError(f"positions must be (B, N, 3) and radii (B, N); got {positions.shape} and {radii.shape}")
+        validate_radii(radii.ravel())
+        self.n_systems, self.n_per_system = radii.shape
+        self.n_total = self.n_systems * self.n_per_system
+        box_length = self._per_system("box_length", box_length)
+        if not np.all(np.isfinite(box_length) & (box_length > 0)):
+            raise ValueError(f"box_length must be finite and > 0, got {box_length}")
+        self.box_length_host = box_length
+        reach = 2.0 * radii.max(axis=1) + self.config.skin
+        too_small = box_length <= 2.0 * reach
+        if too_small.any():
+            b = int(np.argmax(too_small))
+            raise ValueError(
+                f"box_length of system {b} is {box_length[b]:.4g}; the minimum image needs L > 2(2 R_max + skin)"
+                f" = {2 * reach[b]:.4g}: use more bubbles or a narrower size distribution"
+            )
+        if not np.all(np.isfinite(positions)):
+            raise ValueError("positions must be finite")
+        strain = self._per_system("strain", strain)
+        offset = box_length * (strain - np.floor(strain))
+        wrapped = np.stack([_box.np_le_wrap(positions[b], box_length[b], offset[b]) for b in range(self.n_systems)])
+
+        d, vec3 = self.device, vec3_type(self.dtype)
+        np_dtype = np.float32 if self.dtype == wp.float32 else np.float64
+        self.positions = wp.array(wrapped.reshape(-1, 3).astype(np_dtype), dtype=vec3, device=d)
+        self.radii = wp.array(radii.ravel().astype(np_dtype), dtype=self.dtype, device=d)
+        self.box_length64 = wp.array(box_length, dtype=wp.float64, device=d)
+        self.box_length = wp.array(box_length.astype(np_dtype), dtype=self.dtype, device=d)
+        self.strain = wp.array(strain, dtype=wp.float64, device=d)
+        self.offset64 = wp.array(offset, dtype=wp.float64, device=d)
+        self.offset = wp.array(offset.astype(np_dtype), dtype=self.dtype, device=d)
+        self.shear_rate64 = wp.zeros(self.n_systems, dtype=wp.float64, device=d)
+        self.shear_rate = wp.zeros(self.n_systems, dtype=self.dtype, device=d)
+        self.set_shear_rate(shear_rate)
+        self.steps_done = 0
+        self.time = 0.0
+        self.specs = None
+
+        n = self.n_total
+        self.contact_number = wp.zeros(n, dtype=wp.int32, device=d)
+        self.force = wp.zeros(n, dtype=vec3, device=d)
+        self.nonaffine = wp.zeros(n, dtype=vec3, device=d)
+        self.velocity = wp.zeros(n, dtype=vec3, device=d)
+        self.positions_start = wp.zeros(n, dtype=vec3, device=d)
+        self.velocity_start = wp.zeros(n, dtype=vec3, device=d)
+        self.neighbour_list = NeighbourList(
+            n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
+            box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
+        )
+        self._energy = wp.zeros(self.n_systems, dtype=wp.float64, device=d)
+        self._stress_contact = wp.zeros(self.n_systems, dtype=wp.mat33d, device=d)
+        self._stress_dissipative = wp.zeros(self.n_systems, dtype=wp.mat33d, device=d)
+        self._sums = wp.zeros((self.n_systems, len(SUMS)), dtype=wp.float64, device=d)
+        self._histogram = wp.zeros((self.n_systems, HISTOGRAM_BINS), dtype=wp.int32, device=d)
+
+    # --- construction ---------------------------------------------------
+
+    @classmethod
+    def from_specs(cls, specs: SystemSpec | Sequence[SystemSpec], config: EngineConfig | None = None):
+        """Systems on FCC lattices, one per spec (all with the same N)."""
+        if isinstance(specs, SystemSpec):
+            specs = [specs]
+        specs = list(specs)
+        if not specs:
+            raise ValueError("need at least one SystemSpec")
+        sizes = {s.n_bubbles for s in specs}
+        if len(sizes) != 1:
+            raise ValueError(f"all systems of a batch need the same n_bubbles, got {sorted(sizes)}")
+        built = [fcc_system(s.n_bubbles, s.gas_fraction, size_distribution(s.distribution), s.seed) for s in specs]
+        sim = cls(np.stack([b[0] for b in built]), np.stack([b[1] for b in built]),
+                  np.array([b[2] for b in built]), config, shear_rate=[s.shear_rate for s in specs])
+        sim.specs = tuple(specs)
+        return sim
+
+    def _per_system(self, name, value):
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim == 0:
+            arr = np.full(self.n_systems, float(arr))
+        if arr.shape != (self.n_systems,):
+            raise ValueError(f"{name} must be a scalar or have shape ({self.n_systems},), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be finite, got {arr}")
+        return arr.copy()
+
+    def set_shear_rate(self, shear_rate):
+        """Set γ̇ (scalar or (B,)) for the following steps."""
+        rate = self._per_system("shear_rate", shear_rate)
+        self.shear_rate64.assign(rate)
+        self.shear_rate.assign(rate.astype(np.float32 if self.dtype == wp.float32 else np.float64))
+        self.shear_rate_host = rate
+
+    # --- the step -------------------------------------------------------
+
+    def _launch(self, kernel, inputs, outputs):
+        wp.launch(kernel, dim=self.n_total, inputs=inputs, outputs=outputs, device=self.device)
+
+    def _evaluate(self, wanted: ObservableSet | None):
+        """Contacts, forces and velocities at the current positions and offset;
+        observables too when ``wanted`` is given."""
+        nl, dt = self.neighbour_list, self.dtype
+        nl.build(self.positions, self.radii, self.box_length, self.offset)
+        common = [nl.neighbours, nl.neighbour_count, nl.capacity, self.positions, self.radii,
+                  self.box_length, self.offset, self.n_per_system]
+        if self.law.needs_contact_numbers:
+            self._launch(count_kernel(dt), common, [self.contact_number])
+        observe_pairs = wanted is not None and wanted.needs_pair_pass
+        if observe_pairs:
+            self._energy.zero_()
+            self._stress_contact.zero_()
+        self._launch(force_kernel(dt, self.law), common + [int(observe_pairs)],
+                     [self.contact_number, self.force, self._energy, self._stress_contact])
+        velocities = dynamics_kernels(dt)[0]
+        self._launch(velocities, [self.force, self.contact_number, self.positions, self.shear_rate,
+                                  dt(self.config.drag), self.n_per_system], [self.nonaffine, self.velocity])
+        if wanted is None:
+            return
+        dissipative, bubble_sums = observable_kernels(dt)
+        if wanted.stress:
+            self._stress_dissipative.zero_()
+            self._launch(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
+                                                     self.n_per_system], [self._stress_dissipative])
+        if wanted.needs_bubble_pass:
+            self._sums.zero_()
+            self._histogram.zero_()
+            self._launch(bubble_sums, [self.contact_number, self.force, self.nonaffine, dt(self.config.drag),
+                                       self.n_per_system, int(wanted.contacts), int(wanted.histogram),
+                                       int(wanted.max_force), int(wanted.dissipation)],
+                         [self._sums, self._histogram])
+
+    def _advance_box(self, time_step):
+        _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset)
+
+    def _step(self, integrator: str, time_step: float, max_displacement: float = 0.0):
+        """One step: evaluate at t, move the box to t+Δt, integrate."""
+        dt = self.dtype(time_step)
+        _, euler_update, heun_predict, heun_correct = dynamics_kernels(self.dtype)
+        self._evaluate(None)
+        self._advance_box(time_step)
+        if integrator == "euler":
+            self._launch(euler_update, [self.velocity, dt, self.dtype(max_displacement), self.box_length, self.offset,
+                                        self.n_per_system], [self.positions])
+        else:
+            self._launch(heun_predict, [self.velocity, dt, self.box_length, self.offset, self.n_per_system],
+                         [self.positions, self.positions_start, self.velocity_start])
+            self._evaluate(None)
+            self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine, self.shear_rate,
+                                        dt, self.box_length, self.offset, self.n_per_system], [self.positions])
+        self.steps_done += 1
+        self.time += time_step
+
+    def step(self, n: int = 1):
+        """Advance every system by ``n`` steps of Δt with the configured integrator."""
+        _check_steps(n)
+        for _ in range(int(n)):
+            self._step(self.config.integrator, self.config.dt)
+
+    def relax(self, n: int, *, time_step: float, max_displacement: float):
+        """``n`` forward-Euler steps with each bubble's displacement per step
+        capped at ``max_displacement`` (mean radii): for equilibration only."""
+        _check_steps(n)
+        if not (time_step > 0 and math.isfinite(time_step)):
+            raise ValueError(f"time_step must be a finite number > 0, got {time_step!r}")
+        if not (max_displacement > 0 and math.isfinite(max_displacement)):
+            raise ValueError(f"max_displacement must be a finite number > 0, got {max_displacement!r}")
+        for _ in range(int(n)):
+            self._step("euler", time_step, max_displacement)
+
+    # --- reading --------------------------------------------------------
+
+    def observe(self, wanted: ObservableSet | None = None) -> dict:
+        """Observables of the current state (B, …) as float64 NumPy arrays."""
+        wanted = wanted or self.config.observables
+        self._evaluate(wanted)
+        raw = {"sums": self._sums.numpy()}
+        if wanted.stress:
+            raw["stress_contact"] = self._stress_contact.numpy()
+            raw["stress_dissipative"] = self._stress_dissipative.numpy()
+        if wanted.energy:
+            raw["sums"][:, 0] = self._energy.numpy()
+        if wanted.histogram:
+            raw["histogram"] = self._histogram.numpy()
+        out = derive(raw, n_per_system=self.n_per_system, box_length=self.box_length_host,
+                     shear_rate=self.shear_rate_host, wanted=wanted)
+        out["strain"] = self.strain.numpy()
+        out["time"] = np.full(self.n_systems, self.time)
+        return out
+
+    def state(self) -> dict:
+        """The full dynamical state as NumPy arrays (a checkpoint)."""
+        return {
+            "positions": self.positions.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system, 3),
+            "radii": self.radii.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system),
+            "box_length": self.box_length_host.copy(),
+            "strain": self.strain.numpy(),
+            "shear_rate": self.shear_rate_host.copy(),
+            "time": self.time,
+            "steps_done": self.steps_done,
+        }
+
+    def contact_numbers(self) -> np.ndarray:
+        """n_i of the last evaluation, (B, N)."""
+        return self.contact_number.numpy().reshape(self.n_systems, self.n_per_system)
+
+    def forces(self) -> np.ndarray:
+        """F_i of the last evaluation, (B, N, 3)."""
+        return self.force.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
+
+    def velocities(self) -> np.ndarray:
+        """v_i of the last evaluation, (B, N, 3)."""
+        return self.velocity.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
+
+    def positions_host(self) -> np.ndarray:
+        return self.positions.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
