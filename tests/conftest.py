@@ -8,7 +8,7 @@ import warp as wp
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
 wp.init()
 
 

@@ -20,6 +20,9 @@ import warp as wp
 
 from .device import vec3_type
 
+# no adjoints are needed: skipping them halves compile time
+wp.set_module_options({"enable_backward": False})
+
 
 @functools.cache
 def box_funcs(dtype):

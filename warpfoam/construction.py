@@ -82,7 +82,8 @@ def fcc_cells(n_bubbles: int) -> int:
         raise ValueError(f"n_bubbles must be a positive integer 4k³ (4, 32, 108, 256, 500, …), got {n_bubbles!r}")
     k = round((n_bubbles / 4) ** (1.0 / 3.0))
     if 4 * k**3 != n_bubbles:
-        near = sorted({4 * max(k - 1, 1) ** 3, 4 * k**3, 4 * (k + 1) ** 3})
+        k_lo = max(1, int(math.floor((n_bubbles / 4) ** (1.0 / 3.0) + 1e-9)))
+        near = sorted({4 * k_lo**3, 4 * (k_lo + 1) ** 3})
         raise ValueError(f"n_bubbles must be 4k³ for an FCC lattice, got {n_bubbles}; nearest: {near}")
     return k
 

@@ -13,8 +13,9 @@ PRECISIONS = ("float32", "float64")
 
 
 def init_warp() -> None:
-    """Initialise Warp once, quietly."""
-    wp.config.quiet = True
+    """Initialise Warp once; module-load chatter only at the warning level."""
+    if wp.config.log_level < wp.LOG_WARNING:
+        wp.config.log_level = wp.LOG_WARNING
     wp.init()
 
 

@@ -25,6 +25,9 @@ import warp as wp
 from .box import box_funcs
 from .device import vec3_type
 
+# no adjoints are needed: skipping them halves compile time
+wp.set_module_options({"enable_backward": False})
+
 
 @functools.cache
 def dynamics_kernels(dtype):

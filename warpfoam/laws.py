@@ -23,6 +23,9 @@ import math
 import numpy as np
 import warp as wp
 
+# no adjoints are needed: skipping them halves compile time
+wp.set_module_options({"enable_backward": False})
+
 # Fits (10)–(11) of the paper to Lacasse et al.'s Table 1 (n = 2 … 20).
 C_FIT = (1.68e-3, 6.74e-4, 5.52e-4, -2.08e-5)
 ALPHA_FIT = (1.96, 5.20e-2, -9.28e-4)

@@ -18,8 +18,10 @@ Scheme (argued here once):
 * A query returns every point of the overlapped cells, unfiltered: the
   distance test is ours. Warp caps traversal at one pass over each axis, so
   small grids (dims < 3) visit no cell twice.
-* The list is a full list (i sees j and j sees i): per-bubble sums then need
-  no atomics and come out in a fixed order, so runs are reproducible.
+* The list is a full list (i sees j and j sees i), each bubble's partners
+  sorted by index: per-bubble sums then need no atomics and come out in one
+  fixed order, so a run is reproducible bit for bit on the CPU, and a system
+  gives the same numbers alone or in a batch.
 
 Coordinates handed to ``build`` must lie in [0, L)³ (the integrators keep
 them there).
@@ -34,6 +36,9 @@ import warp as wp
 
 from .box import box_funcs
 from .device import vec3_type
+
+# no adjoints are needed: skipping them halves compile time
+wp.set_module_options({"enable_backward": False})
 
 #: relative and absolute padding of a query beyond the reach, so that
 #: rounding in the scaled coordinates can never drop a true partner
@@ -100,7 +105,18 @@ def neighbour_kernels(dtype):
                             if count < capacity:
                                 neighbours[i * capacity + count] = j
                             count += 1
-        neighbour_count[i] = wp.min(count, capacity)
+        stored = wp.min(count, capacity)
+        # canonical order (ascending j): sums over partners then come out the
+        # same whatever the grid's layout, the batch or the device's threads
+        base = i * capacity
+        for a in range(1, stored):
+            key = neighbours[base + a]
+            c = a - 1
+            while c >= 0 and neighbours[base + c] > key:
+                neighbours[base + c + 1] = neighbours[base + c]
+                c -= 1
+            neighbours[base + c + 1] = key
+        neighbour_count[i] = stored
         if count > capacity:
             wp.atomic_max(overflow, 0, count)
 

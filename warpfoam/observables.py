@@ -32,6 +32,9 @@ from .box import box_funcs
 from .device import mat33_type, vec3_type
 from .forces import widen_funcs
 
+# no adjoints are needed: skipping them halves compile time
+wp.set_module_options({"enable_backward": False})
+
 #: contact numbers 0 … HISTOGRAM_BINS−1; larger ones land in the last bin
 HISTOGRAM_BINS = 48
 

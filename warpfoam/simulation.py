@@ -290,7 +290,8 @@ class Simulation:
         """Observables of the current state (B, …) as float64 NumPy arrays."""
         wanted = wanted or self.config.observables
         self._evaluate(wanted)
-        raw = {"sums": self._sums.numpy()}
+        # .numpy() of a CPU array is a view: copy before keeping or editing
+        raw = {"sums": self._sums.numpy().copy()}
         if wanted.stress:
             raw["stress_contact"] = self._stress_contact.numpy()
             raw["stress_dissipative"] = self._stress_dissipative.numpy()
@@ -300,7 +301,7 @@ class Simulation:
             raw["histogram"] = self._histogram.numpy()
         out = derive(raw, n_per_system=self.n_per_system, box_length=self.box_length_host,
                      shear_rate=self.shear_rate_host, wanted=wanted)
-        out["strain"] = self.strain.numpy()
+        out["strain"] = self.strain.numpy().copy()
         out["time"] = np.full(self.n_systems, self.time)
         return out
 
@@ -310,7 +311,7 @@ class Simulation:
             "positions": self.positions.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system, 3),
             "radii": self.radii.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system),
             "box_length": self.box_length_host.copy(),
-            "strain": self.strain.numpy(),
+            "strain": self.strain.numpy().copy(),
             "shear_rate": self.shear_rate_host.copy(),
             "time": self.time,
             "steps_done": self.steps_done,
@@ -318,7 +319,7 @@ class Simulation:
 
     def contact_numbers(self) -> np.ndarray:
         """n_i of the last evaluation, (B, N)."""
-        return self.contact_number.numpy().reshape(self.n_systems, self.n_per_system)
+        return self.contact_number.numpy().copy().reshape(self.n_systems, self.n_per_system)
 
     def forces(self) -> np.ndarray:
         """F_i of the last evaluation, (B, N, 3)."""

@@ -1,0 +1,142 @@
+"""Neighbour search against an O(N²) brute force, at the box's faces and
+edges and at awkward offsets; the y boundary against the interior."""
+
+import numpy as np
+import pytest
+
+import warpfoam as wf
+from warpfoam.box import np_le_min_image
+
+import reference
+
+
+def brute_force_pairs(positions, radii, box_length, offset, skin):
+    pairs = set()
+    n = len(positions)
+    for i in range(n):
+        d = np_le_min_image(positions[i] - positions, box_length, offset)
+        dist = np.linalg.norm(d, axis=1)
+        for j in np.nonzero(dist < radii[i] + radii + skin)[0]:
+            if j != i:
+                pairs.add((i, int(j)))
+    return pairs
+
+
+def engine_pairs(sim):
+    nl = sim.neighbour_list
+    lists, counts = nl.neighbours.numpy(), nl.neighbour_count.numpy()
+    return {(i, int(j)) for i in range(sim.n_total) for j in lists[i * nl.capacity: i * nl.capacity + counts[i]]}
+
+
+def boundary_configuration(rng, box_length):
+    """Bubbles at faces, edges, corners, exactly 0 and just below L."""
+    below = np.nextafter(box_length, 0.0)
+    special = [0.0, below, 0.5 * box_length, 1e-7, box_length - 1e-6]
+    points = [[x, y, z] for x in special for y in special for z in special]
+    points = np.array(points)
+    # and random ones concentrated near faces
+    extra = rng.uniform(0, box_length, size=(150, 3))
+    extra[:50, 1] = rng.choice([rng.uniform(0, 1.0), rng.uniform(box_length - 1.0, box_length)], size=50)
+    extra[50:100, 0] = rng.uniform(box_length - 1.5, box_length, size=50)
+    return np.concatenate([points, extra])
+
+
+@pytest.mark.parametrize("offset_fraction", [0.0, 1.0 / 3.0, 0.5, "below"])
+def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction):
+    box_length = 9.0
+    positions = boundary_configuration(rng, box_length)
+    radii = rng.uniform(0.4, 1.3, size=len(positions))
+    if offset_fraction == "below":
+        offset = float(np.nextafter(box_length, 0.0))
+    else:
+        offset = offset_fraction * box_length
+    skin = 0.2
+    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(precision=precision, device=device, skin=skin),
+                        strain=offset / box_length)
+    engine_offset = float(sim.offset.numpy()[0])
+    sim.observe()
+    stored = sim.positions_host()[0]
+    # compare on the coordinates the engine holds (after its own wrapping)
+    expected = brute_force_pairs(stored, radii, box_length, engine_offset, skin)
+    found = engine_pairs(sim)
+    if precision == "float64":
+        assert found == expected
+    else:
+        # float32: pairs within rounding of the cut may differ, nothing else
+        for i, j in found ^ expected:
+            d = np.linalg.norm(np_le_min_image(stored[i] - stored[j], box_length, engine_offset))
+            assert abs(d - (radii[i] + radii[j] + skin)) < 1e-4
+    # the contact numbers follow from the same pairs, strict inequality
+    contacts = brute_force_pairs(stored, radii, box_length, engine_offset, 0.0)
+    n = np.zeros(len(positions), dtype=int)
+    for i, _ in contacts:
+        n[i] += 1
+    if precision == "float64":
+        np.testing.assert_array_equal(sim.contact_numbers()[0], n)
+
+
+def test_list_grows_when_it_overflows(device):
+    # a dense cluster of tiny bubbles around big ones: more partners than the initial capacity
+    rng = np.random.default_rng(5)
+    positions = rng.uniform(4.0, 6.0, size=(200, 3))
+    radii = np.full(200, 0.5)
+    sim = wf.Simulation(positions, radii, 14.0, wf.EngineConfig(device=device, precision="float64", law="harmonic"))
+    sim.observe()
+    assert sim.neighbour_list.capacity > 32
+    expected = brute_force_pairs(sim.positions_host()[0], radii, 14.0, 0.0, 0.0)
+    assert engine_pairs(sim) == expected
+
+
+@pytest.mark.parametrize("law", ["approximate", "harmonic"])
+@pytest.mark.parametrize("offset", [0.0, 2.5, 5.0, 9.999])
+def test_pair_across_y_boundary_equals_interior_pair(device, law, offset):
+    # the same relative geometry, once in the interior and once straddling y = 0/L
+    box_length = 10.0
+    separation = np.array([0.7, 1.1, -0.4])
+    interior = np.array([[4.0, 5.0, 5.0], [4.0, 5.0, 5.0] + separation])
+    # bubble 1 sits just above y = L: its real position wraps to the bottom,
+    # shifted in x by −offset (the image below)
+    straddle = np.array([[4.0, 9.6, 5.0], [4.0, 9.6, 5.0] + separation])
+    cfg = wf.EngineConfig(law=law, precision="float64", device=device)
+    results = []
+    for pos in (interior, straddle):
+        sim = wf.Simulation(pos, [1.0, 0.9], box_length, cfg, shear_rate=0.3, strain=offset / box_length)
+        obs = sim.observe()
+        results.append((sim, obs))
+    (a, oa), (b, ob) = results
+    assert b.positions_host()[0][1][1] < 1.0, "bubble 1 must have been wrapped to the bottom"
+    np.testing.assert_allclose(b.forces(), a.forces(), rtol=1e-12, atol=1e-14)
+    for key in ("stress_contact", "stress_dissipative", "energy_per_bubble"):
+        np.testing.assert_allclose(ob[key], oa[key], rtol=1e-12, atol=1e-15)
+    # velocities differ only by the streaming flow at the wrapped height
+    assert a.contact_numbers().tolist() == [[1, 1]] == b.contact_numbers().tolist()
+
+
+def test_no_contacts_moves_with_the_flow(device, precision):
+    # φ = 0.1 on a lattice: nothing touches
+    positions, radii, box_length = wf.fcc_system(108, 0.1, "wide", 3)
+    rate = 0.37
+    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(device=device, precision=precision),
+                        shear_rate=rate, strain=0.3)
+    obs = sim.observe()
+    pos = sim.positions_host()[0]
+    v = sim.velocities()[0]
+    assert np.all(sim.contact_numbers() == 0)
+    np.testing.assert_array_equal(v[:, 1:], 0.0)
+    f32 = np.float32 if precision == "float32" else np.float64
+    np.testing.assert_array_equal(v[:, 0], (f32(rate) * pos[:, 1].astype(f32)).astype(np.float64))
+    assert np.all(obs["stress"] == 0.0)
+    assert obs["energy_per_bubble"][0] == 0.0
+    # and a step is exactly affine (no contacts form in one small step)
+    sim.step(1)
+    assert np.all(sim.contact_numbers() == 0)
+
+
+def test_against_oracle_contacts(rng):
+    # the oracle and the engine agree on contact numbers of a random packing
+    positions, radii, box_length = __import__("conftest").random_packing(rng)
+    offset = 0.37 * box_length
+    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(precision="float64"), strain=0.37)
+    sim.observe()
+    ref = reference.evaluate(sim.positions_host()[0], radii, box_length, float(sim.offset64.numpy()[0]), 0.0)
+    np.testing.assert_array_equal(sim.contact_numbers()[0], ref["contact_number"])

@@ -1,0 +1,76 @@
+"""Bad input raises ValueError naming the value and the allowed range."""
+
+import numpy as np
+import pytest
+
+import warpfoam as wf
+from warpfoam.construction import SizeDistribution
+
+
+@pytest.mark.parametrize("phi", [0.0, -0.5, 2.5, float("nan")])
+def test_bad_gas_fraction(phi):
+    with pytest.raises(ValueError, match=r"gas_fraction must be in \(0, 2\], got"):
+        wf.fcc_system(256, phi)
+
+
+@pytest.mark.parametrize("n", [0, 100, 255, -4, 3])
+def test_n_not_fcc(n):
+    with pytest.raises(ValueError, match=f"n_bubbles.*{n}"):
+        wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=n), wf.EngineConfig(device="cpu"))
+
+
+def test_n_error_suggests_neighbours():
+    with pytest.raises(ValueError, match=r"nearest: \[108, 256\]"):
+        wf.fcc_system(200, 0.9)
+
+
+@pytest.mark.parametrize("radius", [0.0, -1.0, float("inf")])
+def test_non_positive_radius(radius):
+    radii = np.ones(4)
+    radii[2] = radius
+    with pytest.raises(ValueError, match=r"radius\[2\]"):
+        wf.Simulation(np.random.default_rng(0).uniform(0, 20, (4, 3)), radii, 20.0, wf.EngineConfig(device="cpu"))
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.01, float("nan"), float("inf")])
+def test_bad_dt(dt):
+    with pytest.raises(ValueError, match="dt must be a finite number > 0, got"):
+        wf.EngineConfig(dt=dt)
+
+
+def test_unknown_device():
+    with pytest.raises(ValueError, match=r"unknown device 'tpu:0'; available devices: cpu"):
+        wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108), wf.EngineConfig(device="tpu:0"))
+
+
+def test_other_bad_config():
+    with pytest.raises(ValueError, match="integrator must be one of"):
+        wf.EngineConfig(integrator="rk4")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        wf.EngineConfig(precision="float16")
+    with pytest.raises(ValueError, match="skin must be"):
+        wf.EngineConfig(skin=-1.0)
+    with pytest.raises(ValueError, match="relative_width must be in"):
+        SizeDistribution(relative_width=-0.1)
+    with pytest.raises(ValueError, match="size distribution must be one of"):
+        wf.fcc_system(108, 0.9, "bimodal")
+
+
+def test_box_too_small_for_minimum_image():
+    # 32 wide-distributed bubbles at φ = 0.9: L < 2(2 R_max)
+    with pytest.raises(ValueError, match=r"box_length of system 0 is .* the minimum image needs L >"):
+        wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=4, gas_fraction=0.9), wf.EngineConfig(device="cpu"))
+
+
+def test_bad_steps_and_shear():
+    sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.5), wf.EngineConfig(device="cpu"))
+    with pytest.raises(ValueError, match="number of steps must be an integer >= 0, got -1"):
+        sim.step(-1)
+    with pytest.raises(ValueError, match=r"shear_rate must be a scalar or have shape \(1,\)"):
+        sim.set_shear_rate([0.1, 0.2])
+    with pytest.raises(ValueError, match="give exactly one of strain= or steps="):
+        wf.shear(sim, 0.1)
+    with pytest.raises(ValueError, match="a strain needs a non-zero shear_rate"):
+        wf.shear(sim, 0.0, strain=1.0)
+    with pytest.raises(ValueError, match="tolerance must be"):
+        wf.equilibrate(sim, tolerance=0.0)
