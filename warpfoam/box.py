@@ -70,7 +70,18 @@ def box_funcs(dtype):
         """Imposed flow u(r) = γ̇ y x̂."""
         return vec3(shear_rate * y, zero, zero)
 
+    @wp.func
+    def image_relative_velocity(nonaffine_i: vec3, nonaffine_j: vec3, d: vec3, shear_rate: dtype):
+        """v_j − v_i for the image of j in contact, given d = r_i − r_j(image).
+
+        v = w + γ̇ y x̂ with w the non-affine part; the image of j at height
+        y_i − d_y carries the streaming velocity of that height (+γ̇L for the
+        image above), so v_j(image) − v_i = w_j − w_i − γ̇ d_y x̂.
+        """
+        return nonaffine_j - nonaffine_i - vec3(shear_rate * d[1], zero, zero)
+
     return SimpleNamespace(
+        image_relative_velocity=image_relative_velocity,
         le_min_image=le_min_image,
         periodic_xz=periodic_xz,
         wrap_coordinate=wrap_coordinate,

@@ -99,8 +99,7 @@ def observable_kernels(dtype):
             d = box.le_min_image(p - positions[j], L, off)
             s = radius_i + radii[j]
             if wp.dot(d, d) < s * s:
-                # v_j(image) − v_i = w_j − w_i + γ̇ (y_j,image − y_i) x̂, and y_j,image − y_i = −d_y
-                relative = nonaffine[j] - w_i - vec3(rate * d[1], zero, zero)
+                relative = box.image_relative_velocity(w_i, nonaffine[j], d, rate)
                 stress += wp.outer(d, relative * drag)
         wp.atomic_add(system_stress_dissipative, b, to_mat33d(half * stress))
 
