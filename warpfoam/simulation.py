@@ -7,8 +7,11 @@ have shape (B,). A step is a readable list of launches (see ``_step``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import time as _time
+from collections import Counter
 from collections.abc import Sequence
 
 import numpy as np
@@ -154,6 +157,8 @@ class Simulation:
         self.steps_done = 0
         self.time = 0.0
         self.specs = None
+        self.profiler = None  # a Profiler to time the phases of each step
+        self.launch_counts = Counter()  # launches per kernel, to see what a run computes
 
         n = self.n_total
         self.contact_number = wp.zeros(n, dtype=wp.int32, device=d)
@@ -212,39 +217,48 @@ class Simulation:
 
     def _launch(self, kernel, inputs, outputs):
         wp.launch(kernel, dim=self.n_total, inputs=inputs, outputs=outputs, device=self.device)
+        self.launch_counts[kernel.key] += 1
+
+    def _phase(self, name):
+        return self.profiler.phase(name) if self.profiler is not None else contextlib.nullcontext()
 
     def _evaluate(self, wanted: ObservableSet | None):
         """Contacts, forces and velocities at the current positions and offset;
         observables too when ``wanted`` is given."""
         nl, dt = self.neighbour_list, self.dtype
-        nl.build(self.positions, self.radii, self.box_length, self.offset)
+        with self._phase("neighbours"):
+            nl.build(self.positions, self.radii, self.box_length, self.offset)
+            self.launch_counts["build_list"] += 1
         common = [nl.neighbours, nl.neighbour_count, nl.capacity, self.positions, self.radii,
                   self.box_length, self.offset, self.n_per_system]
         if self.law.needs_contact_numbers:
-            self._launch(count_kernel(dt), common, [self.contact_number])
+            with self._phase("contacts"):
+                self._launch(count_kernel(dt), common, [self.contact_number])
         observe_pairs = wanted is not None and wanted.needs_pair_pass
-        if observe_pairs:
-            self._energy.zero_()
-            self._stress_contact.zero_()
-        self._launch(force_kernel(dt, self.law), common + [int(observe_pairs)],
-                     [self.contact_number, self.force, self._energy, self._stress_contact])
-        velocities = dynamics_kernels(dt)[0]
-        self._launch(velocities, [self.force, self.contact_number, self.positions, self.shear_rate,
-                                  dt(self.config.drag), self.n_per_system], [self.nonaffine, self.velocity])
+        with self._phase("forces"):
+            if observe_pairs:
+                self._energy.zero_()
+                self._stress_contact.zero_()
+            self._launch(force_kernel(dt, self.law), common + [int(observe_pairs)],
+                         [self.contact_number, self.force, self._energy, self._stress_contact])
+            velocities = dynamics_kernels(dt)[0]
+            self._launch(velocities, [self.force, self.contact_number, self.positions, self.shear_rate,
+                                      dt(self.config.drag), self.n_per_system], [self.nonaffine, self.velocity])
         if wanted is None:
             return
         dissipative, bubble_sums = observable_kernels(dt)
-        if wanted.stress:
-            self._stress_dissipative.zero_()
-            self._launch(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
-                                                     self.n_per_system], [self._stress_dissipative])
-        if wanted.needs_bubble_pass:
-            self._sums.zero_()
-            self._histogram.zero_()
-            self._launch(bubble_sums, [self.contact_number, self.force, self.nonaffine, dt(self.config.drag),
-                                       self.n_per_system, int(wanted.contacts), int(wanted.histogram),
-                                       int(wanted.max_force), int(wanted.dissipation)],
-                         [self._sums, self._histogram])
+        with self._phase("observables"):
+            if wanted.stress:
+                self._stress_dissipative.zero_()
+                self._launch(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
+                                                         self.n_per_system], [self._stress_dissipative])
+            if wanted.needs_bubble_pass:
+                self._sums.zero_()
+                self._histogram.zero_()
+                self._launch(bubble_sums, [self.contact_number, self.force, self.nonaffine, dt(self.config.drag),
+                                           self.n_per_system, int(wanted.contacts), int(wanted.histogram),
+                                           int(wanted.max_force), int(wanted.dissipation)],
+                             [self._sums, self._histogram])
 
     def _advance_box(self, time_step):
         _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset)
@@ -254,16 +268,20 @@ class Simulation:
         dt = self.dtype(time_step)
         _, euler_update, heun_predict, heun_correct = dynamics_kernels(self.dtype)
         self._evaluate(None)
-        self._advance_box(time_step)
-        if integrator == "euler":
-            self._launch(euler_update, [self.velocity, dt, self.dtype(max_displacement), self.box_length, self.offset,
-                                        self.n_per_system], [self.positions])
-        else:
-            self._launch(heun_predict, [self.velocity, dt, self.box_length, self.offset, self.n_per_system],
-                         [self.positions, self.positions_start, self.velocity_start])
+        with self._phase("integrate"):
+            self._advance_box(time_step)
+            if integrator == "euler":
+                self._launch(euler_update, [self.velocity, dt, self.dtype(max_displacement), self.box_length,
+                                            self.offset, self.n_per_system], [self.positions])
+            else:
+                self._launch(heun_predict, [self.velocity, dt, self.box_length, self.offset, self.n_per_system],
+                             [self.positions, self.positions_start, self.velocity_start])
+        if integrator != "euler":
             self._evaluate(None)
-            self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine, self.shear_rate,
-                                        dt, self.box_length, self.offset, self.n_per_system], [self.positions])
+            with self._phase("integrate"):
+                self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine,
+                                            self.shear_rate, dt, self.box_length, self.offset, self.n_per_system],
+                             [self.positions])
         self.steps_done += 1
         self.time += time_step
 
@@ -290,17 +308,18 @@ class Simulation:
         """Observables of the current state (B, …) as float64 NumPy arrays."""
         wanted = wanted or self.config.observables
         self._evaluate(wanted)
-        # .numpy() of a CPU array is a view: copy before keeping or editing
-        raw = {"sums": self._sums.numpy().copy()}
-        if wanted.stress:
-            raw["stress_contact"] = self._stress_contact.numpy()
-            raw["stress_dissipative"] = self._stress_dissipative.numpy()
-        if wanted.energy:
-            raw["sums"][:, 0] = self._energy.numpy()
-        if wanted.histogram:
-            raw["histogram"] = self._histogram.numpy()
-        out = derive(raw, n_per_system=self.n_per_system, box_length=self.box_length_host,
-                     shear_rate=self.shear_rate_host, wanted=wanted)
+        with self._phase("observables"):
+            # .numpy() of a CPU array is a view: copy before keeping or editing
+            raw = {"sums": self._sums.numpy().copy()}
+            if wanted.stress:
+                raw["stress_contact"] = self._stress_contact.numpy()
+                raw["stress_dissipative"] = self._stress_dissipative.numpy()
+            if wanted.energy:
+                raw["sums"][:, 0] = self._energy.numpy()
+            if wanted.histogram:
+                raw["histogram"] = self._histogram.numpy()
+            out = derive(raw, n_per_system=self.n_per_system, box_length=self.box_length_host,
+                         shear_rate=self.shear_rate_host, wanted=wanted)
         out["strain"] = self.strain.numpy().copy()
         out["time"] = np.full(self.n_systems, self.time)
         return out
@@ -316,6 +335,43 @@ class Simulation:
             "time": self.time,
             "steps_done": self.steps_done,
         }
+
+    def checkpoint_state(self) -> dict:
+        """Everything needed to continue bit for bit: arrays in the engine's own
+        precision, the float64 strain and offsets, the clocks."""
+        return {
+            "positions": self.positions.numpy().copy(),
+            "radii": self.radii.numpy().copy(),
+            "box_length": self.box_length_host.copy(),
+            "strain": self.strain.numpy().copy(),
+            "offset64": self.offset64.numpy().copy(),
+            "offset": self.offset.numpy().copy(),
+            "shear_rate": self.shear_rate_host.copy(),
+            "time": np.float64(self.time),
+            "steps_done": np.int64(self.steps_done),
+            "n_systems": np.int64(self.n_systems),
+        }
+
+    @classmethod
+    def from_checkpoint_state(cls, state: dict, config: EngineConfig):
+        """A simulation continuing exactly from :meth:`checkpoint_state`."""
+        b = int(state["n_systems"])
+        positions = np.asarray(state["positions"], dtype=np.float64).reshape(b, -1, 3)
+        radii = np.asarray(state["radii"], dtype=np.float64).reshape(b, -1)
+        sim = cls(positions, radii, state["box_length"], config, shear_rate=state["shear_rate"],
+                  strain=state["strain"])
+        expected = np.float32 if sim.dtype == wp.float32 else np.float64
+        if np.asarray(state["positions"]).dtype != expected:
+            raise ValueError(f"checkpoint holds {np.asarray(state['positions']).dtype} positions but the engine "
+                             f"computes in {config.precision}")
+        sim.positions.assign(np.asarray(state["positions"]))
+        sim.radii.assign(np.asarray(state["radii"]))
+        sim.strain.assign(state["strain"])
+        sim.offset64.assign(state["offset64"])
+        sim.offset.assign(np.asarray(state["offset"]))
+        sim.time = float(state["time"])
+        sim.steps_done = int(state["steps_done"])
+        return sim
 
     def contact_numbers(self) -> np.ndarray:
         """n_i of the last evaluation, (B, N)."""
