@@ -169,7 +169,8 @@ def plot_file(path, png_path):
         order = np.argsort(rates)
         ax.errorbar(np.array(rates)[order], np.array(means)[order], yerr=np.array(stds)[order], fmt="o-", capsize=3)
         ax.set_xscale("log")
-        ax.set_yscale("symlog", linthresh=1e-3)
+        if np.all(np.array(means) > 0):
+            ax.set_yscale("log")
         ax.set_xlabel("shear rate * tau_d")
         ax.set_ylabel("-<tau_xy> / (sigma/<R>)")
         ax.set_title("flow curve", fontsize=9)
@@ -188,6 +189,9 @@ def plot_file(path, png_path):
             ax.set_ylabel("max |F_i| / F0")
     else:
         ax.axis("off")
+    for ax in axes.flat:
+        if not ax.lines and not ax.collections and ax.texts:
+            ax.set_axis_off()  # a panel that only says what is missing
     fig.tight_layout()
     fig.savefig(png_path, dpi=110)
     plt.close(fig)

@@ -112,6 +112,7 @@ class Runner:
         self.checkpoint_path = os.path.join(self.out_dir, stem + ".checkpoint.h5")
         self.plot_path = os.path.join(self.out_dir, stem + ".png")
         self.segments = plan(scene)
+        self.sim = None  # the engine, once running (for inspection)
         self._check_files()
 
     def _check_files(self):
@@ -186,6 +187,7 @@ class Runner:
                 versions={"warpfoam": __version__, "warp": wp.config.version},
                 position_dtype=np.float32 if self.scene.run.precision == "float32" else np.float64,
                 contact_numbers=rec.contact_numbers)
+        self.sim = sim
         profiler = Profiler(sim.device) if self.profile else None
         sim.profiler = profiler
         progress = Progress(quiet=self.quiet, stream=self.stream)
@@ -235,6 +237,15 @@ class Runner:
             with output_phase():
                 self._write_checkpoint(sim, segment_index, k_now, writer.lengths())
 
+        def report(segment_index, k_now, force):
+            seg = self.segments[segment_index]
+            done_steps = sim.steps_done - first_step
+            unit, done, total = (("strain", k_now * abs(seg.shear_rate) * self.scene.dynamics.dt, seg.strain)
+                                 if seg.mode == "shear" else ("step", k_now, seg.steps))
+            progress.update(label=f"{segment_index + 1}/{len(self.segments)} {seg.label}", done=done, total=total,
+                            unit=unit, fraction=min(1.0, done_steps / max(planned, 1)),
+                            bubble_steps=done_steps * sim.n_total, force=force)
+
         while seg_index < len(self.segments):
             seg = self.segments[seg_index]
             sim.set_shear_rate(seg.shear_rate)
@@ -254,6 +265,7 @@ class Runner:
                         self.stream.write(f"\nwarning: equilibration stopped after {seg.steps} steps with "
                                           f"max|F| = {max_force:.3g} >= tolerance {seg.tolerance:g}\n")
                 planned -= seg.steps - k
+                report(seg_index, k, force=True)
                 seg_index, k = seg_index + 1, 0
                 continue
             bounds = [seg.steps]
@@ -275,12 +287,7 @@ class Runner:
                 checkpoint(seg_index, k)
             elif time.perf_counter() - last_flush > self.flush_seconds:
                 flush()
-            done_steps = sim.steps_done - first_step
-            unit, done, total = (("strain", k * abs(seg.shear_rate) * self.scene.dynamics.dt, seg.strain)
-                                 if seg.mode == "shear" else ("step", k, seg.steps))
-            progress.update(label=f"{seg_index + 1}/{len(self.segments)} {seg.label}", done=done, total=total,
-                            unit=unit, fraction=min(1.0, done_steps / max(planned, 1)),
-                            bubble_steps=done_steps * sim.n_total)
+            report(seg_index, k, force=False)
         progress.close()
         # the final state, recorded once; its configuration is kept as a frame
         # even without a trajectory (one copy, which the checkpoint needs anyway)

@@ -217,7 +217,7 @@ class Simulation:
 
     def _launch(self, kernel, inputs, outputs):
         wp.launch(kernel, dim=self.n_total, inputs=inputs, outputs=outputs, device=self.device)
-        self.launch_counts[kernel.key] += 1
+        self.launch_counts[kernel.key.rsplit("__", 1)[-1]] += 1
 
     def _phase(self, name):
         return self.profiler.phase(name) if self.profiler is not None else contextlib.nullcontext()
