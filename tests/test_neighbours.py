@@ -80,7 +80,8 @@ def test_list_grows_when_it_overflows(device):
     rng = np.random.default_rng(5)
     positions = rng.uniform(4.0, 6.0, size=(200, 3))
     radii = np.full(200, 0.5)
-    sim = wf.Simulation(positions, radii, 14.0, wf.EngineConfig(device=device, precision="float64", law="harmonic"))
+    sim = wf.Simulation(positions, radii, 14.0, wf.EngineConfig(device=device, precision="float64", law="harmonic",
+                                                                skin=0.0))
     sim.observe()
     assert sim.neighbour_list.capacity > 32
     expected = brute_force_pairs(sim.positions_host()[0], radii, 14.0, 0.0, 0.0)

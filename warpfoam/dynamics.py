@@ -1,9 +1,12 @@
 """Overdamped motion: mean-field drag velocities and the two integrators.
 
-Velocity (3) with mean-field drag (2): v_i = u(r_i) + F_i / (b n_i), with
-u(r) = γ̇ y x̂; a bubble with no contacts moves with the flow. The
-non-affine part w_i = F_i / (b n_i) is kept on its own: it does not depend
-on which periodic image a bubble is drawn in, while u does.
+Velocities v_i = u(r_i) + w_i, w_i = F_i / (b n_i), come from the force
+pass (forces.py). The non-affine part w_i is kept on its own: it does not
+depend on which periodic image a bubble is drawn in, while u does.
+
+Every update also accumulates each bubble's non-affine displacement since
+the last neighbour-list build and raises the rebuild flag when a pair left
+out of the list could have come into contact (``list_expired``).
 
 Relaxation (equilibration) may cap each bubble's displacement per step:
 the lattice start of §2 has overlaps so large that the uncapped dynamics
@@ -35,24 +38,17 @@ def dynamics_kernels(dtype):
     box = box_funcs(dtype)
     half, zero = dtype(0.5), dtype(0.0)
 
-    @wp.kernel
-    def velocities(
-        force: wp.array(dtype=vec3),
-        contact_number: wp.array(dtype=wp.int32),
-        positions: wp.array(dtype=vec3),
-        shear_rate: wp.array(dtype=dtype),
-        drag: dtype,
-        n_per_system: int,
-        nonaffine: wp.array(dtype=vec3),
-        velocity: wp.array(dtype=vec3),
-    ):
-        i = wp.tid()
-        n = contact_number[i]
-        w = vec3(zero, zero, zero)
-        if n > 0:
-            w = force[i] / (drag * dtype(n))
-        nonaffine[i] = w
-        velocity[i] = w + box.streaming_velocity(positions[i][1], shear_rate[i // n_per_system])
+    @wp.func
+    def list_expired(d: vec3, strain_since_build: wp.float64, reach: dtype, trigger: dtype):
+        """Could a pair outside the Verlet list have come into contact?
+
+        A pair closes by at most |d_i| + |d_j| (non-affine motion since the
+        build) plus Δγ·|Δy| (the shear's relative drift), and a pair that can
+        touch has |Δy| < 2R_max + 2(|d_i| + |d_j|). Testing each bubble on its
+        own with 2|d_i| + Δγ(reach + 4|d_i|) covers every pair.
+        """
+        length = wp.length(d)
+        return dtype(2.0) * length + dtype(wp.abs(strain_since_build)) * (reach + dtype(4.0) * length) >= trigger
 
     @wp.kernel
     def euler_update(
@@ -61,56 +57,93 @@ def dynamics_kernels(dtype):
         max_displacement: dtype,
         box_length: wp.array(dtype=dtype),
         offset_new: wp.array(dtype=dtype),
+        shear_rate: wp.array(dtype=dtype),
+        strain: wp.array(dtype=wp.float64),
+        strain_at_build: wp.array(dtype=wp.float64),
+        reach: dtype,
+        trigger: dtype,
         n_per_system: int,
         positions: wp.array(dtype=vec3),
+        displacement: wp.array(dtype=vec3),
+        rebuild: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         b = i // n_per_system
+        p = positions[i]
         step = velocity[i] * dt
         # a cap (> 0) only for relaxation, where the path does not matter
         if max_displacement > zero:
             length = wp.length(step)
             if length > max_displacement:
                 step = step * (max_displacement / length)
-        positions[i] = box.le_wrap(positions[i] + step, box_length[b], offset_new[b])
+        positions[i] = box.le_wrap(p + step, box_length[b], offset_new[b])
+        d = displacement[i] + step - box.streaming_velocity(p[1], shear_rate[b]) * dt
+        displacement[i] = d
+        if list_expired(d, strain[b] - strain_at_build[b], reach, trigger):
+            rebuild[0] = 1
 
     @wp.kernel
     def heun_predict(
         velocity: wp.array(dtype=vec3),
+        nonaffine: wp.array(dtype=vec3),
         dt: dtype,
         box_length: wp.array(dtype=dtype),
         offset_new: wp.array(dtype=dtype),
+        strain: wp.array(dtype=wp.float64),
+        strain_at_build: wp.array(dtype=wp.float64),
+        displacement: wp.array(dtype=vec3),
+        reach: dtype,
+        trigger: dtype,
         n_per_system: int,
         positions: wp.array(dtype=vec3),
         positions_start: wp.array(dtype=vec3),
         velocity_start: wp.array(dtype=vec3),
+        nonaffine_start: wp.array(dtype=vec3),
+        rebuild: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         b = i // n_per_system
         p = positions[i]
         v = velocity[i]
+        w = nonaffine[i]
         positions_start[i] = p
         velocity_start[i] = v
+        nonaffine_start[i] = w
         positions[i] = box.le_wrap(p + v * dt, box_length[b], offset_new[b])
+        # the predicted point is evaluated with the same list: check it too
+        if list_expired(displacement[i] + w * dt, strain[b] - strain_at_build[b], reach, trigger):
+            rebuild[0] = 1
 
     @wp.kernel
     def heun_correct(
         positions_start: wp.array(dtype=vec3),
         velocity_start: wp.array(dtype=vec3),
+        nonaffine_start: wp.array(dtype=vec3),
         nonaffine_predicted: wp.array(dtype=vec3),
         shear_rate: wp.array(dtype=dtype),
         dt: dtype,
         box_length: wp.array(dtype=dtype),
         offset_new: wp.array(dtype=dtype),
+        strain: wp.array(dtype=wp.float64),
+        strain_at_build: wp.array(dtype=wp.float64),
+        reach: dtype,
+        trigger: dtype,
         n_per_system: int,
         positions: wp.array(dtype=vec3),
+        displacement: wp.array(dtype=vec3),
+        rebuild: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         b = i // n_per_system
         p0 = positions_start[i]
         v0 = velocity_start[i]
         y_predicted = p0[1] + v0[1] * dt  # unwrapped: same image as p0
-        v1 = nonaffine_predicted[i] + box.streaming_velocity(y_predicted, shear_rate[b])
+        w1 = nonaffine_predicted[i]
+        v1 = w1 + box.streaming_velocity(y_predicted, shear_rate[b])
         positions[i] = box.le_wrap(p0 + (v0 + v1) * (half * dt), box_length[b], offset_new[b])
+        d = displacement[i] + (nonaffine_start[i] + w1) * (half * dt)
+        displacement[i] = d
+        if list_expired(d, strain[b] - strain_at_build[b], reach, trigger):
+            rebuild[0] = 1
 
-    return velocities, euler_update, heun_predict, heun_correct
+    return euler_update, heun_predict, heun_correct

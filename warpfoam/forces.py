@@ -4,8 +4,9 @@ Two neighbour loops:
 
 * ``count_contacts``: n_i = #{j : |r_ij| < R_i + R_j}, needed first when the
   law depends on contact numbers (law (9));
-* ``pair_forces``: F_i = Σ_j |F_ij| r̂_ij, and, when observables are asked
-  for, the pair energy and the contact stress Σ_pairs r_ij ⊗ F_ij (each pair
+* ``pair_forces``: F_i = Σ_j |F_ij| r̂_ij, the velocity (3) that follows
+  from it (v_i = u(r_i) + F_i/(b n_i), kept also as its non-affine part w_i),
+  and, when observables are asked for, the pair energy and the contact stress Σ_pairs r_ij ⊗ F_ij (each pair
   once: every bubble adds half of each of its pairs). For a law that needs
   no contact numbers the same loop also counts them, so contacts are found
   once per evaluation.
@@ -97,9 +98,13 @@ def force_kernel(dtype, law):
         box_length: wp.array(dtype=dtype),
         offset: wp.array(dtype=dtype),
         n_per_system: int,
+        shear_rate: wp.array(dtype=dtype),
+        drag: dtype,
         observe: int,
         contact_number: wp.array(dtype=wp.int32),
         force: wp.array(dtype=vec3),
+        nonaffine: wp.array(dtype=vec3),
+        velocity: wp.array(dtype=vec3),
         system_energy: wp.array(dtype=wp.float64),
         system_stress_contact: wp.array(dtype=wp.mat33d),
     ):
@@ -140,6 +145,14 @@ def force_kernel(dtype, law):
         force[i] = f_i
         if wp.static(count_here):
             contact_number[i] = n
+        else:
+            n = n_i
+        # velocity (3) with mean-field drag, in the same pass: it needs only F_i and n_i
+        w = vec3(zero, zero, zero)
+        if n > 0:
+            w = f_i / (drag * dtype(n))
+        nonaffine[i] = w
+        velocity[i] = w + box.streaming_velocity(p[1], shear_rate[b])
         if observe != 0:
             wp.atomic_add(system_energy, b, wp.float64(half * energy))
             wp.atomic_add(system_stress_contact, b, to_mat33d(half * stress))

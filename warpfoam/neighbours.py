@@ -120,7 +120,22 @@ def neighbour_kernels(dtype):
         if count > capacity:
             wp.atomic_max(overflow, 0, count)
 
-    return scale_positions, build_list
+    @wp.kernel
+    def reset_tracking(
+        strain: wp.array(dtype=wp.float64),
+        n_systems: int,
+        displacement: wp.array(dtype=vec3),
+        strain_at_build: wp.array(dtype=wp.float64),
+        rebuild: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        displacement[i] = vec3(zero, zero, zero)
+        if i < n_systems:
+            strain_at_build[i] = strain[i]
+        if i == 0:
+            rebuild[0] = 0
+
+    return scale_positions, build_list, reset_tracking
 
 
 def grid_dimension(box_lengths, reach_max: float) -> int:
@@ -129,8 +144,19 @@ def grid_dimension(box_lengths, reach_max: float) -> int:
     return max(1, int(math.floor(float(np.min(box_lengths)) / (reach_max * (1.0 + 2 * QUERY_PADDING[0])))))
 
 
+#: a list is declared expired when the worst-case closing of a left-out pair
+#: reaches this fraction of the skin (margin for the Heun predictor's point)
+SKIN_TRIGGER = 0.9
+
+
 class NeighbourList:
-    """A full neighbour list of B systems of N bubbles, rebuilt on request.
+    """A full Verlet list of B systems of N bubbles.
+
+    Partners are listed up to R_i + R_j + skin. The integrators accumulate
+    each bubble's non-affine displacement since the build and raise
+    ``rebuild`` when a pair left out could have come into contact (see
+    ``dynamics.list_expired``); the list is then rebuilt before the next
+    evaluation. With skin = 0 it is rebuilt at every evaluation.
 
     Attributes:
         neighbours: int32 (B·N·capacity,), partners of bubble i at
@@ -159,10 +185,16 @@ class NeighbourList:
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
         self.neighbours = wp.zeros(self.n_total * self.capacity, dtype=wp.int32, device=device)
         self.builds = 0
+        self.displacement = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
+        self.strain_at_build = wp.zeros(n_systems, dtype=wp.float64, device=device)
+        self.rebuild = wp.ones(1, dtype=wp.int32, device=device)
+        # reach of a pair that can touch, and the closing that expires the list
+        self.reach = 2.0 * self.radius_max + self.skin
+        self.trigger = SKIN_TRIGGER * self.skin
 
-    def launch_build(self, positions, radii, box_length, offset):
-        """Launch a rebuild (no host synchronisation)."""
-        scale, build = neighbour_kernels(self.dtype)
+    def launch_build(self, positions, radii, box_length, offset, strain):
+        """Launch a rebuild (no host synchronisation; safe inside a graph)."""
+        scale, build, reset = neighbour_kernels(self.dtype)
         wp.launch(scale, dim=self.n_total, inputs=[positions, box_length, self.n_per_system],
                   outputs=[self.scaled], device=self.device)
         self.grid.build(self.scaled, 1.0 / self.dims, groups=self.groups)
@@ -170,18 +202,25 @@ class NeighbourList:
                   inputs=[self.grid.id, positions, radii, box_length, offset, self.n_per_system,
                           self.dtype(self.radius_max), self.dtype(self.skin), self.capacity],
                   outputs=[self.neighbours, self.neighbour_count, self.overflow], device=self.device)
+        wp.launch(reset, dim=self.n_total, inputs=[strain, self.n_systems],
+                  outputs=[self.displacement, self.strain_at_build, self.rebuild], device=self.device)
         self.builds += 1
 
-    def build(self, positions, radii, box_length, offset):
+    def overflowed(self) -> bool:
+        """Did a build since the last check run out of capacity? (host sync)"""
+        return int(self.overflow.numpy()[0]) > self.capacity
+
+    def build(self, positions, radii, box_length, offset, strain):
         """Rebuild, growing the capacity and building again if it overflowed."""
         while True:
-            self.launch_build(positions, radii, box_length, offset)
+            self.launch_build(positions, radii, box_length, offset, strain)
             needed = int(self.overflow.numpy()[0])
             if needed <= self.capacity:
                 return
             self.grow(needed)
 
-    def grow(self, needed: int):
+    def grow(self, needed: int | None = None):
+        needed = int(self.overflow.numpy()[0]) if needed is None else needed
         self.capacity = int(math.ceil(needed * 1.25 / 8.0) * 8)
         self.neighbours = wp.zeros(self.n_total * self.capacity, dtype=wp.int32, device=self.device)
         self.overflow.zero_()

@@ -59,20 +59,26 @@ class EngineConfig:
         dt: time step in τ_d (> 0).
         drag: the drag constant b in units of F0 τ_d/⟨R⟩ (> 0; 1 by the
             choice of units).
-        skin: extra reach of the neighbour list beyond contact (≥ 0).
+        skin: extra reach of the Verlet list beyond contact (≥ 0, in ⟨R⟩);
+            the list is rebuilt only when a pair left out could have come
+            into contact. 0 rebuilds it at every evaluation (the plain path).
         precision: "float32" or "float64".
         device: "cpu", "cuda:0", … or "auto" / None.
         observables: what :meth:`Simulation.observe` reduces.
+        graph: replay steps from a captured graph ("auto" or True; a CUDA
+            graph on GPUs, Warp's C++ replay on the CPU) or launch each
+            kernel from Python (False: the plain path).
     """
 
     law: object = dataclasses.field(default_factory=ApproximateLaw)
     integrator: str = "heun"
     dt: float = 0.01
     drag: float = 1.0
-    skin: float = 0.0
+    skin: float = 0.3
     precision: str = "float32"
     device: str | None = None
     observables: ObservableSet = dataclasses.field(default_factory=ObservableSet)
+    graph: bool | str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "law", contact_law(self.law))
@@ -85,6 +91,8 @@ class EngineConfig:
         if isinstance(self.skin, bool) or not isinstance(self.skin, (int, float)) or not (0 <= self.skin < math.inf):
             raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
         resolve_precision(self.precision)
+        if self.graph not in ("auto", True, False):
+            raise ValueError(f"graph must be 'auto', True or False, got {self.graph!r}")
 
 
 def _check_steps(n):
@@ -167,6 +175,9 @@ class Simulation:
         self.velocity = wp.zeros(n, dtype=vec3, device=d)
         self.positions_start = wp.zeros(n, dtype=vec3, device=d)
         self.velocity_start = wp.zeros(n, dtype=vec3, device=d)
+        self.nonaffine_start = wp.zeros(n, dtype=vec3, device=d)
+        self._graphs = {}
+        self._capturing = False
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
@@ -222,13 +233,28 @@ class Simulation:
     def _phase(self, name):
         return self.profiler.phase(name) if self.profiler is not None else contextlib.nullcontext()
 
+    def _rebuild_list(self):
+        self.neighbour_list.launch_build(self.positions, self.radii, self.box_length, self.offset, self.strain)
+        self.launch_counts["build_list"] += 1
+
+    def _refresh_list(self):
+        """Rebuild the Verlet list if it has expired (always, with skin = 0)."""
+        nl = self.neighbour_list
+        with self._phase("neighbours"):
+            if self._capturing:
+                if nl.skin == 0.0:
+                    self._rebuild_list()
+                else:
+                    wp.capture_if(nl.rebuild, on_true=self._rebuild_list)
+            elif nl.skin == 0.0 or int(nl.rebuild.numpy()[0]):
+                nl.build(self.positions, self.radii, self.box_length, self.offset, self.strain)
+                self.launch_counts["build_list"] += 1
+
     def _evaluate(self, wanted: ObservableSet | None):
         """Contacts, forces and velocities at the current positions and offset;
         observables too when ``wanted`` is given."""
+        self._refresh_list()
         nl, dt = self.neighbour_list, self.dtype
-        with self._phase("neighbours"):
-            nl.build(self.positions, self.radii, self.box_length, self.offset)
-            self.launch_counts["build_list"] += 1
         common = [nl.neighbours, nl.neighbour_count, nl.capacity, self.positions, self.radii,
                   self.box_length, self.offset, self.n_per_system]
         if self.law.needs_contact_numbers:
@@ -239,11 +265,10 @@ class Simulation:
             if observe_pairs:
                 self._energy.zero_()
                 self._stress_contact.zero_()
-            self._launch(force_kernel(dt, self.law), common + [int(observe_pairs)],
-                         [self.contact_number, self.force, self._energy, self._stress_contact])
-            velocities = dynamics_kernels(dt)[0]
-            self._launch(velocities, [self.force, self.contact_number, self.positions, self.shear_rate,
-                                      dt(self.config.drag), self.n_per_system], [self.nonaffine, self.velocity])
+            self._launch(force_kernel(dt, self.law),
+                         common + [self.shear_rate, dt(self.config.drag), int(observe_pairs)],
+                         [self.contact_number, self.force, self.nonaffine, self.velocity, self._energy,
+                          self._stress_contact])
         if wanted is None:
             return
         dissipative, bubble_sums = observable_kernels(dt)
@@ -263,33 +288,89 @@ class Simulation:
     def _advance_box(self, time_step):
         _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset)
 
-    def _step(self, integrator: str, time_step: float, max_displacement: float = 0.0):
-        """One step: evaluate at t, move the box to t+Δt, integrate."""
+    def _step_launches(self, integrator: str, time_step: float, max_displacement: float = 0.0,
+                       wanted: ObservableSet | None = None):
+        """The launches of one step: evaluate at t, move the box to t+Δt, integrate."""
         dt = self.dtype(time_step)
-        _, euler_update, heun_predict, heun_correct = dynamics_kernels(self.dtype)
-        self._evaluate(None)
+        nl = self.neighbour_list
+        euler_update, heun_predict, heun_correct = dynamics_kernels(self.dtype)
+        tracking = [self.strain, nl.strain_at_build]
+        limits = [self.dtype(nl.reach), self.dtype(nl.trigger), self.n_per_system]
+        self._evaluate(wanted)
         with self._phase("integrate"):
             self._advance_box(time_step)
             if integrator == "euler":
                 self._launch(euler_update, [self.velocity, dt, self.dtype(max_displacement), self.box_length,
-                                            self.offset, self.n_per_system], [self.positions])
+                                            self.offset, self.shear_rate] + tracking + limits,
+                             [self.positions, nl.displacement, nl.rebuild])
             else:
-                self._launch(heun_predict, [self.velocity, dt, self.box_length, self.offset, self.n_per_system],
-                             [self.positions, self.positions_start, self.velocity_start])
+                self._launch(heun_predict, [self.velocity, self.nonaffine, dt, self.box_length, self.offset]
+                             + tracking + [nl.displacement] + limits,
+                             [self.positions, self.positions_start, self.velocity_start, self.nonaffine_start,
+                              nl.rebuild])
         if integrator != "euler":
             self._evaluate(None)
             with self._phase("integrate"):
-                self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine,
-                                            self.shear_rate, dt, self.box_length, self.offset, self.n_per_system],
-                             [self.positions])
-        self.steps_done += 1
-        self.time += time_step
+                self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,
+                                            self.nonaffine, self.shear_rate, dt, self.box_length, self.offset]
+                             + tracking + limits, [self.positions, nl.displacement, nl.rebuild])
 
-    def step(self, n: int = 1):
-        """Advance every system by ``n`` steps of Δt with the configured integrator."""
+    def _use_graph(self) -> bool:
+        # "auto": graphs on every device (CUDA graphs; Warp's CPU graphs replay in C++)
+        return bool(self.config.graph)
+
+    def _steps(self, n: int, integrator: str, time_step: float, max_displacement: float = 0.0,
+               wanted: ObservableSet | None = None):
+        if n == 0:
+            return
+        if not self._use_graph() or self.profiler is not None:
+            for _ in range(n):
+                self._step_launches(integrator, time_step, max_displacement, wanted)
+        else:
+            self._graph_steps(n, (integrator, time_step, max_displacement, wanted))
+        self.steps_done += n
+        self.time += n * time_step
+
+    def _graph_steps(self, n, key):
+        """n steps as replays of a captured graph of one step. A list build
+        that overflowed inside the graph is detected after the replays: the
+        chunk is then undone, the list grown and the chunk run again."""
+        nl = self.neighbour_list
+        saved = [wp.clone(a) for a in self._state_arrays()]
+        while True:
+            graph = self._graphs.get(key)
+            if graph is None:
+                self._capturing = True
+                try:
+                    with wp.ScopedCapture(device=self.device) as capture:
+                        self._step_launches(*key)
+                finally:
+                    self._capturing = False
+                graph = self._graphs[key] = capture.graph
+            for _ in range(n):
+                wp.capture_launch(graph)
+            if not nl.overflowed():
+                return
+            for dst, src in zip(self._state_arrays(), saved):
+                wp.copy(dst, src)
+            nl.grow()
+            nl.overflow.zero_()
+            nl.rebuild.fill_(1)
+            self._graphs.clear()  # the graphs hold the old list's arrays
+
+    def _state_arrays(self):
+        nl = self.neighbour_list
+        return [self.positions, self.strain, self.offset64, self.offset, nl.displacement, nl.strain_at_build,
+                nl.rebuild]
+
+    def step(self, n: int = 1, *, reduce: ObservableSet | None = None):
+        """Advance every system by ``n`` steps of Δt with the configured integrator.
+
+        ``reduce`` names observables to reduce on the device at every step
+        (into the accumulators :meth:`observe` reads), without reading them.
+        """
         _check_steps(n)
-        for _ in range(int(n)):
-            self._step(self.config.integrator, self.config.dt)
+        self._steps(int(n), self.config.integrator, self.config.dt, 0.0, reduce)
 
     def relax(self, n: int, *, time_step: float, max_displacement: float):
         """``n`` forward-Euler steps with each bubble's displacement per step
@@ -299,8 +380,7 @@ class Simulation:
             raise ValueError(f"time_step must be a finite number > 0, got {time_step!r}")
         if not (max_displacement > 0 and math.isfinite(max_displacement)):
             raise ValueError(f"max_displacement must be a finite number > 0, got {max_displacement!r}")
-        for _ in range(int(n)):
-            self._step("euler", time_step, max_displacement)
+        self._steps(int(n), "euler", float(time_step), float(max_displacement))
 
     # --- reading --------------------------------------------------------
 

@@ -1,0 +1,96 @@
+"""The optimised paths (Verlet list with skin, graph replay, batching) give the
+trajectories of the plain path (list rebuilt at every evaluation, every
+kernel launched from Python)."""
+
+import numpy as np
+import pytest
+
+import warpfoam as wf
+
+PLAIN = dict(skin=0.0, graph=False)
+
+
+def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="approximate", integrator="heun",
+            **engine):
+    cfg = wf.EngineConfig(device=device, precision=precision, dt=0.02, law=law, integrator=integrator, **engine)
+    specs = specs or [wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=3)]
+    sim = wf.Simulation.from_specs(specs, cfg)
+    sim.relax(150, time_step=0.05, max_displacement=0.02)
+    sim.set_shear_rate(rate)
+    sim.step(steps)
+    return sim
+
+
+@pytest.mark.parametrize("law", ["approximate", "harmonic"])
+@pytest.mark.parametrize("integrator", ["heun", "euler"])
+@pytest.mark.parametrize("fast", [dict(skin=0.3, graph=False), dict(skin=0.3, graph=True), dict(skin=0.0, graph=True),
+                                  dict(skin=1.0, graph=True)], ids=["verlet", "verlet+graph", "graph", "wide-skin"])
+def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
+    # γ̇ = 1 for 300 steps of 0.02: strain 6, so the offset wraps six times and
+    # the list is rebuilt many times
+    plain = sheared(device, "float64", law=law, integrator=integrator, **PLAIN)
+    quick = sheared(device, "float64", law=law, integrator=integrator, **fast)
+    assert plain.strain.numpy()[0] == pytest.approx(6.0)
+    # sums run over contacts in ascending partner order either way, so the
+    # trajectories agree to the last bit on the CPU and to round-off on a GPU
+    tol = 0.0 if device == "cpu" else 1e-9
+    np.testing.assert_allclose(quick.positions_host(), plain.positions_host(), rtol=0, atol=tol)
+    a, b = plain.observe(), quick.observe()
+    for key in ("stress", "energy_per_bubble", "mean_contacts"):
+        np.testing.assert_allclose(b[key], a[key], rtol=1e-12, atol=1e-14)
+
+
+def test_verlet_list_is_rebuilt_when_needed_and_not_more(device):
+    plain = sheared(device, "float64", steps=200, **PLAIN)
+    quick = sheared(device, "float64", steps=200, skin=0.3, graph=False)
+    # plain: two builds per Heun step; Verlet: far fewer, but more than one
+    assert plain.neighbour_list.builds >= 400
+    assert 2 < quick.neighbour_list.builds < plain.neighbour_list.builds / 4
+
+
+def test_fast_path_float32_stays_close(device):
+    plain = sheared(device, "float32", steps=100, rate=0.1, **PLAIN)
+    quick = sheared(device, "float32", steps=100, rate=0.1, skin=0.3, graph=True)
+    np.testing.assert_allclose(quick.positions_host(), plain.positions_host(), rtol=0, atol=1e-4)
+
+
+def test_batched_graph_equals_single_plain(device):
+    specs = [wf.SystemSpec(n_bubbles=108, gas_fraction=phi, seed=s, distribution=d)
+             for phi, s, d in ((0.85, 1, "wide"), (0.95, 2, "narrow"), (0.8, 3, "wide"))]
+    cfg_fast = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, graph=True)
+    batch = wf.Simulation.from_specs(specs, cfg_fast)
+    batch.set_shear_rate([0.5, 0.05, 2.0])
+    batch.step(100)
+    for b, spec in enumerate(specs):
+        single = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, precision="float64", dt=0.02, **PLAIN))
+        single.set_shear_rate([0.5, 0.05, 2.0][b])
+        single.step(100)
+        np.testing.assert_allclose(batch.positions_host()[b], single.positions_host()[0], rtol=0,
+                                   atol=0.0 if device == "cpu" else 1e-9)
+
+
+def test_overflow_inside_a_graph_is_undone_and_redone(device):
+    # a capacity far too small: the first captured build overflows; the chunk
+    # must be rolled back, the list grown and the result still exact
+    plain = sheared(device, "float64", steps=50, rate=0.2, **PLAIN)
+    cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, graph=True)
+    sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=3), cfg)
+    sim.relax(150, time_step=0.05, max_displacement=0.02)
+    sim.neighbour_list.capacity = 4
+    sim.neighbour_list.rebuild.fill_(1)
+    sim.set_shear_rate(0.2)
+    sim.step(50)
+    assert sim.neighbour_list.capacity > 4
+    np.testing.assert_allclose(sim.positions_host(), plain.positions_host(), rtol=0,
+                               atol=0.0 if device == "cpu" else 1e-9)
+
+
+def test_reduce_every_step_matches_observe(device):
+    # stress reduced inside the stepping equals an observation of the same state
+    sim = sheared(device, "float64", steps=10, rate=0.1)
+    wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+    ref = sim.observe(wanted)
+    twin = wf.Simulation.from_checkpoint_state(sim.checkpoint_state(), sim.config)
+    twin.step(1, reduce=wanted)  # reduces at the state before the step
+    raw = twin._stress_contact.numpy()[0] / twin.box_length_host[0] ** 3
+    np.testing.assert_allclose(raw, ref["stress_contact"][0], rtol=1e-12, atol=1e-15)
