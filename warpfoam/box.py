@@ -30,21 +30,31 @@ def box_funcs(dtype):
     vec3 = vec3_type(dtype)
     zero = dtype(0.0)
 
+    half = dtype(0.5)
+
+    # nearest integer as floor(x + ½): one instruction on both backends (ties,
+    # at exactly L/2, are far beyond any contact and may go either way)
+    @wp.func
+    def nearest(x: dtype):
+        return wp.floor(x + half)
+
     @wp.func
     def le_min_image(d: vec3, box_length: dtype, offset: dtype):
         """Minimum-image form of the separation ``d = r_i − r_j``."""
-        ky = wp.round(d[1] / box_length)
+        inv = dtype(1.0) / box_length
+        ky = nearest(d[1] * inv)
         dx = d[0] - ky * offset
         dy = d[1] - ky * box_length
-        dx = dx - box_length * wp.round(dx / box_length)
-        dz = d[2] - box_length * wp.round(d[2] / box_length)
+        dx = dx - box_length * nearest(dx * inv)
+        dz = d[2] - box_length * nearest(d[2] * inv)
         return vec3(dx, dy, dz)
 
     @wp.func
     def periodic_xz(d: vec3, box_length: dtype):
         """Minimum image in x and z only; y is left as it is."""
-        dx = d[0] - box_length * wp.round(d[0] / box_length)
-        dz = d[2] - box_length * wp.round(d[2] / box_length)
+        inv = dtype(1.0) / box_length
+        dx = d[0] - box_length * nearest(d[0] * inv)
+        dz = d[2] - box_length * nearest(d[2] * inv)
         return vec3(dx, d[1], dz)
 
     @wp.func

@@ -92,6 +92,12 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from .benchmark import main as bench_main
+
+    return bench_main(args.rest)
+
+
 def build_parser():
     parser = argparse.ArgumentParser(prog="warpfoam", description="3D bubble dynamics of sheared wet foams.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -118,6 +124,9 @@ def build_parser():
     export.add_argument("-o", "--output", default=None)
     export.add_argument("--overwrite", action="store_true")
     export.set_defaults(func=cmd_export)
+    bench = sub.add_parser("bench", help="time the step (see scripts/bench.py --help)", add_help=False)
+    bench.add_argument("rest", nargs=argparse.REMAINDER)
+    bench.set_defaults(func=cmd_bench)
     return parser
 
 

@@ -132,8 +132,9 @@ def _approximate_pair_func(dtype, n_min, n_max):
         q3 = q * q * q
         g = xi * (three - three * xi + xi * xi) / q3
         s = radius_i + radius_j
-        force = six_pi * s * c_bar * a_bar * wp.pow(g, a_bar - one) / (q3 * q)
-        energy = two_pi * s * s * c_bar * wp.pow(g, a_bar)
+        power = wp.pow(g, a_bar - one)  # one pow serves both: g^ᾱ = g · g^(ᾱ−1)
+        force = six_pi * s * c_bar * a_bar * power / (q3 * q)
+        energy = two_pi * s * s * c_bar * g * power
         return vec2(force, energy)
 
     return approximate_pair
