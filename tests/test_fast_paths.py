@@ -92,5 +92,6 @@ def test_reduce_every_step_matches_observe(device):
     ref = sim.observe(wanted)
     twin = wf.Simulation.from_checkpoint_state(sim.checkpoint_state(), sim.config)
     twin.step(1, reduce=wanted)  # reduces at the state before the step
-    raw = twin._stress_contact.numpy()[0] / twin.box_length_host[0] ** 3
-    np.testing.assert_allclose(raw, ref["stress_contact"][0], rtol=1e-12, atol=1e-15)
+    got = twin.reduced(wanted)
+    for key in ("stress_contact", "stress_dissipative", "energy_per_bubble"):
+        np.testing.assert_allclose(got[key], ref[key], rtol=1e-12, atol=1e-15, err_msg=key)

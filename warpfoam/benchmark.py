@@ -131,8 +131,8 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=4
         wp.synchronize_device(sim.device)
         blocks.append((time.perf_counter() - t0) / steps)
     per_step = statistics.median(blocks)
-    stress = sim._stress_contact.numpy()  # the last reduction, to show it ran
-    assert np.all(np.isfinite(stress)), "non-finite stress: the benchmark state blew up"
+    stress = sim.reduced(wanted)["stress"]  # the last reduction, to show it ran
+    assert np.all(np.isfinite(stress)) and np.any(stress != 0), "no finite stress: the benchmark state is broken"
     return {
         "device": str(sim.device), "n_bubbles": n_bubbles, "n_systems": n_systems, "steps": steps,
         "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles * n_systems / per_step,

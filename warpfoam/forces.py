@@ -12,7 +12,10 @@ Two neighbour loops:
   once per evaluation.
 
 r_ij = r_i − r_j by Lees–Edwards minimum image. Per-system sums (energy,
-stress) are accumulated in float64 whatever the compute precision.
+stress) are accumulated in float64 whatever the compute precision, into S
+partial sums per system (bubble k of a system adds to slot k mod S), so that
+at most N/S bubbles ever contend for one address; the slots are summed when
+the observables are read.
 """
 
 
@@ -25,21 +28,6 @@ from .device import mat33_type, vec3_type
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
-
-
-@functools.cache
-def widen_funcs(dtype):
-    mat33 = mat33_type(dtype)
-
-    @wp.func
-    def to_mat33d(m: mat33):
-        return wp.mat33d(
-            wp.float64(m[0, 0]), wp.float64(m[0, 1]), wp.float64(m[0, 2]),
-            wp.float64(m[1, 0]), wp.float64(m[1, 1]), wp.float64(m[1, 2]),
-            wp.float64(m[2, 0]), wp.float64(m[2, 1]), wp.float64(m[2, 2]),
-        )
-
-    return to_mat33d
 
 
 @functools.cache
@@ -84,7 +72,6 @@ def force_kernel(dtype, law):
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
     pair = law.wp_pair(dtype)
-    to_mat33d = widen_funcs(dtype)
     count_here = not law.needs_contact_numbers
     half, zero = dtype(0.5), dtype(0.0)
 
@@ -100,13 +87,14 @@ def force_kernel(dtype, law):
         n_per_system: int,
         shear_rate: wp.array(dtype=dtype),
         drag: dtype,
-        observe: int,
+        want_stress: int,
+        want_energy: int,
+        slots: int,
         contact_number: wp.array(dtype=wp.int32),
         force: wp.array(dtype=vec3),
         nonaffine: wp.array(dtype=vec3),
         velocity: wp.array(dtype=vec3),
-        system_energy: wp.array(dtype=wp.float64),
-        system_stress_contact: wp.array(dtype=wp.mat33d),
+        pair_sums: wp.array3d(dtype=wp.float64),
     ):
         i = wp.tid()
         b = i // n_per_system
@@ -138,9 +126,9 @@ def force_kernel(dtype, law):
                 if dist > zero:
                     f_ij = d * (fe[0] / dist)
                     f_i += f_ij
-                    if observe != 0:
+                    if want_stress != 0:
                         stress += wp.outer(d, f_ij)
-                if observe != 0:
+                if want_energy != 0:
                     energy += fe[1]
         force[i] = f_i
         if wp.static(count_here):
@@ -153,8 +141,14 @@ def force_kernel(dtype, law):
             w = f_i / (drag * dtype(n))
         nonaffine[i] = w
         velocity[i] = w + box.streaming_velocity(p[1], shear_rate[b])
-        if observe != 0:
-            wp.atomic_add(system_energy, b, wp.float64(half * energy))
-            wp.atomic_add(system_stress_contact, b, to_mat33d(half * stress))
+        # each bubble adds half of each of its pairs, into one of `slots`
+        # partial sums per system (few bubbles share an address: few collisions)
+        slot = (i - b * n_per_system) % slots
+        if want_stress != 0:
+            for a in range(3):
+                for c in range(3):
+                    wp.atomic_add(pair_sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
+        if want_energy != 0:
+            wp.atomic_add(pair_sums, b, slot, 9, wp.float64(half * energy))
 
     return pair_forces

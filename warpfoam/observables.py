@@ -30,7 +30,6 @@ import warp as wp
 
 from .box import box_funcs
 from .device import mat33_type, vec3_type
-from .forces import widen_funcs
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -67,7 +66,6 @@ def observable_kernels(dtype):
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
-    to_mat33d = widen_funcs(dtype)
     half, zero = dtype(0.5), dtype(0.0)
 
     @wp.kernel
@@ -83,7 +81,8 @@ def observable_kernels(dtype):
         nonaffine: wp.array(dtype=vec3),
         drag: dtype,
         n_per_system: int,
-        system_stress_dissipative: wp.array(dtype=wp.mat33d),
+        slots: int,
+        diss_sums: wp.array3d(dtype=wp.float64),
     ):
         i = wp.tid()
         b = i // n_per_system
@@ -101,7 +100,10 @@ def observable_kernels(dtype):
             if wp.dot(d, d) < s * s:
                 relative = box.image_relative_velocity(w_i, nonaffine[j], d, rate)
                 stress += wp.outer(d, relative * drag)
-        wp.atomic_add(system_stress_dissipative, b, to_mat33d(half * stress))
+        slot = (i - b * n_per_system) % slots
+        for a in range(3):
+            for c in range(3):
+                wp.atomic_add(diss_sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
 
     @wp.kernel
     def bubble_sums(
@@ -114,26 +116,42 @@ def observable_kernels(dtype):
         want_histogram: int,
         want_max_force: int,
         want_dissipation: int,
-        sums: wp.array2d(dtype=wp.float64),
-        histogram: wp.array2d(dtype=wp.int32),
+        slots: int,
+        sums: wp.array3d(dtype=wp.float64),
+        histogram: wp.array3d(dtype=wp.int32),
     ):
         i = wp.tid()
         b = i // n_per_system
+        slot = (i - b * n_per_system) % slots
         n = contact_number[i]
         if want_contacts != 0:
-            wp.atomic_add(sums, b, 1, wp.float64(n))
-            wp.atomic_add(sums, b, 2, wp.float64(n * n))
+            wp.atomic_add(sums, b, slot, 1, wp.float64(n))
+            wp.atomic_add(sums, b, slot, 2, wp.float64(n * n))
             if n == 0:
-                wp.atomic_add(sums, b, 5, wp.float64(1.0))
+                wp.atomic_add(sums, b, slot, 5, wp.float64(1.0))
         if want_histogram != 0:
-            wp.atomic_add(histogram, b, wp.min(n, histogram.shape[1] - 1), 1)
+            wp.atomic_add(histogram, b, slot, wp.min(n, histogram.shape[2] - 1), 1)
         if want_max_force != 0:
-            wp.atomic_max(sums, b, 4, wp.float64(wp.length(force[i])))
+            wp.atomic_max(sums, b, slot, 4, wp.float64(wp.length(force[i])))
         if want_dissipation != 0:
             w = nonaffine[i]
-            wp.atomic_add(sums, b, 3, wp.float64(drag * dtype(n) * wp.dot(w, w)))
+            wp.atomic_add(sums, b, slot, 3, wp.float64(drag * dtype(n) * wp.dot(w, w)))
 
     return dissipative_stress, bubble_sums
+
+
+def combine_slots(pair_sums, diss_sums, sums, histogram) -> dict:
+    """Per-system totals from the slot partial sums (host, float64)."""
+    pair = pair_sums.sum(axis=1)
+    totals = sums.sum(axis=1)
+    totals[:, 4] = sums[:, :, 4].max(axis=1)  # max |F| is a maximum, not a sum
+    totals[:, 0] = pair[:, 9]
+    return {
+        "stress_contact": pair[:, :9].reshape(-1, 3, 3),
+        "stress_dissipative": diss_sums.sum(axis=1).reshape(-1, 3, 3),
+        "sums": totals,
+        "histogram": histogram.sum(axis=1),
+    }
 
 
 def derive(raw: dict, *, n_per_system: int, box_length: np.ndarray, shear_rate: np.ndarray, wanted: ObservableSet):

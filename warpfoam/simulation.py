@@ -19,14 +19,16 @@ import warp as wp
 
 from . import box as _box
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
-from .device import mat33_type, resolve_device, resolve_precision, vec3_type
+from .device import resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
 from .forces import count_kernel, force_kernel
 from .laws import ApproximateLaw, contact_law
 from .neighbours import NeighbourList
-from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, derive, observable_kernels
+from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, observable_kernels
 
 INTEGRATORS = ("heun", "euler")
+#: partial sums per system for the observables (see forces.py)
+REDUCTION_SLOTS = 64
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -182,11 +184,12 @@ class Simulation:
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
         )
-        self._energy = wp.zeros(self.n_systems, dtype=wp.float64, device=d)
-        self._stress_contact = wp.zeros(self.n_systems, dtype=wp.mat33d, device=d)
-        self._stress_dissipative = wp.zeros(self.n_systems, dtype=wp.mat33d, device=d)
-        self._sums = wp.zeros((self.n_systems, len(SUMS)), dtype=wp.float64, device=d)
-        self._histogram = wp.zeros((self.n_systems, HISTOGRAM_BINS), dtype=wp.int32, device=d)
+        self.slots = min(REDUCTION_SLOTS, self.n_per_system)
+        shape = (self.n_systems, self.slots)
+        self._pair_sums = wp.zeros(shape + (10,), dtype=wp.float64, device=d)  # contact stress (9), energy
+        self._diss_sums = wp.zeros(shape + (9,), dtype=wp.float64, device=d)
+        self._sums = wp.zeros(shape + (len(SUMS),), dtype=wp.float64, device=d)
+        self._histogram = wp.zeros(shape + (HISTOGRAM_BINS,), dtype=wp.int32, device=d)
 
     # --- construction ---------------------------------------------------
 
@@ -260,29 +263,30 @@ class Simulation:
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
                 self._launch(count_kernel(dt), common, [self.contact_number])
-        observe_pairs = wanted is not None and wanted.needs_pair_pass
+        want_stress = wanted is not None and wanted.stress
+        want_energy = wanted is not None and wanted.energy
         with self._phase("forces"):
-            if observe_pairs:
-                self._energy.zero_()
-                self._stress_contact.zero_()
+            if want_stress or want_energy:
+                self._pair_sums.zero_()
             self._launch(force_kernel(dt, self.law),
-                         common + [self.shear_rate, dt(self.config.drag), int(observe_pairs)],
-                         [self.contact_number, self.force, self.nonaffine, self.velocity, self._energy,
-                          self._stress_contact])
+                         common + [self.shear_rate, dt(self.config.drag), int(want_stress), int(want_energy),
+                                   self.slots],
+                         [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums])
         if wanted is None:
             return
         dissipative, bubble_sums = observable_kernels(dt)
         with self._phase("observables"):
             if wanted.stress:
-                self._stress_dissipative.zero_()
+                self._diss_sums.zero_()
                 self._launch(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
-                                                         self.n_per_system], [self._stress_dissipative])
+                                                         self.n_per_system, self.slots], [self._diss_sums])
             if wanted.needs_bubble_pass:
                 self._sums.zero_()
-                self._histogram.zero_()
+                if wanted.histogram:
+                    self._histogram.zero_()
                 self._launch(bubble_sums, [self.contact_number, self.force, self.nonaffine, dt(self.config.drag),
                                            self.n_per_system, int(wanted.contacts), int(wanted.histogram),
-                                           int(wanted.max_force), int(wanted.dissipation)],
+                                           int(wanted.max_force), int(wanted.dissipation), self.slots],
                              [self._sums, self._histogram])
 
     def _advance_box(self, time_step):
@@ -388,16 +392,15 @@ class Simulation:
         """Observables of the current state (B, …) as float64 NumPy arrays."""
         wanted = wanted or self.config.observables
         self._evaluate(wanted)
+        return self.reduced(wanted)
+
+    def reduced(self, wanted: ObservableSet | None = None) -> dict:
+        """The observables last reduced on the device (by :meth:`observe` or by
+        ``step(reduce=…)``), without evaluating anything."""
+        wanted = wanted or self.config.observables
         with self._phase("observables"):
-            # .numpy() of a CPU array is a view: copy before keeping or editing
-            raw = {"sums": self._sums.numpy().copy()}
-            if wanted.stress:
-                raw["stress_contact"] = self._stress_contact.numpy()
-                raw["stress_dissipative"] = self._stress_dissipative.numpy()
-            if wanted.energy:
-                raw["sums"][:, 0] = self._energy.numpy()
-            if wanted.histogram:
-                raw["histogram"] = self._histogram.numpy()
+            raw = combine_slots(self._pair_sums.numpy(), self._diss_sums.numpy(), self._sums.numpy(),
+                                self._histogram.numpy())
             out = derive(raw, n_per_system=self.n_per_system, box_length=self.box_length_host,
                          shear_rate=self.shear_rate_host, wanted=wanted)
         out["strain"] = self.strain.numpy().copy()
