@@ -105,12 +105,16 @@ def numpy_step(positions, radii, box_length, strain, shear_rate=RATE, dt=DT):
 
 # --- timing ---------------------------------------------------------------
 
+#: engine options of the timed variant (the defaults: Verlet list, graphs)
+VARIANT = {}
+
+
 def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=400, warmup=20):
     import warpfoam as wf
 
     specs = [wf.SystemSpec(n_bubbles=n_bubbles, gas_fraction=PHI, distribution="wide", seed=s)
              for s in range(n_systems)]
-    cfg = wf.EngineConfig(device=device, precision=precision, dt=DT)
+    cfg = wf.EngineConfig(device=device, precision=precision, dt=DT, **VARIANT)
     sim = wf.Simulation.from_specs(specs, cfg)
     sim.relax(relax_steps, time_step=0.05, max_displacement=0.02)
     sim.set_shear_rate(RATE)
@@ -134,7 +138,8 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=4
     stress = sim.reduced(wanted)["stress"]  # the last reduction, to show it ran
     assert np.all(np.isfinite(stress)) and np.any(stress != 0), "no finite stress: the benchmark state is broken"
     return {
-        "device": str(sim.device), "n_bubbles": n_bubbles, "n_systems": n_systems, "steps": steps,
+        "device": str(sim.device), "variant": dict(VARIANT), "n_bubbles": n_bubbles, "n_systems": n_systems,
+        "steps": steps,
         "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles * n_systems / per_step,
         "spread": (max(blocks) - min(blocks)) / per_step, "list_builds": sim.neighbour_list.builds,
         "mean_contacts": float(np.mean(sim.contact_numbers())),
@@ -246,7 +251,14 @@ def main(argv=None):
     parser.add_argument("--json", default=None, help="write the results here")
     parser.add_argument("--smoke", action="store_true", help="a few steps of the smallest cases (for CI)")
     parser.add_argument("--no-ensemble", action="store_true", help="skip the multi-process CPU ensemble")
+    parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy/SciPy reference")
+    parser.add_argument("--skin", type=float, default=None, help="Verlet skin (0: rebuild every evaluation)")
+    parser.add_argument("--no-graph", action="store_true", help="launch every kernel from Python")
     args = parser.parse_args(argv)
+    if args.skin is not None:
+        VARIANT["skin"] = args.skin
+    if args.no_graph:
+        VARIANT["graph"] = False
     import warp as wp
 
     from .device import init_warp
@@ -256,12 +268,12 @@ def main(argv=None):
     sizes, batches = args.sizes, args.batches
     if args.smoke:
         sizes, batches = [256], [2]
-    rows = run(devices, sizes, batches, smoke=args.smoke, numpy_sizes=(256,) if args.smoke else (256, 1372),
-               ensemble=not args.no_ensemble)
+    numpy_sizes = () if args.no_numpy else ((256,) if args.smoke else (256, 1372))
+    rows = run(devices, sizes, batches, smoke=args.smoke, numpy_sizes=numpy_sizes, ensemble=not args.no_ensemble)
     text = summary(rows)
     print(text)
     if args.json:
-        meta = {"warp": wp.config.version, "python": sys.version.split()[0], "machine": platform.machine(),
+        meta = {"variant": dict(VARIANT), "warp": wp.config.version, "python": sys.version.split()[0], "machine": platform.machine(),
                 "devices": {d: wp.get_device(d).name for d in devices if not d.startswith("numpy")},
                 "step": {"phi": PHI, "shear_rate": RATE, "dt": DT, "law": "approximate", "integrator": "heun",
                          "stress": "every step"}}
