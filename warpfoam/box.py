@@ -100,30 +100,27 @@ def box_funcs(dtype):
     )
 
 
-@wp.kernel
-def advance_box_kernel(
-    shear_rate: wp.array(dtype=wp.float64),
-    box_length: wp.array(dtype=wp.float64),
-    dt: wp.float64,
-    strain: wp.array(dtype=wp.float64),
-    offset: wp.array(dtype=wp.float64),
-):
-    # Strain accumulates in float64 on the device (graph-safe); the offset is
-    # derived from it, never accumulated, so it cannot drift.
-    b = wp.tid()
-    s = strain[b] + shear_rate[b] * dt
-    strain[b] = s
-    offset[b] = box_length[b] * (s - wp.floor(s))
-
-
 @functools.cache
-def _cast_kernel(dtype):
+def _advance_kernel(dtype):
     @wp.kernel
-    def cast_offset(src: wp.array(dtype=wp.float64), dst: wp.array(dtype=dtype)):
+    def advance_box_kernel(
+        shear_rate: wp.array(dtype=wp.float64),
+        box_length: wp.array(dtype=wp.float64),
+        dt: wp.float64,
+        strain: wp.array(dtype=wp.float64),
+        offset: wp.array(dtype=wp.float64),
+        offset_compute: wp.array(dtype=dtype),
+    ):
+        # Strain accumulates in float64 on the device (graph-safe); the offset is
+        # derived from it, never accumulated, so it cannot drift.
         b = wp.tid()
-        dst[b] = dtype(src[b])
+        s = strain[b] + shear_rate[b] * dt
+        strain[b] = s
+        off = box_length[b] * (s - wp.floor(s))
+        offset[b] = off
+        offset_compute[b] = dtype(off)
 
-    return cast_offset
+    return advance_box_kernel
 
 
 def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute):
@@ -132,11 +129,8 @@ def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute):
     ``strain``, ``offset`` (float64, shape (B,)) and ``offset_compute`` (the
     same offset in the compute precision) are updated in place.
     """
-    device = strain.device
-    wp.launch(advance_box_kernel, dim=strain.shape[0], inputs=[shear_rate, box_length, wp.float64(dt)],
-              outputs=[strain, offset], device=device)
-    wp.launch(_cast_kernel(offset_compute.dtype), dim=strain.shape[0], inputs=[offset],
-              outputs=[offset_compute], device=device)
+    wp.launch(_advance_kernel(offset_compute.dtype), dim=strain.shape[0], inputs=[shear_rate, box_length,
+              wp.float64(dt)], outputs=[strain, offset, offset_compute], device=strain.device)
 
 
 # --- NumPy versions, for construction and host-side checks -----------------
