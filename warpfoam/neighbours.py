@@ -127,6 +127,7 @@ def neighbour_kernels(dtype):
         displacement: wp.array(dtype=vec3),
         strain_at_build: wp.array(dtype=wp.float64),
         rebuild: wp.array(dtype=wp.int32),
+        build_count: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         displacement[i] = vec3(zero, zero, zero)
@@ -134,6 +135,7 @@ def neighbour_kernels(dtype):
             strain_at_build[i] = strain[i]
         if i == 0:
             rebuild[0] = 0
+            build_count[0] = build_count[0] + 1  # counted on the device: graphs replay builds too
 
     return scale_positions, build_list, reset_tracking
 
@@ -184,7 +186,7 @@ class NeighbourList:
         self.neighbour_count = wp.zeros(self.n_total, dtype=wp.int32, device=device)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
         self.neighbours = wp.zeros(self.n_total * self.capacity, dtype=wp.int32, device=device)
-        self.builds = 0
+        self.build_count = wp.zeros(1, dtype=wp.int32, device=device)
         self.displacement = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
         self.strain_at_build = wp.zeros(n_systems, dtype=wp.float64, device=device)
         self.rebuild = wp.ones(1, dtype=wp.int32, device=device)
@@ -203,8 +205,13 @@ class NeighbourList:
                           self.dtype(self.radius_max), self.dtype(self.skin), self.capacity],
                   outputs=[self.neighbours, self.neighbour_count, self.overflow], device=self.device)
         wp.launch(reset, dim=self.n_total, inputs=[strain, self.n_systems],
-                  outputs=[self.displacement, self.strain_at_build, self.rebuild], device=self.device)
-        self.builds += 1
+                  outputs=[self.displacement, self.strain_at_build, self.rebuild, self.build_count],
+                  device=self.device)
+
+    @property
+    def builds(self) -> int:
+        """Builds so far, on every path (host sync)."""
+        return int(self.build_count.numpy()[0])
 
     def overflowed(self) -> bool:
         """Did a build since the last check run out of capacity? (host sync)"""
