@@ -247,7 +247,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(prog="warpfoam bench", description=__doc__.splitlines()[0])
     parser.add_argument("--devices", nargs="+", default=None, help="default: cpu and cuda:0 when present")
     parser.add_argument("--sizes", nargs="+", type=int, default=list(SIZES))
-    parser.add_argument("--batches", nargs="+", type=int, default=list(BATCHES))
+    parser.add_argument("--batches", nargs="*", type=int, default=list(BATCHES))
     parser.add_argument("--json", default=None, help="write the results here")
     parser.add_argument("--smoke", action="store_true", help="a few steps of the smallest cases (for CI)")
     parser.add_argument("--no-ensemble", action="store_true", help="skip the multi-process CPU ensemble")
