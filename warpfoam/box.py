@@ -110,6 +110,7 @@ def _advance_kernel(dtype):
         strain: wp.array(dtype=wp.float64),
         offset: wp.array(dtype=wp.float64),
         offset_compute: wp.array(dtype=dtype),
+        chunk_step: wp.array(dtype=wp.int32),
     ):
         # Strain accumulates in float64 on the device (graph-safe); the offset is
         # derived from it, never accumulated, so it cannot drift.
@@ -119,18 +120,21 @@ def _advance_kernel(dtype):
         off = box_length[b] * (s - wp.floor(s))
         offset[b] = off
         offset_compute[b] = dtype(off)
+        if b == 0:
+            chunk_step[0] = chunk_step[0] + 1  # steps since the chunk began (see Simulation)
 
     return advance_box_kernel
 
 
-def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute):
+def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute, chunk_step):
     """Advance strain γ = γ̇ t by ``γ̇ dt`` per system and refresh the offsets.
 
     ``strain``, ``offset`` (float64, shape (B,)) and ``offset_compute`` (the
-    same offset in the compute precision) are updated in place.
+    same offset in the compute precision) are updated in place, and the step
+    counter ``chunk_step`` advanced.
     """
     wp.launch(_advance_kernel(offset_compute.dtype), dim=strain.shape[0], inputs=[shear_rate, box_length,
-              wp.float64(dt)], outputs=[strain, offset, offset_compute], device=strain.device)
+              wp.float64(dt)], outputs=[strain, offset, offset_compute, chunk_step], device=strain.device)
 
 
 # --- NumPy versions, for construction and host-side checks -----------------

@@ -50,6 +50,15 @@ def dynamics_kernels(dtype):
         length = wp.length(d)
         return dtype(2.0) * length + dtype(wp.abs(strain_since_build)) * (reach + dtype(4.0) * length) >= trigger
 
+    @wp.func
+    def mark_expired(rebuild: wp.array(dtype=wp.int32), expired_at: wp.array(dtype=wp.int32),
+                     chunk_step: wp.array(dtype=wp.int32), after_update: int):
+        # the eager path reads `rebuild`; a replayed chunk reads `expired_at`:
+        # 2m for a list that expired at the predicted point of step m (steps
+        # before m were sound), 2m + 1 at its end (steps up to m were sound)
+        rebuild[0] = 1
+        wp.atomic_min(expired_at, 0, 2 * chunk_step[0] + after_update)
+
     @wp.kernel
     def euler_update(
         velocity: wp.array(dtype=vec3),
@@ -63,9 +72,11 @@ def dynamics_kernels(dtype):
         reach: dtype,
         trigger: dtype,
         n_per_system: int,
+        chunk_step: wp.array(dtype=wp.int32),
         positions: wp.array(dtype=vec3),
         displacement: wp.array(dtype=vec3),
         rebuild: wp.array(dtype=wp.int32),
+        expired_at: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         b = i // n_per_system
@@ -80,7 +91,7 @@ def dynamics_kernels(dtype):
         d = displacement[i] + step - box.streaming_velocity(p[1], shear_rate[b]) * dt
         displacement[i] = d
         if list_expired(d, strain[b] - strain_at_build[b], reach, trigger):
-            rebuild[0] = 1
+            mark_expired(rebuild, expired_at, chunk_step, 1)
 
     @wp.kernel
     def heun_predict(
@@ -95,11 +106,13 @@ def dynamics_kernels(dtype):
         reach: dtype,
         trigger: dtype,
         n_per_system: int,
+        chunk_step: wp.array(dtype=wp.int32),
         positions: wp.array(dtype=vec3),
         positions_start: wp.array(dtype=vec3),
         velocity_start: wp.array(dtype=vec3),
         nonaffine_start: wp.array(dtype=vec3),
         rebuild: wp.array(dtype=wp.int32),
+        expired_at: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         b = i // n_per_system
@@ -112,7 +125,7 @@ def dynamics_kernels(dtype):
         positions[i] = box.le_wrap(p + v * dt, box_length[b], offset_new[b])
         # the predicted point is evaluated with the same list: check it too
         if list_expired(displacement[i] + w * dt, strain[b] - strain_at_build[b], reach, trigger):
-            rebuild[0] = 1
+            mark_expired(rebuild, expired_at, chunk_step, 0)
 
     @wp.kernel
     def heun_correct(
@@ -129,9 +142,11 @@ def dynamics_kernels(dtype):
         reach: dtype,
         trigger: dtype,
         n_per_system: int,
+        chunk_step: wp.array(dtype=wp.int32),
         positions: wp.array(dtype=vec3),
         displacement: wp.array(dtype=vec3),
         rebuild: wp.array(dtype=wp.int32),
+        expired_at: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         b = i // n_per_system
@@ -144,6 +159,6 @@ def dynamics_kernels(dtype):
         d = displacement[i] + (nonaffine_start[i] + w1) * (half * dt)
         displacement[i] = d
         if list_expired(d, strain[b] - strain_at_build[b], reach, trigger):
-            rebuild[0] = 1
+            mark_expired(rebuild, expired_at, chunk_step, 1)
 
     return euler_update, heun_predict, heun_correct

@@ -20,8 +20,6 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-import tomli_w
-
 from .construction import PRESETS, SizeDistribution, fcc_cells
 
 OBSERVABLE_NAMES = ("stress", "energy", "contacts", "histogram", "max_force", "dissipation")
@@ -126,6 +124,8 @@ class Scene:
         return out
 
     def to_toml(self) -> str:
+        import tomli_w  # only needed to write scenes
+
         return tomli_w.dumps(self.to_dict())
 
     def output_name(self) -> str:

@@ -29,6 +29,9 @@ from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, der
 INTEGRATORS = ("heun", "euler")
 #: partial sums per system for the observables (see forces.py)
 REDUCTION_SLOTS = 64
+#: longest chunk of replayed steps between host checks
+MAX_CHUNK = 256
+_NEVER = 2**31 - 1
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -180,10 +183,14 @@ class Simulation:
         self.nonaffine_start = wp.zeros(n, dtype=vec3, device=d)
         self._graphs = {}
         self._capturing = False
+        self._chunk = 16  # steps per replayed chunk; adapts to the list's lifetime
+        self._expired_at = wp.full(1, _NEVER, dtype=wp.int32, device=d)
+        self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
         )
+        self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self.slots = min(REDUCTION_SLOTS, self.n_per_system)
         shape = (self.n_systems, self.slots)
         self._pair_sums = wp.zeros(shape + (10,), dtype=wp.float64, device=d)  # contact stress (9), energy
@@ -236,22 +243,18 @@ class Simulation:
     def _phase(self, name):
         return self.profiler.phase(name) if self.profiler is not None else contextlib.nullcontext()
 
-    def _rebuild_list(self):
-        self.neighbour_list.launch_build(self.positions, self.radii, self.box_length, self.offset, self.strain)
-        self.launch_counts["build_list"] += 1
-
     def _refresh_list(self):
         """Rebuild the Verlet list if it has expired (always, with skin = 0)."""
         nl = self.neighbour_list
+        if self._capturing:
+            return  # a replayed chunk never rebuilds: it stops where the list expires
         with self._phase("neighbours"):
-            if self._capturing:
-                if nl.skin == 0.0:
-                    self._rebuild_list()
-                else:
-                    wp.capture_if(nl.rebuild, on_true=self._rebuild_list)
-            elif nl.skin == 0.0 or int(nl.rebuild.numpy()[0]):
+            if nl.skin == 0.0 or int(nl.rebuild.numpy()[0]):
+                capacity = nl.capacity
                 nl.build(self.positions, self.radii, self.box_length, self.offset, self.strain)
                 self.launch_counts["build_list"] += 1
+                if nl.capacity != capacity:
+                    self._graphs.clear()  # the graphs hold the old list's arrays
 
     def _evaluate(self, wanted: ObservableSet | None):
         """Contacts, forces and velocities at the current positions and offset;
@@ -290,7 +293,8 @@ class Simulation:
                              [self._sums, self._histogram])
 
     def _advance_box(self, time_step):
-        _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset)
+        _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset,
+                         self._chunk_step)
 
     def _step_launches(self, integrator: str, time_step: float, max_displacement: float = 0.0,
                        wanted: ObservableSet | None = None):
@@ -299,29 +303,31 @@ class Simulation:
         nl = self.neighbour_list
         euler_update, heun_predict, heun_correct = dynamics_kernels(self.dtype)
         tracking = [self.strain, nl.strain_at_build]
-        limits = [self.dtype(nl.reach), self.dtype(nl.trigger), self.n_per_system]
+        limits = [self.dtype(nl.reach), self.dtype(nl.trigger), self.n_per_system, self._chunk_step]
+        flags = [nl.rebuild, self._expired_at]
         self._evaluate(wanted)
         with self._phase("integrate"):
             self._advance_box(time_step)
             if integrator == "euler":
                 self._launch(euler_update, [self.velocity, dt, self.dtype(max_displacement), self.box_length,
                                             self.offset, self.shear_rate] + tracking + limits,
-                             [self.positions, nl.displacement, nl.rebuild])
+                             [self.positions, nl.displacement] + flags)
             else:
                 self._launch(heun_predict, [self.velocity, self.nonaffine, dt, self.box_length, self.offset]
                              + tracking + [nl.displacement] + limits,
-                             [self.positions, self.positions_start, self.velocity_start, self.nonaffine_start,
-                              nl.rebuild])
+                             [self.positions, self.positions_start, self.velocity_start, self.nonaffine_start]
+                             + flags)
         if integrator != "euler":
             self._evaluate(None)
             with self._phase("integrate"):
                 self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,
                                             self.nonaffine, self.shear_rate, dt, self.box_length, self.offset]
-                             + tracking + limits, [self.positions, nl.displacement, nl.rebuild])
+                             + tracking + limits, [self.positions, nl.displacement] + flags)
 
     def _use_graph(self) -> bool:
-        # "auto": graphs on every device (CUDA graphs; Warp's CPU graphs replay in C++)
-        return bool(self.config.graph)
+        # "auto": graphs on every device (CUDA graphs; Warp's CPU graphs replay
+        # in C++); a list rebuilt at every evaluation (skin 0) is the plain path
+        return bool(self.config.graph) and self.neighbour_list.skin > 0.0
 
     def _steps(self, n: int, integrator: str, time_step: float, max_displacement: float = 0.0,
                wanted: ObservableSet | None = None):
@@ -336,36 +342,58 @@ class Simulation:
         self.time += n * time_step
 
     def _graph_steps(self, n, key):
-        """n steps as replays of a captured graph of one step. A list build
-        that overflowed inside the graph is detected after the replays: the
-        chunk is then undone, the list grown and the chunk run again."""
-        nl = self.neighbour_list
-        saved = [wp.clone(a) for a in self._state_arrays()]
-        while True:
-            graph = self._graphs.get(key)
-            if graph is None:
-                self._capturing = True
-                try:
-                    with wp.ScopedCapture(device=self.device) as capture:
-                        self._step_launches(*key)
-                finally:
-                    self._capturing = False
-                graph = self._graphs[key] = capture.graph
-            for _ in range(n):
-                wp.capture_launch(graph)
-            if not nl.overflowed():
-                return
-            for dst, src in zip(self._state_arrays(), saved):
+        """n steps as replays of a captured graph of one step, in chunks.
+
+        A graph holds no list rebuild. Each chunk starts from a fresh or still
+        valid list; its steps record on the device the first step at which
+        the list expired (``expired_at``). A clean chunk is kept. Otherwise
+        the chunk is undone, replayed (deterministically) up to its last sound
+        step, the list rebuilt, and the run goes on from there.
+        """
+        remaining = n
+        while remaining > 0:
+            self._refresh_list()  # eager: rebuilds only if the list has expired
+            chunk = min(self._chunk, remaining)
+            for dst, src in zip(self._backup, self._state_arrays()):
                 wp.copy(dst, src)
-            nl.grow()
-            nl.overflow.zero_()
-            nl.rebuild.fill_(1)
-            self._graphs.clear()  # the graphs hold the old list's arrays
+            self._expired_at.fill_(_NEVER)
+            self._chunk_step.zero_()
+            graph = self._graph(key)
+            for _ in range(chunk):
+                wp.capture_launch(graph)
+            code = int(self._expired_at.numpy()[0])
+            if code == _NEVER:
+                remaining -= chunk
+                self._chunk = min(2 * self._chunk, MAX_CHUNK)
+                continue
+            sound = code // 2 - 1 + code % 2
+            for dst, src in zip(self._state_arrays(), self._backup):
+                wp.copy(dst, src)
+            for _ in range(sound):
+                wp.capture_launch(graph)
+            remaining -= sound
+            self.neighbour_list.rebuild.fill_(1)
+            if sound == 0:
+                # the list expired within one step of a fresh build: that step eagerly
+                self._step_launches(*key)
+                remaining -= 1
+            self._chunk = max(4, self._chunk // 2)
+
+    def _graph(self, key):
+        graph = self._graphs.get(key)
+        if graph is None:
+            self._capturing = True
+            try:
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._step_launches(*key)
+            finally:
+                self._capturing = False
+            graph = self._graphs[key] = capture.graph
+        return graph
 
     def _state_arrays(self):
         nl = self.neighbour_list
-        return [self.positions, self.strain, self.offset64, self.offset, nl.displacement, nl.strain_at_build,
-                nl.rebuild]
+        return [self.positions, self.strain, self.offset64, self.offset, nl.displacement, nl.strain_at_build]
 
     def step(self, n: int = 1, *, reduce: ObservableSet | None = None):
         """Advance every system by ``n`` steps of Δt with the configured integrator.
