@@ -2,8 +2,9 @@
 
 The step: steady shear at φ = 0.9, γ̇τ_d = 0.01, law (9), Heun, Δt = 0.02,
 the stress tensor reduced on the device at every step; the wide size
-distribution; after a relaxation of the lattice start and a warm-up under
-shear. Reported: µs per step and bubble-steps per second (bubbles × steps /
+distribution; after a relaxation of the lattice start (to max|F| < 1e-3, at
+most 3000 steps, fewer for large systems on the CPU) and a warm-up of 50
+steps under shear. Reported: µs per step and bubble-steps per second (bubbles × steps /
 s), the median of several timed blocks. On the CPU the same step is also
 timed in float64 NumPy/SciPy (cKDTree neighbours, vectorised forces) and the
 ratio printed.
@@ -109,21 +110,25 @@ def numpy_step(positions, radii, box_length, strain, shear_rate=RATE, dt=DT):
 VARIANT = {}
 
 
-def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=400, warmup=20):
+def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=3000, warmup=50):
+    """The benchmark's state: relaxed towards equilibrium (max|F| < 1e-3 or
+    ``relax_steps``, fewer for large systems on the CPU), then sheared."""
     import warpfoam as wf
 
     specs = [wf.SystemSpec(n_bubbles=n_bubbles, gas_fraction=PHI, distribution="wide", seed=s)
              for s in range(n_systems)]
     cfg = wf.EngineConfig(device=device, precision=precision, dt=DT, **VARIANT)
     sim = wf.Simulation.from_specs(specs, cfg)
-    sim.relax(relax_steps, time_step=0.05, max_displacement=0.02)
+    if sim.device.is_cpu:
+        relax_steps = min(relax_steps, max(50, int(3e7 / (n_bubbles * n_systems))))
+    wf.equilibrate(sim, tolerance=1e-3, max_steps=relax_steps, check_every=250, time_step=0.1)
     sim.set_shear_rate(RATE)
     stress_only = wf.ObservableSet(stress=True, energy=False, contacts=False, max_force=False)
     sim.step(warmup, reduce=stress_only)
     return sim, stress_only
 
 
-def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=400):
+def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3000):
     import warp as wp
 
     sim, wanted = _prepared(n_bubbles, n_systems, device, relax_steps=relax_steps)
@@ -166,7 +171,7 @@ def time_numpy(n_bubbles, *, steps, repeats=3):
 def _ensemble_worker(args):
     n_bubbles, n_systems, steps = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    result = time_engine(n_bubbles, n_systems, "cpu", steps=steps, repeats=1, relax_steps=100)
+    result = time_engine(n_bubbles, n_systems, "cpu", steps=steps, repeats=1, relax_steps=500)
     return result["bubble_steps_per_s"]
 
 
@@ -201,13 +206,13 @@ def run(devices, sizes, batches, *, smoke=False, numpy_sizes=(256, 1372), cpu_ma
             if device == "cpu" and n > cpu_max:
                 continue
             rows.append(time_engine(n, 1, device, steps=3 if smoke else steps_for(n, device),
-                                    repeats=1 if smoke else 3, relax_steps=20 if smoke else 400))
+                                    repeats=1 if smoke else 3, relax_steps=20 if smoke else 3000))
             print(_row(rows[-1]), flush=True)
         for b in batches:
             if device == "cpu" and 256 * b > cpu_max:
                 continue
             rows.append(time_engine(256, b, device, steps=3 if smoke else steps_for(256 * b, device),
-                                    repeats=1 if smoke else 3, relax_steps=20 if smoke else 400))
+                                    repeats=1 if smoke else 3, relax_steps=20 if smoke else 3000))
             print(_row(rows[-1]), flush=True)
     if "cpu" in devices:
         for n in numpy_sizes:

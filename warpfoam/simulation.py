@@ -183,7 +183,8 @@ class Simulation:
         self.nonaffine_start = wp.zeros(n, dtype=vec3, device=d)
         self._graphs = {}
         self._capturing = False
-        self._chunk = 16  # steps per replayed chunk; adapts to the list's lifetime
+        self._lifetime = 32.0  # expected steps between list builds (learnt as the run goes)
+        self._list_age = 0
         self._expired_at = wp.full(1, _NEVER, dtype=wp.int32, device=d)
         self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
         self.neighbour_list = NeighbourList(
@@ -247,7 +248,7 @@ class Simulation:
         """Rebuild the Verlet list if it has expired (always, with skin = 0)."""
         nl = self.neighbour_list
         if self._capturing:
-            return  # a replayed chunk never rebuilds: it stops where the list expires
+            return False  # a replayed chunk never rebuilds: it stops where the list expires
         with self._phase("neighbours"):
             if nl.skin == 0.0 or int(nl.rebuild.numpy()[0]):
                 capacity = nl.capacity
@@ -255,6 +256,8 @@ class Simulation:
                 self.launch_counts["build_list"] += 1
                 if nl.capacity != capacity:
                     self._graphs.clear()  # the graphs hold the old list's arrays
+                return True
+        return False
 
     def _evaluate(self, wanted: ObservableSet | None):
         """Contacts, forces and velocities at the current positions and offset;
@@ -352,8 +355,11 @@ class Simulation:
         """
         remaining = n
         while remaining > 0:
-            self._refresh_list()  # eager: rebuilds only if the list has expired
-            chunk = min(self._chunk, remaining)
+            if self._refresh_list():
+                self._list_age = 0
+            # aim the chunk at the list's expected remaining life, so that
+            # few chunks overrun it (an overrun costs the steps past expiry)
+            chunk = int(min(remaining, MAX_CHUNK, max(4, 0.8 * self._lifetime - self._list_age)))
             for dst, src in zip(self._backup, self._state_arrays()):
                 wp.copy(dst, src)
             self._expired_at.fill_(_NEVER)
@@ -364,7 +370,8 @@ class Simulation:
             code = int(self._expired_at.numpy()[0])
             if code == _NEVER:
                 remaining -= chunk
-                self._chunk = min(2 * self._chunk, MAX_CHUNK)
+                self._list_age += chunk
+                self._lifetime = max(self._lifetime, self._list_age + 4.0)
                 continue
             sound = code // 2 - 1 + code % 2
             for dst, src in zip(self._state_arrays(), self._backup):
@@ -372,12 +379,12 @@ class Simulation:
             for _ in range(sound):
                 wp.capture_launch(graph)
             remaining -= sound
+            self._lifetime = 0.5 * self._lifetime + 0.5 * max(1.0, self._list_age + sound)
             self.neighbour_list.rebuild.fill_(1)
-            if sound == 0:
+            if sound == 0 and remaining > 0:
                 # the list expired within one step of a fresh build: that step eagerly
                 self._step_launches(*key)
                 remaining -= 1
-            self._chunk = max(4, self._chunk // 2)
 
     def _graph(self, key):
         graph = self._graphs.get(key)
