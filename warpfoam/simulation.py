@@ -27,8 +27,10 @@ from .neighbours import NeighbourList
 from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, observable_kernels
 
 INTEGRATORS = ("heun", "euler")
-#: partial sums per system for the observables (see forces.py)
+#: least partial sums per system for the observables (see forces.py)
 REDUCTION_SLOTS = 64
+#: "auto" replays graphs up to this many bubbles in all
+GRAPH_AUTO_MAX = 20_000
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
 _NEVER = 2**31 - 1
@@ -70,9 +72,9 @@ class EngineConfig:
         precision: "float32" or "float64".
         device: "cpu", "cuda:0", … or "auto" / None.
         observables: what :meth:`Simulation.observe` reduces.
-        graph: replay steps from a captured graph ("auto" or True; a CUDA
-            graph on GPUs, Warp's C++ replay on the CPU) or launch each
-            kernel from Python (False: the plain path).
+        graph: replay steps from a captured graph (a CUDA graph on GPUs,
+            Warp's C++ replay on the CPU): True, False (launch each kernel
+            from Python) or "auto" (graphs for up to 20 000 bubbles in all).
     """
 
     law: object = dataclasses.field(default_factory=ApproximateLaw)
@@ -192,7 +194,8 @@ class Simulation:
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
         )
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
-        self.slots = min(REDUCTION_SLOTS, self.n_per_system)
+        # enough partial sums that at most ~256 bubbles share one address
+        self.slots = min(self.n_per_system, max(REDUCTION_SLOTS, self.n_per_system // 256))
         shape = (self.n_systems, self.slots)
         self._pair_sums = wp.zeros(shape + (10,), dtype=wp.float64, device=d)  # contact stress (9), energy
         self._diss_sums = wp.zeros(shape + (9,), dtype=wp.float64, device=d)
@@ -328,9 +331,14 @@ class Simulation:
                              + tracking + limits, [self.positions, nl.displacement] + flags)
 
     def _use_graph(self) -> bool:
-        # "auto": graphs on every device (CUDA graphs; Warp's CPU graphs replay
-        # in C++); a list rebuilt at every evaluation (skin 0) is the plain path
-        return bool(self.config.graph) and self.neighbour_list.skin > 0.0
+        # a list rebuilt at every evaluation (skin 0) is the plain path. "auto":
+        # graphs (CUDA graphs; Warp's CPU graphs replay in C++) where launches
+        # cost more than the work, i.e. below GRAPH_AUTO_MAX bubbles in all; a
+        # large system's list expires every few steps somewhere, and replayed
+        # chunks would mostly be undone
+        if not self.config.graph or self.neighbour_list.skin == 0.0:
+            return False
+        return self.config.graph is True or self.n_total <= GRAPH_AUTO_MAX
 
     def _steps(self, n: int, integrator: str, time_step: float, max_displacement: float = 0.0,
                wanted: ObservableSet | None = None):
