@@ -121,7 +121,7 @@ def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=300
     sim = wf.Simulation.from_specs(specs, cfg)
     if sim.device.is_cpu:
         relax_steps = min(relax_steps, max(50, int(3e7 / (n_bubbles * n_systems))))
-    wf.equilibrate(sim, tolerance=1e-3, max_steps=relax_steps, check_every=250, time_step=0.1)
+    wf.equilibrate(sim, tolerance=1e-3, max_steps=relax_steps, check_every=250, time_step=0.05)
     sim.set_shear_rate(RATE)
     stress_only = wf.ObservableSet(stress=True, energy=False, contacts=False, max_force=False)
     sim.step(warmup, reduce=stress_only)
