@@ -95,3 +95,16 @@ def test_reduce_every_step_matches_observe(device):
     got = twin.reduced(wanted)
     for key in ("stress_contact", "stress_dissipative", "energy_per_bubble"):
         np.testing.assert_allclose(got[key], ref[key], rtol=1e-12, atol=1e-15, err_msg=key)
+
+
+@pytest.mark.skipif(not __import__("warp").is_cuda_available(), reason="compares the CPU with a CUDA device")
+def test_long_plain_relaxation_agrees_across_devices():
+    # the benchmark's relaxation, long enough for rounding to decorrelate the
+    # two runs: the contact statistics must still agree (see PERFORMANCE.md)
+    def run(device):
+        cfg = wf.EngineConfig(device=device, skin=0.0, graph=False, dt=0.02)
+        sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=0), cfg)
+        wf.equilibrate(sim, tolerance=1e-3, max_steps=3000, check_every=250, time_step=0.05)
+        return sim.observe()["mean_contacts"][0]
+
+    assert abs(run("cpu") - run("cuda:0")) < 0.3
