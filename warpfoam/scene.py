@@ -55,7 +55,7 @@ class LawSection:
 class DynamicsSection:
     integrator: str = "heun"
     dt: float = 0.02
-    skin: float = 0.0
+    skin: float = 0.3
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
