@@ -23,8 +23,9 @@ def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="a
 
 @pytest.mark.parametrize("law", ["approximate", "harmonic"])
 @pytest.mark.parametrize("integrator", ["heun", "euler"])
-@pytest.mark.parametrize("fast", [dict(skin=0.3, graph=False), dict(skin=0.3, graph=True), dict(skin=0.0, graph=True),
-                                  dict(skin=1.0, graph=True)], ids=["verlet", "verlet+graph", "graph", "wide-skin"])
+@pytest.mark.parametrize("fast", [dict(skin=0.3, graph=False), dict(skin=0.3, graph=True), dict(skin=0.05, graph=True),
+                                  dict(skin=1.0, graph=True)],
+                         ids=["verlet", "verlet+graph", "thin-skin+graph", "wide-skin+graph"])
 def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     # γ̇ = 1 for 300 steps of 0.02: strain 6, so the offset wraps six times and
     # the list is rebuilt many times
@@ -38,6 +39,37 @@ def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     a, b = plain.observe(), quick.observe()
     for key in ("stress", "energy_per_bubble", "mean_contacts"):
         np.testing.assert_allclose(b[key], a[key], rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("integrator", ["heun", "euler"])
+@pytest.mark.parametrize("skin,graph", [(0.05, False), (0.3, False), (0.05, True), (0.3, True)])
+def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin, graph):
+    # a barely relaxed packing sheared hard with a large step: bubbles move
+    # far per step; after every step the engine's contacts must be all of them
+    from warpfoam.plot import contact_numbers_of
+
+    cfg = wf.EngineConfig(device=device, precision="float64", dt=0.05, skin=skin, graph=graph, integrator=integrator)
+    sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.95, seed=8), cfg)
+    sim.relax(20, time_step=0.05, max_displacement=0.05)
+    sim.set_shear_rate(4.0)
+    radii = sim.state()["radii"][0]
+    for _ in range(60):
+        sim.step(1)
+        pos = sim.positions_host()[0]
+        offset = float(sim.offset64.numpy()[0])
+        # the list as it stands must hold every pair in contact now
+        nl = sim.neighbour_list
+        lists, counts = nl.neighbours.numpy(), nl.neighbour_count.numpy()
+        listed = [set(lists[i * nl.capacity: i * nl.capacity + counts[i]]) for i in range(108)]
+        expected = contact_numbers_of(pos, radii, sim.box_length_host[0], offset)
+        from warpfoam.box import np_le_min_image
+
+        for i in range(108):
+            d = np.linalg.norm(np_le_min_image(pos[i] - pos, sim.box_length_host[0], offset), axis=1)
+            touching = set(np.nonzero((d < radii[i] + radii) & (np.arange(108) != i))[0])
+            if int(nl.rebuild.numpy()[0]) == 0:  # a list not flagged as expired must be complete
+                assert touching <= listed[i], (i, touching - listed[i])
+        assert expected.sum() > 0
 
 
 def test_verlet_list_is_rebuilt_when_needed_and_not_more(device):

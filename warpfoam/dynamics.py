@@ -88,7 +88,12 @@ def dynamics_kernels(dtype):
             if length > max_displacement:
                 step = step * (max_displacement / length)
         positions[i] = box.le_wrap(p + step, box_length[b], offset_new[b])
-        d = displacement[i] + step - box.streaming_velocity(p[1], shear_rate[b]) * dt
+        # the non-affine part of the move; a capped step counts whole (conservative)
+        moved = step - box.streaming_velocity(p[1], shear_rate[b]) * dt
+        if max_displacement > zero:
+            if wp.length(velocity[i] * dt) > max_displacement:
+                moved = step
+        d = displacement[i] + moved
         displacement[i] = d
         if list_expired(d, strain[b] - strain_at_build[b], reach, trigger):
             mark_expired(rebuild, expired_at, chunk_step, 1)
@@ -161,4 +166,21 @@ def dynamics_kernels(dtype):
         if list_expired(d, strain[b] - strain_at_build[b], reach, trigger):
             mark_expired(rebuild, expired_at, chunk_step, 1)
 
-    return euler_update, heun_predict, heun_correct
+    @wp.kernel
+    def restart_tracking_at_prediction(
+        nonaffine_start: wp.array(dtype=vec3),
+        velocity_start: wp.array(dtype=vec3),
+        shear_rate: wp.array(dtype=dtype),
+        dt: dtype,
+        n_per_system: int,
+        displacement: wp.array(dtype=vec3),
+    ):
+        # A list built at the predicted point r* = r0 + v0Δt: the corrector adds
+        # ½(w0 + w*)Δt, so start from −w0Δt + ½γ̇ v0_y Δt² x̂ and the total is the
+        # move r' − r* = ½(w* − w0)Δt + ½γ̇ v0_y Δt² x̂ since that build.
+        i = wp.tid()
+        rate = shear_rate[i // n_per_system]
+        v0 = velocity_start[i]
+        displacement[i] = vec3(half * rate * v0[1] * dt * dt, zero, zero) - nonaffine_start[i] * dt
+
+    return euler_update, heun_predict, heun_correct, restart_tracking_at_prediction

@@ -262,10 +262,10 @@ class Simulation:
                 return True
         return False
 
-    def _evaluate(self, wanted: ObservableSet | None):
+    def _evaluate(self, wanted: ObservableSet | None) -> bool:
         """Contacts, forces and velocities at the current positions and offset;
-        observables too when ``wanted`` is given."""
-        self._refresh_list()
+        observables too when ``wanted`` is given. True if the list was rebuilt."""
+        rebuilt = self._refresh_list()
         nl, dt = self.neighbour_list, self.dtype
         common = [nl.neighbours, nl.neighbour_count, nl.capacity, self.positions, self.radii,
                   self.box_length, self.offset, self.n_per_system]
@@ -282,7 +282,7 @@ class Simulation:
                                    self.slots],
                          [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums])
         if wanted is None:
-            return
+            return rebuilt
         dissipative, bubble_sums = observable_kernels(dt)
         with self._phase("observables"):
             if wanted.stress:
@@ -297,6 +297,7 @@ class Simulation:
                                            self.n_per_system, int(wanted.contacts), int(wanted.histogram),
                                            int(wanted.max_force), int(wanted.dissipation), self.slots],
                              [self._sums, self._histogram])
+        return rebuilt
 
     def _advance_box(self, time_step):
         _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset,
@@ -307,7 +308,7 @@ class Simulation:
         """The launches of one step: evaluate at t, move the box to t+Δt, integrate."""
         dt = self.dtype(time_step)
         nl = self.neighbour_list
-        euler_update, heun_predict, heun_correct = dynamics_kernels(self.dtype)
+        euler_update, heun_predict, heun_correct, restart_tracking = dynamics_kernels(self.dtype)
         tracking = [self.strain, nl.strain_at_build]
         limits = [self.dtype(nl.reach), self.dtype(nl.trigger), self.n_per_system, self._chunk_step]
         flags = [nl.rebuild, self._expired_at]
@@ -324,7 +325,10 @@ class Simulation:
                              [self.positions, self.positions_start, self.velocity_start, self.nonaffine_start]
                              + flags)
         if integrator != "euler":
-            self._evaluate(None)
+            if self._evaluate(None):
+                # rebuilt at the predicted point: track the move from there
+                self._launch(restart_tracking, [self.nonaffine_start, self.velocity_start, self.shear_rate, dt,
+                                                self.n_per_system], [nl.displacement])
             with self._phase("integrate"):
                 self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,
                                             self.nonaffine, self.shear_rate, dt, self.box_length, self.offset]
@@ -439,7 +443,9 @@ class Simulation:
 
     def reduced(self, wanted: ObservableSet | None = None) -> dict:
         """The observables last reduced on the device (by :meth:`observe` or by
-        ``step(reduce=…)``), without evaluating anything."""
+        ``step(reduce=…)``), without evaluating anything. After
+        ``step(n, reduce=…)`` they describe the state at the start of the
+        last step, while ``strain`` and ``time`` are those after it."""
         wanted = wanted or self.config.observables
         with self._phase("observables"):
             raw = combine_slots(self._pair_sums.numpy(), self._diss_sums.numpy(), self._sums.numpy(),
