@@ -141,3 +141,36 @@ def test_against_oracle_contacts(rng):
     sim.observe()
     ref = reference.evaluate(sim.positions_host()[0], radii, box_length, float(sim.offset64.numpy()[0]), 0.0)
     np.testing.assert_array_equal(sim.contact_numbers()[0], ref["contact_number"])
+
+
+def test_wrap_shifts_x_only_with_a_y_crossing(device):
+    # y just below L (where y/L may round to 1) and just above 0 or L:
+    # x moves by −k·Δ exactly when y is wrapped by k boxes
+    import warp as wp
+
+    from warpfoam.box import box_funcs
+    from warpfoam.device import vec3_type
+
+    funcs = box_funcs(wp.float32)
+    vec3 = vec3_type(wp.float32)
+
+    @wp.kernel
+    def wrap_all(p: wp.array(dtype=vec3), L: float, off: float, out: wp.array(dtype=vec3)):
+        i = wp.tid()
+        out[i] = funcs.le_wrap(p[i], L, off)
+
+    L, off = np.float32(10.6), np.float32(3.3)
+    ys = [np.nextafter(L, 0, dtype=np.float32) * f for f in (1.0,)]
+    ys += [np.float32(L) - np.float32(k) * np.spacing(L) for k in range(0, 6)]
+    ys += [np.float32(L) + np.float32(k) * np.spacing(L) for k in range(1, 4)]
+    ys += [np.float32(-k) * np.spacing(np.float32(1.0)) for k in range(1, 4)] + [np.float32(0.0)]
+    pts = np.array([[5.0, y, 5.0] for y in ys], dtype=np.float32)
+    out = wp.zeros(len(pts), dtype=vec3, device=device)
+    wp.launch(wrap_all, len(pts), [wp.array(pts, dtype=vec3, device=device), float(L), float(off)], [out],
+              device=device)
+    got = out.numpy()
+    for p, q in zip(pts, got):
+        assert 0.0 <= q[1] < L and 0.0 <= q[0] < L
+        k = round((float(p[1]) - float(q[1])) / float(L))  # boxes crossed in y
+        dx = (float(p[0]) - k * float(off) - float(q[0])) % float(L)
+        assert min(dx, float(L) - dx) < 1e-4, (p, q, k)

@@ -69,11 +69,25 @@ def box_funcs(dtype):
 
     @wp.func
     def le_wrap(p: vec3, box_length: dtype, offset: dtype):
-        """Bring ``p`` into [0, L)³; crossing y by k boxes shifts x by −k·Δ."""
+        """Bring ``p`` into [0, L)³; crossing y by k boxes shifts x by −k·Δ.
+
+        k is corrected after the fact so that it always matches the wrap that
+        y received: y/L can round to 1 for y just below L, and a shift of x
+        without the matching wrap of y would move a bubble by Δ.
+        """
         ky = wp.floor(p[1] / box_length)
-        x = p[0] - ky * offset
         y = p[1] - ky * box_length
-        return vec3(wrap_coordinate(x, box_length), wrap_coordinate(y, box_length), wrap_coordinate(p[2], box_length))
+        if y >= box_length:
+            y = y - box_length
+            ky = ky + dtype(1.0)
+        if y < zero:
+            y = y + box_length
+            ky = ky - dtype(1.0)
+        if y >= box_length:  # y = −tiny + L rounded up to L
+            y = zero
+            ky = ky + dtype(1.0)
+        x = p[0] - ky * offset
+        return vec3(wrap_coordinate(x, box_length), y, wrap_coordinate(p[2], box_length))
 
     @wp.func
     def streaming_velocity(y: dtype, shear_rate: dtype):
@@ -151,11 +165,24 @@ def np_le_min_image(d, box_length, offset):
 
 
 def np_le_wrap(p, box_length, offset):
-    """NumPy Lees–Edwards wrap of positions ``p`` (…, 3) into [0, L)³."""
+    """NumPy Lees–Edwards wrap of positions ``p`` (…, 3) into [0, L)³ (the
+    same rule as ``le_wrap``: x shifts by −k·Δ exactly when y wraps by k)."""
     p = np.array(p, dtype=np.float64, copy=True)
     ky = np.floor(p[..., 1] / box_length)
+    y = p[..., 1] - ky * box_length
+    up = y >= box_length
+    y[up] -= box_length
+    ky[up] += 1
+    down = y < 0
+    y[down] += box_length
+    ky[down] -= 1
+    top = y >= box_length
+    y[top] = 0.0
+    ky[top] += 1
+    p[..., 1] = y
     p[..., 0] -= ky * offset
-    p[..., 1] -= ky * box_length
-    p = np.mod(p, box_length)
-    p[p >= box_length] -= box_length
+    for axis in (0, 2):
+        c = np.mod(p[..., axis], box_length)
+        c[c >= box_length] -= box_length
+        p[..., axis] = c
     return p
