@@ -107,17 +107,3 @@ def test_strain_and_offset_stay_consistent_over_long_shear(device):
     assert strain == pytest.approx(3.0 * 0.01 * 500, rel=1e-12)
     assert sim.offset64.numpy()[0] == pytest.approx(sim.box_length_host[0] * (strain % 1.0), abs=1e-9)
 
-
-def test_equilibration_halves_a_step_that_overshoots(device):
-    # Δt = 1 is far beyond forward Euler's stability for these contacts: the
-    # packing would jitter forever; the probe halves it until it settles
-    sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.85, distribution="narrow", seed=2),
-                                   wf.EngineConfig(device=device, dt=0.02))
-    result = wf.equilibrate(sim, tolerance=1e-4, max_steps=20_000, check_every=50, time_step=1.0,
-                            max_displacement=0.05)
-    assert result.converged, result
-    assert result.time_step < 1.0
-    stuck = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.85, distribution="narrow", seed=2),
-                                     wf.EngineConfig(device=device, dt=0.02))
-    stuck.relax(3000, time_step=1.0, max_displacement=0.05)  # the same step, never halved
-    assert stuck.observe()["max_force"][0] > 1e-3

@@ -92,12 +92,6 @@ def cmd_export(args) -> int:
     return 0
 
 
-def cmd_bench(args) -> int:
-    from .benchmark import main as bench_main
-
-    return bench_main(args.rest)
-
-
 def build_parser():
     parser = argparse.ArgumentParser(prog="warpfoam", description="3D bubble dynamics of sheared wet foams.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -124,13 +118,16 @@ def build_parser():
     export.add_argument("-o", "--output", default=None)
     export.add_argument("--overwrite", action="store_true")
     export.set_defaults(func=cmd_export)
-    bench = sub.add_parser("bench", help="time the step (see scripts/bench.py --help)", add_help=False)
-    bench.add_argument("rest", nargs=argparse.REMAINDER)
-    bench.set_defaults(func=cmd_bench)
+    sub.add_parser("bench", help="time the step (warpfoam bench --help)")
     return parser
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:  # the benchmark parses its own options
+        from .benchmark import main as bench_main
+
+        return bench_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     return args.func(args)

@@ -15,33 +15,6 @@ class EquilibrationResult:
     converged: bool
     steps: int
     max_force: np.ndarray  # (B,) at the end
-    time_step: float = 0.0  # the relaxation step in use at the end
-
-
-#: the relaxation step is never halved below this fraction of its start
-MIN_STEP_FRACTION = 1e-3
-
-
-def probe_relaxation(sim, max_force, time_step, start_step, max_displacement, only_force):
-    """One relaxation step; the step to go on with.
-
-    Forward Euler on a contact stiffer than 2/Δt overshoots: the bubble's
-    force flips direction from one step to the next and the packing jitters
-    instead of settling. If any bubble carrying a force of at least a tenth of
-    its system's max|F| sees it reverse (F·F' < −½|F||F'|) over the probed
-    step, the step is halved.
-    """
-    before = sim.forces()
-    sim.relax(1, time_step=time_step, max_displacement=max_displacement)
-    sim.observe(only_force)
-    after = sim.forces()
-    size_before = np.linalg.norm(before, axis=-1)
-    size_after = np.linalg.norm(after, axis=-1)
-    strong = size_before > 0.1 * np.asarray(max_force)[:, None]
-    flipped = np.einsum("bij,bij->bi", before, after) < -0.5 * size_before * size_after
-    if np.any(strong & flipped) and time_step > MIN_STEP_FRACTION * start_step:
-        return 0.5 * time_step
-    return time_step
 
 
 def equilibrate(sim, *, tolerance: float = 1e-5, max_steps: int = 200_000, check_every: int = 100,
@@ -52,11 +25,7 @@ def equilibrate(sim, *, tolerance: float = 1e-5, max_steps: int = 200_000, check
     ``time_step`` (default: the engine's Δt) and each bubble's displacement
     per step capped at ``max_displacement`` mean radii, so that the huge
     overlaps of a lattice start cannot blow up; the cap leaves the force-free
-    end state unchanged. At every check one step is probed: if a strongly
-    loaded bubble's force flips direction over it, the step is too long for
-    the stiffest contacts (Euler overshoots and the packing jitters instead of
-    settling) and is halved from then on. The
-    shear rate is set to zero and left there.
+    end state unchanged. The shear rate is set to zero and left there.
     Returns an :class:`EquilibrationResult`; ``converged`` is False when
     ``max_steps`` ran out first.
     """
@@ -66,16 +35,13 @@ def equilibrate(sim, *, tolerance: float = 1e-5, max_steps: int = 200_000, check
         raise ValueError(f"check_every must be a positive integer, got {check_every!r}")
     sim.set_shear_rate(0.0)
     only_force = ObservableSet(stress=False, energy=False, contacts=False, max_force=True)
-    start = dt = time_step or sim.config.dt
     steps = 0
     while True:
         max_force = sim.observe(only_force)["max_force"]
         if np.all(max_force < tolerance) or steps >= max_steps:
-            return EquilibrationResult(bool(np.all(max_force < tolerance)), steps, max_force, dt)
-        dt = probe_relaxation(sim, max_force, dt, start, max_displacement, only_force)
-        steps += 1
-        chunk = min(check_every - 1, max_steps - steps)
-        sim.relax(chunk, time_step=dt, max_displacement=max_displacement)
+            return EquilibrationResult(bool(np.all(max_force < tolerance)), steps, max_force)
+        chunk = min(check_every, max_steps - steps)
+        sim.relax(chunk, time_step=time_step or sim.config.dt, max_displacement=max_displacement)
         steps += chunk
 
 

@@ -30,7 +30,6 @@ import numpy as np
 from . import __version__
 from .h5md import H5MDWriter, trim
 from .observables import ObservableSet
-from .protocols import probe_relaxation
 from .profiling import Profiler
 from .progress import Progress
 from .scene import Scene, engine_config, scene_from_toml, system_spec
@@ -132,7 +131,7 @@ class Runner:
 
     # --- checkpoints ----------------------------------------------------
 
-    def _write_checkpoint(self, sim, segment, k, lengths, relax_dt):
+    def _write_checkpoint(self, sim, segment, k, lengths):
         tmp = self.checkpoint_path + ".tmp"
         with h5py.File(tmp, "w") as f:
             state = f.create_group("state")
@@ -142,7 +141,6 @@ class Runner:
             f.attrs["k"] = k
             f.attrs["scene_toml"] = self.scene.to_toml()
             f.attrs["lengths"] = json.dumps(lengths)
-            f.attrs["relax_time_step"] = relax_dt
             f.attrs["warpfoam"] = __version__
         os.replace(tmp, self.checkpoint_path)  # atomic: the old one stays valid until now
 
@@ -157,8 +155,7 @@ class Runner:
         if saved != self.scene:
             raise RunError(f"{self.checkpoint_path}: was written by a different scene; "
                            f"resume with the scene that started it")
-        return (state, int(attrs["segment"]), int(attrs["k"]), json.loads(attrs["lengths"]),
-                float(attrs["relax_time_step"]))
+        return state, int(attrs["segment"]), int(attrs["k"]), json.loads(attrs["lengths"])
 
     # --- the run --------------------------------------------------------
 
@@ -169,7 +166,7 @@ class Runner:
         config = engine_config(self.scene, self.device)
         rec = self.scene.record
         if self.resume:
-            state, seg_index, k, lengths, relax_dt = self._read_checkpoint()
+            state, seg_index, k, lengths = self._read_checkpoint()
             if seg_index >= len(self.segments):
                 raise RunError(f"{self.checkpoint_path}: this run has already finished")
             try:
@@ -181,7 +178,6 @@ class Runner:
         else:
             sim = Simulation.from_specs(system_spec(self.scene), config)
             seg_index, k = 0, 0
-            relax_dt = self.segments[0].time_step if self.segments[0].mode == "relax" else 0.0
             for p in (self.path, self.checkpoint_path, self.plot_path):
                 if os.path.exists(p):
                     os.remove(p)
@@ -239,7 +235,7 @@ class Runner:
         def checkpoint(segment_index, k_now):
             flush()
             with output_phase():
-                self._write_checkpoint(sim, segment_index, k_now, writer.lengths(), relax_dt)
+                self._write_checkpoint(sim, segment_index, k_now, writer.lengths())
 
         def report(segment_index, k_now, force):
             seg = self.segments[segment_index]
@@ -249,13 +245,6 @@ class Runner:
             progress.update(label=f"{segment_index + 1}/{len(self.segments)} {seg.label}", done=done, total=total,
                             unit=unit, fraction=min(1.0, done_steps / max(planned, 1)),
                             bubble_steps=done_steps * sim.n_total, force=force)
-
-        def after_advance(segment_index, k_now):
-            if rec.checkpoint_every and sim.steps_done % rec.checkpoint_every == 0:
-                checkpoint(segment_index, k_now)
-            elif time.perf_counter() - last_flush > self.flush_seconds:
-                flush()
-            report(segment_index, k_now, force=False)
 
         while seg_index < len(self.segments):
             seg = self.segments[seg_index]
@@ -278,8 +267,6 @@ class Runner:
                 planned -= seg.steps - k
                 report(seg_index, k, force=True)
                 seg_index, k = seg_index + 1, 0
-                if seg_index < len(self.segments) and self.segments[seg_index].mode == "relax":
-                    relax_dt = self.segments[seg_index].time_step
                 continue
             bounds = [seg.steps]
             if seg.record:
@@ -292,11 +279,15 @@ class Runner:
                 bounds.append(k + _next_multiple(sim.steps_done, rec.checkpoint_every) - sim.steps_done)
             chunk = min(bounds) - k
             if seg.mode == "relax":
-                sim.relax(chunk, time_step=relax_dt, max_displacement=seg.max_displacement)
+                sim.relax(chunk, time_step=seg.time_step, max_displacement=seg.max_displacement)
             else:
                 sim.step(chunk)
             k += chunk
-            after_advance(seg_index, k)
+            if rec.checkpoint_every and sim.steps_done % rec.checkpoint_every == 0:
+                checkpoint(seg_index, k)
+            elif time.perf_counter() - last_flush > self.flush_seconds:
+                flush()
+            report(seg_index, k, force=False)
         progress.close()
         # the final state, recorded once; its configuration is kept as a frame
         # even without a trajectory (one copy, which the checkpoint needs anyway)
