@@ -366,8 +366,9 @@ class Simulation:
         step, the list rebuilt, and the run goes on from there.
         """
         remaining = n
+        list_valid = False  # known on the host after a clean chunk: no flag to read then
         while remaining > 0:
-            if self._refresh_list():
+            if not list_valid and self._refresh_list():
                 self._list_age = 0
             # aim the chunk at the list's expected remaining life, so that
             # few chunks overrun it (an overrun costs the steps past expiry)
@@ -384,7 +385,9 @@ class Simulation:
                 remaining -= chunk
                 self._list_age += chunk
                 self._lifetime = max(self._lifetime, self._list_age + 4.0)
+                list_valid = True
                 continue
+            list_valid = False
             sound = code // 2 - 1 + code % 2
             for dst, src in zip(self._state_arrays(), self._backup):
                 wp.copy(dst, src)
