@@ -23,7 +23,7 @@ def test_batch_equals_one_by_one(device, law):
     batch.set_shear_rate(RATES)
     batch.step(30)
     obs_batch = batch.observe()
-    for b, spec in enumerate(SPECS):
+    for b in range(len(SPECS)):
         single = wf.Simulation(start["positions"][b], start["radii"][b], start["box_length"][b], cfg,
                                shear_rate=RATES[b], strain=start["strain"][b])
         single.step(30)

@@ -136,7 +136,6 @@ def test_no_contacts_moves_with_the_flow(device, precision):
 def test_against_oracle_contacts(rng):
     # the oracle and the engine agree on contact numbers of a random packing
     positions, radii, box_length = __import__("conftest").random_packing(rng)
-    offset = 0.37 * box_length
     sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(precision="float64"), strain=0.37)
     sim.observe()
     ref = reference.evaluate(sim.positions_host()[0], radii, box_length, float(sim.offset64.numpy()[0]), 0.0)

@@ -65,7 +65,10 @@ def numpy_pairs(positions, radii, box_length, offset):
     return i[touch], j[touch], d[touch], dist[touch]
 
 
-def numpy_evaluate(positions, radii, box_length, offset, shear_rate, law=ApproximateLaw()):
+_LAW9 = ApproximateLaw()
+
+
+def numpy_evaluate(positions, radii, box_length, offset, shear_rate, law=_LAW9):
     """Contacts, forces, non-affine velocities and the contact stress."""
     n_bubbles = len(positions)
     i, j, d, dist = numpy_pairs(positions, radii, box_length, offset)

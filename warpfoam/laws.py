@@ -111,7 +111,7 @@ def _approximate_pair_func(dtype, n_min, n_max):
     c0, c1, c2, c3 = (dtype(v) for v in C_FIT)
     a0, a1, a2 = (dtype(v) for v in ALPHA_FIT)
     lo, hi = dtype(n_min), dtype(n_max)
-    one, two, three, half = dtype(1.0), dtype(2.0), dtype(3.0), dtype(0.5)
+    one, three, half = dtype(1.0), dtype(3.0), dtype(0.5)
     six_pi, two_pi = dtype(6.0 * math.pi), dtype(2.0 * math.pi)
 
     @wp.func

@@ -50,7 +50,7 @@ def neighbour_kernels(dtype):
     vec3 = vec3_type(dtype)
     box = box_funcs(dtype)
     pad_rel, pad_abs = dtype(1.0 + QUERY_PADDING[0]), dtype(QUERY_PADDING[1])
-    one, zero = dtype(1.0), dtype(0.0)
+    zero = dtype(0.0)
 
     @wp.kernel
     def scale_positions(

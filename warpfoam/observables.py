@@ -66,7 +66,7 @@ def observable_kernels(dtype):
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
-    half, zero = dtype(0.5), dtype(0.0)
+    half = dtype(0.5)
 
     @wp.kernel
     def dissipative_stress(

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-import time as _time
 from collections import Counter
 from collections.abc import Sequence
 
