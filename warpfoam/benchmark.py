@@ -5,7 +5,9 @@ the stress tensor reduced on the device at every step; the wide size
 distribution; after a relaxation of the lattice start (to max|F| < 1e-3, at
 most 3000 steps, fewer for large systems on the CPU) and a warm-up of 50
 steps under shear. Reported: µs per step and bubble-steps per second (bubbles × steps /
-s), the median of several timed blocks. On the CPU the same step is also
+s), the median of several timed blocks, and the best block (on a shared
+machine whose neighbours steal time, the closer estimate of the code's own
+cost; the NumPy ratio is given both ways). On the CPU the same step is also
 timed in float64 NumPy/SciPy (cKDTree neighbours, vectorised forces) and the
 ratio printed.
 
@@ -149,6 +151,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "device": str(sim.device), "variant": dict(VARIANT), "n_bubbles": n_bubbles, "n_systems": n_systems,
         "steps": steps,
         "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles * n_systems / per_step,
+        "us_per_step_best": min(blocks) * 1e6,
         "spread": (max(blocks) - min(blocks)) / per_step, "list_builds": sim.neighbour_list.builds,
         "mean_contacts": float(np.mean(sim.contact_numbers())),
     }
@@ -168,7 +171,7 @@ def time_numpy(n_bubbles, *, steps, repeats=3):
     per_step = statistics.median(blocks)
     return {"device": "numpy/scipy (cpu, float64)", "n_bubbles": n_bubbles, "n_systems": 1, "steps": steps,
             "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles / per_step,
-            "spread": (max(blocks) - min(blocks)) / per_step}
+            "us_per_step_best": min(blocks) * 1e6, "spread": (max(blocks) - min(blocks)) / per_step}
 
 
 def _ensemble_worker(args):
@@ -209,7 +212,7 @@ def run(devices, sizes, batches, *, smoke=False, numpy_sizes=(256, 1372), cpu_ma
             if device == "cpu" and n > cpu_max:
                 continue
             rows.append(time_engine(n, 1, device, steps=3 if smoke else steps_for(n, device),
-                                    repeats=1 if smoke else 3, relax_steps=20 if smoke else 3000))
+                                    repeats=1 if smoke else 5, relax_steps=20 if smoke else 3000))
             print(_row(rows[-1]), flush=True)
         for b in batches:
             if device == "cpu" and 256 * b > cpu_max:
@@ -219,7 +222,7 @@ def run(devices, sizes, batches, *, smoke=False, numpy_sizes=(256, 1372), cpu_ma
             print(_row(rows[-1]), flush=True)
     if "cpu" in devices:
         for n in numpy_sizes:
-            rows.append(time_numpy(n, steps=2 if smoke else max(3, int(3e5 / n)), repeats=1 if smoke else 3))
+            rows.append(time_numpy(n, steps=2 if smoke else max(3, int(3e5 / n)), repeats=1 if smoke else 5))
             print(_row(rows[-1]), flush=True)
         if ensemble and not smoke:
             rows.append(time_cpu_ensemble(256, 16, steps=100))
@@ -240,7 +243,8 @@ def summary(rows) -> str:
         cpu = [r for r in rows if r["device"] == "cpu" and r["n_bubbles"] == n and r["n_systems"] == 1]
         if ref and cpu:
             lines.append(f"CPU speed-up over NumPy/SciPy at N = {n}: "
-                         f"{ref[0]['us_per_step'] / cpu[0]['us_per_step']:.1f}x (one core each)")
+                         f"{ref[0]['us_per_step'] / cpu[0]['us_per_step']:.1f}x median, "
+                         f"{ref[0]['us_per_step_best'] / cpu[0]['us_per_step_best']:.1f}x best block (one core each)")
     for dev in sorted({r["device"] for r in rows if not r["device"].startswith(("numpy", "cpu x"))}):
         pts = [(r["n_bubbles"], r["us_per_step"]) for r in rows
                if r["device"] == dev and r["n_systems"] == 1 and r["n_bubbles"] >= 1000]

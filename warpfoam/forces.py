@@ -72,6 +72,7 @@ def force_kernel(dtype, law):
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
     pair = law.wp_pair(dtype)
+    bubble = law.wp_bubble(dtype)
     count_here = not law.needs_contact_numbers
     half, zero = dtype(0.5), dtype(0.0)
 
@@ -105,6 +106,7 @@ def force_kernel(dtype, law):
         n_i = int(0)
         if wp.static(not count_here):
             n_i = contact_number[i]
+        terms_i = bubble(n_i)
         f_i = vec3(zero, zero, zero)
         energy = zero
         stress = mat33()
@@ -121,7 +123,7 @@ def force_kernel(dtype, law):
                     n_j = contact_number[j]
                 dist = wp.sqrt(dist2)
                 xi = (s - dist) / s
-                fe = pair(radius_i, radii[j], n_i, n_j, xi)
+                fe = pair(radius_i, radii[j], terms_i, bubble(n_j), xi)
                 # coincident centres have no direction: no force, energy kept
                 if dist > zero:
                     f_ij = d * (fe[0] / dist)

@@ -4,9 +4,12 @@ A law is a small frozen dataclass that knows
 
 * ``needs_contact_numbers``: whether its force depends on n_i, n_j (if not,
   the engine counts contacts in the same pass as the forces, once);
-* ``wp_pair(dtype)``: a ``@wp.func`` ``(R_i, R_j, n_i, n_j, ξ) -> vec2`` that
-  returns (|F_ij|, E_ij): the magnitude of the repulsive force on i along
-  r̂_ij and the pair energy, both for one contact;
+* ``wp_bubble(dtype)``: a ``@wp.func`` ``(n) -> vec2`` of the per-bubble
+  terms the law needs from a contact number (for law (9): c(n), α(n)), so
+  that the force loop evaluates them once per bubble for i;
+* ``wp_pair(dtype)``: a ``@wp.func`` ``(R_i, R_j, t_i, t_j, ξ) -> vec2``, with
+  t the bubble terms, that returns (|F_ij|, E_ij): the magnitude of the
+  repulsive force on i along r̂_ij and the pair energy, both for one contact;
 * ``np_pair(...)``: the same in float64 NumPy, for checks and plots.
 
 Units: radii in ⟨R⟩, force in F0 = σ⟨R⟩, energy in F0⟨R⟩. ξ is the
@@ -102,11 +105,14 @@ class ApproximateLaw:
         return force, energy
 
     def wp_pair(self, dtype):
-        return _approximate_pair_func(dtype, self.n_min, self.n_max)
+        return _approximate_funcs(dtype, self.n_min, self.n_max)[1]
+
+    def wp_bubble(self, dtype):
+        return _approximate_funcs(dtype, self.n_min, self.n_max)[0]
 
 
 @functools.cache
-def _approximate_pair_func(dtype, n_min, n_max):
+def _approximate_funcs(dtype, n_min, n_max):
     vec2 = wp.types.vector(2, dtype)
     c0, c1, c2, c3 = (dtype(v) for v in C_FIT)
     a0, a1, a2 = (dtype(v) for v in ALPHA_FIT)
@@ -123,21 +129,24 @@ def _approximate_pair_func(dtype, n_min, n_max):
         return a0 + n * (a1 + n * a2)
 
     @wp.func
-    def approximate_pair(radius_i: dtype, radius_j: dtype, n_i: int, n_j: int, xi: dtype):
-        ni = wp.clamp(dtype(n_i), lo, hi)
-        nj = wp.clamp(dtype(n_j), lo, hi)
-        c_bar = half * (c_of(ni) + c_of(nj))
-        a_bar = half * (alpha_of(ni) + alpha_of(nj))
-        q = one - xi
-        q3 = q * q * q
-        g = xi * (three - three * xi + xi * xi) / q3
+    def approximate_bubble(n: int):
+        nc = wp.clamp(dtype(n), lo, hi)
+        return vec2(c_of(nc), alpha_of(nc))
+
+    @wp.func
+    def approximate_pair(radius_i: dtype, radius_j: dtype, terms_i: vec2, terms_j: vec2, xi: dtype):
+        c_bar = half * (terms_i[0] + terms_j[0])
+        a_bar = half * (terms_i[1] + terms_j[1])
+        inv_q = one / (one - xi)  # one division for (1 − ξ)^−3 and (1 − ξ)^−4
+        inv_q3 = inv_q * inv_q * inv_q
+        g = xi * (three - three * xi + xi * xi) * inv_q3
         s = radius_i + radius_j
         power = wp.pow(g, a_bar - one)  # one pow serves both: g^ᾱ = g · g^(ᾱ−1)
-        force = six_pi * s * c_bar * a_bar * power / (q3 * q)
+        force = six_pi * s * c_bar * a_bar * power * inv_q3 * inv_q
         energy = two_pi * s * s * c_bar * g * power
         return vec2(force, energy)
 
-    return approximate_pair
+    return approximate_bubble, approximate_pair
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -157,19 +166,26 @@ class HarmonicLaw:
         return xi.copy(), 0.5 * s * xi * xi
 
     def wp_pair(self, dtype):
-        return _harmonic_pair_func(dtype)
+        return _harmonic_funcs(dtype)[1]
+
+    def wp_bubble(self, dtype):
+        return _harmonic_funcs(dtype)[0]
 
 
 @functools.cache
-def _harmonic_pair_func(dtype):
+def _harmonic_funcs(dtype):
     vec2 = wp.types.vector(2, dtype)
-    half = dtype(0.5)
+    half, zero = dtype(0.5), dtype(0.0)
 
     @wp.func
-    def harmonic_pair(radius_i: dtype, radius_j: dtype, n_i: int, n_j: int, xi: dtype):
+    def harmonic_bubble(n: int):
+        return vec2(zero, zero)
+
+    @wp.func
+    def harmonic_pair(radius_i: dtype, radius_j: dtype, terms_i: vec2, terms_j: vec2, xi: dtype):
         return vec2(xi, half * (radius_i + radius_j) * xi * xi)
 
-    return harmonic_pair
+    return harmonic_bubble, harmonic_pair
 
 
 LAWS = {"approximate": ApproximateLaw, "harmonic": HarmonicLaw}
@@ -181,6 +197,6 @@ def contact_law(spec):
         return spec
     if isinstance(spec, str) and spec in LAWS:
         return LAWS[spec]()
-    if hasattr(spec, "wp_pair") and hasattr(spec, "needs_contact_numbers"):
+    if hasattr(spec, "wp_pair") and hasattr(spec, "wp_bubble") and hasattr(spec, "needs_contact_numbers"):
         return spec
     raise ValueError(f"contact law must be one of {sorted(LAWS)} or a law object, got {spec!r}")
