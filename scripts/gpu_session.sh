@@ -6,6 +6,8 @@ export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+# the open GPU problem first (docs/PERFORMANCE.md): does some list build go wrong?
+python3 scripts/check_list_builds.py --device cuda:0 --steps 6000 2>&1 | tee "$OUT/check_list_builds.log" | tail -3
 # file and command-line tests need h5py/gsd/tomli-w, which that image lacks; they are device-independent
 python3 -m pytest -q -p no:cacheprovider tests --ignore=tests/test_runs.py --ignore=tests/test_scenes.py \
   --ignore=tests/test_benchmark.py 2>&1 | tail -4 | tee "$OUT/pytest_gpu.log"
