@@ -325,6 +325,8 @@ def test_overwrite_replaces(tmp_path):
     assert h5py.is_hdf5(out / "small.h5")
 
 
-def test_python_dash_m_and_console_script_agree():
+def test_python_dash_m_lists_the_commands():
+    # `warpfoam` is the same entry point (pyproject [project.scripts]); CI installs and runs it via the README
     proc = warpfoam("--help")
-    assert "run" in proc.stdout and "export" in proc.stdout
+    for command in ("run", "info", "plot", "export", "bench"):
+        assert command in proc.stdout

@@ -141,17 +141,26 @@ def observable_kernels(dtype):
 
 
 def combine_slots(pair_sums, diss_sums, sums, histogram) -> dict:
-    """Per-system totals from the slot partial sums (host, float64)."""
-    pair = pair_sums.sum(axis=1)
-    totals = sums.sum(axis=1)
-    totals[:, 4] = sums[:, :, 4].max(axis=1)  # max |F| is a maximum, not a sum
-    totals[:, 0] = pair[:, 9]
-    return {
-        "stress_contact": pair[:, :9].reshape(-1, 3, 3),
-        "stress_dissipative": diss_sums.sum(axis=1).reshape(-1, 3, 3),
-        "sums": totals,
-        "histogram": histogram.sum(axis=1),
-    }
+    """Per-system totals from the slot partial sums (host, float64).
+
+    Any argument may be None (not read off the device); ``sums`` is then
+    taken as zeros of the right shape wherever ``pair_sums`` gives energy."""
+    out = {}
+    pair = pair_sums.sum(axis=1) if pair_sums is not None else None
+    if sums is not None:
+        totals = sums.sum(axis=1)
+        totals[:, 4] = sums[:, :, 4].max(axis=1)  # max |F| is a maximum, not a sum
+    else:
+        totals = np.zeros((pair.shape[0] if pair is not None else 0, len(SUMS)))
+    if pair is not None:
+        totals[:, 0] = pair[:, 9]
+        out["stress_contact"] = pair[:, :9].reshape(-1, 3, 3)
+    if diss_sums is not None:
+        out["stress_dissipative"] = diss_sums.sum(axis=1).reshape(-1, 3, 3)
+    if histogram is not None:
+        out["histogram"] = histogram.sum(axis=1)
+    out["sums"] = totals
+    return out
 
 
 def derive(raw: dict, *, n_per_system: int, box_length: np.ndarray, shear_rate: np.ndarray, wanted: ObservableSet):

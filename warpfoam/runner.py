@@ -17,6 +17,7 @@ file.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -199,7 +200,7 @@ class Runner:
         planned = sum(s.steps for s in self.segments)
 
         def output_phase():
-            return profiler.phase("output") if profiler else _null()
+            return profiler.phase("output") if profiler else contextlib.nullcontext()
 
         def take_record(segment_index):
             seg = self.segments[segment_index]
@@ -306,10 +307,3 @@ class Runner:
             result["profile"] = profiler.table(result["bubble_steps"])
         return result
 
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False

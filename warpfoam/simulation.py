@@ -450,8 +450,15 @@ class Simulation:
         last step, while ``strain`` and ``time`` are those after it."""
         wanted = wanted or self.config.observables
         with self._phase("observables"):
-            raw = combine_slots(self._pair_sums.numpy(), self._diss_sums.numpy(), self._sums.numpy(),
-                                self._histogram.numpy())
+            # only what is wanted leaves the device
+            raw = combine_slots(
+                self._pair_sums.numpy() if wanted.needs_pair_pass else None,
+                self._diss_sums.numpy() if wanted.stress else None,
+                self._sums.numpy() if wanted.needs_bubble_pass else None,
+                self._histogram.numpy() if wanted.histogram else None,
+            )
+            if raw["sums"].shape[0] == 0:
+                raw["sums"] = np.zeros((self.n_systems, len(SUMS)))
             out = derive(raw, n_per_system=self.n_per_system, box_length=self.box_length_host,
                          shear_rate=self.shear_rate_host, wanted=wanted)
         out["strain"] = self.strain.numpy().copy()
