@@ -140,3 +140,62 @@ def test_long_plain_relaxation_agrees_across_devices():
         return sim.observe()["mean_contacts"][0]
 
     assert abs(run("cpu") - run("cuda:0")) < 0.3
+
+
+LANES_SCRIPT = r"""
+import json, sys
+import numpy as np
+import warp as wp
+wp.config.enable_cpu_blocks = {cpu_blocks}
+import warpfoam as wf
+
+def run(lanes, law, skin):
+    cfg = wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law, skin=skin, graph=False,
+                          partner_lanes=lanes)
+    # a wide skin needs a larger box for the minimum image
+    sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108 if skin < 1 else 256, gas_fraction=0.9, seed=3), cfg)
+    assert sim.lanes == lanes, sim.lanes
+    sim.relax(50, time_step=0.05, max_displacement=0.02)
+    sim.set_shear_rate(1.0)
+    sim.step(60)
+    obs = sim.observe()
+    return sim, obs
+
+out = {{}}
+for law in ("approximate", "harmonic"):
+    # skin 1.5 lists hold more than 32 partners: lanes then take several each
+    for skin in (0.3, 1.5):
+        one, obs_one = run(1, law, skin)
+        capacity = one.neighbour_list.capacity
+        for lanes in (4, 32):
+            many, obs_many = run(lanes, law, skin)
+            out[f"{{law}} {{skin}} {{lanes}}"] = dict(
+                capacity=capacity,
+                positions=float(np.abs(many.positions_host() - one.positions_host()).max()),
+                contacts=int(np.abs(many.contact_numbers() - one.contact_numbers()).max()),
+                **{{k: float(np.max(np.abs(obs_many[k] - obs_one[k]) / (np.abs(obs_one[k]) + 1e-300)))
+                   for k in ("stress", "energy_per_bubble", "mean_contacts", "max_force")}})
+print(json.dumps(out))
+"""
+
+
+def test_lanes_sharing_a_bubble_give_the_one_thread_result(device, tmp_path):
+    # several threads per bubble (the GPU's default) against one thread per
+    # bubble: the same trajectories up to the order of the sums. The CPU runs
+    # real multi-thread blocks only with enable_cpu_blocks, set in a fresh process.
+    import json
+    import subprocess
+    import sys
+
+    script = tmp_path / "lanes.py"
+    script.write_text(LANES_SCRIPT.format(cpu_blocks=device == "cpu", device=device))
+    env = dict(__import__("os").environ, WARP_CACHE_PATH=str(tmp_path / "kernels"))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    results = json.loads(done.stdout.strip().splitlines()[-1])
+    assert any(r["capacity"] > 32 for r in results.values())
+    for name, r in results.items():
+        assert r["positions"] < 1e-9, (name, r)
+        assert r["contacts"] == 0, (name, r)
+        for key in ("stress", "energy_per_bubble", "mean_contacts", "max_force"):
+            assert r[key] < 1e-9, (name, key, r)

@@ -266,11 +266,14 @@ def main(argv=None):
     parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy/SciPy reference")
     parser.add_argument("--skin", type=float, default=None, help="Verlet skin (0: rebuild every evaluation)")
     parser.add_argument("--no-graph", action="store_true", help="launch every kernel from Python")
+    parser.add_argument("--lanes", type=int, default=None, help="threads per bubble in the neighbour loops")
     args = parser.parse_args(argv)
     if args.skin is not None:
         VARIANT["skin"] = args.skin
     if args.no_graph:
         VARIANT["graph"] = False
+    if args.lanes is not None:
+        VARIANT["partner_lanes"] = args.lanes
     import warp as wp
 
     from .device import init_warp

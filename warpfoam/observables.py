@@ -30,6 +30,7 @@ import warp as wp
 
 from .box import box_funcs
 from .device import mat33_type, vec3_type
+from .forces import lane_funcs
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -62,11 +63,12 @@ class ObservableSet:
 
 
 @functools.cache
-def observable_kernels(dtype):
+def observable_kernels(dtype, lanes=1):
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
     half = dtype(0.5)
+    block_sum_mat33 = lane_funcs(dtype).block_sum_mat33 if lanes > 1 else None
 
     @wp.kernel
     def dissipative_stress(
@@ -84,7 +86,12 @@ def observable_kernels(dtype):
         slots: int,
         diss_sums: wp.array3d(dtype=wp.float64),
     ):
-        i = wp.tid()
+        # bubble i, and this thread's lane of its block (one lane on the CPU)
+        i, lane = int(0), int(0)
+        if wp.static(lanes > 1):
+            i, lane = wp.tid()
+        else:
+            i = wp.tid()
         b = i // n_per_system
         L = box_length[b]
         off = offset[b]
@@ -93,17 +100,23 @@ def observable_kernels(dtype):
         radius_i = radii[i]
         w_i = nonaffine[i]
         stress = mat33()
-        for k in range(neighbour_count[i]):
-            j = neighbours[i * capacity + k]
+        # lanes share a bubble's partners, as in the force loop (forces.py)
+        # partners lane, lane + lanes, … (a one-argument range: the plain loop when lanes = 1)
+        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
+            j = neighbours[i * capacity + lane + m * lanes]
             d = box.le_min_image(p - positions[j], L, off)
             s = radius_i + radii[j]
             if wp.dot(d, d) < s * s:
                 relative = box.image_relative_velocity(w_i, nonaffine[j], d, rate)
                 stress += wp.outer(d, relative * drag)
-        slot = (i - b * n_per_system) % slots
-        for a in range(3):
-            for c in range(3):
-                wp.atomic_add(diss_sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
+        total = stress
+        if wp.static(lanes > 1):
+            total = block_sum_mat33(stress)
+        if lane == 0:
+            slot = (i - b * n_per_system) % slots
+            for a in range(3):
+                for c in range(3):
+                    wp.atomic_add(diss_sums, b, slot, 3 * a + c, wp.float64(half * total[a, c]))
 
     @wp.kernel
     def bubble_sums(

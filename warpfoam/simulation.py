@@ -20,7 +20,7 @@ from . import box as _box
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
 from .device import resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
-from .forces import count_kernel, force_kernel
+from .forces import count_kernel, force_kernel, launch_partners, partner_lanes
 from .laws import ApproximateLaw, contact_law
 from .neighbours import NeighbourList
 from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, observable_kernels
@@ -74,6 +74,9 @@ class EngineConfig:
         graph: replay steps from a captured graph (a CUDA graph on GPUs,
             Warp's C++ replay on the CPU): True, False (launch each kernel
             from Python) or "auto" (graphs for up to 20 000 bubbles in all).
+        partner_lanes: threads that share one bubble's neighbour loop
+            (forces.py): "auto" (32 on a GPU, 1 on the CPU) or a power of two
+            from 1 to 64.
     """
 
     law: object = dataclasses.field(default_factory=ApproximateLaw)
@@ -85,6 +88,7 @@ class EngineConfig:
     device: str | None = None
     observables: ObservableSet = dataclasses.field(default_factory=ObservableSet)
     graph: bool | str = "auto"
+    partner_lanes: int | str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "law", contact_law(self.law))
@@ -99,6 +103,10 @@ class EngineConfig:
         resolve_precision(self.precision)
         if self.graph not in ("auto", True, False):
             raise ValueError(f"graph must be 'auto', True or False, got {self.graph!r}")
+        if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
+                                             or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
+            raise ValueError(f"partner_lanes must be 'auto' or a power of two from 1 to 64, "
+                             f"got {self.partner_lanes!r}")
 
 
 def _check_steps(n):
@@ -127,6 +135,7 @@ class Simulation:
         self.device = resolve_device(self.config.device)
         self.dtype = resolve_precision(self.config.precision)
         self.law = self.config.law
+        self.lanes = partner_lanes(self.device, self.config.partner_lanes)
         positions = np.asarray(positions, dtype=np.float64)
         if positions.ndim == 2:
             positions = positions[None]
@@ -243,6 +252,11 @@ class Simulation:
         wp.launch(kernel, dim=self.n_total, inputs=inputs, outputs=outputs, device=self.device)
         self.launch_counts[kernel.key.rsplit("__", 1)[-1]] += 1
 
+    def _launch_partners(self, kernel, inputs, outputs):
+        """A neighbour loop: ``self.lanes`` threads per bubble."""
+        launch_partners(kernel, self.n_total, self.lanes, inputs, outputs, self.device)
+        self.launch_counts[kernel.key.rsplit("__", 1)[-1]] += 1
+
     def _phase(self, name):
         return self.profiler.phase(name) if self.profiler is not None else contextlib.nullcontext()
 
@@ -270,23 +284,23 @@ class Simulation:
                   self.box_length, self.offset, self.n_per_system]
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
-                self._launch(count_kernel(dt), common, [self.contact_number])
+                self._launch_partners(count_kernel(dt, self.lanes), common, [self.contact_number])
         want_stress = wanted is not None and wanted.stress
         want_energy = wanted is not None and wanted.energy
         with self._phase("forces"):
             if want_stress or want_energy:
                 self._pair_sums.zero_()
-            self._launch(force_kernel(dt, self.law),
+            self._launch_partners(force_kernel(dt, self.law, self.lanes),
                          common + [self.shear_rate, dt(self.config.drag), int(want_stress), int(want_energy),
                                    self.slots],
                          [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums])
         if wanted is None:
             return rebuilt
-        dissipative, bubble_sums = observable_kernels(dt)
+        dissipative, bubble_sums = observable_kernels(dt, self.lanes)
         with self._phase("observables"):
             if wanted.stress:
                 self._diss_sums.zero_()
-                self._launch(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
+                self._launch_partners(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
                                                          self.n_per_system, self.slots], [self._diss_sums])
             if wanted.needs_bubble_pass:
                 self._sums.zero_()
