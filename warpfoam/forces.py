@@ -1,22 +1,28 @@
 """Contact numbers, pair forces, pair energy and the contact stress.
 
-Two neighbour loops:
+Two neighbour loops, each a ``@wp.func`` over one bubble's partners (so that
+the per-step kernels here and the one-launch system blocks of blocks.py run
+the very same arithmetic):
 
-* ``count_contacts``: n_i = #{j : |r_ij| < R_i + R_j}, needed first when the
-  law depends on contact numbers (law (9));
-* ``pair_forces``: F_i = Σ_j |F_ij| r̂_ij, the velocity (3) that follows
-  from it (v_i = u(r_i) + F_i/(b n_i), kept also as its non-affine part w_i),
-  and, when observables are asked for, the pair energy and the contact stress Σ_pairs r_ij ⊗ F_ij (each pair
-  once: every bubble adds half of each of its pairs). For a law that needs
-  no contact numbers the same loop also counts them, so contacts are found
-  once per evaluation.
+* ``bubble_contacts``: n_i = #{j : |r_ij| < R_i + R_j}, needed first when
+  the law depends on contact numbers (law (9));
+* ``bubble_forces``: F_i = Σ_j |F_ij| r̂_ij and, when asked for, the pair
+  energy and the contact stress Σ_j r_ij ⊗ F_ij of bubble i. For a law that
+  needs no contact numbers the same loop also counts them, so contacts are
+  found once per evaluation.
 
-Both loops run on blocks of ``partner_lanes`` threads per bubble (launched
+The kernels ``count_contacts`` and ``pair_forces`` wrap them; the latter also
+gives the velocity (3) that follows from F_i (v_i = u(r_i) + F_i/(b n_i),
+kept also as its non-affine part w_i) and adds half of each pair to the
+per-system sums (every pair is then counted once).
+
+The kernels run on blocks of ``partner_lanes`` threads per bubble (launched
 with ``launch_partners``): lane l takes partners l, l + lanes, …, and the
 lanes' parts are summed with a block reduction. On a GPU, 32 lanes turn a
 bubble's chain of dependent loads into one round of parallel ones (a system
-of a few hundred bubbles is latency-bound otherwise) and read the list
-coalesced; on the CPU a block is one thread that loops over all partners.
+of a few hundred bubbles is latency-bound otherwise); the block sums cost
+more than they save in large systems, which use one thread per bubble, as
+the CPU always does.
 
 r_ij = r_i − r_j by Lees–Edwards minimum image. Per-system sums (energy,
 stress) are accumulated in float64 whatever the compute precision, into S
@@ -58,14 +64,103 @@ def lane_funcs(dtype):
                 out[a, c] = t[a, c]
         return out
 
-    return SimpleNamespace(block_sum_vec3=block_sum_vec3,
-                           block_sum_mat33=block_sum_mat33)
+    return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33)
 
 
 @functools.cache
-def count_kernel(dtype, lanes=1):
+def neighbour_funcs(dtype, law):
+    """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
+
+    Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
+    (all of them for lane 0 of 1)."""
     vec3 = vec3_type(dtype)
+    mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
+    pair = law.wp_pair(dtype)
+    bubble = law.wp_bubble(dtype)
+    count_here = not law.needs_contact_numbers
+    zero = dtype(0.0)
+
+    @wp.func
+    def bubble_contacts(
+        i: int, lane: int, lanes: int,
+        neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
+    ):
+        p = positions[i]
+        radius_i = radii[i]
+        n = int(0)
+        # a one-argument range: the plain loop when lanes = 1
+        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
+            j = neighbours[i * capacity + lane + m * lanes]
+            d = box.le_min_image(p - positions[j], L, off)
+            s = radius_i + radii[j]
+            if wp.dot(d, d) < s * s:
+                n += 1
+        return n
+
+    @wp.func
+    def bubble_forces(
+        i: int, lane: int, lanes: int,
+        neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
+        contact_number: wp.array(dtype=wp.int32), want_stress: int, want_energy: int,
+    ):
+        """(F_i, contacts found, pair energy Σ_j E_ij, Σ_j r_ij ⊗ F_ij) of
+        this lane's partners; contacts are counted only for a law that needs
+        no contact numbers (0 otherwise)."""
+        p = positions[i]
+        radius_i = radii[i]
+        n_i = int(0)
+        if wp.static(not count_here):
+            n_i = contact_number[i]
+        terms_i = bubble(n_i)
+        f_i = vec3(zero, zero, zero)
+        energy = zero
+        stress = mat33()
+        n = int(0)
+        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
+            j = neighbours[i * capacity + lane + m * lanes]
+            d = box.le_min_image(p - positions[j], L, off)
+            s = radius_i + radii[j]
+            dist2 = wp.dot(d, d)
+            if dist2 < s * s:
+                n += 1
+                n_j = int(0)
+                if wp.static(not count_here):
+                    n_j = contact_number[j]
+                dist = wp.sqrt(dist2)
+                xi = (s - dist) / s
+                fe = pair(radius_i, radii[j], terms_i, bubble(n_j), xi)
+                # coincident centres have no direction: no force, energy kept
+                if dist > zero:
+                    f_ij = d * (fe[0] / dist)
+                    f_i += f_ij
+                    if want_stress != 0:
+                        stress += wp.outer(d, f_ij)
+                if want_energy != 0:
+                    energy += fe[1]
+        if wp.static(not count_here):
+            n = 0
+        return f_i, n, energy, stress
+
+    @wp.func
+    def drag_velocity(f: vec3, n: int, drag: dtype):
+        """The non-affine velocity w = F / (b n) of (3); zero without contacts."""
+        w = vec3(zero, zero, zero)
+        if n > 0:
+            w = f / (drag * dtype(n))
+        return w
+
+    return SimpleNamespace(bubble_contacts=bubble_contacts, bubble_forces=bubble_forces,
+                           drag_velocity=drag_velocity, count_here=count_here)
+
+
+@functools.cache
+def count_kernel(dtype, law, lanes=1):
+    """``count_contacts`` for ``lanes`` threads per bubble."""
+    vec3 = vec3_type(dtype)
+    loops = neighbour_funcs(dtype, law)
 
     @wp.kernel
     def count_contacts(
@@ -79,25 +174,15 @@ def count_kernel(dtype, lanes=1):
         n_per_system: int,
         contact_number: wp.array(dtype=wp.int32),
     ):
-        # bubble i, and this thread's lane of its block (one lane on the CPU)
+        # bubble i, and this thread's lane of its block
         i, lane = int(0), int(0)
         if wp.static(lanes > 1):
             i, lane = wp.tid()
         else:
             i = wp.tid()
         b = i // n_per_system
-        L = box_length[b]
-        off = offset[b]
-        p = positions[i]
-        radius_i = radii[i]
-        n = int(0)
-        # partners lane, lane + lanes, … (a one-argument range: the plain loop when lanes = 1)
-        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
-            j = neighbours[i * capacity + lane + m * lanes]
-            d = box.le_min_image(p - positions[j], L, off)
-            s = radius_i + radii[j]
-            if wp.dot(d, d) < s * s:
-                n += 1
+        n = loops.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
+                                  box_length[b], offset[b])
         if wp.static(lanes > 1):
             n = wp.tile_sum(wp.tile(n))[0]
         if lane == 0:
@@ -108,15 +193,13 @@ def count_kernel(dtype, lanes=1):
 
 @functools.cache
 def force_kernel(dtype, law, lanes=1):
-    """The force loop for ``law``, compiled for ``dtype`` and ``lanes``
+    """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``)."""
     vec3 = vec3_type(dtype)
-    mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
-    pair = law.wp_pair(dtype)
-    bubble = law.wp_bubble(dtype)
-    count_here = not law.needs_contact_numbers
-    half, zero = dtype(0.5), dtype(0.0)
+    loops = neighbour_funcs(dtype, law)
+    count_here = loops.count_here
+    add_pair_sums = sum_funcs(dtype).add_pair_sums
     # tile functions only where they are used: a module without tiles stays lean on the CPU
     lanes_of = lane_funcs(dtype) if lanes > 1 else SimpleNamespace(block_sum_vec3=None, block_sum_mat33=None)
     block_sum_vec3, block_sum_mat33 = lanes_of.block_sum_vec3, lanes_of.block_sum_mat33
@@ -142,49 +225,16 @@ def force_kernel(dtype, law, lanes=1):
         velocity: wp.array(dtype=vec3),
         pair_sums: wp.array3d(dtype=wp.float64),
     ):
-        # bubble i, and this thread's lane of its block (one lane on the CPU)
         i, lane = int(0), int(0)
         if wp.static(lanes > 1):
             i, lane = wp.tid()
         else:
             i = wp.tid()
         b = i // n_per_system
-        L = box_length[b]
-        off = offset[b]
-        p = positions[i]
-        radius_i = radii[i]
-        n_i = int(0)
-        if wp.static(not count_here):
-            n_i = contact_number[i]
-        terms_i = bubble(n_i)
-        f_i = vec3(zero, zero, zero)
-        energy = zero
-        stress = mat33()
-        n = int(0)
-        # partners lane, lane + lanes, … (a one-argument range: the plain loop when lanes = 1)
-        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
-            j = neighbours[i * capacity + lane + m * lanes]
-            d = box.le_min_image(p - positions[j], L, off)
-            s = radius_i + radii[j]
-            dist2 = wp.dot(d, d)
-            if dist2 < s * s:
-                n += 1
-                n_j = int(0)
-                if wp.static(not count_here):
-                    n_j = contact_number[j]
-                dist = wp.sqrt(dist2)
-                xi = (s - dist) / s
-                fe = pair(radius_i, radii[j], terms_i, bubble(n_j), xi)
-                # coincident centres have no direction: no force, energy kept
-                if dist > zero:
-                    f_ij = d * (fe[0] / dist)
-                    f_i += f_ij
-                    if want_stress != 0:
-                        stress += wp.outer(d, f_ij)
-                if want_energy != 0:
-                    energy += fe[1]
+        f_i, n, energy, stress = loops.bubble_forces(
+            i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii, box_length[b], offset[b],
+            contact_number, want_stress, want_energy)
         # the lanes of a block share one bubble's partners: sum their parts
-        # (on the CPU a block is one thread and the sums are that thread's)
         if wp.static(lanes > 1):
             f_i = block_sum_vec3(f_i)
             if wp.static(count_here):
@@ -193,49 +243,68 @@ def force_kernel(dtype, law, lanes=1):
                 stress = block_sum_mat33(stress)
             if want_energy != 0:
                 energy = wp.tile_sum(wp.tile(energy))[0]
-        if wp.static(not count_here):
-            n = n_i
         if lane == 0:
             force[i] = f_i
             if wp.static(count_here):
                 contact_number[i] = n
+            else:
+                n = contact_number[i]
             # velocity (3) with mean-field drag, in the same pass: it needs only F_i and n_i
-            w = vec3(zero, zero, zero)
-            if n > 0:
-                w = f_i / (drag * dtype(n))
+            w = loops.drag_velocity(f_i, n, drag)
             nonaffine[i] = w
-            velocity[i] = w + box.streaming_velocity(p[1], shear_rate[b])
-            # each bubble adds half of each of its pairs, into one of `slots`
-            # partial sums per system (few bubbles share an address: few collisions)
-            slot = (i - b * n_per_system) % slots
-            if want_stress != 0:
-                for a in range(3):
-                    for c in range(3):
-                        wp.atomic_add(pair_sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
-            if want_energy != 0:
-                wp.atomic_add(pair_sums, b, slot, 9, wp.float64(half * energy))
+            velocity[i] = w + box.streaming_velocity(positions[i][1], shear_rate[b])
+            add_pair_sums(pair_sums, b, (i - b * n_per_system) % slots, want_stress, want_energy, stress, energy)
 
     return pair_forces
 
 
-#: threads per bubble in the neighbour loops on CUDA devices (one warp)
+@functools.cache
+def sum_funcs(dtype):
+    mat33 = mat33_type(dtype)
+    half = dtype(0.5)
+
+    @wp.func
+    def add_pair_sums(pair_sums: wp.array3d(dtype=wp.float64), b: int, slot: int, want_stress: int,
+                      want_energy: int, stress: mat33, energy: dtype):
+        # each bubble adds half of each of its pairs, into one of `slots`
+        # partial sums per system (few bubbles share an address: few collisions)
+        if want_stress != 0:
+            for a in range(3):
+                for c in range(3):
+                    wp.atomic_add(pair_sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
+        if want_energy != 0:
+            wp.atomic_add(pair_sums, b, slot, 9, wp.float64(half * energy))
+
+    @wp.func
+    def add_stress_sums(sums: wp.array3d(dtype=wp.float64), b: int, slot: int, stress: mat33):
+        for a in range(3):
+            for c in range(3):
+                wp.atomic_add(sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
+
+    return SimpleNamespace(add_pair_sums=add_pair_sums, add_stress_sums=add_stress_sums)
+
+
+#: threads per bubble in the neighbour loops of small systems on CUDA devices (one warp)
 PARTNER_LANES = 32
+#: "auto" shares partners among lanes up to this many bubbles in all (measured
+#: on an H100: 32 lanes win below ~10^4 bubbles and lose 3x at 7·10^5)
+PARTNER_LANES_AUTO_MAX = 12_000
 
 
-def partner_lanes(device, lanes="auto") -> int:
+def partner_lanes(device, n_total, lanes="auto") -> int:
     """Threads per bubble for the neighbour loops: "auto" gives 32 on a GPU
-    and 1 on the CPU. A CPU block is one thread unless
+    for up to 12 000 bubbles in all, else 1. A CPU block is one thread unless
     ``wp.config.enable_cpu_blocks`` is set, so there any request gives 1."""
     if device.is_cpu and not wp.config.enable_cpu_blocks:
         return 1
     if lanes == "auto":
-        return PARTNER_LANES if device.is_cuda else 1
+        return PARTNER_LANES if device.is_cuda and n_total <= PARTNER_LANES_AUTO_MAX else 1
     return int(lanes)
 
 
 def launch_partners(kernel, n_bubbles, lanes, inputs, outputs, device):
-    """Launch a neighbour loop compiled for ``lanes``: ``lanes``
-    threads per bubble, or one thread per bubble."""
+    """Launch a neighbour loop compiled for ``lanes``: ``lanes`` threads per
+    bubble, or one thread per bubble."""
     if lanes > 1:
         wp.launch_tiled(kernel, dim=[n_bubbles], inputs=inputs, outputs=outputs, block_dim=lanes, device=device)
     else:

@@ -30,7 +30,7 @@ import warp as wp
 
 from .box import box_funcs
 from .device import mat33_type, vec3_type
-from .forces import lane_funcs
+from .forces import lane_funcs, sum_funcs
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -63,11 +63,40 @@ class ObservableSet:
 
 
 @functools.cache
-def observable_kernels(dtype, lanes=1):
+def dissipative_funcs(dtype):
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
-    half = dtype(0.5)
+
+    @wp.func
+    def bubble_dissipative(
+        i: int, lane: int, lanes: int,
+        neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype, rate: dtype,
+        nonaffine: wp.array(dtype=vec3), drag: dtype,
+    ):
+        """Σ_j r_ij ⊗ b (v_j − v_i) over bubble i's contacts (this lane's share)."""
+        p = positions[i]
+        radius_i = radii[i]
+        w_i = nonaffine[i]
+        stress = mat33()
+        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
+            j = neighbours[i * capacity + lane + m * lanes]
+            d = box.le_min_image(p - positions[j], L, off)
+            s = radius_i + radii[j]
+            if wp.dot(d, d) < s * s:
+                relative = box.image_relative_velocity(w_i, nonaffine[j], d, rate)
+                stress += wp.outer(d, relative * drag)
+        return stress
+
+    return bubble_dissipative
+
+
+@functools.cache
+def observable_kernels(dtype, lanes=1):
+    vec3 = vec3_type(dtype)
+    bubble_dissipative = dissipative_funcs(dtype)
+    add_stress_sums = sum_funcs(dtype).add_stress_sums
     block_sum_mat33 = lane_funcs(dtype).block_sum_mat33 if lanes > 1 else None
 
     @wp.kernel
@@ -86,37 +115,19 @@ def observable_kernels(dtype, lanes=1):
         slots: int,
         diss_sums: wp.array3d(dtype=wp.float64),
     ):
-        # bubble i, and this thread's lane of its block (one lane on the CPU)
         i, lane = int(0), int(0)
         if wp.static(lanes > 1):
             i, lane = wp.tid()
         else:
             i = wp.tid()
         b = i // n_per_system
-        L = box_length[b]
-        off = offset[b]
-        rate = shear_rate[b]
-        p = positions[i]
-        radius_i = radii[i]
-        w_i = nonaffine[i]
-        stress = mat33()
+        stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
+                                    box_length[b], offset[b], shear_rate[b], nonaffine, drag)
         # lanes share a bubble's partners, as in the force loop (forces.py)
-        # partners lane, lane + lanes, … (a one-argument range: the plain loop when lanes = 1)
-        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
-            j = neighbours[i * capacity + lane + m * lanes]
-            d = box.le_min_image(p - positions[j], L, off)
-            s = radius_i + radii[j]
-            if wp.dot(d, d) < s * s:
-                relative = box.image_relative_velocity(w_i, nonaffine[j], d, rate)
-                stress += wp.outer(d, relative * drag)
-        total = stress
         if wp.static(lanes > 1):
-            total = block_sum_mat33(stress)
+            stress = block_sum_mat33(stress)
         if lane == 0:
-            slot = (i - b * n_per_system) % slots
-            for a in range(3):
-                for c in range(3):
-                    wp.atomic_add(diss_sums, b, slot, 3 * a + c, wp.float64(half * total[a, c]))
+            add_stress_sums(diss_sums, b, (i - b * n_per_system) % slots, stress)
 
     @wp.kernel
     def bubble_sums(

@@ -75,7 +75,7 @@ class EngineConfig:
             Warp's C++ replay on the CPU): True, False (launch each kernel
             from Python) or "auto" (graphs for up to 20 000 bubbles in all).
         partner_lanes: threads that share one bubble's neighbour loop
-            (forces.py): "auto" (32 on a GPU, 1 on the CPU) or a power of two
+            (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
             from 1 to 64.
     """
 
@@ -135,7 +135,6 @@ class Simulation:
         self.device = resolve_device(self.config.device)
         self.dtype = resolve_precision(self.config.precision)
         self.law = self.config.law
-        self.lanes = partner_lanes(self.device, self.config.partner_lanes)
         positions = np.asarray(positions, dtype=np.float64)
         if positions.ndim == 2:
             positions = positions[None]
@@ -147,6 +146,7 @@ class Simulation:
         validate_radii(radii.ravel())
         self.n_systems, self.n_per_system = radii.shape
         self.n_total = self.n_systems * self.n_per_system
+        self.lanes = partner_lanes(self.device, self.n_total, self.config.partner_lanes)
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
             raise ValueError(f"box_length must be finite and > 0, got {box_length}")
@@ -284,7 +284,7 @@ class Simulation:
                   self.box_length, self.offset, self.n_per_system]
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
-                self._launch_partners(count_kernel(dt, self.lanes), common, [self.contact_number])
+                self._launch_partners(count_kernel(dt, self.law, self.lanes), common, [self.contact_number])
         want_stress = wanted is not None and wanted.stress
         want_energy = wanted is not None and wanted.energy
         with self._phase("forces"):
