@@ -23,9 +23,14 @@ def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="a
 
 @pytest.mark.parametrize("law", ["approximate", "harmonic"])
 @pytest.mark.parametrize("integrator", ["heun", "euler"])
-@pytest.mark.parametrize("fast", [dict(skin=0.3, graph=False), dict(skin=0.3, graph=True), dict(skin=0.05, graph=True),
-                                  dict(skin=1.0, graph=True)],
-                         ids=["verlet", "verlet+graph", "thin-skin+graph", "wide-skin+graph"])
+@pytest.mark.parametrize("fast", [dict(skin=0.3, graph=False, system_blocks=False),
+                                  dict(skin=0.3, graph=True, system_blocks=False),
+                                  dict(skin=0.05, graph=True, system_blocks=False),
+                                  dict(skin=1.0, graph=True, system_blocks=False),
+                                  dict(skin=0.3, system_blocks=True),
+                                  dict(skin=0.05, system_blocks=True)],
+                         ids=["verlet", "verlet+graph", "thin-skin+graph", "wide-skin+graph", "system-blocks",
+                              "thin-skin+system-blocks"])
 def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     # γ̇ = 1 for 300 steps of 0.02: strain 6, so the offset wraps six times and
     # the list is rebuilt many times
@@ -42,13 +47,15 @@ def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
 
 
 @pytest.mark.parametrize("integrator", ["heun", "euler"])
-@pytest.mark.parametrize("skin,graph", [(0.05, False), (0.3, False), (0.05, True), (0.3, True)])
-def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin, graph):
+@pytest.mark.parametrize("skin,graph,blocks", [(0.05, False, False), (0.3, False, False), (0.05, True, False),
+                                               (0.3, True, False), (0.05, False, True), (0.3, False, True)])
+def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin, graph, blocks):
     # a barely relaxed packing sheared hard with a large step: bubbles move
     # far per step; after every step the engine's contacts must be all of them
     from warpfoam.plot import contact_numbers_of
 
-    cfg = wf.EngineConfig(device=device, precision="float64", dt=0.05, skin=skin, graph=graph, integrator=integrator)
+    cfg = wf.EngineConfig(device=device, precision="float64", dt=0.05, skin=skin, graph=graph, integrator=integrator,
+                          system_blocks=blocks)
     sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.95, seed=8), cfg)
     sim.relax(20, time_step=0.05, max_displacement=0.05)
     sim.set_shear_rate(4.0)
@@ -74,7 +81,7 @@ def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin
 
 def test_verlet_list_is_rebuilt_when_needed_and_not_more(device):
     plain = sheared(device, "float64", steps=200, **PLAIN)
-    quick = sheared(device, "float64", steps=200, skin=0.3, graph=False)
+    quick = sheared(device, "float64", steps=200, skin=0.3, graph=False, system_blocks=False)
     # plain: two builds per Heun step; Verlet: far fewer, but more than one
     assert plain.neighbour_list.builds >= 400
     assert 2 < quick.neighbour_list.builds < plain.neighbour_list.builds / 4
@@ -86,10 +93,15 @@ def test_fast_path_float32_stays_close(device):
     np.testing.assert_allclose(quick.positions_host(), plain.positions_host(), rtol=0, atol=1e-4)
 
 
-def test_batched_graph_equals_single_plain(device):
+CHUNKED = [dict(graph=True, system_blocks=False), dict(system_blocks=True)]
+CHUNKED_IDS = ["graph", "system-blocks"]
+
+
+@pytest.mark.parametrize("path", CHUNKED, ids=CHUNKED_IDS)
+def test_batched_fast_path_equals_single_plain(device, path):
     specs = [wf.SystemSpec(n_bubbles=108, gas_fraction=phi, seed=s, distribution=d)
              for phi, s, d in ((0.85, 1, "wide"), (0.95, 2, "narrow"), (0.8, 3, "wide"))]
-    cfg_fast = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, graph=True)
+    cfg_fast = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, **path)
     batch = wf.Simulation.from_specs(specs, cfg_fast)
     batch.set_shear_rate([0.5, 0.05, 2.0])
     batch.step(100)
@@ -101,11 +113,12 @@ def test_batched_graph_equals_single_plain(device):
                                    atol=0.0 if device == "cpu" else 1e-9)
 
 
-def test_overflow_inside_a_graph_is_undone_and_redone(device):
-    # a capacity far too small: the first captured build overflows; the chunk
-    # must be rolled back, the list grown and the result still exact
+@pytest.mark.parametrize("path", CHUNKED, ids=CHUNKED_IDS)
+def test_overflow_inside_a_chunk_is_undone_and_redone(device, path):
+    # a capacity far too small: the first build overflows; the chunk must be
+    # rolled back, the list grown and the result still exact
     plain = sheared(device, "float64", steps=50, rate=0.2, **PLAIN)
-    cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, graph=True)
+    cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, **path)
     sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=3), cfg)
     sim.relax(150, time_step=0.05, max_displacement=0.02)
     sim.neighbour_list.capacity = 4
@@ -117,9 +130,10 @@ def test_overflow_inside_a_graph_is_undone_and_redone(device):
                                atol=0.0 if device == "cpu" else 1e-9)
 
 
-def test_reduce_every_step_matches_observe(device):
+@pytest.mark.parametrize("path", CHUNKED + [dict(graph=False, system_blocks=False)], ids=CHUNKED_IDS + ["eager"])
+def test_reduce_every_step_matches_observe(device, path):
     # stress reduced inside the stepping equals an observation of the same state
-    sim = sheared(device, "float64", steps=10, rate=0.1)
+    sim = sheared(device, "float64", steps=10, rate=0.1, **path)
     wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
     ref = sim.observe(wanted)
     twin = wf.Simulation.from_checkpoint_state(sim.checkpoint_state(), sim.config)
@@ -175,14 +189,34 @@ for law in ("approximate", "harmonic"):
                 contacts=int(np.abs(many.contact_numbers() - one.contact_numbers()).max()),
                 **{{k: float(np.max(np.abs(obs_many[k] - obs_one[k]) / (np.abs(obs_one[k]) + 1e-300)))
                    for k in ("stress", "energy_per_bubble", "mean_contacts", "max_force")}})
+# system blocks with real multi-thread blocks (barriers between phases)
+for law in ("approximate", "harmonic"):
+    cfg = dict(device="{device}", precision="float64", dt=0.02, law=law, skin=0.3)
+    runs = []
+    for blocks in (False, True):
+        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
+                                       wf.EngineConfig(system_blocks=blocks, graph=False, **cfg))
+        sim.relax(30, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate([1.0, 0.2])
+        wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+        sim.step(80, reduce=wanted)
+        runs.append((sim, sim.reduced(wanted)))
+    (a, oa), (b, ob) = runs
+    assert b.launch_counts["heun_system_blocks"] > 0
+    out[f"blocks {{law}}"] = dict(
+        capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+        contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
+        **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300))) for k in ("stress", "energy_per_bubble")}})
 print(json.dumps(out))
 """
 
 
-def test_lanes_sharing_a_bubble_give_the_one_thread_result(device, tmp_path):
-    # several threads per bubble (the GPU's default) against one thread per
-    # bubble: the same trajectories up to the order of the sums. The CPU runs
-    # real multi-thread blocks only with enable_cpu_blocks, set in a fresh process.
+def test_thread_blocks_give_the_one_thread_result(device, tmp_path):
+    # several threads per bubble (the GPU's default for small systems) and
+    # system blocks of many threads (500 bubbles: 256 threads, two bubbles
+    # each, barriers between phases) against one thread per bubble: the same
+    # trajectories up to the order of the sums. The CPU runs real
+    # multi-thread blocks only with enable_cpu_blocks, set in a fresh process.
     import json
     import subprocess
     import sys

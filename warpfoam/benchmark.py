@@ -267,6 +267,7 @@ def main(argv=None):
     parser.add_argument("--skin", type=float, default=None, help="Verlet skin (0: rebuild every evaluation)")
     parser.add_argument("--no-graph", action="store_true", help="launch every kernel from Python")
     parser.add_argument("--lanes", type=int, default=None, help="threads per bubble in the neighbour loops")
+    parser.add_argument("--no-blocks", action="store_true", help="no system blocks (one launch per kernel per step)")
     args = parser.parse_args(argv)
     if args.skin is not None:
         VARIANT["skin"] = args.skin
@@ -274,6 +275,8 @@ def main(argv=None):
         VARIANT["graph"] = False
     if args.lanes is not None:
         VARIANT["partner_lanes"] = args.lanes
+    if args.no_blocks:
+        VARIANT["system_blocks"] = False
     import warp as wp
 
     from .device import init_warp

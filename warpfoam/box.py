@@ -114,6 +114,12 @@ def box_funcs(dtype):
     )
 
 
+@wp.func
+def strain_offset(strain: wp.float64, box_length: wp.float64):
+    """The Lees–Edwards offset L·frac(γ) of strain γ (float64)."""
+    return box_length * (strain - wp.floor(strain))
+
+
 @functools.cache
 def _advance_kernel(dtype):
     @wp.kernel
@@ -131,7 +137,7 @@ def _advance_kernel(dtype):
         b = wp.tid()
         s = strain[b] + shear_rate[b] * dt
         strain[b] = s
-        off = box_length[b] * (s - wp.floor(s))
+        off = strain_offset(s, box_length[b])
         offset[b] = off
         offset_compute[b] = dtype(off)
         if b == 0:

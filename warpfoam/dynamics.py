@@ -22,6 +22,7 @@ corrector never averages velocities of two different images.
 
 
 import functools
+from types import SimpleNamespace
 
 import warp as wp
 
@@ -33,10 +34,11 @@ wp.set_module_options({"enable_backward": False})
 
 
 @functools.cache
-def dynamics_kernels(dtype):
+def dynamics_funcs(dtype):
+    """Per-bubble pieces of the integrators and of the list's expiry test."""
     vec3 = vec3_type(dtype)
     box = box_funcs(dtype)
-    half, zero = dtype(0.5), dtype(0.0)
+    half = dtype(0.5)
 
     @wp.func
     def list_expired(d: vec3, strain_since_build: wp.float64, reach: dtype, trigger: dtype):
@@ -51,13 +53,38 @@ def dynamics_kernels(dtype):
         return dtype(2.0) * length + dtype(wp.abs(strain_since_build)) * (reach + dtype(4.0) * length) >= trigger
 
     @wp.func
+    def flag_expiry(rebuild: wp.array(dtype=wp.int32), expired_at: wp.array(dtype=wp.int32), code: int):
+        rebuild[0] = 1
+        wp.atomic_min(expired_at, 0, code)
+
+    @wp.func
     def mark_expired(rebuild: wp.array(dtype=wp.int32), expired_at: wp.array(dtype=wp.int32),
                      chunk_step: wp.array(dtype=wp.int32), after_update: int):
         # the eager path reads `rebuild`; a replayed chunk reads `expired_at`:
         # 2m for a list that expired at the predicted point of step m (steps
         # before m were sound), 2m + 1 at its end (steps up to m were sound)
-        rebuild[0] = 1
-        wp.atomic_min(expired_at, 0, 2 * chunk_step[0] + after_update)
+        flag_expiry(rebuild, expired_at, 2 * chunk_step[0] + after_update)
+
+    @wp.func
+    def heun_corrector(p0: vec3, v0: vec3, w0: vec3, w1: vec3, rate: dtype, dt: dtype, box_length: dtype,
+                       offset_new: dtype, displacement: vec3):
+        """The corrected position and the displacement since the list's build."""
+        y_predicted = p0[1] + v0[1] * dt  # unwrapped: same image as p0
+        v1 = w1 + box.streaming_velocity(y_predicted, rate)
+        position = box.le_wrap(p0 + (v0 + v1) * (half * dt), box_length, offset_new)
+        return position, displacement + (w0 + w1) * (half * dt)
+
+    return SimpleNamespace(list_expired=list_expired, mark_expired=mark_expired, flag_expiry=flag_expiry,
+                           heun_corrector=heun_corrector)
+
+
+@functools.cache
+def dynamics_kernels(dtype):
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+    funcs = dynamics_funcs(dtype)
+    list_expired, mark_expired, heun_corrector = funcs.list_expired, funcs.mark_expired, funcs.heun_corrector
+    half, zero = dtype(0.5), dtype(0.0)
 
     @wp.kernel
     def euler_update(
@@ -155,13 +182,10 @@ def dynamics_kernels(dtype):
     ):
         i = wp.tid()
         b = i // n_per_system
-        p0 = positions_start[i]
-        v0 = velocity_start[i]
-        y_predicted = p0[1] + v0[1] * dt  # unwrapped: same image as p0
-        w1 = nonaffine_predicted[i]
-        v1 = w1 + box.streaming_velocity(y_predicted, shear_rate[b])
-        positions[i] = box.le_wrap(p0 + (v0 + v1) * (half * dt), box_length[b], offset_new[b])
-        d = displacement[i] + (nonaffine_start[i] + w1) * (half * dt)
+        position, d = heun_corrector(positions_start[i], velocity_start[i], nonaffine_start[i],
+                                     nonaffine_predicted[i], shear_rate[b], dt, box_length[b], offset_new[b],
+                                     displacement[i])
+        positions[i] = position
         displacement[i] = d
         if list_expired(d, strain[b] - strain_at_build[b], reach, trigger):
             mark_expired(rebuild, expired_at, chunk_step, 1)

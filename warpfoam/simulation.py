@@ -20,6 +20,7 @@ from . import box as _box
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
 from .device import resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
+from .blocks import block_step_kernel, block_threads
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes
 from .laws import ApproximateLaw, contact_law
 from .neighbours import NeighbourList
@@ -30,6 +31,8 @@ INTEGRATORS = ("heun", "euler")
 REDUCTION_SLOTS = 64
 #: "auto" replays graphs up to this many bubbles in all
 GRAPH_AUTO_MAX = 20_000
+#: "auto" steps systems of up to this many bubbles as blocks (blocks.py)
+SYSTEM_BLOCKS_AUTO_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
 _NEVER = 2**31 - 1
@@ -74,6 +77,9 @@ class EngineConfig:
         graph: replay steps from a captured graph (a CUDA graph on GPUs,
             Warp's C++ replay on the CPU): True, False (launch each kernel
             from Python) or "auto" (graphs for up to 20 000 bubbles in all).
+        system_blocks: run Heun steps of small systems as one launch per
+            chunk of steps, a block of threads per system (blocks.py): True,
+            False or "auto" (systems of up to 2048 bubbles, on every device).
         partner_lanes: threads that share one bubble's neighbour loop
             (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
             from 1 to 64.
@@ -89,6 +95,7 @@ class EngineConfig:
     observables: ObservableSet = dataclasses.field(default_factory=ObservableSet)
     graph: bool | str = "auto"
     partner_lanes: int | str = "auto"
+    system_blocks: bool | str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "law", contact_law(self.law))
@@ -103,6 +110,8 @@ class EngineConfig:
         resolve_precision(self.precision)
         if self.graph not in ("auto", True, False):
             raise ValueError(f"graph must be 'auto', True or False, got {self.graph!r}")
+        if self.system_blocks not in ("auto", True, False):
+            raise ValueError(f"system_blocks must be 'auto', True or False, got {self.system_blocks!r}")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
                                              or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
             raise ValueError(f"partner_lanes must be 'auto' or a power of two from 1 to 64, "
@@ -196,6 +205,8 @@ class Simulation:
         self._lifetime = 32.0  # expected steps between list builds (learnt as the run goes)
         self._list_age = 0
         self._expired_at = wp.full(1, _NEVER, dtype=wp.int32, device=d)
+        self._system_expired = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
+        self._positions_predicted = None  # allocated on the first use of system blocks
         self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
@@ -361,18 +372,58 @@ class Simulation:
                wanted: ObservableSet | None = None):
         if n == 0:
             return
-        if not self._use_graph() or self.profiler is not None:
-            for _ in range(n):
-                self._step_launches(integrator, time_step, max_displacement, wanted)
+        key = (integrator, time_step, max_displacement, wanted)
+        if self._use_blocks(key):
+            self._chunked_steps(n, key, lambda k: self._block_steps(k, key))
+        elif self._use_graph() and self.profiler is None:
+            def replay(k):
+                graph = self._graph(key)  # looked up each time: a grown list clears the graphs
+                for _ in range(k):
+                    wp.capture_launch(graph)
+
+            self._chunked_steps(n, key, replay)
         else:
-            self._graph_steps(n, (integrator, time_step, max_displacement, wanted))
+            for _ in range(n):
+                self._step_launches(*key)
         self.steps_done += n
         self.time += n * time_step
 
-    def _graph_steps(self, n, key):
-        """n steps as replays of a captured graph of one step, in chunks.
+    def _use_blocks(self, key) -> bool:
+        integrator, _, max_displacement, wanted = key
+        if not self.config.system_blocks or self.profiler is not None or self.neighbour_list.skin == 0.0:
+            return False
+        if integrator != "heun" or max_displacement != 0.0 or (wanted is not None and wanted.needs_bubble_pass):
+            return False  # what blocks.py does not do
+        return self.config.system_blocks is True or self.n_per_system <= SYSTEM_BLOCKS_AUTO_MAX
 
-        A graph holds no list rebuild. Each chunk starts from a fresh or still
+    def _block_steps(self, k, key):
+        """k Heun steps of every system in one launch (blocks.py); no rebuild."""
+        _, time_step, _, wanted = key
+        nl, dt = self.neighbour_list, self.dtype
+        if self._positions_predicted is None:
+            self._positions_predicted = wp.zeros_like(self.positions)
+        self._system_expired.zero_()
+        want_stress = int(wanted is not None and wanted.stress)
+        want_energy = int(wanted is not None and wanted.energy)
+        wp.launch_tiled(
+            block_step_kernel(dt, self.law), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
+                                                                                            self.device),
+            inputs=[int(k), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
+                    nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
+                    self.shear_rate64, nl.strain_at_build, self.n_per_system, dt(nl.reach), dt(nl.trigger),
+                    want_stress, want_energy, self.slots],
+            outputs=[self.positions, self.strain, self.offset64, self.offset, nl.displacement,
+                     self._positions_predicted, self.contact_number, self.force, self.velocity_start,
+                     self.nonaffine_start, self.nonaffine, self.velocity, self._pair_sums, self._diss_sums,
+                     nl.rebuild, self._expired_at, self._system_expired],
+            device=self.device)
+        self.launch_counts["heun_system_blocks"] += 1
+
+    def _chunked_steps(self, n, key, replay):
+        """n steps in chunks, each chunk run by ``replay(k)`` (k replays of a
+        captured graph of one step, or one launch of system blocks).
+
+        A chunk holds no list rebuild. Each chunk starts from a fresh or still
         valid list; its steps record on the device the first step at which
         the list expired (``expired_at``). A clean chunk is kept. Otherwise
         the chunk is undone, replayed (deterministically) up to its last sound
@@ -390,9 +441,7 @@ class Simulation:
                 wp.copy(dst, src)
             self._expired_at.fill_(_NEVER)
             self._chunk_step.zero_()
-            graph = self._graph(key)
-            for _ in range(chunk):
-                wp.capture_launch(graph)
+            replay(chunk)
             code = int(self._expired_at.numpy()[0])
             if code == _NEVER:
                 remaining -= chunk
@@ -404,8 +453,8 @@ class Simulation:
             sound = code // 2 - 1 + code % 2
             for dst, src in zip(self._state_arrays(), self._backup):
                 wp.copy(dst, src)
-            for _ in range(sound):
-                wp.capture_launch(graph)
+            if sound:
+                replay(sound)
             remaining -= sound
             self._lifetime = 0.5 * self._lifetime + 0.5 * max(1.0, self._list_age + sound)
             self.neighbour_list.rebuild.fill_(1)
