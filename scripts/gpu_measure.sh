@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Measure where the GPU step's time goes and the benchmark table, for the
-# default engine and variants side by side. Results in $OUT.
+# Measure the benchmark table for the default engine and variants side by
+# side, on one machine in one call. Results in $OUT.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
@@ -13,7 +13,11 @@ run() {  # name, timeout, command...
   OUT="$OUT/$name" timeout "$limit" "$@" > "$OUT/$name/log" 2>&1; echo "rc $?" >> "$OUT/$name/log"
   tail -${TAIL:-3} "$OUT/$name/log"
 }
-TAIL=14 run bench 200 python3 scripts/bench.py --devices cuda:0 --no-numpy --no-ensemble --json "$OUT/bench/bench_cuda.json"
-TAIL=8 run bench_lanes1 120 python3 scripts/bench.py --devices cuda:0 --sizes 256 10976 702464 --batches 512 --lanes 1 \
-  --no-numpy --no-ensemble --json "$OUT/bench_lanes1/bench_cuda_lanes1.json"
-TAIL=60 run kernels 120 python3 scripts/kernel_times.py --device cuda:0 --sizes 256 10976 702464 --steps 40
+BENCH="python3 scripts/bench.py --devices cuda:0 --no-numpy --no-ensemble"
+TAIL=13 run bench 200 $BENCH --json "$OUT/bench/bench_cuda.json"
+TAIL=8 run bench_no_blocks 100 $BENCH --sizes 256 1372 --batches 16 128 512 --no-blocks \
+  --json "$OUT/bench_no_blocks/bench_cuda_no_blocks.json"
+for old in ${OLD_ENGINES:-}; do  # earlier engines, for side-by-side baselines
+  ( cd tmp_old/$old && PYTHONPATH=/tmp/site:$PWD TAIL=8 run "old_$old" 120 $BENCH --sizes ${OLD_SIZES:-256 702464} \
+      --batches 512 --json "$OUT/old_$old/bench.json" )
+done
