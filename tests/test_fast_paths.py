@@ -207,6 +207,22 @@ for law in ("approximate", "harmonic"):
         capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
         contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
         **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300))) for k in ("stress", "energy_per_bubble")}})
+# per-system sums reduced over blocks of 256 bubbles (blocks straddle systems
+# of 500) against each bubble adding its own, at one state
+sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
+                               wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3, graph=False,
+                                               system_blocks=False, partner_lanes=1))
+sim.relax(30, time_step=0.05, max_displacement=0.02)
+sim.set_shear_rate([0.3, 0.1, 1.0])
+sim.step(5)
+assert sim.sum_block == 256, sim.sum_block
+wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+blocked = sim.observe(wanted)
+sim.sum_block = 0
+single = sim.observe(wanted)
+out["block sums"] = dict(capacity=0, positions=0.0, contacts=0, max_force=0.0, mean_contacts=0.0,
+                         **{{k: float(np.max(np.abs(blocked[k] - single[k])) / np.abs(single[k]).max())
+                            for k in ("stress", "energy_per_bubble")}})
 print(json.dumps(out))
 """
 
@@ -215,7 +231,8 @@ def test_thread_blocks_give_the_one_thread_result(device, tmp_path):
     # several threads per bubble (the GPU's default for small systems) and
     # system blocks of many threads (500 bubbles: 256 threads, two bubbles
     # each, barriers between phases) against one thread per bubble: the same
-    # trajectories up to the order of the sums. The CPU runs real
+    # trajectories up to the order of the sums; and per-system sums reduced
+    # over blocks of bubbles equal each bubble's own atomics. The CPU runs real
     # multi-thread blocks only with enable_cpu_blocks, set in a fresh process.
     import json
     import subprocess

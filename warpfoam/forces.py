@@ -64,7 +64,48 @@ def lane_funcs(dtype):
                 out[a, c] = t[a, c]
         return out
 
-    return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33)
+    half = dtype(0.5)
+
+    @wp.func
+    def split_block(thread: int, n_total: int, n_per_system: int, valid: bool, b: int):
+        """(first system of this thread's block, its slot, whether this thread
+        adds to the first system, whether the block reaches a second one)."""
+        size = wp.block_dim()
+        start = thread - thread % size
+        b0 = start // n_per_system
+        end = wp.min(start + size, n_total) - 1
+        return b0, start // size, valid and b == b0, end // n_per_system != b0
+
+    @wp.func
+    def add_block_sums(sums: wp.array3d(dtype=wp.float64), thread: int, n_total: int, n_per_system: int,
+                       slots: int, valid: bool, b: int, want_stress: int, want_energy: int, stress: mat33,
+                       energy: dtype, energy_index: int):
+        """Half of each thread's pair sums, reduced over the block first: one
+        atomic per entry per block instead of one per bubble. A block holds
+        bubbles of at most two systems (n_per_system >= block size)."""
+        b0, block, first, straddles = split_block(thread, n_total, n_per_system, valid, b)
+        second = valid and not first
+        slot = block % slots
+        zero = dtype(0.0)
+        if want_stress != 0:
+            s0 = block_sum_mat33(wp.where(first, stress, mat33()))
+            s1 = block_sum_mat33(wp.where(second, stress, mat33()))
+            if thread % wp.block_dim() == 0:
+                for a in range(3):
+                    for c in range(3):
+                        wp.atomic_add(sums, b0, slot, 3 * a + c, wp.float64(half * s0[a, c]))
+                        if straddles:
+                            wp.atomic_add(sums, b0 + 1, slot, 3 * a + c, wp.float64(half * s1[a, c]))
+        if want_energy != 0:
+            e0 = wp.tile_sum(wp.tile(wp.where(first, energy, zero)))[0]
+            e1 = wp.tile_sum(wp.tile(wp.where(second, energy, zero)))[0]
+            if thread % wp.block_dim() == 0:
+                wp.atomic_add(sums, b0, slot, energy_index, wp.float64(half * e0))
+                if straddles:
+                    wp.atomic_add(sums, b0 + 1, slot, energy_index, wp.float64(half * e1))
+
+    return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33,
+                           add_block_sums=add_block_sums)
 
 
 @functools.cache
@@ -192,17 +233,20 @@ def count_kernel(dtype, law, lanes=1):
 
 
 @functools.cache
-def force_kernel(dtype, law, lanes=1):
+def force_kernel(dtype, law, lanes=1, sum_block=0):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
-    threads per bubble (see ``launch_partners``)."""
+    threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
+    lane) reduces the per-system sums over blocks of that many bubbles."""
     vec3 = vec3_type(dtype)
     box = box_funcs(dtype)
     loops = neighbour_funcs(dtype, law)
     count_here = loops.count_here
     add_pair_sums = sum_funcs(dtype).add_pair_sums
     # tile functions only where they are used: a module without tiles stays lean on the CPU
-    lanes_of = lane_funcs(dtype) if lanes > 1 else SimpleNamespace(block_sum_vec3=None, block_sum_mat33=None)
-    block_sum_vec3, block_sum_mat33 = lanes_of.block_sum_vec3, lanes_of.block_sum_mat33
+    lanes_of = (lane_funcs(dtype) if lanes > 1 or sum_block > 0 else
+                SimpleNamespace(block_sum_vec3=None, block_sum_mat33=None, add_block_sums=None))
+    block_sum_vec3, block_sum_mat33, add_block_sums = (
+        lanes_of.block_sum_vec3, lanes_of.block_sum_mat33, lanes_of.add_block_sums)
 
     @wp.kernel
     def pair_forces(
@@ -230,6 +274,12 @@ def force_kernel(dtype, law, lanes=1):
             i, lane = wp.tid()
         else:
             i = wp.tid()
+        thread, n_total = i, force.shape[0]
+        valid = True
+        if wp.static(sum_block > 0):
+            # launched over whole blocks: threads past the end compute the last bubble and keep nothing
+            valid = i < n_total
+            i = wp.min(i, n_total - 1)
         b = i // n_per_system
         f_i, n, energy, stress = loops.bubble_forces(
             i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii, box_length[b], offset[b],
@@ -243,7 +293,7 @@ def force_kernel(dtype, law, lanes=1):
                 stress = block_sum_mat33(stress)
             if want_energy != 0:
                 energy = wp.tile_sum(wp.tile(energy))[0]
-        if lane == 0:
+        if lane == 0 and valid:
             force[i] = f_i
             if wp.static(count_here):
                 contact_number[i] = n
@@ -253,7 +303,12 @@ def force_kernel(dtype, law, lanes=1):
             w = loops.drag_velocity(f_i, n, drag)
             nonaffine[i] = w
             velocity[i] = w + box.streaming_velocity(positions[i][1], shear_rate[b])
-            add_pair_sums(pair_sums, b, (i - b * n_per_system) % slots, want_stress, want_energy, stress, energy)
+            if wp.static(sum_block == 0):
+                add_pair_sums(pair_sums, b, (i - b * n_per_system) % slots, want_stress, want_energy, stress,
+                              energy)
+        if wp.static(sum_block > 0):
+            add_block_sums(pair_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, want_energy,
+                           stress, energy, 9)
 
     return pair_forces
 
@@ -302,10 +357,28 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
     return int(lanes)
 
 
-def launch_partners(kernel, n_bubbles, lanes, inputs, outputs, device):
-    """Launch a neighbour loop compiled for ``lanes``: ``lanes`` threads per
-    bubble, or one thread per bubble."""
+#: bubbles per block of the per-system sums of large systems on CUDA devices
+SUM_BLOCK = 256
+
+
+def sum_block_size(device, lanes, n_per_system) -> int:
+    """Bubbles whose pair sums are reduced in one block before the atomics:
+    256 for one lane per bubble on a GPU (or with CPU blocks) in systems of at
+    least 256 bubbles (a block then spans at most two systems), else 0 (each
+    bubble adds its own)."""
+    if lanes > 1 or n_per_system < SUM_BLOCK or (device.is_cpu and not wp.config.enable_cpu_blocks):
+        return 0
+    return SUM_BLOCK
+
+
+def launch_partners(kernel, n_bubbles, lanes, inputs, outputs, device, sum_block=0):
+    """Launch a neighbour loop compiled for ``lanes`` and ``sum_block``:
+    ``lanes`` threads per bubble, or one thread per bubble (in whole blocks of
+    ``sum_block`` threads when that is > 0)."""
     if lanes > 1:
         wp.launch_tiled(kernel, dim=[n_bubbles], inputs=inputs, outputs=outputs, block_dim=lanes, device=device)
+    elif sum_block > 0:
+        padded = -(-n_bubbles // sum_block) * sum_block
+        wp.launch(kernel, dim=padded, inputs=inputs, outputs=outputs, block_dim=sum_block, device=device)
     else:
         wp.launch(kernel, dim=n_bubbles, inputs=inputs, outputs=outputs, device=device)

@@ -93,11 +93,13 @@ def dissipative_funcs(dtype):
 
 
 @functools.cache
-def observable_kernels(dtype, lanes=1):
+def observable_kernels(dtype, lanes=1, sum_block=0):
     vec3 = vec3_type(dtype)
     bubble_dissipative = dissipative_funcs(dtype)
     add_stress_sums = sum_funcs(dtype).add_stress_sums
     block_sum_mat33 = lane_funcs(dtype).block_sum_mat33 if lanes > 1 else None
+    add_block_sums = lane_funcs(dtype).add_block_sums if sum_block > 0 else None
+    zero = dtype(0.0)
 
     @wp.kernel
     def dissipative_stress(
@@ -120,13 +122,20 @@ def observable_kernels(dtype, lanes=1):
             i, lane = wp.tid()
         else:
             i = wp.tid()
+        thread, n_total = i, nonaffine.shape[0]
+        valid = True
+        if wp.static(sum_block > 0):
+            valid = i < n_total  # whole blocks, as in pair_forces
+            i = wp.min(i, n_total - 1)
         b = i // n_per_system
         stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
                                     box_length[b], offset[b], shear_rate[b], nonaffine, drag)
         # lanes share a bubble's partners, as in the force loop (forces.py)
         if wp.static(lanes > 1):
             stress = block_sum_mat33(stress)
-        if lane == 0:
+        if wp.static(sum_block > 0):
+            add_block_sums(diss_sums, thread, n_total, n_per_system, slots, valid, b, 1, 0, stress, zero, 0)
+        elif lane == 0:
             add_stress_sums(diss_sums, b, (i - b * n_per_system) % slots, stress)
 
     @wp.kernel

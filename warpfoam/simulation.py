@@ -21,7 +21,7 @@ from .construction import SizeDistribution, fcc_system, size_distribution, valid
 from .device import resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
 from .blocks import block_step_kernel, block_threads
-from .forces import count_kernel, force_kernel, launch_partners, partner_lanes
+from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
 from .laws import ApproximateLaw, contact_law
 from .neighbours import NeighbourList
 from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, observable_kernels
@@ -156,6 +156,7 @@ class Simulation:
         self.n_systems, self.n_per_system = radii.shape
         self.n_total = self.n_systems * self.n_per_system
         self.lanes = partner_lanes(self.device, self.n_total, self.config.partner_lanes)
+        self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system)
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
             raise ValueError(f"box_length must be finite and > 0, got {box_length}")
@@ -263,9 +264,9 @@ class Simulation:
         wp.launch(kernel, dim=self.n_total, inputs=inputs, outputs=outputs, device=self.device)
         self.launch_counts[kernel.key.rsplit("__", 1)[-1]] += 1
 
-    def _launch_partners(self, kernel, inputs, outputs):
+    def _launch_partners(self, kernel, inputs, outputs, sum_block=0):
         """A neighbour loop: ``self.lanes`` threads per bubble."""
-        launch_partners(kernel, self.n_total, self.lanes, inputs, outputs, self.device)
+        launch_partners(kernel, self.n_total, self.lanes, inputs, outputs, self.device, sum_block)
         self.launch_counts[kernel.key.rsplit("__", 1)[-1]] += 1
 
     def _phase(self, name):
@@ -301,18 +302,20 @@ class Simulation:
         with self._phase("forces"):
             if want_stress or want_energy:
                 self._pair_sums.zero_()
-            self._launch_partners(force_kernel(dt, self.law, self.lanes),
+            self._launch_partners(force_kernel(dt, self.law, self.lanes, self.sum_block),
                          common + [self.shear_rate, dt(self.config.drag), int(want_stress), int(want_energy),
                                    self.slots],
-                         [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums])
+                         [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums],
+                                  self.sum_block)
         if wanted is None:
             return rebuilt
-        dissipative, bubble_sums = observable_kernels(dt, self.lanes)
+        dissipative, bubble_sums = observable_kernels(dt, self.lanes, self.sum_block)
         with self._phase("observables"):
             if wanted.stress:
                 self._diss_sums.zero_()
                 self._launch_partners(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
-                                                         self.n_per_system, self.slots], [self._diss_sums])
+                                                         self.n_per_system, self.slots], [self._diss_sums],
+                                      self.sum_block)
             if wanted.needs_bubble_pass:
                 self._sums.zero_()
                 if wanted.histogram:
