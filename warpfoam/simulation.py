@@ -35,6 +35,8 @@ GRAPH_AUTO_MAX = 20_000
 SYSTEM_BLOCKS_AUTO_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
+#: longest chunk of a single system's blocks (it stops where its list expires)
+MAX_CHUNK_SELF_STOPPING = 4096
 _NEVER = 2**31 - 1
 
 
@@ -377,7 +379,9 @@ class Simulation:
             return
         key = (integrator, time_step, max_displacement, wanted)
         if self._use_blocks(key):
-            self._chunked_steps(n, key, lambda k: self._block_steps(k, key))
+            # one system stops at its own expiry, with its state that of its
+            # last sound step; a batch must stay in step, so it undoes and replays
+            self._chunked_steps(n, key, lambda k: self._block_steps(k, key), stops_itself=self.n_systems == 1)
         elif self._use_graph() and self.profiler is None:
             def replay(k):
                 graph = self._graph(key)  # looked up each time: a grown list clears the graphs
@@ -422,7 +426,7 @@ class Simulation:
             device=self.device)
         self.launch_counts["heun_system_blocks"] += 1
 
-    def _chunked_steps(self, n, key, replay):
+    def _chunked_steps(self, n, key, replay, stops_itself=False):
         """n steps in chunks, each chunk run by ``replay(k)`` (k replays of a
         captured graph of one step, or one launch of system blocks).
 
@@ -431,17 +435,24 @@ class Simulation:
         the list expired (``expired_at``). A clean chunk is kept. Otherwise
         the chunk is undone, replayed (deterministically) up to its last sound
         step, the list rebuilt, and the run goes on from there.
+
+        ``stops_itself``: the chunk ends by itself after its last sound step
+        (system blocks of a single system): nothing to undo or replay, and the
+        chunks can be long.
         """
         remaining = n
         list_valid = False  # known on the host after a clean chunk: no flag to read then
         while remaining > 0:
             if not list_valid and self._refresh_list():
                 self._list_age = 0
-            # aim the chunk at the list's expected remaining life, so that
-            # few chunks overrun it (an overrun costs the steps past expiry)
-            chunk = int(min(remaining, MAX_CHUNK, max(4, 0.8 * self._lifetime - self._list_age)))
-            for dst, src in zip(self._backup, self._state_arrays()):
-                wp.copy(dst, src)
+            if stops_itself:
+                chunk = int(min(remaining, MAX_CHUNK_SELF_STOPPING))
+            else:
+                # aim the chunk at the list's expected remaining life, so that
+                # few chunks overrun it (an overrun costs the steps past expiry)
+                chunk = int(min(remaining, MAX_CHUNK, max(4, 0.8 * self._lifetime - self._list_age)))
+                for dst, src in zip(self._backup, self._state_arrays()):
+                    wp.copy(dst, src)
             self._expired_at.fill_(_NEVER)
             self._chunk_step.zero_()
             replay(chunk)
@@ -454,10 +465,11 @@ class Simulation:
                 continue
             list_valid = False
             sound = code // 2 - 1 + code % 2
-            for dst, src in zip(self._state_arrays(), self._backup):
-                wp.copy(dst, src)
-            if sound:
-                replay(sound)
+            if not stops_itself:
+                for dst, src in zip(self._state_arrays(), self._backup):
+                    wp.copy(dst, src)
+                if sound:
+                    replay(sound)
             remaining -= sound
             self._lifetime = 0.5 * self._lifetime + 0.5 * max(1.0, self._list_age + sound)
             self.neighbour_list.rebuild.fill_(1)
