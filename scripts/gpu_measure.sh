@@ -21,3 +21,4 @@ for old in ${OLD_ENGINES:-}; do  # earlier engines, for side-by-side baselines
   ( cd tmp_old/$old && PYTHONPATH=/tmp/site:$PWD TAIL=8 run "old_$old" 120 $BENCH --sizes ${OLD_SIZES:-256 702464} \
       --batches 512 --json "$OUT/old_$old/bench.json" )
 done
+TAIL=40 run kernels 100 python3 scripts/kernel_times.py --device cuda:0 --sizes 256 702464 --steps 40
