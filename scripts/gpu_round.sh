@@ -17,5 +17,9 @@ timeout 90 $BENCH --sizes $SIZES --batches $BATCHES --json "$OUT/bench_cuda.json
 tail -6 "$OUT/bench.log"
 timeout 40 $BENCH --sizes 256 --batches $BATCHES --no-blocks --json "$OUT/bench_cuda_no_blocks.json" > "$OUT/nb.log" 2>&1
 tail -3 "$OUT/nb.log"
-( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout 70 $BENCH --sizes $SIZES --batches $BATCHES \
+if [ -n "${KERNELS:-}" ]; then
+  timeout 60 python3 scripts/kernel_times.py --device cuda:0 --sizes $KERNELS --steps 40 > "$OUT/kernels.log" 2>&1
+  grep -E "^N =|forces|contacts|dissipative|blocks" "$OUT/kernels.log"
+fi
+[ -d tmp_old/base ] && ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout 70 $BENCH --sizes $SIZES --batches $BATCHES \
     --json "$OUT/bench_cuda_base.json" > "$OUT/base.log" 2>&1; tail -5 "$OUT/base.log" )
