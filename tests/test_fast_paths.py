@@ -211,7 +211,7 @@ for law in ("approximate", "harmonic"):
 # of 500) against each bubble adding its own, at one state
 sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
                                wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3, graph=False,
-                                               system_blocks=False, partner_lanes=1))
+                                               system_blocks=False, partner_lanes=1, block_sums=True))
 sim.relax(30, time_step=0.05, max_displacement=0.02)
 sim.set_shear_rate([0.3, 0.1, 1.0])
 sim.step(5)

@@ -50,6 +50,12 @@ def test_other_bad_config():
         wf.EngineConfig(precision="float16")
     with pytest.raises(ValueError, match="skin must be"):
         wf.EngineConfig(skin=-1.0)
+    with pytest.raises(ValueError, match="partner_lanes must be 'auto' or a power of two from 1 to 64, got 3"):
+        wf.EngineConfig(partner_lanes=3)
+    with pytest.raises(ValueError, match="system_blocks must be 'auto', True or False, got 'yes'"):
+        wf.EngineConfig(system_blocks="yes")
+    with pytest.raises(ValueError, match="block_sums must be True or False, got 1"):
+        wf.EngineConfig(block_sums=1)
     with pytest.raises(ValueError, match="relative_width must be in"):
         SizeDistribution(relative_width=-0.1)
     with pytest.raises(ValueError, match="size distribution must be one of"):

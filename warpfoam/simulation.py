@@ -31,7 +31,7 @@ INTEGRATORS = ("heun", "euler")
 REDUCTION_SLOTS = 64
 #: "auto" replays graphs up to this many bubbles in all
 GRAPH_AUTO_MAX = 20_000
-#: "auto" steps systems of up to this many bubbles as blocks (blocks.py)
+#: "auto" steps systems of up to this many bubbles as blocks on the CPU (blocks.py)
 SYSTEM_BLOCKS_AUTO_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
@@ -81,7 +81,11 @@ class EngineConfig:
             from Python) or "auto" (graphs for up to 20 000 bubbles in all).
         system_blocks: run Heun steps of small systems as one launch per
             chunk of steps, a block of threads per system (blocks.py): True,
-            False or "auto" (systems of up to 2048 bubbles, on every device).
+            False or "auto" (systems of up to 2048 bubbles on the CPU; on a
+            GPU they are used only when asked for, until measured there).
+        block_sums: on a GPU, reduce the per-system sums (stress, energy) of
+            systems of at least 256 bubbles over blocks of 256 before the
+            atomics (forces.py); off until measured on a GPU.
         partner_lanes: threads that share one bubble's neighbour loop
             (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
             from 1 to 64.
@@ -98,6 +102,7 @@ class EngineConfig:
     graph: bool | str = "auto"
     partner_lanes: int | str = "auto"
     system_blocks: bool | str = "auto"
+    block_sums: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "law", contact_law(self.law))
@@ -114,6 +119,8 @@ class EngineConfig:
             raise ValueError(f"graph must be 'auto', True or False, got {self.graph!r}")
         if self.system_blocks not in ("auto", True, False):
             raise ValueError(f"system_blocks must be 'auto', True or False, got {self.system_blocks!r}")
+        if not isinstance(self.block_sums, bool):
+            raise ValueError(f"block_sums must be True or False, got {self.block_sums!r}")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
                                              or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
             raise ValueError(f"partner_lanes must be 'auto' or a power of two from 1 to 64, "
@@ -158,7 +165,7 @@ class Simulation:
         self.n_systems, self.n_per_system = radii.shape
         self.n_total = self.n_systems * self.n_per_system
         self.lanes = partner_lanes(self.device, self.n_total, self.config.partner_lanes)
-        self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system)
+        self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system) if self.config.block_sums else 0
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
             raise ValueError(f"box_length must be finite and > 0, got {box_length}")
@@ -401,7 +408,9 @@ class Simulation:
             return False
         if integrator != "heun" or max_displacement != 0.0 or (wanted is not None and wanted.needs_bubble_pass):
             return False  # what blocks.py does not do
-        return self.config.system_blocks is True or self.n_per_system <= SYSTEM_BLOCKS_AUTO_MAX
+        if self.config.system_blocks is True:
+            return True
+        return self.device.is_cpu and self.n_per_system <= SYSTEM_BLOCKS_AUTO_MAX
 
     def _block_steps(self, k, key):
         """k Heun steps of every system in one launch (blocks.py); no rebuild."""
