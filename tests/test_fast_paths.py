@@ -207,6 +207,50 @@ for law in ("approximate", "harmonic"):
         capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
         contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
         **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300))) for k in ("stress", "energy_per_bubble")}})
+# a list that expires only at the end of a step (code 2m + 1): every thread of a
+# system block must finish that step, the box included. One bubble's recorded
+# displacement is set so that its end-of-step test alone trips.
+from warpfoam.simulation import Simulation
+for law in ("approximate", "harmonic"):
+    for n_systems in (1, 2):
+        base = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=256, gas_fraction=0.95, seed=s)
+                                         for s in range(1, n_systems + 1)],
+                                        wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law,
+                                                        skin=0.3, graph=False, system_blocks=False))
+        base.relax(20, time_step=0.05, max_displacement=0.02)
+        state = base.checkpoint_state()
+        state["shear_rate"] = np.full(n_systems, 0.0)
+
+        def make(blocks):
+            sim = Simulation.from_checkpoint_state(state, wf.EngineConfig(
+                device="{device}", precision="float64", dt=0.02, law=law, skin=0.3, graph=False,
+                system_blocks=blocks))
+            sim.observe()  # builds the list
+            return sim
+
+        probe = make(False)
+        probe.step(1)
+        target = 255  # the last thread of the block
+        w0, w1 = probe.nonaffine_start.numpy()[target], probe.nonaffine.numpy()[target]
+        trigger = probe.neighbour_list.trigger
+        u = (w1 - w0) / np.linalg.norm(w1 - w0)
+        d = (trigger / 2 - 0.25 * np.linalg.norm(w1 - w0) * 0.02) * u - w0 * 0.02
+        runs = []
+        for blocks in (False, True):
+            sim = make(blocks)
+            disp = np.zeros((sim.n_total, 3))
+            disp[target] = d
+            sim.neighbour_list.displacement.assign(disp)
+            sim.step(1)
+            runs.append(sim)
+        a, b = runs
+        assert b.launch_counts["heun_system_blocks"] > 0
+        assert int(b._expired_at.numpy()[0]) % 2 == 1, b._expired_at.numpy()  # expired at the end of the step
+        out[f"end-of-step expiry {{law}} B={{n_systems}}"] = dict(
+            capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+            contacts=0, max_force=0.0, mean_contacts=0.0,
+            stress=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()), energy_per_bubble=0.0)
+
 # per-system sums reduced over blocks of 256 bubbles (blocks straddle systems
 # of 500) against each bubble adding its own, at one state
 sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],

@@ -171,7 +171,9 @@ def block_step_kernel(dtype, law):
                 for i in range(first + t, last, threads):
                     contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity,
                                                         positions_predicted, radii, L, off_new)
-                block_sync()
+            # for every law: the flag read above must be read by all threads
+            # before any thread can raise it again at the end of this step
+            block_sync()
             # forces at r*, and the corrector (it reads r of its own bubble only)
             for i in range(first + t, last, threads):
                 f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity,

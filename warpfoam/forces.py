@@ -64,6 +64,15 @@ def lane_funcs(dtype):
                 out[a, c] = t[a, c]
         return out
 
+    @wp.func
+    def block_sum_mat33d(m: wp.mat33d):
+        t = wp.tile_sum(wp.tile(m), axis=2)
+        out = wp.mat33d()
+        for a in range(3):
+            for c in range(3):
+                out[a, c] = t[a, c]
+        return out
+
     half = dtype(0.5)
 
     @wp.func
@@ -82,27 +91,32 @@ def lane_funcs(dtype):
                        energy: dtype, energy_index: int):
         """Half of each thread's pair sums, reduced over the block first: one
         atomic per entry per block instead of one per bubble. A block holds
-        bubbles of at most two systems (n_per_system >= block size)."""
+        bubbles of at most two systems (n_per_system >= block size). The
+        block sums run in float64, as every per-system sum does."""
         b0, block, first, straddles = split_block(thread, n_total, n_per_system, valid, b)
         second = valid and not first
         slot = block % slots
-        zero = dtype(0.0)
         if want_stress != 0:
-            s0 = block_sum_mat33(wp.where(first, stress, mat33()))
-            s1 = block_sum_mat33(wp.where(second, stress, mat33()))
+            stress64 = wp.mat33d()
+            for a in range(3):
+                for c in range(3):
+                    stress64[a, c] = wp.float64(half * stress[a, c])
+            s0 = block_sum_mat33d(wp.where(first, stress64, wp.mat33d()))
+            s1 = block_sum_mat33d(wp.where(second, stress64, wp.mat33d()))
             if thread % wp.block_dim() == 0:
                 for a in range(3):
                     for c in range(3):
-                        wp.atomic_add(sums, b0, slot, 3 * a + c, wp.float64(half * s0[a, c]))
+                        wp.atomic_add(sums, b0, slot, 3 * a + c, s0[a, c])
                         if straddles:
-                            wp.atomic_add(sums, b0 + 1, slot, 3 * a + c, wp.float64(half * s1[a, c]))
+                            wp.atomic_add(sums, b0 + 1, slot, 3 * a + c, s1[a, c])
         if want_energy != 0:
-            e0 = wp.tile_sum(wp.tile(wp.where(first, energy, zero)))[0]
-            e1 = wp.tile_sum(wp.tile(wp.where(second, energy, zero)))[0]
+            energy64 = wp.float64(half * energy)
+            e0 = wp.tile_sum(wp.tile(wp.where(first, energy64, wp.float64(0.0))))[0]
+            e1 = wp.tile_sum(wp.tile(wp.where(second, energy64, wp.float64(0.0))))[0]
             if thread % wp.block_dim() == 0:
-                wp.atomic_add(sums, b0, slot, energy_index, wp.float64(half * e0))
+                wp.atomic_add(sums, b0, slot, energy_index, e0)
                 if straddles:
-                    wp.atomic_add(sums, b0 + 1, slot, energy_index, wp.float64(half * e1))
+                    wp.atomic_add(sums, b0 + 1, slot, energy_index, e1)
 
     return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33,
                            add_block_sums=add_block_sums)

@@ -94,6 +94,8 @@ def dissipative_funcs(dtype):
 
 @functools.cache
 def observable_kernels(dtype, lanes=1, sum_block=0):
+    if lanes > 1 and sum_block > 0:
+        raise ValueError(f"block sums need one lane per bubble, got lanes={lanes}, sum_block={sum_block}")
     vec3 = vec3_type(dtype)
     bubble_dissipative = dissipative_funcs(dtype)
     add_stress_sums = sum_funcs(dtype).add_stress_sums
