@@ -268,6 +268,8 @@ def main(argv=None):
     parser.add_argument("--no-graph", action="store_true", help="launch every kernel from Python")
     parser.add_argument("--lanes", type=int, default=None, help="threads per bubble in the neighbour loops")
     parser.add_argument("--no-blocks", action="store_true", help="no system blocks (one launch per kernel per step)")
+    parser.add_argument("--blocks", action="store_true", help="system blocks wherever they apply (also on GPUs)")
+    parser.add_argument("--block-sums", action="store_true", help="per-system sums reduced over blocks (GPUs)")
     args = parser.parse_args(argv)
     if args.skin is not None:
         VARIANT["skin"] = args.skin
@@ -277,6 +279,10 @@ def main(argv=None):
         VARIANT["partner_lanes"] = args.lanes
     if args.no_blocks:
         VARIANT["system_blocks"] = False
+    if args.blocks:
+        VARIANT["system_blocks"] = True
+    if args.block_sums:
+        VARIANT["block_sums"] = True
     import warp as wp
 
     from .device import init_warp

@@ -31,8 +31,8 @@ INTEGRATORS = ("heun", "euler")
 REDUCTION_SLOTS = 64
 #: "auto" replays graphs up to this many bubbles in all
 GRAPH_AUTO_MAX = 20_000
-#: "auto" steps systems of up to this many bubbles as blocks on the CPU (blocks.py)
-SYSTEM_BLOCKS_AUTO_MAX = 2048
+#: systems of up to this many bubbles are stepped as system blocks (blocks.py)
+SYSTEM_BLOCKS_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
 #: longest chunk of a single system's blocks (it stops where its list expires)
@@ -79,10 +79,10 @@ class EngineConfig:
         graph: replay steps from a captured graph (a CUDA graph on GPUs,
             Warp's C++ replay on the CPU): True, False (launch each kernel
             from Python) or "auto" (graphs for up to 20 000 bubbles in all).
-        system_blocks: run Heun steps of small systems as one launch per
-            chunk of steps, a block of threads per system (blocks.py): True,
-            False or "auto" (systems of up to 2048 bubbles on the CPU; on a
-            GPU they are used only when asked for, until measured there).
+        system_blocks: run Heun steps of systems of up to 2048 bubbles as one
+            launch per chunk of steps, a block of threads per system
+            (blocks.py): True (on every device), False, or "auto" (on the CPU;
+            on a GPU only when asked for, until measured there).
         block_sums: on a GPU, reduce the per-system sums (stress, energy) of
             systems of at least 256 bubbles over blocks of 256 before the
             atomics (forces.py); off until measured on a GPU.
@@ -408,9 +408,9 @@ class Simulation:
             return False
         if integrator != "heun" or max_displacement != 0.0 or (wanted is not None and wanted.needs_bubble_pass):
             return False  # what blocks.py does not do
-        if self.config.system_blocks is True:
-            return True
-        return self.device.is_cpu and self.n_per_system <= SYSTEM_BLOCKS_AUTO_MAX
+        if self.n_per_system > SYSTEM_BLOCKS_MAX:
+            return False  # one block per system: a large system would leave the GPU idle
+        return self.config.system_blocks is True or self.device.is_cpu
 
     def _block_steps(self, k, key):
         """k Heun steps of every system in one launch (blocks.py); no rebuild."""
