@@ -213,10 +213,6 @@ class NeighbourList:
         """Builds so far, on every path (host sync)."""
         return int(self.build_count.numpy()[0])
 
-    def overflowed(self) -> bool:
-        """Did a build since the last check run out of capacity? (host sync)"""
-        return int(self.overflow.numpy()[0]) > self.capacity
-
     def build(self, positions, radii, box_length, offset, strain):
         """Rebuild, growing the capacity and building again if it overflowed."""
         while True:
@@ -226,8 +222,7 @@ class NeighbourList:
                 return
             self.grow(needed)
 
-    def grow(self, needed: int | None = None):
-        needed = int(self.overflow.numpy()[0]) if needed is None else needed
+    def grow(self, needed: int):
         self.capacity = int(math.ceil(needed * 1.25 / 8.0) * 8)
         self.neighbours = wp.zeros(self.n_total * self.capacity, dtype=wp.int32, device=self.device)
         self.overflow.zero_()
