@@ -66,6 +66,7 @@ def block_step_kernel(dtype, law):
     box = box_funcs(dtype)
     loops = neighbour_funcs(dtype, law)
     bubble_contacts, bubble_forces, drag_velocity = loops.bubble_contacts, loops.bubble_forces, loops.drag_velocity
+    settled_contacts = loops.settled_contacts
     count_here = loops.count_here
     sums = sum_funcs(dtype)
     add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
@@ -143,10 +144,7 @@ def block_step_kernel(dtype, law):
             for i in range(first + t, last, threads):
                 f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity, positions, radii,
                                                      L, off, contact_number, want_stress, want_energy)
-                if wp.static(count_here):
-                    contact_number[i] = n
-                else:
-                    n = contact_number[i]
+                n = settled_contacts(i, n, contact_number)
                 w0 = drag_velocity(f, n, drag)
                 nonaffine_start[i] = w0
                 velocity_start[i] = w0 + box.streaming_velocity(positions[i][1], rate)
@@ -178,10 +176,7 @@ def block_step_kernel(dtype, law):
             for i in range(first + t, last, threads):
                 f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity,
                                                      positions_predicted, radii, L, off_new, contact_number, 0, 0)
-                if wp.static(count_here):
-                    contact_number[i] = n
-                else:
-                    n = contact_number[i]
+                n = settled_contacts(i, n, contact_number)
                 w1 = drag_velocity(f, n, drag)
                 force[i] = f
                 nonaffine[i] = w1

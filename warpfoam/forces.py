@@ -44,6 +44,13 @@ from .device import mat33_type, vec3_type
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func
+def padded_bubble(thread: int, n_total: int):
+    """(bubble, whether it is real) of a thread of a launch padded to whole
+    blocks: threads past the end compute the last bubble and keep nothing."""
+    return wp.min(thread, n_total - 1), thread < n_total
+
+
 @functools.cache
 def lane_funcs(dtype):
     """Block sums over the lanes that share a bubble's partners."""
@@ -200,6 +207,15 @@ def neighbour_funcs(dtype, law):
         return f_i, n, energy, stress
 
     @wp.func
+    def settled_contacts(i: int, found: int, contact_number: wp.array(dtype=wp.int32)):
+        """n_i after a force loop: the contacts it found, stored, for a law
+        that counts in that loop; the count pass's otherwise."""
+        if wp.static(count_here):
+            contact_number[i] = found
+            return found
+        return contact_number[i]
+
+    @wp.func
     def drag_velocity(f: vec3, n: int, drag: dtype):
         """The non-affine velocity w = F / (b n) of (3); zero without contacts."""
         w = vec3(zero, zero, zero)
@@ -208,6 +224,7 @@ def neighbour_funcs(dtype, law):
         return w
 
     return SimpleNamespace(bubble_contacts=bubble_contacts, bubble_forces=bubble_forces,
+                           settled_contacts=settled_contacts,
                            drag_velocity=drag_velocity, count_here=count_here)
 
 
@@ -291,9 +308,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0):
         thread, n_total = i, force.shape[0]
         valid = True
         if wp.static(sum_block > 0):
-            # launched over whole blocks: threads past the end compute the last bubble and keep nothing
-            valid = i < n_total
-            i = wp.min(i, n_total - 1)
+            i, valid = padded_bubble(thread, n_total)
         b = i // n_per_system
         f_i, n, energy, stress = loops.bubble_forces(
             i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii, box_length[b], offset[b],
@@ -309,10 +324,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0):
                 energy = wp.tile_sum(wp.tile(energy))[0]
         if lane == 0 and valid:
             force[i] = f_i
-            if wp.static(count_here):
-                contact_number[i] = n
-            else:
-                n = contact_number[i]
+            n = loops.settled_contacts(i, n, contact_number)
             # velocity (3) with mean-field drag, in the same pass: it needs only F_i and n_i
             w = loops.drag_velocity(f_i, n, drag)
             nonaffine[i] = w

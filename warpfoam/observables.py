@@ -30,7 +30,7 @@ import warp as wp
 
 from .box import box_funcs
 from .device import mat33_type, vec3_type
-from .forces import lane_funcs, sum_funcs
+from .forces import lane_funcs, padded_bubble, sum_funcs
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -127,8 +127,7 @@ def observable_kernels(dtype, lanes=1, sum_block=0):
         thread, n_total = i, nonaffine.shape[0]
         valid = True
         if wp.static(sum_block > 0):
-            valid = i < n_total  # whole blocks, as in pair_forces
-            i = wp.min(i, n_total - 1)
+            i, valid = padded_bubble(thread, n_total)  # whole blocks, as in pair_forces
         b = i // n_per_system
         stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
                                     box_length[b], offset[b], shear_rate[b], nonaffine, drag)
