@@ -281,13 +281,17 @@ class Simulation:
     def _phase(self, name):
         return self.profiler.phase(name) if self.profiler is not None else contextlib.nullcontext()
 
-    def _refresh_list(self):
-        """Rebuild the Verlet list if it has expired (always, with skin = 0)."""
+    def _refresh_list(self, expired: bool | None = None):
+        """Rebuild the Verlet list if it has expired (always, with skin = 0).
+        ``expired``: already known on the host (True or False), or None to
+        read the device's flag."""
         nl = self.neighbour_list
         if self._capturing:
             return False  # a replayed chunk never rebuilds: it stops where the list expires
         with self._phase("neighbours"):
-            if nl.skin == 0.0 or int(nl.rebuild.numpy()[0]):
+            if expired is None:
+                expired = nl.skin == 0.0 or bool(nl.rebuild.numpy()[0])
+            if expired:
                 capacity = nl.capacity
                 nl.build(self.positions, self.radii, self.box_length, self.offset, self.strain)
                 self.launch_counts["build_list"] += 1
@@ -450,9 +454,9 @@ class Simulation:
         chunks can be long.
         """
         remaining = n
-        list_valid = False  # known on the host after a clean chunk: no flag to read then
+        expired = None  # known on the host after a chunk (no flag to read then), else None
         while remaining > 0:
-            if not list_valid and self._refresh_list():
+            if self._refresh_list(expired):
                 self._list_age = 0
             if stops_itself:
                 chunk = int(min(remaining, MAX_CHUNK_SELF_STOPPING))
@@ -470,9 +474,9 @@ class Simulation:
                 remaining -= chunk
                 self._list_age += chunk
                 self._lifetime = max(self._lifetime, self._list_age + 4.0)
-                list_valid = True
+                expired = False
                 continue
-            list_valid = False
+            expired = True
             sound = code // 2 - 1 + code % 2
             if not stops_itself:
                 for dst, src in zip(self._state_arrays(), self._backup):
@@ -481,11 +485,12 @@ class Simulation:
                     replay(sound)
             remaining -= sound
             self._lifetime = 0.5 * self._lifetime + 0.5 * max(1.0, self._list_age + sound)
-            self.neighbour_list.rebuild.fill_(1)
+            # the device's rebuild flag is already up: the expiry raised it
             if sound == 0 and remaining > 0:
                 # the list expired within one step of a fresh build: that step eagerly
                 self._step_launches(*key)
                 remaining -= 1
+                expired = None  # that step may have rebuilt the list, or expired it again
 
     def _graph(self, key):
         graph = self._graphs.get(key)
