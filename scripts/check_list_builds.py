@@ -37,7 +37,7 @@ def main():
     parser.add_argument("--n-bubbles", type=int, default=256)
     parser.add_argument("--steps", type=int, default=6000)
     parser.add_argument("--every", type=int, default=1, help="check every this many steps")
-    parser.add_argument("--rounding", type=float, default=1e-5, help="relative gap counted as rounding")
+    parser.add_argument("--rounding", type=float, default=1e-6, help="relative gap counted as rounding")
     args = parser.parse_args()
     cfg = wf.EngineConfig(device=args.device, dt=0.02, skin=0.0, graph=False)
     sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=args.n_bubbles, gas_fraction=0.9, seed=0), cfg)

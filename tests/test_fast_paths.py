@@ -248,8 +248,8 @@ for law in ("approximate", "harmonic"):
         assert int(b._expired_at.numpy()[0]) % 2 == 1, b._expired_at.numpy()  # expired at the end of the step
         out[f"end-of-step expiry {{law}} B={{n_systems}}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
-            contacts=0, max_force=0.0, mean_contacts=0.0,
-            stress=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()), energy_per_bubble=0.0)
+            contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,
+            strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
 
 # per-system sums reduced over blocks of 256 bubbles (blocks straddle systems
 # of 500) against each bubble adding its own, at one state
@@ -292,5 +292,5 @@ def test_thread_blocks_give_the_one_thread_result(device, tmp_path):
     for name, r in results.items():
         assert r["positions"] < 1e-9, (name, r)
         assert r["contacts"] == 0, (name, r)
-        for key in ("stress", "energy_per_bubble", "mean_contacts", "max_force"):
-            assert r[key] < 1e-9, (name, key, r)
+        for key in ("stress", "energy_per_bubble", "mean_contacts", "max_force", "strain"):
+            assert r.get(key, 0.0) < 1e-9, (name, key, r)
