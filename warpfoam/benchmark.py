@@ -113,6 +113,9 @@ def numpy_step(positions, radii, box_length, strain, shear_rate=RATE, dt=DT):
 
 #: engine options of the timed variant (the defaults: Verlet list, graphs)
 VARIANT = {}
+#: start from the lattice with the bubbles stored in a random order (as a long
+#: run whose bubbles have mixed would be, unsorted)
+START = {"shuffled": False}
 
 
 def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=3000, warmup=50):
@@ -124,6 +127,10 @@ def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=300
              for s in range(n_systems)]
     cfg = wf.EngineConfig(device=device, precision=precision, dt=DT, **VARIANT)
     sim = wf.Simulation.from_specs(specs, cfg)
+    if START["shuffled"]:
+        state = sim.state()
+        order = np.random.default_rng(12345).permutation(n_bubbles)
+        sim = wf.Simulation(state["positions"][:, order], state["radii"][:, order], state["box_length"], cfg)
     if sim.device.is_cpu:
         relax_steps = min(relax_steps, max(50, int(3e7 / (n_bubbles * n_systems))))
     wf.equilibrate(sim, tolerance=1e-3, max_steps=relax_steps, check_every=250, time_step=0.05)
@@ -148,7 +155,8 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
     stress = sim.reduced(wanted)["stress"]  # the last reduction, to show it ran
     assert np.all(np.isfinite(stress)) and np.any(stress != 0), "no finite stress: the benchmark state is broken"
     return {
-        "device": str(sim.device), "variant": dict(VARIANT), "n_bubbles": n_bubbles, "n_systems": n_systems,
+        "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
+        "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
         "steps": steps,
         "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles * n_systems / per_step,
         "us_per_step_best": min(blocks) * 1e6,
@@ -270,6 +278,10 @@ def main(argv=None):
     parser.add_argument("--no-blocks", action="store_true", help="no system blocks (one launch per kernel per step)")
     parser.add_argument("--blocks", action="store_true", help="system blocks wherever they apply (also on GPUs)")
     parser.add_argument("--block-sums", action="store_true", help="per-system sums reduced over blocks (GPUs)")
+    parser.add_argument("--sort", type=int, default=None,
+                        help="steps between sorts of the bubbles by cell (0: never; default: the engine's auto)")
+    parser.add_argument("--shuffled", action="store_true",
+                        help="store the bubbles in a random order at the start (a well-mixed run)")
     args = parser.parse_args(argv)
     if args.skin is not None:
         VARIANT["skin"] = args.skin
@@ -283,6 +295,9 @@ def main(argv=None):
         VARIANT["system_blocks"] = True
     if args.block_sums:
         VARIANT["block_sums"] = True
+    if args.sort is not None:
+        VARIANT["sort_interval"] = args.sort
+    START["shuffled"] = args.shuffled
     import warp as wp
 
     from .device import init_warp
@@ -297,7 +312,7 @@ def main(argv=None):
     text = summary(rows)
     print(text)
     if args.json:
-        meta = {"variant": dict(VARIANT), "warp": wp.config.version, "python": sys.version.split()[0], "machine": platform.machine(),
+        meta = {"variant": dict(VARIANT), "start": dict(START), "warp": wp.config.version, "python": sys.version.split()[0], "machine": platform.machine(),
                 "devices": {d: wp.get_device(d).name for d in devices if not d.startswith("numpy")},
                 "step": {"phi": PHI, "shear_rate": RATE, "dt": DT, "law": "approximate", "integrator": "heun",
                          "stress": "every step"}}

@@ -216,7 +216,7 @@ class Runner:
 
         def take_frame():
             with output_phase():
-                frame = {"step": sim.steps_done, "time": sim.time, "positions": sim.positions.numpy().copy(),
+                frame = {"step": sim.steps_done, "time": sim.time, "positions": sim.positions_engine().reshape(-1, 3),
                          "box_length": float(sim.box_length_host[0]), "offset": float(sim.offset64.numpy()[0])}
                 if rec.contact_numbers:
                     frame["contact_number"] = sim.contact_numbers()[0]

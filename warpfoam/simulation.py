@@ -24,6 +24,7 @@ from .blocks import block_step_kernel, block_threads
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
 from .laws import ApproximateLaw, contact_law
 from .neighbours import NeighbourList
+from .ordering import BubbleOrder, to_storage, to_user
 from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, observable_kernels
 
 INTEGRATORS = ("heun", "euler")
@@ -37,6 +38,10 @@ SYSTEM_BLOCKS_MAX = 2048
 MAX_CHUNK = 256
 #: longest chunk of a single system's blocks (it stops where its list expires)
 MAX_CHUNK_SELF_STOPPING = 4096
+#: "auto" sorts bubbles by cell in systems of at least this many bubbles
+SORT_AUTO_MIN = 8192
+#: "auto": steps between sorts by cell
+SORT_INTERVAL_AUTO = 1000
 _NEVER = 2**31 - 1
 
 
@@ -89,6 +94,12 @@ class EngineConfig:
         partner_lanes: threads that share one bubble's neighbour loop
             (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
             from 1 to 64.
+        sort_interval: re-sort the bubbles of each system by cell (Morton
+            order, ordering.py) before the first step and then every this
+            many steps, so that neighbours in space are neighbours in memory:
+            an integer >= 0 (0 never sorts) or "auto" (every 1000 steps for
+            systems of at least 8192 bubbles, else never). Results come back
+            in the given order whatever the storage order.
     """
 
     law: object = dataclasses.field(default_factory=ApproximateLaw)
@@ -103,6 +114,7 @@ class EngineConfig:
     partner_lanes: int | str = "auto"
     system_blocks: bool | str = "auto"
     block_sums: bool = False
+    sort_interval: int | str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "law", contact_law(self.law))
@@ -121,6 +133,11 @@ class EngineConfig:
             raise ValueError(f"system_blocks must be 'auto', True or False, got {self.system_blocks!r}")
         if not isinstance(self.block_sums, bool):
             raise ValueError(f"block_sums must be True or False, got {self.block_sums!r}")
+        if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
+                                             or not isinstance(self.sort_interval, (int, np.integer))
+                                             or self.sort_interval < 0):
+            raise ValueError(f"sort_interval must be 'auto' or an integer >= 0 (steps; 0 never sorts), "
+                             f"got {self.sort_interval!r}")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
                                              or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
             raise ValueError(f"partner_lanes must be 'auto' or a power of two from 1 to 64, "
@@ -223,6 +240,13 @@ class Simulation:
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
         )
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
+        self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
+                                        device=d)
+        interval = self.config.sort_interval
+        if interval == "auto":
+            interval = SORT_INTERVAL_AUTO if self.n_per_system >= SORT_AUTO_MIN else 0
+        self.sort_interval = int(interval)
+        self._sorted_at = -1
         # enough partial sums that at most ~256 bubbles share one address
         self.slots = min(self.n_per_system, max(REDUCTION_SLOTS, self.n_per_system // 256))
         shape = (self.n_systems, self.slots)
@@ -386,9 +410,34 @@ class Simulation:
 
     def _steps(self, n: int, integrator: str, time_step: float, max_displacement: float = 0.0,
                wanted: ObservableSet | None = None):
-        if n == 0:
-            return
         key = (integrator, time_step, max_displacement, wanted)
+        while n > 0:
+            # sorts fall on whole multiples of the interval, whatever the calls:
+            # a run continued from a checkpoint sorts where the first run did
+            k = n
+            if self.sort_interval:
+                if self.steps_done % self.sort_interval == 0 and self._sorted_at != self.steps_done:
+                    self.sort_bubbles()
+                k = min(n, self.sort_interval - self.steps_done % self.sort_interval)
+            self._run_steps(k, key)
+            n -= k
+            self.steps_done += k
+            self.time += k * time_step
+
+    def sort_bubbles(self):
+        """Re-sort each system's bubbles by cell now (storage order only;
+        every result keeps the given order). The list is rebuilt before the
+        next evaluation."""
+        with self._phase("neighbours"):
+            self.bubble_order.sort(
+                self.positions, self.box_length,
+                [self.positions_start, self.velocity_start, self.nonaffine_start, self.force, self.nonaffine,
+                 self.velocity], [self.radii], [self.contact_number])
+            self.neighbour_list.rebuild.fill_(1)
+        self.launch_counts["sort_bubbles"] += 1
+        self._sorted_at = self.steps_done
+
+    def _run_steps(self, n, key):
         if self._use_blocks(key):
             # one system stops at its own expiry, with its state that of its
             # last sound step; a batch must stay in step, so it undoes and replays
@@ -403,8 +452,6 @@ class Simulation:
         else:
             for _ in range(n):
                 self._step_launches(*key)
-        self.steps_done += n
-        self.time += n * time_step
 
     def _use_blocks(self, key) -> bool:
         integrator, _, max_displacement, wanted = key
@@ -557,11 +604,19 @@ class Simulation:
         out["time"] = np.full(self.n_systems, self.time)
         return out
 
+    def _user(self, array) -> np.ndarray:
+        """A per-bubble device array on the host, in the given bubble order
+        (flat, the engine's dtype)."""
+        values = array.numpy()
+        if self.bubble_order.sorts == 0:
+            return values.copy()
+        return to_user(values, self.bubble_order.host())
+
     def state(self) -> dict:
         """The full dynamical state as NumPy arrays (a checkpoint)."""
         return {
-            "positions": self.positions.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system, 3),
-            "radii": self.radii.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system),
+            "positions": self._user(self.positions).astype(np.float64).reshape(self.n_systems, self.n_per_system, 3),
+            "radii": self._user(self.radii).astype(np.float64).reshape(self.n_systems, self.n_per_system),
             "box_length": self.box_length_host.copy(),
             "strain": self.strain.numpy().copy(),
             "shear_rate": self.shear_rate_host.copy(),
@@ -571,10 +626,12 @@ class Simulation:
 
     def checkpoint_state(self) -> dict:
         """Everything needed to continue bit for bit: arrays in the engine's own
-        precision, the float64 strain and offsets, the clocks."""
+        precision, the float64 strain and offsets, the clocks, and the
+        storage order (positions and radii are in the given order)."""
         return {
-            "positions": self.positions.numpy().copy(),
-            "radii": self.radii.numpy().copy(),
+            "positions": self._user(self.positions),
+            "radii": self._user(self.radii),
+            "bubble_order": self.bubble_order.host().copy(),
             "box_length": self.box_length_host.copy(),
             "strain": self.strain.numpy().copy(),
             "offset64": self.offset64.numpy().copy(),
@@ -597,8 +654,14 @@ class Simulation:
         if np.asarray(state["positions"]).dtype != expected:
             raise ValueError(f"checkpoint holds {np.asarray(state['positions']).dtype} positions but the engine "
                              f"computes in {config.precision}")
-        sim.positions.assign(np.asarray(state["positions"]))
-        sim.radii.assign(np.asarray(state["radii"]))
+        positions, radii = np.asarray(state["positions"]), np.asarray(state["radii"])
+        if "bubble_order" in state:
+            # the storage order it ran in: sums over partners come in the same order
+            order = np.asarray(state["bubble_order"])
+            sim.bubble_order.set(order)
+            positions, radii = to_storage(positions.reshape(-1, 3), order), to_storage(radii.ravel(), order)
+        sim.positions.assign(positions)
+        sim.radii.assign(radii)
         sim.strain.assign(state["strain"])
         sim.offset64.assign(state["offset64"])
         sim.offset.assign(np.asarray(state["offset"]))
@@ -608,15 +671,20 @@ class Simulation:
 
     def contact_numbers(self) -> np.ndarray:
         """n_i of the last evaluation, (B, N)."""
-        return self.contact_number.numpy().copy().reshape(self.n_systems, self.n_per_system)
+        return self._user(self.contact_number).reshape(self.n_systems, self.n_per_system)
 
     def forces(self) -> np.ndarray:
         """F_i of the last evaluation, (B, N, 3)."""
-        return self.force.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
+        return self._user(self.force).astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
 
     def velocities(self) -> np.ndarray:
         """v_i of the last evaluation, (B, N, 3)."""
-        return self.velocity.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
+        return self._user(self.velocity).astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
 
     def positions_host(self) -> np.ndarray:
-        return self.positions.numpy().astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
+        """Bubble centres (B, N, 3), float64, in the given order."""
+        return self.positions_engine().astype(np.float64)
+
+    def positions_engine(self) -> np.ndarray:
+        """Bubble centres (B, N, 3) in the engine's precision, in the given order."""
+        return self._user(self.positions).reshape(self.n_systems, self.n_per_system, 3)
