@@ -19,6 +19,7 @@ from warpfoam.forces import PARTNER_LANES, SUM_BLOCK, count_kernel, force_kernel
 from warpfoam.laws import contact_law
 from warpfoam.neighbours import neighbour_kernels
 from warpfoam.observables import observable_kernels
+from warpfoam.ordering import _kernels as ordering_kernels
 
 #: module -> block sizes it is launched with (256 is Warp's default)
 BLOCK_DIMS = {
@@ -28,6 +29,7 @@ BLOCK_DIMS = {
     "warpfoam.dynamics": (256,),
     "warpfoam.neighbours": (256,),
     "warpfoam.box": (256,),
+    "warpfoam.ordering": (256,),
 }
 
 
@@ -44,6 +46,7 @@ def build_all_variants():
         dynamics_kernels(dtype)
         neighbour_kernels(dtype)
         _advance_kernel(dtype)
+        ordering_kernels(dtype)
 
 
 def main(argv=None):
