@@ -113,6 +113,34 @@ def test_batched_fast_path_equals_single_plain(device, path):
                                    atol=0.0 if device == "cpu" else 1e-9)
 
 
+@pytest.mark.parametrize("law", ["approximate", "harmonic"])
+def test_system_blocks_progress_per_system_and_cover_uncovered_steps(device, law):
+    # violent motion: some systems' lists expire at the predicted point of the
+    # first step after every build (evaluated there over every partner), a
+    # gently sheared one's do not; each system goes at its own pace, and every
+    # system ends where the plain path puts it
+    specs = [wf.SystemSpec(n_bubbles=108, gas_fraction=0.95, seed=s) for s in (8, 9, 10)]
+    rates = [4.0, 0.5, 8.0]
+
+    def run(**engine):
+        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.05, law=law, **engine)
+        sim = wf.Simulation.from_specs(specs, cfg)
+        sim.relax(20, time_step=0.05, max_displacement=0.05)
+        sim.set_shear_rate(rates)
+        sim.step(25)
+        sim.step(15)
+        return sim
+
+    plain = run(**PLAIN)
+    blocks = run(skin=0.3, system_blocks=True)
+    covered = blocks.every_partner_steps.numpy()
+    assert covered[0] > 10 and covered[2] > 10 and covered[1] < covered[0]
+    assert blocks.launch_counts["heun_system_blocks"] > 2
+    np.testing.assert_allclose(blocks.positions_host(), plain.positions_host(), rtol=0,
+                               atol=0.0 if device == "cpu" else 1e-9)
+    np.testing.assert_array_equal(blocks.strain.numpy(), plain.strain.numpy())
+
+
 @pytest.mark.parametrize("path", CHUNKED, ids=CHUNKED_IDS)
 def test_overflow_inside_a_chunk_is_undone_and_redone(device, path):
     # a capacity far too small: the first build overflows; the chunk must be
@@ -207,6 +235,25 @@ for law in ("approximate", "harmonic"):
         capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
         contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
         **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300))) for k in ("stress", "energy_per_bubble")}})
+# violent motion: predicted points the list does not cover, evaluated over every
+# partner by many threads, and systems that progress each at its own pace
+for law in ("approximate", "harmonic"):
+    runs = []
+    for blocks in (False, True):
+        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.95, seed=s) for s in (8, 9)],
+                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.05, law=law,
+                                                       skin=0.3 if blocks else 0.0, graph=False,
+                                                       system_blocks=blocks))
+        sim.relax(20, time_step=0.05, max_displacement=0.05)
+        sim.set_shear_rate([6.0, 0.3])
+        sim.step(20)
+        runs.append(sim)
+    a, b = runs
+    assert b.every_partner_steps.numpy()[0] > 5, b.every_partner_steps.numpy()
+    out[f"uncovered steps {{law}}"] = dict(
+        capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+        contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
+        stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
 # a list that expires only at the end of a step (code 2m + 1): every thread of a
 # system block must finish that step, the box included. One bubble's recorded
 # displacement is set so that its end-of-step test alone trips.

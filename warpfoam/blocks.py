@@ -16,11 +16,20 @@ the same trajectory bit for bit on the CPU (where a block is one thread that
 loops over its system's bubbles) and to round-off on a GPU. A batch of B
 systems is B blocks of one launch.
 
-The Verlet list is never rebuilt inside a launch: the launch records the
-first expiry with the codes of ``dynamics.mark_expired`` (2m at the
-predicted point of step m, 2m + 1 at its end, steps counted from 1), each
-system stops at its own first expiry, and the caller undoes the chunk and
-replays it up to its last sound step, as for graph chunks (simulation.py).
+The Verlet list is never rebuilt inside a launch. Each system runs its own
+count of steps (``steps_left``) and stops by itself where its list expires,
+in the state of its last sound step, and writes back how many steps it has
+left: systems of a batch progress independently, and nothing is ever undone.
+The caller rebuilds the list and launches again until no system has steps
+left (simulation.py).
+
+A list expires at the end of a step (the next step needs a new one) or at a
+step's predicted point. The latter stops a system before that step, except
+in the first step after a fresh build: there, stopping would never make
+progress, and the predicted point is evaluated over every other bubble of
+the system instead (``neighbour_funcs(every_partner=True)``), which finds the
+same contacts in the same order as any valid list, so the step is that of
+the plain path to the last bit.
 
 Only what a step of the benchmark needs is here: the Heun integrator and the
 stress and energy sums; anything else runs on the per-step kernels.
@@ -32,7 +41,7 @@ import functools
 import warp as wp
 
 from .box import box_funcs, strain_offset
-from .device import vec3_type
+from .device import mat33_type, vec3_type
 from .dynamics import dynamics_funcs
 from .forces import neighbour_funcs, sum_funcs
 from .observables import dissipative_funcs
@@ -63,8 +72,10 @@ def block_threads(n_per_system: int, device) -> int:
 @functools.cache
 def block_step_kernel(dtype, law):
     vec3 = vec3_type(dtype)
+    mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
     loops = neighbour_funcs(dtype, law)
+    every = neighbour_funcs(dtype, law, every_partner=True)
     bubble_contacts, bubble_forces, drag_velocity = loops.bubble_contacts, loops.bubble_forces, loops.drag_velocity
     settled_contacts = loops.settled_contacts
     count_here = loops.count_here
@@ -77,6 +88,7 @@ def block_step_kernel(dtype, law):
     @wp.kernel
     def heun_system_blocks(
         steps: int,
+        fresh: int,
         dt: dtype,
         dt64: wp.float64,
         drag: dtype,
@@ -112,16 +124,22 @@ def block_step_kernel(dtype, law):
         rebuild: wp.array(dtype=wp.int32),
         expired_at: wp.array(dtype=wp.int32),
         system_expired: wp.array(dtype=wp.int32),
+        steps_left: wp.array(dtype=wp.int32),
+        every_partner_steps: wp.array(dtype=wp.int32),
     ):
+        # system_expired[b] holds the code of the system's last expiry (0
+        # none): 2m at the predicted point of step m (from 1), 2m + 1 at its end
         b, t = wp.tid()
         threads = wp.block_dim()
         first = b * n_per_system
         last = first + n_per_system
         L = box_length[b]
         rate = shear_rate[b]
+        todo = steps_left[b]
+        done = int(0)
         for m in range(steps):
             # read after a barrier: every thread of the block sees the same flag
-            if system_expired[b] != 0:
+            if system_expired[b] % 2 == 1 or m >= todo:
                 break
             off = offset[b]
             strain_new = strain[b] + shear_rate64[b] * dt64
@@ -160,22 +178,36 @@ def block_step_kernel(dtype, law):
                 # the predicted point is evaluated with the same list: check it too
                 if list_expired(displacement[i] + nonaffine_start[i] * dt, since_build, reach, trigger):
                     flag_expiry(rebuild, expired_at, 2 * (m + 1))
-                    system_expired[b] = 1
+                    system_expired[b] = 2 * (m + 1)
             block_sync()
-            if system_expired[b] != 0:
-                break  # this step is not sound: it will be undone
-            # contacts at r*
+            uncovered = system_expired[b] == 2 * (m + 1)
+            if uncovered and not (m == 0 and fresh != 0):
+                break  # the list does not cover this step: stop before it
+            if uncovered and t == 0:
+                every_partner_steps[b] = every_partner_steps[b] + 1
+            # contacts at r* (over every partner where the list does not reach)
             if wp.static(not count_here):
                 for i in range(first + t, last, threads):
-                    contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity,
-                                                        positions_predicted, radii, L, off_new)
+                    if uncovered:
+                        contact_number[i] = every.bubble_contacts(i, 0, 1, neighbours, neighbour_count, n_per_system,
+                                                                  positions_predicted, radii, L, off_new)
+                    else:
+                        contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity,
+                                                            positions_predicted, radii, L, off_new)
             # for every law: the flag read above must be read by all threads
             # before any thread can raise it again at the end of this step
             block_sync()
             # forces at r*, and the corrector (it reads r of its own bubble only)
             for i in range(first + t, last, threads):
-                f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity,
-                                                     positions_predicted, radii, L, off_new, contact_number, 0, 0)
+                f, n, energy, stress = vec3(), int(0), dtype(0.0), mat33()
+                if uncovered:
+                    f, n, energy, stress = every.bubble_forces(i, 0, 1, neighbours, neighbour_count, n_per_system,
+                                                               positions_predicted, radii, L, off_new,
+                                                               contact_number, 0, 0)
+                else:
+                    f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity,
+                                                         positions_predicted, radii, L, off_new, contact_number,
+                                                         0, 0)
                 n = settled_contacts(i, n, contact_number)
                 w1 = drag_velocity(f, n, drag)
                 force[i] = f
@@ -187,12 +219,16 @@ def block_step_kernel(dtype, law):
                 displacement[i] = d
                 if list_expired(d, since_build, reach, trigger):
                     flag_expiry(rebuild, expired_at, 2 * (m + 1) + 1)
-                    system_expired[b] = 1
+                    system_expired[b] = 2 * (m + 1) + 1
             block_sync()
             if t == 0:
                 strain[b] = strain_new
                 offset64[b] = offset64_new
                 offset[b] = off_new
+            done += 1
             block_sync()
+        block_sync()  # every thread has read steps_left[b]
+        if t == 0:
+            steps_left[b] = todo - done
 
     return heun_system_blocks

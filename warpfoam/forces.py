@@ -130,11 +130,18 @@ def lane_funcs(dtype):
 
 
 @functools.cache
-def neighbour_funcs(dtype, law):
+def neighbour_funcs(dtype, law, every_partner=False):
     """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
 
     Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
-    (all of them for lane 0 of 1)."""
+    (all of them for lane 0 of 1).
+
+    ``every_partner``: loop over every other bubble of the system in
+    ascending order instead of the list (``capacity`` then passes N; the list
+    arrays are not read). The contacts, and the order in which they are
+    summed, are those of any valid list, so the sums are the same to the last
+    bit: system blocks use it for a step whose predicted point the list no
+    longer covers."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
@@ -142,6 +149,23 @@ def neighbour_funcs(dtype, law):
     bubble = law.wp_bubble(dtype)
     count_here = not law.needs_contact_numbers
     zero = dtype(0.0)
+
+    @wp.func
+    def partner_count(i: int, lane: int, lanes: int, neighbour_count: wp.array(dtype=wp.int32), capacity: int):
+        """How many partners this lane visits."""
+        if wp.static(every_partner):
+            return capacity - 1
+        return (neighbour_count[i] - lane + lanes - 1) // lanes
+
+    @wp.func
+    def partner(i: int, lane: int, lanes: int, m: int, neighbours: wp.array(dtype=wp.int32), capacity: int):
+        """This lane's m-th partner of bubble i."""
+        if wp.static(every_partner):
+            j = i - i % capacity + m
+            if j >= i:
+                j += 1
+            return j
+        return neighbours[i * capacity + lane + m * lanes]
 
     @wp.func
     def bubble_contacts(
@@ -152,9 +176,8 @@ def neighbour_funcs(dtype, law):
         p = positions[i]
         radius_i = radii[i]
         n = int(0)
-        # a one-argument range: the plain loop when lanes = 1
-        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
-            j = neighbours[i * capacity + lane + m * lanes]
+        for m in range(partner_count(i, lane, lanes, neighbour_count, capacity)):
+            j = partner(i, lane, lanes, m, neighbours, capacity)
             d = box.le_min_image(p - positions[j], L, off)
             s = radius_i + radii[j]
             if wp.dot(d, d) < s * s:
@@ -181,8 +204,8 @@ def neighbour_funcs(dtype, law):
         energy = zero
         stress = mat33()
         n = int(0)
-        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
-            j = neighbours[i * capacity + lane + m * lanes]
+        for m in range(partner_count(i, lane, lanes, neighbour_count, capacity)):
+            j = partner(i, lane, lanes, m, neighbours, capacity)
             d = box.le_min_image(p - positions[j], L, off)
             s = radius_i + radii[j]
             dist2 = wp.dot(d, d)

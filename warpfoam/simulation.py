@@ -36,7 +36,7 @@ GRAPH_AUTO_MAX = 20_000
 SYSTEM_BLOCKS_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
-#: longest chunk of a single system's blocks (it stops where its list expires)
+#: most steps of one launch of system blocks (each system stops where its list expires)
 MAX_CHUNK_SELF_STOPPING = 4096
 #: "auto" sorts bubbles by cell in systems of at least this many bubbles
 SORT_AUTO_MIN = 8192
@@ -233,6 +233,9 @@ class Simulation:
         self._list_age = 0
         self._expired_at = wp.full(1, _NEVER, dtype=wp.int32, device=d)
         self._system_expired = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
+        self._steps_left = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
+        # steps of system blocks whose predicted point was evaluated over every partner
+        self.every_partner_steps = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
         self._positions_predicted = None  # allocated on the first use of system blocks
         self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
         self.neighbour_list = NeighbourList(
@@ -439,9 +442,7 @@ class Simulation:
 
     def _run_steps(self, n, key):
         if self._use_blocks(key):
-            # one system stops at its own expiry, with its state that of its
-            # last sound step; a batch must stay in step, so it undoes and replays
-            self._chunked_steps(n, key, lambda k: self._block_steps(k, key), stops_itself=self.n_systems == 1)
+            self._block_run(n, key)
         elif self._use_graph() and self.profiler is None:
             def replay(k):
                 graph = self._graph(key)  # looked up each time: a grown list clears the graphs
@@ -463,8 +464,29 @@ class Simulation:
             return False  # one block per system: a large system would leave the GPU idle
         return self.config.system_blocks is True or self.device.is_cpu
 
-    def _block_steps(self, k, key):
-        """k Heun steps of every system in one launch (blocks.py); no rebuild."""
+    def _block_run(self, n, key):
+        """n Heun steps of every system as system blocks. Each launch runs
+        every system up to its own list expiry or its last step (blocks.py);
+        the list is then rebuilt and each system goes on from where it
+        stopped. Nothing is undone, and a batch's systems never wait for each
+        other's lists."""
+        self._steps_left.fill_(n)
+        left, expired = n, None
+        while True:
+            fresh = self._refresh_list(expired)
+            chunk = int(min(left, MAX_CHUNK_SELF_STOPPING))
+            self._block_steps(chunk, key, fresh)
+            left = int(self._steps_left.numpy().max())
+            if left == 0:
+                return
+            # a system stopped short of the chunk's end only at an expiry; at
+            # the chunk's end, the device's flag says whether the list expired
+            expired = None if chunk == MAX_CHUNK_SELF_STOPPING else True
+
+    def _block_steps(self, k, key, fresh):
+        """Up to k Heun steps of every system in one launch (blocks.py), each
+        system up to its own expiry; no rebuild. ``fresh``: the list was just
+        built (every system can then make a step)."""
         _, time_step, _, wanted = key
         nl, dt = self.neighbour_list, self.dtype
         if self._positions_predicted is None:
@@ -475,44 +497,38 @@ class Simulation:
         wp.launch_tiled(
             block_step_kernel(dt, self.law), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
                                                                                             self.device),
-            inputs=[int(k), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
+            inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
                     nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
                     self.shear_rate64, nl.strain_at_build, self.n_per_system, dt(nl.reach), dt(nl.trigger),
                     want_stress, want_energy, self.slots],
             outputs=[self.positions, self.strain, self.offset64, self.offset, nl.displacement,
                      self._positions_predicted, self.contact_number, self.force, self.velocity_start,
                      self.nonaffine_start, self.nonaffine, self.velocity, self._pair_sums, self._diss_sums,
-                     nl.rebuild, self._expired_at, self._system_expired],
+                     nl.rebuild, self._expired_at, self._system_expired, self._steps_left,
+                     self.every_partner_steps],
             device=self.device)
         self.launch_counts["heun_system_blocks"] += 1
 
-    def _chunked_steps(self, n, key, replay, stops_itself=False):
+    def _chunked_steps(self, n, key, replay):
         """n steps in chunks, each chunk run by ``replay(k)`` (k replays of a
-        captured graph of one step, or one launch of system blocks).
+        captured graph of one step).
 
         A chunk holds no list rebuild. Each chunk starts from a fresh or still
         valid list; its steps record on the device the first step at which
         the list expired (``expired_at``). A clean chunk is kept. Otherwise
         the chunk is undone, replayed (deterministically) up to its last sound
         step, the list rebuilt, and the run goes on from there.
-
-        ``stops_itself``: the chunk ends by itself after its last sound step
-        (system blocks of a single system): nothing to undo or replay, and the
-        chunks can be long.
         """
         remaining = n
         expired = None  # known on the host after a chunk (no flag to read then), else None
         while remaining > 0:
             if self._refresh_list(expired):
                 self._list_age = 0
-            if stops_itself:
-                chunk = int(min(remaining, MAX_CHUNK_SELF_STOPPING))
-            else:
-                # aim the chunk at the list's expected remaining life, so that
-                # few chunks overrun it (an overrun costs the steps past expiry)
-                chunk = int(min(remaining, MAX_CHUNK, max(4, 0.8 * self._lifetime - self._list_age)))
-                for dst, src in zip(self._backup, self._state_arrays()):
-                    wp.copy(dst, src)
+            # aim the chunk at the list's expected remaining life, so that
+            # few chunks overrun it (an overrun costs the steps past expiry)
+            chunk = int(min(remaining, MAX_CHUNK, max(4, 0.8 * self._lifetime - self._list_age)))
+            for dst, src in zip(self._backup, self._state_arrays()):
+                wp.copy(dst, src)
             self._expired_at.fill_(_NEVER)
             self._chunk_step.zero_()
             replay(chunk)
@@ -525,11 +541,10 @@ class Simulation:
                 continue
             expired = True
             sound = code // 2 - 1 + code % 2
-            if not stops_itself:
-                for dst, src in zip(self._state_arrays(), self._backup):
-                    wp.copy(dst, src)
-                if sound:
-                    replay(sound)
+            for dst, src in zip(self._state_arrays(), self._backup):
+                wp.copy(dst, src)
+            if sound:
+                replay(sound)
             remaining -= sound
             self._lifetime = 0.5 * self._lifetime + 0.5 * max(1.0, self._list_age + sound)
             # the device's rebuild flag is already up: the expiry raised it
