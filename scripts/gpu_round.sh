@@ -34,5 +34,7 @@ if [ -n "${KERNELS:-}" ]; then
   timeout 60 python3 scripts/kernel_times.py --device cuda:0 --sizes $KERNELS --steps 40 > "$OUT/kernels.log" 2>&1
   grep -E "^N =|forces|contacts|dissipative|blocks" "$OUT/kernels.log"
 fi
-[ -d tmp_old/base ] && ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout 70 $BENCH --sizes $SIZES --batches $BATCHES \
-    --json "$OUT/bench_cuda_base.json" > "$OUT/base.log" 2>&1; tail -5 "$OUT/base.log" )
+# an earlier engine, with BASE_FLAGS (e.g. --blocks) and BASE_SIZES / BASE_BATCHES
+[ -d tmp_old/base ] && ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout 90 $BENCH \
+    --sizes ${BASE_SIZES:-$SIZES} --batches ${BASE_BATCHES:-$BATCHES} ${BASE_FLAGS:-} \
+    --json "$OUT/bench_cuda_base.json" > "$OUT/base.log" 2>&1; echo "== base ${BASE_FLAGS:-}"; grep -E "^cuda" "$OUT/base.log" | head -8 )
