@@ -1,0 +1,75 @@
+"""Compile every CUDA kernel variant of the engine for a GPU architecture,
+without a GPU (Warp's NVRTC runs on any machine): catches CUDA-only compile
+errors before a GPU is at hand.
+
+    python scripts/compile_cuda.py [--arch 90] [--out /tmp/warpfoam_cubins]
+"""
+
+import argparse
+import glob
+import os
+import tempfile
+
+import warp as wp
+
+from warpfoam.blocks import block_step_kernel
+from warpfoam.box import _advance_kernel
+from warpfoam.dynamics import dynamics_kernels
+from warpfoam.forces import PARTNER_LANES, SUM_BLOCK, count_kernel, force_kernel
+from warpfoam.laws import contact_law
+from warpfoam.neighbours import neighbour_kernels
+from warpfoam.observables import observable_kernels
+from warpfoam.ordering import _kernels as ordering_kernels
+
+#: module -> block sizes it is launched with (256 is Warp's default)
+BLOCK_DIMS = {
+    "warpfoam.forces": (256, PARTNER_LANES),
+    "warpfoam.observables": (256, PARTNER_LANES),
+    "warpfoam.blocks": (32, 128, 256),
+    "warpfoam.dynamics": (256,),
+    "warpfoam.neighbours": (256,),
+    "warpfoam.box": (256,),
+    "warpfoam.ordering": (256,),
+}
+
+
+def build_all_variants():
+    for law in ("approximate", "harmonic"):
+        law = contact_law(law)
+        for dtype in (wp.float32, wp.float64):
+            for lanes, sum_block in ((1, 0), (1, SUM_BLOCK), (PARTNER_LANES, 0)):
+                force_kernel(dtype, law, lanes, sum_block)
+                count_kernel(dtype, law, lanes)
+                observable_kernels(dtype, lanes, sum_block)
+            block_step_kernel(dtype, law)
+    for dtype in (wp.float32, wp.float64):
+        dynamics_kernels(dtype)
+        neighbour_kernels(dtype)
+        _advance_kernel(dtype)
+        ordering_kernels(dtype)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--arch", type=int, default=90)
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--modules", nargs="*", default=list(BLOCK_DIMS))
+    args = parser.parse_args(argv)
+    wp.config.quiet = True
+    wp.init()
+    build_all_variants()
+    out = args.out or tempfile.mkdtemp(prefix="warpfoam_cubins_")
+    for name in args.modules:
+        module = wp.get_module(name)
+        for block_dim in BLOCK_DIMS[name]:
+            module.options["block_dim"] = block_dim
+            target = os.path.join(out, f"{name}_{block_dim}")
+            wp.compile_aot_module(module, arch=args.arch, module_dir=target, use_ptx=False)
+            cubins = glob.glob(os.path.join(target, "*.cubin"))
+            print(f"{name:<22} block {block_dim:4d}: {len(module.kernels)} kernels (every variant) compiled for sm_{args.arch} "
+                  f"({', '.join(os.path.basename(c) for c in cubins)})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,52 @@
+"""Device time of each kernel and memory operation of the benchmark's step,
+from CUDA events (``wp.timing_begin``), next to the wall time per step.
+
+    python scripts/kernel_times.py --device cuda:0 --sizes 256 87808 702464
+
+Kernels are launched one by one (no graphs) so that each is timed on its own;
+the sum of their device times against the wall time says how much of a step
+is launch latency and host work.
+"""
+
+import argparse
+import collections
+import time
+
+import warp as wp
+
+from warpfoam import benchmark
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--sizes", nargs="+", type=int, default=[256, 87808])
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=50)
+    args = parser.parse_args()
+    benchmark.VARIANT["graph"] = False
+    for n in args.sizes:
+        sim, wanted = benchmark._prepared(n, args.batch, args.device, relax_steps=3000)
+        builds = sim.neighbour_list.builds
+        wp.synchronize_device(sim.device)
+        t0 = time.perf_counter()
+        sim.step(args.steps, reduce=wanted)
+        wp.synchronize_device(sim.device)
+        wall = (time.perf_counter() - t0) / args.steps * 1e6
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+        sim.step(args.steps, reduce=wanted)
+        results = wp.timing_end()
+        per = collections.defaultdict(lambda: [0.0, 0])
+        for r in results:
+            name = r.name.split("__")[-1] if "__" in r.name else r.name
+            per[name][0] += r.elapsed
+            per[name][1] += 1
+        total = sum(v[0] for v in per.values()) * 1e3 / args.steps
+        print(f"N = {n} x B = {args.batch}: wall {wall:.1f} us/step (eager), device {total:.1f} us/step, "
+              f"{sim.neighbour_list.builds - builds} list builds in {2 * args.steps} steps")
+        for name, (ms, count) in sorted(per.items(), key=lambda kv: -kv[1][0]):
+            print(f"  {name:<40} {ms * 1e3 / args.steps:9.2f} us/step  {count / args.steps:5.2f} calls/step")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,14 @@
+"""warpfoam: the 3D bubble-dynamics model of sheared wet foams in NVIDIA Warp."""
+
+__version__ = "0.1.0"
+
+from .construction import MONODISPERSE, NARROW, WIDE, SizeDistribution, fcc_system  # noqa: E402
+from .laws import ApproximateLaw, HarmonicLaw  # noqa: E402
+from .observables import ObservableSet  # noqa: E402
+from .protocols import equilibrate, shear  # noqa: E402
+from .simulation import EngineConfig, Simulation, SystemSpec  # noqa: E402
+
+__all__ = [
+    "ApproximateLaw", "EngineConfig", "HarmonicLaw", "MONODISPERSE", "NARROW", "ObservableSet", "Simulation",
+    "SizeDistribution", "SystemSpec", "WIDE", "equilibrate", "fcc_system", "shear",
+]

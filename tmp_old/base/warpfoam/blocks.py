@@ -1,0 +1,198 @@
+"""Many Heun steps of small systems in one launch: a block of threads per system.
+
+A system of a few hundred bubbles gives a GPU too little work per kernel: a
+step of separate kernels, even replayed from a CUDA graph, costs the latency
+of some ten launches and of the dependent loads in each. Here one block of
+threads owns one system and runs whole steps, ``steps`` of them per launch,
+with a block barrier between the phases of a step:
+
+    contacts at r → forces, w0, v0 (+ contact stress, energy)
+    → dissipative stress; predicted r* = r + v0 Δt
+    → contacts at r* → forces at r*, corrected r' → the box advanced to t + Δt
+
+Each bubble's arithmetic is the same ``@wp.func`` as in the per-step kernels
+(forces.py, observables.py, dynamics.py), in the same order, so a run gives
+the same trajectory bit for bit on the CPU (where a block is one thread that
+loops over its system's bubbles) and to round-off on a GPU. A batch of B
+systems is B blocks of one launch.
+
+The Verlet list is never rebuilt inside a launch: the launch records the
+first expiry with the codes of ``dynamics.mark_expired`` (2m at the
+predicted point of step m, 2m + 1 at its end, steps counted from 1), each
+system stops at its own first expiry, and the caller undoes the chunk and
+replays it up to its last sound step, as for graph chunks (simulation.py).
+
+Only what a step of the benchmark needs is here: the Heun integrator and the
+stress and energy sums; anything else runs on the per-step kernels.
+"""
+
+
+import functools
+
+import warp as wp
+
+from .box import box_funcs, strain_offset
+from .device import vec3_type
+from .dynamics import dynamics_funcs
+from .forces import neighbour_funcs, sum_funcs
+from .observables import dissipative_funcs
+
+# no adjoints are needed: skipping them halves compile time
+wp.set_module_options({"enable_backward": False})
+
+#: most threads a system's block gets (bubbles beyond take turns)
+BLOCK_THREADS_MAX = 256
+
+
+@wp.func_native("WP_TILE_SYNC();")
+def block_sync():
+    """Barrier of the block: every thread's writes before it are seen by all
+    after it (__syncthreads on CUDA; nothing to do for a one-thread CPU block)."""
+    ...
+
+
+def block_threads(n_per_system: int, device) -> int:
+    """Threads of a system's block: the system rounded up to whole warps, at
+    most ``BLOCK_THREADS_MAX`` (a CPU block is one thread unless
+    ``wp.config.enable_cpu_blocks`` is set)."""
+    if device.is_cpu and not wp.config.enable_cpu_blocks:
+        return 1
+    return min(BLOCK_THREADS_MAX, -(-n_per_system // 32) * 32)
+
+
+@functools.cache
+def block_step_kernel(dtype, law):
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+    loops = neighbour_funcs(dtype, law)
+    bubble_contacts, bubble_forces, drag_velocity = loops.bubble_contacts, loops.bubble_forces, loops.drag_velocity
+    settled_contacts = loops.settled_contacts
+    count_here = loops.count_here
+    sums = sum_funcs(dtype)
+    add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
+    bubble_dissipative = dissipative_funcs(dtype)
+    dyn = dynamics_funcs(dtype)
+    list_expired, flag_expiry, heun_corrector = dyn.list_expired, dyn.flag_expiry, dyn.heun_corrector
+
+    @wp.kernel
+    def heun_system_blocks(
+        steps: int,
+        dt: dtype,
+        dt64: wp.float64,
+        drag: dtype,
+        neighbours: wp.array(dtype=wp.int32),
+        neighbour_count: wp.array(dtype=wp.int32),
+        capacity: int,
+        radii: wp.array(dtype=dtype),
+        box_length: wp.array(dtype=dtype),
+        box_length64: wp.array(dtype=wp.float64),
+        shear_rate: wp.array(dtype=dtype),
+        shear_rate64: wp.array(dtype=wp.float64),
+        strain_at_build: wp.array(dtype=wp.float64),
+        n_per_system: int,
+        reach: dtype,
+        trigger: dtype,
+        want_stress: int,
+        want_energy: int,
+        slots: int,
+        positions: wp.array(dtype=vec3),
+        strain: wp.array(dtype=wp.float64),
+        offset64: wp.array(dtype=wp.float64),
+        offset: wp.array(dtype=dtype),
+        displacement: wp.array(dtype=vec3),
+        positions_predicted: wp.array(dtype=vec3),
+        contact_number: wp.array(dtype=wp.int32),
+        force: wp.array(dtype=vec3),
+        velocity_start: wp.array(dtype=vec3),
+        nonaffine_start: wp.array(dtype=vec3),
+        nonaffine: wp.array(dtype=vec3),
+        velocity: wp.array(dtype=vec3),
+        pair_sums: wp.array3d(dtype=wp.float64),
+        diss_sums: wp.array3d(dtype=wp.float64),
+        rebuild: wp.array(dtype=wp.int32),
+        expired_at: wp.array(dtype=wp.int32),
+        system_expired: wp.array(dtype=wp.int32),
+    ):
+        b, t = wp.tid()
+        threads = wp.block_dim()
+        first = b * n_per_system
+        last = first + n_per_system
+        L = box_length[b]
+        rate = shear_rate[b]
+        for m in range(steps):
+            # read after a barrier: every thread of the block sees the same flag
+            if system_expired[b] != 0:
+                break
+            off = offset[b]
+            strain_new = strain[b] + shear_rate64[b] * dt64
+            offset64_new = strain_offset(strain_new, box_length64[b])
+            off_new = dtype(offset64_new)
+            since_build = strain_new - strain_at_build[b]
+            if want_stress != 0 or want_energy != 0:
+                for k in range(t, slots * 10, threads):
+                    pair_sums[b, k // 10, k % 10] = wp.float64(0.0)
+            if want_stress != 0:
+                for k in range(t, slots * 9, threads):
+                    diss_sums[b, k // 9, k % 9] = wp.float64(0.0)
+            # contacts at r
+            if wp.static(not count_here):
+                for i in range(first + t, last, threads):
+                    contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity, positions,
+                                                        radii, L, off)
+            block_sync()
+            # forces at r: w0, v0 and the pair sums
+            for i in range(first + t, last, threads):
+                f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity, positions, radii,
+                                                     L, off, contact_number, want_stress, want_energy)
+                n = settled_contacts(i, n, contact_number)
+                w0 = drag_velocity(f, n, drag)
+                nonaffine_start[i] = w0
+                velocity_start[i] = w0 + box.streaming_velocity(positions[i][1], rate)
+                add_pair_sums(pair_sums, b, (i - first) % slots, want_stress, want_energy, stress, energy)
+            block_sync()
+            # dissipative stress at r (needs every w0); the predicted point
+            for i in range(first + t, last, threads):
+                if want_stress != 0:
+                    add_stress_sums(diss_sums, b, (i - first) % slots,
+                                    bubble_dissipative(i, 0, 1, neighbours, neighbour_count, capacity, positions,
+                                                       radii, L, off, rate, nonaffine_start, drag))
+                positions_predicted[i] = box.le_wrap(positions[i] + velocity_start[i] * dt, L, off_new)
+                # the predicted point is evaluated with the same list: check it too
+                if list_expired(displacement[i] + nonaffine_start[i] * dt, since_build, reach, trigger):
+                    flag_expiry(rebuild, expired_at, 2 * (m + 1))
+                    system_expired[b] = 1
+            block_sync()
+            if system_expired[b] != 0:
+                break  # this step is not sound: it will be undone
+            # contacts at r*
+            if wp.static(not count_here):
+                for i in range(first + t, last, threads):
+                    contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity,
+                                                        positions_predicted, radii, L, off_new)
+            # for every law: the flag read above must be read by all threads
+            # before any thread can raise it again at the end of this step
+            block_sync()
+            # forces at r*, and the corrector (it reads r of its own bubble only)
+            for i in range(first + t, last, threads):
+                f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity,
+                                                     positions_predicted, radii, L, off_new, contact_number, 0, 0)
+                n = settled_contacts(i, n, contact_number)
+                w1 = drag_velocity(f, n, drag)
+                force[i] = f
+                nonaffine[i] = w1
+                velocity[i] = w1 + box.streaming_velocity(positions_predicted[i][1], rate)
+                position, d = heun_corrector(positions[i], velocity_start[i], nonaffine_start[i], w1, rate, dt, L,
+                                             off_new, displacement[i])
+                positions[i] = position
+                displacement[i] = d
+                if list_expired(d, since_build, reach, trigger):
+                    flag_expiry(rebuild, expired_at, 2 * (m + 1) + 1)
+                    system_expired[b] = 1
+            block_sync()
+            if t == 0:
+                strain[b] = strain_new
+                offset64[b] = offset64_new
+                offset[b] = off_new
+            block_sync()
+
+    return heun_system_blocks

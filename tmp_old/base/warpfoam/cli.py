@@ -1,0 +1,137 @@
+"""The ``warpfoam`` command: run, info, plot, export."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def _fail(message: str) -> int:
+    print(f"warpfoam: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _h5_file(path):
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    import h5py
+
+    if not h5py.is_hdf5(path):
+        raise ValueError(f"{path}: not an HDF5 file")
+    return path
+
+
+def cmd_run(args) -> int:
+    from .runner import RunError, Runner
+    from .scene import SceneError, load_scene
+
+    try:
+        scene = load_scene(args.scene)
+        runner = Runner(scene, args.out, device=args.device, overwrite=args.overwrite, resume=args.resume,
+                        quiet=args.quiet, profile=args.profile)
+    except (SceneError, RunError) as err:
+        return _fail(str(err))
+    if args.device is not None:
+        from .device import resolve_device
+
+        try:
+            resolve_device(args.device)
+        except ValueError as err:
+            return _fail(f"--device: {err}")
+    try:
+        result = runner.run()
+    except RunError as err:
+        return _fail(str(err))
+    except ValueError as err:  # physical set-up the engine refuses (e.g. a box too small)
+        return _fail(f"{args.scene}: {err}")
+    if not args.quiet:
+        print(f"wrote {result['path']}" + (f" and {result['plot']}" if "plot" in result else ""))
+    if "profile" in result:
+        print(result["profile"])
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .h5md import summary
+
+    try:
+        print(summary(_h5_file(args.file)))
+    except (OSError, ValueError, KeyError) as err:
+        return _fail(str(err))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plot import plot_file
+
+    out = args.output or os.path.splitext(args.file)[0] + ".png"
+    if os.path.exists(out) and not args.overwrite:
+        return _fail(f"{out}: exists; pass --overwrite to replace it")
+    try:
+        plot_file(_h5_file(args.file), out)
+    except (OSError, ValueError, KeyError) as err:
+        return _fail(str(err))
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import export_gsd
+
+    if not args.gsd:
+        return _fail("export: choose a format (--gsd)")
+    out = args.output or os.path.splitext(args.file)[0] + ".gsd"
+    if os.path.exists(out) and not args.overwrite:
+        return _fail(f"{out}: exists; pass --overwrite to replace it")
+    try:
+        n = export_gsd(_h5_file(args.file), out)
+    except (OSError, ValueError, KeyError) as err:
+        return _fail(str(err))
+    print(f"wrote {out} ({n} frames)")
+    return 0
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="warpfoam", description="3D bubble dynamics of sheared wet foams.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a scene file")
+    run.add_argument("scene", help="scene file (TOML)")
+    run.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto (overrides the scene)")
+    run.add_argument("--out", default=".", help="output folder (default: the current one)")
+    run.add_argument("--overwrite", action="store_true", help="replace existing output files")
+    run.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    run.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    run.add_argument("--profile", action="store_true", help="print where the time went")
+    run.set_defaults(func=cmd_run)
+    info = sub.add_parser("info", help="what an H5MD file holds")
+    info.add_argument("file")
+    info.set_defaults(func=cmd_info)
+    plot = sub.add_parser("plot", help="PNG of an H5MD file")
+    plot.add_argument("file")
+    plot.add_argument("-o", "--output", default=None)
+    plot.add_argument("--overwrite", action="store_true")
+    plot.set_defaults(func=cmd_plot)
+    export = sub.add_parser("export", help="convert a trajectory")
+    export.add_argument("file")
+    export.add_argument("--gsd", action="store_true", help="GSD trajectory (OVITO, HOOMD)")
+    export.add_argument("-o", "--output", default=None)
+    export.add_argument("--overwrite", action="store_true")
+    export.set_defaults(func=cmd_export)
+    sub.add_parser("bench", help="time the step (warpfoam bench --help)")
+    return parser
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:  # the benchmark parses its own options
+        from .benchmark import main as bench_main
+
+        return bench_main(argv[1:])
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

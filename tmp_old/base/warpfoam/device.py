@@ -1,0 +1,56 @@
+"""Device and precision selection.
+
+Every public entry point takes ``device=`` ("cpu", "cuda", "cuda:N" or
+"auto"/None) and ``precision=`` ("float32" or "float64"); nothing in warpfoam
+names a device itself.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+PRECISIONS = ("float32", "float64")
+
+
+def init_warp() -> None:
+    """Initialise Warp once; module-load chatter only at the warning level."""
+    if wp.config.log_level < wp.LOG_WARNING:
+        wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+
+
+def resolve_device(device=None) -> wp.Device:
+    """Return the Warp device named by ``device``.
+
+    ``None`` or ``"auto"`` picks the first CUDA device when one is present and
+    the CPU otherwise. Any other name must be one Warp knows.
+    """
+    init_warp()
+    if device is None or device == "auto":
+        return wp.get_device("cuda:0") if wp.is_cuda_available() else wp.get_device("cpu")
+    if isinstance(device, wp.Device):
+        return device
+    if not isinstance(device, str):
+        raise ValueError(f"device must be a string such as 'cpu' or 'cuda:0', got {device!r}")
+    known = [d.alias for d in wp.get_devices()]
+    name = "cuda:0" if device == "cuda" and "cuda:0" in known else device
+    if name not in known:
+        raise ValueError(f"unknown device {device!r}; available devices: {', '.join(known)} (or 'auto')")
+    return wp.get_device(name)
+
+
+def resolve_precision(precision: str):
+    """Return the Warp scalar type for ``precision`` ("float32" or "float64")."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    return wp.float32 if precision == "float32" else wp.float64
+
+
+def vec3_type(dtype):
+    """The 3-vector type of a Warp scalar type."""
+    return wp.types.vector(3, dtype)
+
+
+def mat33_type(dtype):
+    """The 3x3 matrix type of a Warp scalar type."""
+    return wp.types.matrix((3, 3), dtype)

@@ -1,0 +1,410 @@
+"""Contact numbers, pair forces, pair energy and the contact stress.
+
+Two neighbour loops, each a ``@wp.func`` over one bubble's partners (so that
+the per-step kernels here and the one-launch system blocks of blocks.py run
+the very same arithmetic):
+
+* ``bubble_contacts``: n_i = #{j : |r_ij| < R_i + R_j}, needed first when
+  the law depends on contact numbers (law (9));
+* ``bubble_forces``: F_i = Σ_j |F_ij| r̂_ij and, when asked for, the pair
+  energy and the contact stress Σ_j r_ij ⊗ F_ij of bubble i. For a law that
+  needs no contact numbers the same loop also counts them, so contacts are
+  found once per evaluation.
+
+The kernels ``count_contacts`` and ``pair_forces`` wrap them; the latter also
+gives the velocity (3) that follows from F_i (v_i = u(r_i) + F_i/(b n_i),
+kept also as its non-affine part w_i) and adds half of each pair to the
+per-system sums (every pair is then counted once).
+
+The kernels run on blocks of ``partner_lanes`` threads per bubble (launched
+with ``launch_partners``): lane l takes partners l, l + lanes, …, and the
+lanes' parts are summed with a block reduction. On a GPU, 32 lanes turn a
+bubble's chain of dependent loads into one round of parallel ones (a system
+of a few hundred bubbles is latency-bound otherwise); the block sums cost
+more than they save in large systems, which use one thread per bubble, as
+the CPU always does.
+
+r_ij = r_i − r_j by Lees–Edwards minimum image. Per-system sums (energy,
+stress) are accumulated in float64 whatever the compute precision, into S
+partial sums per system (bubble k of a system adds to slot k mod S), so that
+at most N/S bubbles ever contend for one address; the slots are summed when
+the observables are read.
+"""
+
+
+import functools
+from types import SimpleNamespace
+
+import warp as wp
+
+from .box import box_funcs
+from .device import mat33_type, vec3_type
+
+# no adjoints are needed: skipping them halves compile time
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def padded_bubble(thread: int, n_total: int):
+    """(bubble, whether it is real) of a thread of a launch padded to whole
+    blocks: threads past the end compute the last bubble and keep nothing."""
+    return wp.min(thread, n_total - 1), thread < n_total
+
+
+@functools.cache
+def lane_funcs(dtype):
+    """Block sums over the lanes that share a bubble's partners."""
+    vec3 = vec3_type(dtype)
+    mat33 = mat33_type(dtype)
+
+    @wp.func
+    def block_sum_vec3(v: vec3):
+        t = wp.tile_sum(wp.tile(v), axis=1)
+        return vec3(t[0], t[1], t[2])
+
+    @wp.func
+    def block_sum_mat33(m: mat33):
+        t = wp.tile_sum(wp.tile(m), axis=2)
+        out = mat33()
+        for a in range(3):
+            for c in range(3):
+                out[a, c] = t[a, c]
+        return out
+
+    @wp.func
+    def block_sum_mat33d(m: wp.mat33d):
+        t = wp.tile_sum(wp.tile(m), axis=2)
+        out = wp.mat33d()
+        for a in range(3):
+            for c in range(3):
+                out[a, c] = t[a, c]
+        return out
+
+    half = dtype(0.5)
+
+    @wp.func
+    def split_block(thread: int, n_total: int, n_per_system: int, valid: bool, b: int):
+        """(first system of this thread's block, its slot, whether this thread
+        adds to the first system, whether the block reaches a second one)."""
+        size = wp.block_dim()
+        start = thread - thread % size
+        b0 = start // n_per_system
+        end = wp.min(start + size, n_total) - 1
+        return b0, start // size, valid and b == b0, end // n_per_system != b0
+
+    @wp.func
+    def add_block_sums(sums: wp.array3d(dtype=wp.float64), thread: int, n_total: int, n_per_system: int,
+                       slots: int, valid: bool, b: int, want_stress: int, want_energy: int, stress: mat33,
+                       energy: dtype, energy_index: int):
+        """Half of each thread's pair sums, reduced over the block first: one
+        atomic per entry per block instead of one per bubble. A block holds
+        bubbles of at most two systems (n_per_system >= block size). The
+        block sums run in float64, as every per-system sum does."""
+        b0, block, first, straddles = split_block(thread, n_total, n_per_system, valid, b)
+        second = valid and not first
+        slot = block % slots
+        if want_stress != 0:
+            stress64 = wp.mat33d()
+            for a in range(3):
+                for c in range(3):
+                    stress64[a, c] = wp.float64(half * stress[a, c])
+            s0 = block_sum_mat33d(wp.where(first, stress64, wp.mat33d()))
+            s1 = block_sum_mat33d(wp.where(second, stress64, wp.mat33d()))
+            if thread % wp.block_dim() == 0:
+                for a in range(3):
+                    for c in range(3):
+                        wp.atomic_add(sums, b0, slot, 3 * a + c, s0[a, c])
+                        if straddles:
+                            wp.atomic_add(sums, b0 + 1, slot, 3 * a + c, s1[a, c])
+        if want_energy != 0:
+            energy64 = wp.float64(half * energy)
+            e0 = wp.tile_sum(wp.tile(wp.where(first, energy64, wp.float64(0.0))))[0]
+            e1 = wp.tile_sum(wp.tile(wp.where(second, energy64, wp.float64(0.0))))[0]
+            if thread % wp.block_dim() == 0:
+                wp.atomic_add(sums, b0, slot, energy_index, e0)
+                if straddles:
+                    wp.atomic_add(sums, b0 + 1, slot, energy_index, e1)
+
+    return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33,
+                           add_block_sums=add_block_sums)
+
+
+@functools.cache
+def neighbour_funcs(dtype, law):
+    """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
+
+    Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
+    (all of them for lane 0 of 1)."""
+    vec3 = vec3_type(dtype)
+    mat33 = mat33_type(dtype)
+    box = box_funcs(dtype)
+    pair = law.wp_pair(dtype)
+    bubble = law.wp_bubble(dtype)
+    count_here = not law.needs_contact_numbers
+    zero = dtype(0.0)
+
+    @wp.func
+    def bubble_contacts(
+        i: int, lane: int, lanes: int,
+        neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
+    ):
+        p = positions[i]
+        radius_i = radii[i]
+        n = int(0)
+        # a one-argument range: the plain loop when lanes = 1
+        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
+            j = neighbours[i * capacity + lane + m * lanes]
+            d = box.le_min_image(p - positions[j], L, off)
+            s = radius_i + radii[j]
+            if wp.dot(d, d) < s * s:
+                n += 1
+        return n
+
+    @wp.func
+    def bubble_forces(
+        i: int, lane: int, lanes: int,
+        neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
+        contact_number: wp.array(dtype=wp.int32), want_stress: int, want_energy: int,
+    ):
+        """(F_i, contacts found, pair energy Σ_j E_ij, Σ_j r_ij ⊗ F_ij) of
+        this lane's partners; contacts are counted only for a law that needs
+        no contact numbers (0 otherwise)."""
+        p = positions[i]
+        radius_i = radii[i]
+        n_i = int(0)
+        if wp.static(not count_here):
+            n_i = contact_number[i]
+        terms_i = bubble(n_i)
+        f_i = vec3(zero, zero, zero)
+        energy = zero
+        stress = mat33()
+        n = int(0)
+        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
+            j = neighbours[i * capacity + lane + m * lanes]
+            d = box.le_min_image(p - positions[j], L, off)
+            s = radius_i + radii[j]
+            dist2 = wp.dot(d, d)
+            if dist2 < s * s:
+                n += 1
+                n_j = int(0)
+                if wp.static(not count_here):
+                    n_j = contact_number[j]
+                dist = wp.sqrt(dist2)
+                xi = (s - dist) / s
+                fe = pair(radius_i, radii[j], terms_i, bubble(n_j), xi)
+                # coincident centres have no direction: no force, energy kept
+                if dist > zero:
+                    f_ij = d * (fe[0] / dist)
+                    f_i += f_ij
+                    if want_stress != 0:
+                        stress += wp.outer(d, f_ij)
+                if want_energy != 0:
+                    energy += fe[1]
+        if wp.static(not count_here):
+            n = 0
+        return f_i, n, energy, stress
+
+    @wp.func
+    def settled_contacts(i: int, found: int, contact_number: wp.array(dtype=wp.int32)):
+        """n_i after a force loop: the contacts it found, stored, for a law
+        that counts in that loop; the count pass's otherwise."""
+        if wp.static(count_here):
+            contact_number[i] = found
+            return found
+        return contact_number[i]
+
+    @wp.func
+    def drag_velocity(f: vec3, n: int, drag: dtype):
+        """The non-affine velocity w = F / (b n) of (3); zero without contacts."""
+        w = vec3(zero, zero, zero)
+        if n > 0:
+            w = f / (drag * dtype(n))
+        return w
+
+    return SimpleNamespace(bubble_contacts=bubble_contacts, bubble_forces=bubble_forces,
+                           settled_contacts=settled_contacts,
+                           drag_velocity=drag_velocity, count_here=count_here)
+
+
+@functools.cache
+def count_kernel(dtype, law, lanes=1):
+    """``count_contacts`` for ``lanes`` threads per bubble."""
+    vec3 = vec3_type(dtype)
+    loops = neighbour_funcs(dtype, law)
+
+    @wp.kernel
+    def count_contacts(
+        neighbours: wp.array(dtype=wp.int32),
+        neighbour_count: wp.array(dtype=wp.int32),
+        capacity: int,
+        positions: wp.array(dtype=vec3),
+        radii: wp.array(dtype=dtype),
+        box_length: wp.array(dtype=dtype),
+        offset: wp.array(dtype=dtype),
+        n_per_system: int,
+        contact_number: wp.array(dtype=wp.int32),
+    ):
+        # bubble i, and this thread's lane of its block
+        i, lane = int(0), int(0)
+        if wp.static(lanes > 1):
+            i, lane = wp.tid()
+        else:
+            i = wp.tid()
+        b = i // n_per_system
+        n = loops.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
+                                  box_length[b], offset[b])
+        if wp.static(lanes > 1):
+            n = wp.tile_sum(wp.tile(n))[0]
+        if lane == 0:
+            contact_number[i] = n
+
+    return count_contacts
+
+
+@functools.cache
+def force_kernel(dtype, law, lanes=1, sum_block=0):
+    """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
+    threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
+    lane) reduces the per-system sums over blocks of that many bubbles."""
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+    loops = neighbour_funcs(dtype, law)
+    count_here = loops.count_here
+    add_pair_sums = sum_funcs(dtype).add_pair_sums
+    # tile functions only where they are used: a module without tiles stays lean on the CPU
+    lanes_of = (lane_funcs(dtype) if lanes > 1 or sum_block > 0 else
+                SimpleNamespace(block_sum_vec3=None, block_sum_mat33=None, add_block_sums=None))
+    block_sum_vec3, block_sum_mat33, add_block_sums = (
+        lanes_of.block_sum_vec3, lanes_of.block_sum_mat33, lanes_of.add_block_sums)
+
+    @wp.kernel
+    def pair_forces(
+        neighbours: wp.array(dtype=wp.int32),
+        neighbour_count: wp.array(dtype=wp.int32),
+        capacity: int,
+        positions: wp.array(dtype=vec3),
+        radii: wp.array(dtype=dtype),
+        box_length: wp.array(dtype=dtype),
+        offset: wp.array(dtype=dtype),
+        n_per_system: int,
+        shear_rate: wp.array(dtype=dtype),
+        drag: dtype,
+        want_stress: int,
+        want_energy: int,
+        slots: int,
+        contact_number: wp.array(dtype=wp.int32),
+        force: wp.array(dtype=vec3),
+        nonaffine: wp.array(dtype=vec3),
+        velocity: wp.array(dtype=vec3),
+        pair_sums: wp.array3d(dtype=wp.float64),
+    ):
+        i, lane = int(0), int(0)
+        if wp.static(lanes > 1):
+            i, lane = wp.tid()
+        else:
+            i = wp.tid()
+        thread, n_total = i, force.shape[0]
+        valid = True
+        if wp.static(sum_block > 0):
+            i, valid = padded_bubble(thread, n_total)
+        b = i // n_per_system
+        f_i, n, energy, stress = loops.bubble_forces(
+            i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii, box_length[b], offset[b],
+            contact_number, want_stress, want_energy)
+        # the lanes of a block share one bubble's partners: sum their parts
+        if wp.static(lanes > 1):
+            f_i = block_sum_vec3(f_i)
+            if wp.static(count_here):
+                n = wp.tile_sum(wp.tile(n))[0]
+            if want_stress != 0:
+                stress = block_sum_mat33(stress)
+            if want_energy != 0:
+                energy = wp.tile_sum(wp.tile(energy))[0]
+        if lane == 0 and valid:
+            force[i] = f_i
+            n = loops.settled_contacts(i, n, contact_number)
+            # velocity (3) with mean-field drag, in the same pass: it needs only F_i and n_i
+            w = loops.drag_velocity(f_i, n, drag)
+            nonaffine[i] = w
+            velocity[i] = w + box.streaming_velocity(positions[i][1], shear_rate[b])
+            if wp.static(sum_block == 0):
+                add_pair_sums(pair_sums, b, (i - b * n_per_system) % slots, want_stress, want_energy, stress,
+                              energy)
+        if wp.static(sum_block > 0):
+            add_block_sums(pair_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, want_energy,
+                           stress, energy, 9)
+
+    return pair_forces
+
+
+@functools.cache
+def sum_funcs(dtype):
+    mat33 = mat33_type(dtype)
+    half = dtype(0.5)
+
+    @wp.func
+    def add_pair_sums(pair_sums: wp.array3d(dtype=wp.float64), b: int, slot: int, want_stress: int,
+                      want_energy: int, stress: mat33, energy: dtype):
+        # each bubble adds half of each of its pairs, into one of `slots`
+        # partial sums per system (few bubbles share an address: few collisions)
+        if want_stress != 0:
+            for a in range(3):
+                for c in range(3):
+                    wp.atomic_add(pair_sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
+        if want_energy != 0:
+            wp.atomic_add(pair_sums, b, slot, 9, wp.float64(half * energy))
+
+    @wp.func
+    def add_stress_sums(sums: wp.array3d(dtype=wp.float64), b: int, slot: int, stress: mat33):
+        for a in range(3):
+            for c in range(3):
+                wp.atomic_add(sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
+
+    return SimpleNamespace(add_pair_sums=add_pair_sums, add_stress_sums=add_stress_sums)
+
+
+#: threads per bubble in the neighbour loops of small systems on CUDA devices (one warp)
+PARTNER_LANES = 32
+#: "auto" shares partners among lanes up to this many bubbles in all (measured
+#: on an H100: 32 lanes win below ~10^4 bubbles and lose 3x at 7·10^5)
+PARTNER_LANES_AUTO_MAX = 12_000
+
+
+def partner_lanes(device, n_total, lanes="auto") -> int:
+    """Threads per bubble for the neighbour loops: "auto" gives 32 on a GPU
+    for up to 12 000 bubbles in all, else 1. A CPU block is one thread unless
+    ``wp.config.enable_cpu_blocks`` is set, so there any request gives 1."""
+    if device.is_cpu and not wp.config.enable_cpu_blocks:
+        return 1
+    if lanes == "auto":
+        return PARTNER_LANES if device.is_cuda and n_total <= PARTNER_LANES_AUTO_MAX else 1
+    return int(lanes)
+
+
+#: bubbles per block of the per-system sums of large systems on CUDA devices
+SUM_BLOCK = 256
+
+
+def sum_block_size(device, lanes, n_per_system) -> int:
+    """Bubbles whose pair sums are reduced in one block before the atomics:
+    256 for one lane per bubble on a GPU (or with CPU blocks) in systems of at
+    least 256 bubbles (a block then spans at most two systems), else 0 (each
+    bubble adds its own)."""
+    if lanes > 1 or n_per_system < SUM_BLOCK or (device.is_cpu and not wp.config.enable_cpu_blocks):
+        return 0
+    return SUM_BLOCK
+
+
+def launch_partners(kernel, n_bubbles, lanes, inputs, outputs, device, sum_block=0):
+    """Launch a neighbour loop compiled for ``lanes`` and ``sum_block``:
+    ``lanes`` threads per bubble, or one thread per bubble (in whole blocks of
+    ``sum_block`` threads when that is > 0)."""
+    if lanes > 1:
+        wp.launch_tiled(kernel, dim=[n_bubbles], inputs=inputs, outputs=outputs, block_dim=lanes, device=device)
+    elif sum_block > 0:
+        padded = -(-n_bubbles // sum_block) * sum_block
+        wp.launch(kernel, dim=padded, inputs=inputs, outputs=outputs, block_dim=sum_block, device=device)
+    else:
+        wp.launch(kernel, dim=n_bubbles, inputs=inputs, outputs=outputs, device=device)

@@ -1,0 +1,228 @@
+"""Neighbour lists from ``wp.HashGrid``, periodic and Lees–Edwards aware.
+
+Scheme (argued here once):
+
+* The grid stores *scaled* coordinates s = r / L ∈ [0, 1)³ with a cell width
+  of exactly 1/dims. Warp wraps cell indices modulo the grid's dimensions,
+  so in scaled space the box is always an exact multiple of the cell width
+  and x and z periodicity comes from the grid itself. Scaling also lets
+  systems of different L (a sweep over φ) share one grid: each bubble's
+  system is its group (grouped grids, Warp ≥ 1.16), and a query visits
+  only its own system's points.
+* In y the periodic image is sheared, so a plain query near y = 0 would look
+  at the wrong x under the box above. A bubble within reach of a y face is
+  queried again at its own Lees–Edwards image, r_i ± (Δ, L, 0). Each query
+  filters candidates by the distance with x and z wrapped and y left as is,
+  so a query only accepts partners at its own image level and no pair is
+  found twice (L > 2 × reach makes the image of a pair unique).
+* A query returns every point of the overlapped cells, unfiltered: the
+  distance test is ours. Warp caps traversal at one pass over each axis, so
+  small grids (dims < 3) visit no cell twice.
+* The list is a full list (i sees j and j sees i), each bubble's partners
+  sorted by index: per-bubble sums then need no atomics and come out in one
+  fixed order, so a run is reproducible bit for bit on the CPU, and a system
+  gives the same numbers alone or in a batch.
+
+Coordinates handed to ``build`` must lie in [0, L)³ (the integrators keep
+them there).
+"""
+
+
+import functools
+import math
+
+import numpy as np
+import warp as wp
+
+from .box import box_funcs
+from .device import vec3_type
+
+# no adjoints are needed: skipping them halves compile time
+wp.set_module_options({"enable_backward": False})
+
+#: relative and absolute padding of a query beyond the reach, so that
+#: rounding in the scaled coordinates can never drop a true partner
+QUERY_PADDING = (1e-4, 1e-6)
+
+
+@functools.cache
+def neighbour_kernels(dtype):
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+    pad_rel, pad_abs = dtype(1.0 + QUERY_PADDING[0]), dtype(QUERY_PADDING[1])
+    zero = dtype(0.0)
+
+    @wp.kernel
+    def scale_positions(
+        positions: wp.array(dtype=vec3),
+        box_length: wp.array(dtype=dtype),
+        n_per_system: int,
+        scaled: wp.array(dtype=vec3),
+    ):
+        i = wp.tid()
+        scaled[i] = positions[i] / box_length[i // n_per_system]
+
+    @wp.kernel
+    def build_list(
+        grid: wp.uint64,
+        positions: wp.array(dtype=vec3),
+        radii: wp.array(dtype=dtype),
+        box_length: wp.array(dtype=dtype),
+        offset: wp.array(dtype=dtype),
+        n_per_system: int,
+        radius_max: dtype,
+        skin: dtype,
+        capacity: int,
+        neighbours: wp.array(dtype=wp.int32),
+        neighbour_count: wp.array(dtype=wp.int32),
+        overflow: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        b = i // n_per_system
+        L = box_length[b]
+        off = offset[b]
+        p = positions[i]
+        radius_i = radii[i]
+        reach = radius_i + radius_max + skin
+        query_radius = (reach / L) * pad_rel + pad_abs
+        count = int(0)
+        for image in range(-1, 2):
+            level = dtype(image)
+            wanted = image == 0
+            if image == 1 and p[1] < reach:
+                wanted = True
+            if image == -1 and p[1] > L - reach:
+                wanted = True
+            if wanted:
+                q = p + vec3(level * off, level * L, zero)
+                query = wp.hash_grid_query(grid, q / L, query_radius, b)
+                j = int(0)
+                while wp.hash_grid_query_next(query, j):
+                    if j != i:
+                        d = box.periodic_xz(q - positions[j], L)
+                        cut = radius_i + radii[j] + skin
+                        if wp.dot(d, d) < cut * cut:
+                            if count < capacity:
+                                neighbours[i * capacity + count] = j
+                            count += 1
+        stored = wp.min(count, capacity)
+        # canonical order (ascending j): sums over partners then come out the
+        # same whatever the grid's layout, the batch or the device's threads
+        base = i * capacity
+        for a in range(1, stored):
+            key = neighbours[base + a]
+            c = a - 1
+            while c >= 0 and neighbours[base + c] > key:
+                neighbours[base + c + 1] = neighbours[base + c]
+                c -= 1
+            neighbours[base + c + 1] = key
+        neighbour_count[i] = stored
+        if count > capacity:
+            wp.atomic_max(overflow, 0, count)
+
+    @wp.kernel
+    def reset_tracking(
+        strain: wp.array(dtype=wp.float64),
+        n_systems: int,
+        displacement: wp.array(dtype=vec3),
+        strain_at_build: wp.array(dtype=wp.float64),
+        rebuild: wp.array(dtype=wp.int32),
+        build_count: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        displacement[i] = vec3(zero, zero, zero)
+        if i < n_systems:
+            strain_at_build[i] = strain[i]
+        if i == 0:
+            rebuild[0] = 0
+            build_count[0] = build_count[0] + 1  # counted on the device: graphs replay builds too
+
+    return scale_positions, build_list, reset_tracking
+
+
+def grid_dimension(box_lengths, reach_max: float) -> int:
+    """Cells per axis: the largest count whose width (in scaled units) still
+    covers the longest reach in the smallest box."""
+    return max(1, int(math.floor(float(np.min(box_lengths)) / (reach_max * (1.0 + 2 * QUERY_PADDING[0])))))
+
+
+#: a list is declared expired when the worst-case closing of a left-out pair
+#: reaches this fraction of the skin (margin for the Heun predictor's point)
+SKIN_TRIGGER = 0.9
+
+
+class NeighbourList:
+    """A full Verlet list of B systems of N bubbles.
+
+    Partners are listed up to R_i + R_j + skin. The integrators accumulate
+    each bubble's non-affine displacement since the build and raise
+    ``rebuild`` when a pair left out could have come into contact (see
+    ``dynamics.list_expired``); the list is then rebuilt before the next
+    evaluation. With skin = 0 it is rebuilt at every evaluation.
+
+    Attributes:
+        neighbours: int32 (B·N·capacity,), partners of bubble i at
+            ``[i·capacity, i·capacity + neighbour_count[i])``.
+        neighbour_count: int32 (B·N,).
+        capacity: partners stored per bubble; grows (with a rebuild) when a
+            build overflows it.
+    """
+
+    def __init__(self, *, n_systems, n_per_system, dtype, device, box_lengths, radius_max, skin, capacity=32):
+        self.n_systems = n_systems
+        self.n_per_system = n_per_system
+        self.n_total = n_systems * n_per_system
+        self.dtype = dtype
+        self.device = device
+        self.radius_max = float(radius_max)
+        self.skin = float(skin)
+        self.capacity = int(capacity)
+        self.dims = grid_dimension(box_lengths, 2.0 * self.radius_max + self.skin)
+        self.grid = wp.HashGrid(self.dims, self.dims, self.dims, device=device, dtype=dtype)
+        self.grid.reserve(self.n_total, with_groups=True)
+        self.scaled = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
+        groups = np.repeat(np.arange(n_systems, dtype=np.int32), n_per_system)
+        self.groups = wp.array(groups, dtype=wp.int32, device=device)
+        self.neighbour_count = wp.zeros(self.n_total, dtype=wp.int32, device=device)
+        self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
+        self.neighbours = wp.zeros(self.n_total * self.capacity, dtype=wp.int32, device=device)
+        self.build_count = wp.zeros(1, dtype=wp.int32, device=device)
+        self.displacement = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
+        self.strain_at_build = wp.zeros(n_systems, dtype=wp.float64, device=device)
+        self.rebuild = wp.ones(1, dtype=wp.int32, device=device)
+        # reach of a pair that can touch, and the closing that expires the list
+        self.reach = 2.0 * self.radius_max + self.skin
+        self.trigger = SKIN_TRIGGER * self.skin
+
+    def launch_build(self, positions, radii, box_length, offset, strain):
+        """Launch a rebuild (no host synchronisation; safe inside a graph)."""
+        scale, build, reset = neighbour_kernels(self.dtype)
+        wp.launch(scale, dim=self.n_total, inputs=[positions, box_length, self.n_per_system],
+                  outputs=[self.scaled], device=self.device)
+        self.grid.build(self.scaled, 1.0 / self.dims, groups=self.groups)
+        wp.launch(build, dim=self.n_total,
+                  inputs=[self.grid.id, positions, radii, box_length, offset, self.n_per_system,
+                          self.dtype(self.radius_max), self.dtype(self.skin), self.capacity],
+                  outputs=[self.neighbours, self.neighbour_count, self.overflow], device=self.device)
+        wp.launch(reset, dim=self.n_total, inputs=[strain, self.n_systems],
+                  outputs=[self.displacement, self.strain_at_build, self.rebuild, self.build_count],
+                  device=self.device)
+
+    @property
+    def builds(self) -> int:
+        """Builds so far, on every path (host sync)."""
+        return int(self.build_count.numpy()[0])
+
+    def build(self, positions, radii, box_length, offset, strain):
+        """Rebuild, growing the capacity and building again if it overflowed."""
+        while True:
+            self.launch_build(positions, radii, box_length, offset, strain)
+            needed = int(self.overflow.numpy()[0])
+            if needed <= self.capacity:
+                return
+            self.grow(needed)
+
+    def grow(self, needed: int):
+        self.capacity = int(math.ceil(needed * 1.25 / 8.0) * 8)
+        self.neighbours = wp.zeros(self.n_total * self.capacity, dtype=wp.int32, device=self.device)
+        self.overflow.zero_()

@@ -1,0 +1,232 @@
+"""Observables, reduced per system on the device.
+
+Stress (12b) with the pressure-tensor sign of the paper, V = L³, each
+contacting pair once:
+
+    τ = (1/V) [ Σ r_ij ⊗ F_ij  +  b Σ r_ij ⊗ (v_j − v_i) ]
+          contact part            dissipative part
+
+with r_ij by Lees–Edwards minimum image and v_j the velocity of the image of
+j in contact (the image above carries +γ̇L in x). Entry τ[a, b] is
+(r_ij)_a (F_ij)_b. The dissipative part is not symmetric; the full tensor is
+kept. Derived quantities and the entry each uses:
+
+* ``shear_stress``  τ_xy = τ[0, 1] (the paper's; < 0 under positive shear),
+* ``viscosity``     η = −τ_xy / γ̇ (13a),
+* ``n1``            τ[0, 0] − τ[1, 1] (13b),  ``n2`` τ[1, 1] − τ[2, 2] (13c),
+* ``pressure``      trace / 3 (osmotic pressure),
+* ``stress_symmetric``  ½(τ + τᵀ).
+
+Also: energy per bubble (pair energy / N), ⟨n⟩, μ2 = ⟨n²⟩ − ⟨n⟩², P(n),
+max_i |F_i| and the dissipation rate Σ_i b n_i |v_i − u(r_i)|².
+"""
+
+
+import dataclasses
+import functools
+
+import numpy as np
+import warp as wp
+
+from .box import box_funcs
+from .device import mat33_type, vec3_type
+from .forces import lane_funcs, padded_bubble, sum_funcs
+
+# no adjoints are needed: skipping them halves compile time
+wp.set_module_options({"enable_backward": False})
+
+#: contact numbers 0 … HISTOGRAM_BINS−1; larger ones land in the last bin
+HISTOGRAM_BINS = 48
+
+#: scalar per-system sums kept in one float64 array (B, len(SUMS))
+SUMS = ("energy", "contacts", "contacts_squared", "dissipation", "max_force", "rattlers")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ObservableSet:
+    """Which observables to reduce. Those switched off cost nothing."""
+
+    stress: bool = True
+    energy: bool = True
+    contacts: bool = True
+    histogram: bool = False
+    max_force: bool = True
+    dissipation: bool = False
+
+    @property
+    def needs_pair_pass(self) -> bool:
+        return self.stress or self.energy
+
+    @property
+    def needs_bubble_pass(self) -> bool:
+        return self.contacts or self.histogram or self.max_force or self.dissipation
+
+
+@functools.cache
+def dissipative_funcs(dtype):
+    vec3 = vec3_type(dtype)
+    mat33 = mat33_type(dtype)
+    box = box_funcs(dtype)
+
+    @wp.func
+    def bubble_dissipative(
+        i: int, lane: int, lanes: int,
+        neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype, rate: dtype,
+        nonaffine: wp.array(dtype=vec3), drag: dtype,
+    ):
+        """Σ_j r_ij ⊗ b (v_j − v_i) over bubble i's contacts (this lane's share)."""
+        p = positions[i]
+        radius_i = radii[i]
+        w_i = nonaffine[i]
+        stress = mat33()
+        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
+            j = neighbours[i * capacity + lane + m * lanes]
+            d = box.le_min_image(p - positions[j], L, off)
+            s = radius_i + radii[j]
+            if wp.dot(d, d) < s * s:
+                relative = box.image_relative_velocity(w_i, nonaffine[j], d, rate)
+                stress += wp.outer(d, relative * drag)
+        return stress
+
+    return bubble_dissipative
+
+
+@functools.cache
+def observable_kernels(dtype, lanes=1, sum_block=0):
+    if lanes > 1 and sum_block > 0:
+        raise ValueError(f"block sums need one lane per bubble, got lanes={lanes}, sum_block={sum_block}")
+    vec3 = vec3_type(dtype)
+    bubble_dissipative = dissipative_funcs(dtype)
+    add_stress_sums = sum_funcs(dtype).add_stress_sums
+    block_sum_mat33 = lane_funcs(dtype).block_sum_mat33 if lanes > 1 else None
+    add_block_sums = lane_funcs(dtype).add_block_sums if sum_block > 0 else None
+    zero = dtype(0.0)
+
+    @wp.kernel
+    def dissipative_stress(
+        neighbours: wp.array(dtype=wp.int32),
+        neighbour_count: wp.array(dtype=wp.int32),
+        capacity: int,
+        positions: wp.array(dtype=vec3),
+        radii: wp.array(dtype=dtype),
+        box_length: wp.array(dtype=dtype),
+        offset: wp.array(dtype=dtype),
+        shear_rate: wp.array(dtype=dtype),
+        nonaffine: wp.array(dtype=vec3),
+        drag: dtype,
+        n_per_system: int,
+        slots: int,
+        diss_sums: wp.array3d(dtype=wp.float64),
+    ):
+        i, lane = int(0), int(0)
+        if wp.static(lanes > 1):
+            i, lane = wp.tid()
+        else:
+            i = wp.tid()
+        thread, n_total = i, nonaffine.shape[0]
+        valid = True
+        if wp.static(sum_block > 0):
+            i, valid = padded_bubble(thread, n_total)  # whole blocks, as in pair_forces
+        b = i // n_per_system
+        stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
+                                    box_length[b], offset[b], shear_rate[b], nonaffine, drag)
+        # lanes share a bubble's partners, as in the force loop (forces.py)
+        if wp.static(lanes > 1):
+            stress = block_sum_mat33(stress)
+        if wp.static(sum_block > 0):
+            add_block_sums(diss_sums, thread, n_total, n_per_system, slots, valid, b, 1, 0, stress, zero, 0)
+        elif lane == 0:
+            add_stress_sums(diss_sums, b, (i - b * n_per_system) % slots, stress)
+
+    @wp.kernel
+    def bubble_sums(
+        contact_number: wp.array(dtype=wp.int32),
+        force: wp.array(dtype=vec3),
+        nonaffine: wp.array(dtype=vec3),
+        drag: dtype,
+        n_per_system: int,
+        want_contacts: int,
+        want_histogram: int,
+        want_max_force: int,
+        want_dissipation: int,
+        slots: int,
+        sums: wp.array3d(dtype=wp.float64),
+        histogram: wp.array3d(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        b = i // n_per_system
+        slot = (i - b * n_per_system) % slots
+        n = contact_number[i]
+        if want_contacts != 0:
+            wp.atomic_add(sums, b, slot, 1, wp.float64(n))
+            wp.atomic_add(sums, b, slot, 2, wp.float64(n * n))
+            if n == 0:
+                wp.atomic_add(sums, b, slot, 5, wp.float64(1.0))
+        if want_histogram != 0:
+            wp.atomic_add(histogram, b, slot, wp.min(n, histogram.shape[2] - 1), 1)
+        if want_max_force != 0:
+            wp.atomic_max(sums, b, slot, 4, wp.float64(wp.length(force[i])))
+        if want_dissipation != 0:
+            w = nonaffine[i]
+            wp.atomic_add(sums, b, slot, 3, wp.float64(drag * dtype(n) * wp.dot(w, w)))
+
+    return dissipative_stress, bubble_sums
+
+
+def combine_slots(pair_sums, diss_sums, sums, histogram) -> dict:
+    """Per-system totals from the slot partial sums (host, float64).
+
+    Any argument may be None (not read off the device); ``sums`` is then
+    taken as zeros of the right shape wherever ``pair_sums`` gives energy."""
+    out = {}
+    pair = pair_sums.sum(axis=1) if pair_sums is not None else None
+    if sums is not None:
+        totals = sums.sum(axis=1)
+        totals[:, 4] = sums[:, :, 4].max(axis=1)  # max |F| is a maximum, not a sum
+    else:
+        totals = np.zeros((pair.shape[0] if pair is not None else 0, len(SUMS)))
+    if pair is not None:
+        totals[:, 0] = pair[:, 9]
+        out["stress_contact"] = pair[:, :9].reshape(-1, 3, 3)
+    if diss_sums is not None:
+        out["stress_dissipative"] = diss_sums.sum(axis=1).reshape(-1, 3, 3)
+    if histogram is not None:
+        out["histogram"] = histogram.sum(axis=1)
+    out["sums"] = totals
+    return out
+
+
+def derive(raw: dict, *, n_per_system: int, box_length: np.ndarray, shear_rate: np.ndarray, wanted: ObservableSet):
+    """Host-side quantities from the raw per-system sums (all float64, (B, …))."""
+    out = {}
+    volume = box_length**3
+    if wanted.stress:
+        contact = raw["stress_contact"] / volume[:, None, None]
+        dissipative = raw["stress_dissipative"] / volume[:, None, None]
+        total = contact + dissipative
+        out["stress_contact"] = contact
+        out["stress_dissipative"] = dissipative
+        out["stress"] = total
+        out["stress_symmetric"] = 0.5 * (total + np.swapaxes(total, -1, -2))
+        out["shear_stress"] = total[:, 0, 1]
+        out["n1"] = total[:, 0, 0] - total[:, 1, 1]
+        out["n2"] = total[:, 1, 1] - total[:, 2, 2]
+        out["pressure"] = np.trace(total, axis1=-2, axis2=-1) / 3.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out["viscosity"] = np.where(shear_rate != 0.0, -total[:, 0, 1] / shear_rate, np.nan)
+    sums = raw["sums"]
+    if wanted.energy:
+        out["energy_per_bubble"] = sums[:, 0] / n_per_system
+    if wanted.contacts:
+        mean = sums[:, 1] / n_per_system
+        out["mean_contacts"] = mean
+        out["contact_variance"] = sums[:, 2] / n_per_system - mean**2
+        out["rattler_fraction"] = sums[:, 5] / n_per_system
+    if wanted.histogram:
+        out["contact_histogram"] = raw["histogram"] / n_per_system
+    if wanted.max_force:
+        out["max_force"] = sums[:, 4]
+    if wanted.dissipation:
+        out["dissipation_rate"] = sums[:, 3]
+    return out

@@ -1,0 +1,397 @@
+"""Scenes: one run described in a TOML file, parsed into frozen dataclasses.
+
+A scene has the sections ``[system]``, ``[law]``, ``[dynamics]``,
+``[record]``, ``[run]`` and an ordered list of ``[[protocol]]`` stages. Every
+key is validated; an unknown key, a wrong type or a value out of range raises
+:class:`SceneError`, whose message names the file, the key and what is
+allowed. See ``docs/scenes.md`` for the full reference and ``scenes/`` for
+examples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from .construction import PRESETS, SizeDistribution, fcc_cells
+
+OBSERVABLE_NAMES = ("stress", "energy", "contacts", "histogram", "max_force", "dissipation")
+DEFAULT_OBSERVABLES = ("stress", "energy", "contacts", "max_force")
+
+
+class SceneError(ValueError):
+    """A scene that cannot be run; ``str()`` is one line: file: key: problem."""
+
+    def __init__(self, source: str, key: str, problem: str):
+        self.source, self.key, self.problem = source, key, problem
+        super().__init__(f"{source}: {key}: {problem}")
+
+
+# --- the sections ---------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SystemSection:
+    n_bubbles: int = 256
+    gas_fraction: float = 0.9
+    distribution: str | SizeDistribution = "wide"
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LawSection:
+    name: str = "approximate"
+    n_min: int = 2
+    n_max: int = 20
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class DynamicsSection:
+    integrator: str = "heun"
+    dt: float = 0.02
+    skin: float = 0.3
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RecordSection:
+    every: int = 10
+    observables: tuple[str, ...] = DEFAULT_OBSERVABLES
+    trajectory_every: int = 0
+    contact_numbers: bool = False
+    checkpoint_every: int = 0
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RunSection:
+    device: str = "auto"
+    precision: str = "float32"
+    output: str = ""
+    plot: bool = True
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EquilibrateStage:
+    kind: str = "equilibrate"
+    tolerance: float = 1e-4
+    max_steps: int = 50_000
+    time_step: float = 0.1
+    max_displacement: float = 0.02
+    check_every: int = 100
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ShearStage:
+    kind: str = "shear"
+    shear_rate: float = 0.1
+    strain: float = 1.0
+    warmup_strain: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class FlowCurveStage:
+    kind: str = "flow_curve"
+    shear_rates: tuple[float, ...] = (1.0, 0.1, 0.01)
+    strain: float = 1.0
+    warmup_strain: float = 0.5
+
+
+STAGES = {"equilibrate": EquilibrateStage, "shear": ShearStage, "flow_curve": FlowCurveStage}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Scene:
+    system: SystemSection = SystemSection()
+    law: LawSection = LawSection()
+    dynamics: DynamicsSection = DynamicsSection()
+    record: RecordSection = RecordSection()
+    run: RunSection = RunSection()
+    protocol: tuple = (EquilibrateStage(), ShearStage())
+    source: str = dataclasses.field(default="<scene>", compare=False)
+
+    def to_dict(self) -> dict:
+        """The resolved scene as plain TOML-able data (every key explicit)."""
+        out = {}
+        for name in ("system", "law", "dynamics", "record", "run"):
+            section = dataclasses.asdict(getattr(self, name))
+            out[name] = {k: _plain(v) for k, v in section.items()}
+        out["protocol"] = [{k: _plain(v) for k, v in dataclasses.asdict(s).items()} for s in self.protocol]
+        return out
+
+    def to_toml(self) -> str:
+        import tomli_w  # only needed to write scenes
+
+        return tomli_w.dumps(self.to_dict())
+
+    def output_name(self) -> str:
+        if self.run.output:
+            return self.run.output
+        stem = os.path.splitext(os.path.basename(self.source))[0] if self.source != "<scene>" else "run"
+        return stem + ".h5"
+
+
+def _plain(value):
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, dict):  # a SizeDistribution after asdict
+        return dict(value)
+    return value
+
+
+# --- parsing and validation -----------------------------------------------
+
+class _Section:
+    """Reads one table, checking each key as it is taken."""
+
+    def __init__(self, source, prefix, table):
+        self.source, self.prefix = source, prefix
+        if not isinstance(table, dict):
+            raise SceneError(source, prefix, f"must be a table, got {type(table).__name__}")
+        self.table = dict(table)
+        self.used = set()
+
+    def key(self, name):
+        return f"{self.prefix}.{name}"
+
+    def fail(self, name, problem):
+        raise SceneError(self.source, self.key(name), problem)
+
+    def get(self, name, default, kind):
+        self.used.add(name)
+        value = self.table.get(name, default)
+        if kind is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                self.fail(name, f"must be a number, got {value!r}")
+            value = float(value)
+            if not math.isfinite(value):
+                self.fail(name, f"must be finite, got {value!r}")
+        elif kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                self.fail(name, f"must be an integer, got {value!r}")
+        elif kind is bool:
+            if not isinstance(value, bool):
+                self.fail(name, f"must be true or false, got {value!r}")
+        elif kind is str:
+            if not isinstance(value, str):
+                self.fail(name, f"must be a string, got {value!r}")
+        return value
+
+    def number(self, name, default, *, low=None, high=None, low_open=False, kind=float):
+        value = self.get(name, default, kind)
+        lo_ok = low is None or (value > low if low_open else value >= low)
+        hi_ok = high is None or value <= high
+        if not (lo_ok and hi_ok):
+            lo = "" if low is None else ("(" if low_open else "[") + f"{low}"
+            hi = "∞)" if high is None else f"{high}]"
+            self.fail(name, f"must be in {lo}, {hi}, got {value!r}")
+        return value
+
+    def choice(self, name, default, allowed):
+        value = self.get(name, default, str)
+        if value not in allowed:
+            self.fail(name, f"must be one of {', '.join(repr(a) for a in allowed)}, got {value!r}")
+        return value
+
+    def done(self):
+        unknown = sorted(set(self.table) - self.used)
+        if unknown:
+            allowed = ", ".join(sorted(self.used))
+            self.fail(unknown[0], f"unknown key; allowed keys here: {allowed}")
+
+
+def _system(source, table):
+    s = _Section(source, "system", table)
+    n = s.get("n_bubbles", SystemSection.n_bubbles, int)
+    try:
+        fcc_cells(n)
+    except ValueError as err:
+        s.fail("n_bubbles", str(err).replace("n_bubbles ", ""))
+    phi = s.number("gas_fraction", SystemSection.gas_fraction, low=0.0, low_open=True, high=2.0)
+    s.used.add("distribution")
+    dist = s.table.get("distribution", SystemSection.distribution)
+    if isinstance(dist, str):
+        if dist not in PRESETS:
+            s.fail("distribution", f"must be one of {', '.join(repr(p) for p in PRESETS)} or a table "
+                                   f"{{relative_width, truncation, minimum_radius}}, got {dist!r}")
+    elif isinstance(dist, dict):
+        d = _Section(source, "system.distribution", dist)
+        width = d.number("relative_width", 0.25, low=0.0, high=1.0)
+        trunc = d.number("truncation", 3.0, low=0.0, low_open=True)
+        rmin = d.number("minimum_radius", 0.05, low=0.0, low_open=True, high=0.99)
+        d.done()
+        dist = SizeDistribution(relative_width=width, truncation=trunc, minimum_radius=rmin)
+    else:
+        s.fail("distribution", f"must be a preset name or a table, got {dist!r}")
+    seed = s.number("seed", SystemSection.seed, low=0, kind=int)
+    s.done()
+    return SystemSection(n_bubbles=n, gas_fraction=phi, distribution=dist, seed=seed)
+
+
+def _law(source, table):
+    s = _Section(source, "law", table)
+    name = s.choice("name", LawSection.name, ("approximate", "harmonic"))
+    n_min = s.number("n_min", LawSection.n_min, low=1, high=26, kind=int)
+    n_max = s.number("n_max", LawSection.n_max, low=1, high=26, kind=int)
+    if n_min > n_max:
+        s.fail("n_max", f"must be >= law.n_min = {n_min}, got {n_max}")
+    s.done()
+    return LawSection(name=name, n_min=n_min, n_max=n_max)
+
+
+def _dynamics(source, table):
+    s = _Section(source, "dynamics", table)
+    out = DynamicsSection(
+        integrator=s.choice("integrator", DynamicsSection.integrator, ("heun", "euler")),
+        dt=s.number("dt", DynamicsSection.dt, low=0.0, low_open=True, high=10.0),
+        skin=s.number("skin", DynamicsSection.skin, low=0.0, high=5.0),
+    )
+    s.done()
+    return out
+
+
+def _record(source, table):
+    s = _Section(source, "record", table)
+    every = s.number("every", RecordSection.every, low=1, kind=int)
+    s.used.add("observables")
+    names = s.table.get("observables", list(RecordSection.observables))
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        s.fail("observables", f"must be a list of names from {', '.join(OBSERVABLE_NAMES)}, got {names!r}")
+    for n in names:
+        if n not in OBSERVABLE_NAMES:
+            s.fail("observables", f"unknown observable {n!r}; allowed: {', '.join(OBSERVABLE_NAMES)}")
+    out = RecordSection(
+        every=every,
+        observables=tuple(n for n in OBSERVABLE_NAMES if n in names),
+        trajectory_every=s.number("trajectory_every", 0, low=0, kind=int),
+        contact_numbers=s.get("contact_numbers", False, bool),
+        checkpoint_every=s.number("checkpoint_every", 0, low=0, kind=int),
+    )
+    s.done()
+    return out
+
+
+def _run(source, table):
+    s = _Section(source, "run", table)
+    device = s.get("device", RunSection.device, str)
+    if not (device in ("auto", "cpu", "cuda") or (device.startswith("cuda:") and device[5:].isdigit())):
+        s.fail("device", f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    precision = s.choice("precision", RunSection.precision, ("float32", "float64"))
+    output = s.get("output", "", str)
+    if output and (os.path.isabs(output) or os.sep in output or not output.endswith(".h5")):
+        s.fail("output", f"must be a file name ending in .h5 (placed in --out DIR), got {output!r}")
+    out = RunSection(device=device, precision=precision, output=output, plot=s.get("plot", True, bool))
+    s.done()
+    return out
+
+
+def _stage(source, index, table):
+    prefix = f"protocol[{index}]"
+    if not isinstance(table, dict):
+        raise SceneError(source, prefix, "must be a table")
+    kind = table.get("kind")
+    if kind not in STAGES:
+        raise SceneError(source, f"{prefix}.kind", f"must be one of {', '.join(repr(k) for k in STAGES)}, got {kind!r}")
+    s = _Section(source, prefix, table)
+    s.used.add("kind")
+    if kind == "equilibrate":
+        out = EquilibrateStage(
+            tolerance=s.number("tolerance", 1e-4, low=0.0, low_open=True),
+            max_steps=s.number("max_steps", 50_000, low=1, kind=int),
+            time_step=s.number("time_step", 0.1, low=0.0, low_open=True, high=10.0),
+            max_displacement=s.number("max_displacement", 0.02, low=0.0, low_open=True, high=1.0),
+            check_every=s.number("check_every", 100, low=1, kind=int),
+        )
+    elif kind == "shear":
+        rate = s.number("shear_rate", 0.1)
+        if rate == 0.0:
+            s.fail("shear_rate", "must be non-zero (use an equilibrate stage for γ̇ = 0)")
+        out = ShearStage(shear_rate=rate, strain=s.number("strain", 1.0, low=0.0, low_open=True),
+                         warmup_strain=s.number("warmup_strain", 0.0, low=0.0))
+    else:
+        s.used.add("shear_rates")
+        rates = s.table.get("shear_rates", list(FlowCurveStage.shear_rates))
+        if (not isinstance(rates, list) or not rates
+                or not all(isinstance(r, (int, float)) and not isinstance(r, bool) for r in rates)):
+            s.fail("shear_rates", f"must be a non-empty list of numbers, got {rates!r}")
+        if any(r == 0 or not math.isfinite(r) for r in rates):
+            s.fail("shear_rates", f"must all be finite and non-zero, got {rates!r}")
+        out = FlowCurveStage(shear_rates=tuple(float(r) for r in rates),
+                             strain=s.number("strain", 1.0, low=0.0, low_open=True),
+                             warmup_strain=s.number("warmup_strain", 0.5, low=0.0))
+    s.done()
+    return out
+
+
+SECTIONS = ("system", "law", "dynamics", "record", "run", "protocol")
+
+
+def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
+    """Validate plain data (as read from TOML) into a :class:`Scene`."""
+    if not isinstance(data, dict):
+        raise SceneError(source, "<top>", "must be a table")
+    for key in data:
+        if key not in SECTIONS:
+            raise SceneError(source, key, f"unknown section; allowed: {', '.join(SECTIONS)}")
+    stages = data.get("protocol", None)
+    if stages is None:
+        raise SceneError(source, "protocol", "missing: give at least one [[protocol]] stage")
+    if not isinstance(stages, list) or not stages:
+        raise SceneError(source, "protocol", "must be a non-empty array of tables [[protocol]]")
+    scene = Scene(
+        system=_system(source, data.get("system", {})),
+        law=_law(source, data.get("law", {})),
+        dynamics=_dynamics(source, data.get("dynamics", {})),
+        record=_record(source, data.get("record", {})),
+        run=_run(source, data.get("run", {})),
+        protocol=tuple(_stage(source, k, t) for k, t in enumerate(stages)),
+        source=source,
+    )
+    if scene.record.checkpoint_every and scene.record.checkpoint_every % scene.record.every:
+        raise SceneError(source, "record.checkpoint_every",
+                         f"must be a multiple of record.every = {scene.record.every}, got {scene.record.checkpoint_every}")
+    return scene
+
+
+def load_scene(path) -> Scene:
+    """Read and validate a scene file."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise SceneError(path, "<file>", "no such file")
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as err:
+        raise SceneError(path, "<toml>", f"not valid TOML: {err}") from None
+    return scene_from_dict(data, source=path)
+
+
+def scene_from_toml(text: str, source: str = "<scene>") -> Scene:
+    return scene_from_dict(tomllib.loads(text), source=source)
+
+
+def engine_config(scene: Scene, device: str | None = None):
+    """The :class:`~warpfoam.simulation.EngineConfig` a scene asks for."""
+    from .laws import ApproximateLaw, HarmonicLaw
+    from .observables import ObservableSet
+    from .simulation import EngineConfig
+
+    law = (ApproximateLaw(n_min=scene.law.n_min, n_max=scene.law.n_max) if scene.law.name == "approximate"
+           else HarmonicLaw())
+    wanted = set(scene.record.observables)
+    observables = ObservableSet(**{name: name in wanted for name in OBSERVABLE_NAMES})
+    return EngineConfig(law=law, integrator=scene.dynamics.integrator, dt=scene.dynamics.dt,
+                        skin=scene.dynamics.skin, precision=scene.run.precision,
+                        device=device or scene.run.device, observables=observables)
+
+
+def system_spec(scene: Scene):
+    from .simulation import SystemSpec
+
+    s = scene.system
+    return SystemSpec(n_bubbles=s.n_bubbles, gas_fraction=s.gas_fraction, distribution=s.distribution, seed=s.seed)
+

@@ -1,0 +1,690 @@
+"""The engine: B systems of N bubbles advanced by the same launches.
+
+Layout: every per-bubble array is flat, bubble ``i`` of system ``b`` at
+index ``b·N + i``; per-system arrays (box length, offset, shear rate, strain)
+have shape (B,). A step is a readable list of launches (see ``_step``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from collections import Counter
+from collections.abc import Sequence
+
+import numpy as np
+import warp as wp
+
+from . import box as _box
+from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
+from .device import resolve_device, resolve_precision, vec3_type
+from .dynamics import dynamics_kernels
+from .blocks import block_step_kernel, block_threads
+from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
+from .laws import ApproximateLaw, contact_law
+from .neighbours import NeighbourList
+from .ordering import BubbleOrder, to_storage, to_user
+from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, observable_kernels
+
+INTEGRATORS = ("heun", "euler")
+#: least partial sums per system for the observables (see forces.py)
+REDUCTION_SLOTS = 64
+#: "auto" replays graphs up to this many bubbles in all
+GRAPH_AUTO_MAX = 20_000
+#: systems of up to this many bubbles are stepped as system blocks (blocks.py)
+SYSTEM_BLOCKS_MAX = 2048
+#: longest chunk of replayed steps between host checks
+MAX_CHUNK = 256
+#: longest chunk of a single system's blocks (it stops where its list expires)
+MAX_CHUNK_SELF_STOPPING = 4096
+#: "auto" sorts bubbles by cell in systems of at least this many bubbles
+SORT_AUTO_MIN = 8192
+#: "auto": steps between sorts by cell
+SORT_INTERVAL_AUTO = 1000
+_NEVER = 2**31 - 1
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SystemSpec:
+    """One system of a batch, built on an FCC lattice (§2).
+
+    Attributes:
+        n_bubbles: 4k³ (256, 500, 1372, …).
+        gas_fraction: φ in (0, 2].
+        distribution: "wide", "narrow", "monodisperse" or a SizeDistribution.
+        seed: seeds the radii and their assignment to sites.
+        shear_rate: initial γ̇ in 1/τ_d (protocols set it as they go).
+    """
+
+    n_bubbles: int = 256
+    gas_fraction: float = 0.9
+    distribution: str | SizeDistribution = "wide"
+    seed: int = 0
+    shear_rate: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EngineConfig:
+    """Static parameters of the engine (not state).
+
+    Attributes:
+        law: "approximate" (eq. 9), "harmonic", or a law object.
+        integrator: "heun" (the paper's trapezoidal predictor–corrector) or
+            "euler".
+        dt: time step in τ_d (> 0).
+        drag: the drag constant b in units of F0 τ_d/⟨R⟩ (> 0; 1 by the
+            choice of units).
+        skin: extra reach of the Verlet list beyond contact (≥ 0, in ⟨R⟩);
+            the list is rebuilt only when a pair left out could have come
+            into contact. 0 rebuilds it at every evaluation (the plain path).
+        precision: "float32" or "float64".
+        device: "cpu", "cuda:0", … or "auto" / None.
+        observables: what :meth:`Simulation.observe` reduces.
+        graph: replay steps from a captured graph (a CUDA graph on GPUs,
+            Warp's C++ replay on the CPU): True, False (launch each kernel
+            from Python) or "auto" (graphs for up to 20 000 bubbles in all).
+        system_blocks: run Heun steps of systems of up to 2048 bubbles as one
+            launch per chunk of steps, a block of threads per system
+            (blocks.py): True (on every device), False, or "auto" (on the CPU;
+            on a GPU only when asked for, until measured there).
+        block_sums: on a GPU, reduce the per-system sums (stress, energy) of
+            systems of at least 256 bubbles over blocks of 256 before the
+            atomics (forces.py); off until measured on a GPU.
+        partner_lanes: threads that share one bubble's neighbour loop
+            (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
+            from 1 to 64.
+        sort_interval: re-sort the bubbles of each system by cell (Morton
+            order, ordering.py) before the first step and then every this
+            many steps, so that neighbours in space are neighbours in memory:
+            an integer >= 0 (0 never sorts) or "auto" (every 1000 steps for
+            systems of at least 8192 bubbles, else never). Results come back
+            in the given order whatever the storage order.
+    """
+
+    law: object = dataclasses.field(default_factory=ApproximateLaw)
+    integrator: str = "heun"
+    dt: float = 0.01
+    drag: float = 1.0
+    skin: float = 0.3
+    precision: str = "float32"
+    device: str | None = None
+    observables: ObservableSet = dataclasses.field(default_factory=ObservableSet)
+    graph: bool | str = "auto"
+    partner_lanes: int | str = "auto"
+    system_blocks: bool | str = "auto"
+    block_sums: bool = False
+    sort_interval: int | str = "auto"
+
+    def __post_init__(self):
+        object.__setattr__(self, "law", contact_law(self.law))
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
+        for name in ("dt", "drag"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if isinstance(self.skin, bool) or not isinstance(self.skin, (int, float)) or not (0 <= self.skin < math.inf):
+            raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
+        resolve_precision(self.precision)
+        if self.graph not in ("auto", True, False):
+            raise ValueError(f"graph must be 'auto', True or False, got {self.graph!r}")
+        if self.system_blocks not in ("auto", True, False):
+            raise ValueError(f"system_blocks must be 'auto', True or False, got {self.system_blocks!r}")
+        if not isinstance(self.block_sums, bool):
+            raise ValueError(f"block_sums must be True or False, got {self.block_sums!r}")
+        if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
+                                             or not isinstance(self.sort_interval, (int, np.integer))
+                                             or self.sort_interval < 0):
+            raise ValueError(f"sort_interval must be 'auto' or an integer >= 0 (steps; 0 never sorts), "
+                             f"got {self.sort_interval!r}")
+        if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
+                                             or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
+            raise ValueError(f"partner_lanes must be 'auto' or a power of two from 1 to 64, "
+                             f"got {self.partner_lanes!r}")
+
+
+def _check_steps(n):
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"number of steps must be an integer >= 0, got {n!r}")
+
+
+class Simulation:
+    """B independent systems of N bubbles.
+
+    Build from :class:`SystemSpec` s with :meth:`from_specs`, or from explicit
+    arrays with the constructor.
+
+    Args:
+        positions: (B, N, 3) or (N, 3) bubble centres, in mean radii.
+        radii: (B, N) or (N,) bubble radii (> 0).
+        box_length: (B,) or scalar cube sides L.
+        config: an :class:`EngineConfig`.
+        shear_rate: (B,) or scalar γ̇ in 1/τ_d.
+        strain: (B,) or scalar initial strain γ̇t (sets the offset L·frac(γ)).
+    """
+
+    def __init__(self, positions, radii, box_length, config: EngineConfig | None = None, *,
+                 shear_rate=0.0, strain=0.0):
+        self.config = config or EngineConfig()
+        self.device = resolve_device(self.config.device)
+        self.dtype = resolve_precision(self.config.precision)
+        self.law = self.config.law
+        positions = np.asarray(positions, dtype=np.float64)
+        if positions.ndim == 2:
+            positions = positions[None]
+        radii = np.asarray(radii, dtype=np.float64)
+        if radii.ndim == 1:
+            radii = radii[None]
+        if positions.ndim != 3 or positions.shape[2] != 3 or radii.shape != positions.shape[:2]:
+            raise ValueError(f"positions must be (B, N, 3) and radii (B, N); got {positions.shape} and {radii.shape}")
+        validate_radii(radii.ravel())
+        self.n_systems, self.n_per_system = radii.shape
+        self.n_total = self.n_systems * self.n_per_system
+        self.lanes = partner_lanes(self.device, self.n_total, self.config.partner_lanes)
+        self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system) if self.config.block_sums else 0
+        box_length = self._per_system("box_length", box_length)
+        if not np.all(np.isfinite(box_length) & (box_length > 0)):
+            raise ValueError(f"box_length must be finite and > 0, got {box_length}")
+        self.box_length_host = box_length
+        reach = 2.0 * radii.max(axis=1) + self.config.skin
+        too_small = box_length <= 2.0 * reach
+        if too_small.any():
+            b = int(np.argmax(too_small))
+            raise ValueError(
+                f"box_length of system {b} is {box_length[b]:.4g}; the minimum image needs L > 2(2 R_max + skin)"
+                f" = {2 * reach[b]:.4g}: use more bubbles or a narrower size distribution"
+            )
+        if not np.all(np.isfinite(positions)):
+            raise ValueError("positions must be finite")
+        strain = self._per_system("strain", strain)
+        offset = box_length * (strain - np.floor(strain))
+        wrapped = np.stack([_box.np_le_wrap(positions[b], box_length[b], offset[b]) for b in range(self.n_systems)])
+
+        d, vec3 = self.device, vec3_type(self.dtype)
+        np_dtype = np.float32 if self.dtype == wp.float32 else np.float64
+        self.positions = wp.array(wrapped.reshape(-1, 3).astype(np_dtype), dtype=vec3, device=d)
+        self.radii = wp.array(radii.ravel().astype(np_dtype), dtype=self.dtype, device=d)
+        self.box_length64 = wp.array(box_length, dtype=wp.float64, device=d)
+        self.box_length = wp.array(box_length.astype(np_dtype), dtype=self.dtype, device=d)
+        self.strain = wp.array(strain, dtype=wp.float64, device=d)
+        self.offset64 = wp.array(offset, dtype=wp.float64, device=d)
+        self.offset = wp.array(offset.astype(np_dtype), dtype=self.dtype, device=d)
+        self.shear_rate64 = wp.zeros(self.n_systems, dtype=wp.float64, device=d)
+        self.shear_rate = wp.zeros(self.n_systems, dtype=self.dtype, device=d)
+        self.set_shear_rate(shear_rate)
+        self.steps_done = 0
+        self.time = 0.0
+        self.specs = None
+        self.profiler = None  # a Profiler to time the phases of each step
+        self.launch_counts = Counter()  # launches per kernel, to see what a run computes
+
+        n = self.n_total
+        self.contact_number = wp.zeros(n, dtype=wp.int32, device=d)
+        self.force = wp.zeros(n, dtype=vec3, device=d)
+        self.nonaffine = wp.zeros(n, dtype=vec3, device=d)
+        self.velocity = wp.zeros(n, dtype=vec3, device=d)
+        self.positions_start = wp.zeros(n, dtype=vec3, device=d)
+        self.velocity_start = wp.zeros(n, dtype=vec3, device=d)
+        self.nonaffine_start = wp.zeros(n, dtype=vec3, device=d)
+        self._graphs = {}
+        self._capturing = False
+        self._lifetime = 32.0  # expected steps between list builds (learnt as the run goes)
+        self._list_age = 0
+        self._expired_at = wp.full(1, _NEVER, dtype=wp.int32, device=d)
+        self._system_expired = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
+        self._positions_predicted = None  # allocated on the first use of system blocks
+        self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
+        self.neighbour_list = NeighbourList(
+            n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
+            box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
+        )
+        self._backup = [wp.empty_like(a) for a in self._state_arrays()]
+        self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
+                                        device=d)
+        interval = self.config.sort_interval
+        if interval == "auto":
+            interval = SORT_INTERVAL_AUTO if self.n_per_system >= SORT_AUTO_MIN else 0
+        self.sort_interval = int(interval)
+        self._sorted_at = -1
+        # enough partial sums that at most ~256 bubbles share one address
+        self.slots = min(self.n_per_system, max(REDUCTION_SLOTS, self.n_per_system // 256))
+        shape = (self.n_systems, self.slots)
+        self._pair_sums = wp.zeros(shape + (10,), dtype=wp.float64, device=d)  # contact stress (9), energy
+        self._diss_sums = wp.zeros(shape + (9,), dtype=wp.float64, device=d)
+        self._sums = wp.zeros(shape + (len(SUMS),), dtype=wp.float64, device=d)
+        self._histogram = wp.zeros(shape + (HISTOGRAM_BINS,), dtype=wp.int32, device=d)
+
+    # --- construction ---------------------------------------------------
+
+    @classmethod
+    def from_specs(cls, specs: SystemSpec | Sequence[SystemSpec], config: EngineConfig | None = None):
+        """Systems on FCC lattices, one per spec (all with the same N)."""
+        if isinstance(specs, SystemSpec):
+            specs = [specs]
+        specs = list(specs)
+        if not specs:
+            raise ValueError("need at least one SystemSpec")
+        sizes = {s.n_bubbles for s in specs}
+        if len(sizes) != 1:
+            raise ValueError(f"all systems of a batch need the same n_bubbles, got {sorted(sizes)}")
+        built = [fcc_system(s.n_bubbles, s.gas_fraction, size_distribution(s.distribution), s.seed) for s in specs]
+        sim = cls(np.stack([b[0] for b in built]), np.stack([b[1] for b in built]),
+                  np.array([b[2] for b in built]), config, shear_rate=[s.shear_rate for s in specs])
+        sim.specs = tuple(specs)
+        return sim
+
+    def _per_system(self, name, value):
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim == 0:
+            arr = np.full(self.n_systems, float(arr))
+        if arr.shape != (self.n_systems,):
+            raise ValueError(f"{name} must be a scalar or have shape ({self.n_systems},), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be finite, got {arr}")
+        return arr.copy()
+
+    def set_shear_rate(self, shear_rate):
+        """Set γ̇ (scalar or (B,)) for the following steps."""
+        rate = self._per_system("shear_rate", shear_rate)
+        self.shear_rate64.assign(rate)
+        self.shear_rate.assign(rate.astype(np.float32 if self.dtype == wp.float32 else np.float64))
+        self.shear_rate_host = rate
+
+    # --- the step -------------------------------------------------------
+
+    def _launch(self, kernel, inputs, outputs):
+        wp.launch(kernel, dim=self.n_total, inputs=inputs, outputs=outputs, device=self.device)
+        self.launch_counts[kernel.key.rsplit("__", 1)[-1]] += 1
+
+    def _launch_partners(self, kernel, inputs, outputs, sum_block=0):
+        """A neighbour loop: ``self.lanes`` threads per bubble."""
+        launch_partners(kernel, self.n_total, self.lanes, inputs, outputs, self.device, sum_block)
+        self.launch_counts[kernel.key.rsplit("__", 1)[-1]] += 1
+
+    def _phase(self, name):
+        return self.profiler.phase(name) if self.profiler is not None else contextlib.nullcontext()
+
+    def _refresh_list(self, expired: bool | None = None):
+        """Rebuild the Verlet list if it has expired (always, with skin = 0).
+        ``expired``: already known on the host (True or False), or None to
+        read the device's flag."""
+        nl = self.neighbour_list
+        if self._capturing:
+            return False  # a replayed chunk never rebuilds: it stops where the list expires
+        with self._phase("neighbours"):
+            if expired is None:
+                expired = nl.skin == 0.0 or bool(nl.rebuild.numpy()[0])
+            if expired:
+                capacity = nl.capacity
+                nl.build(self.positions, self.radii, self.box_length, self.offset, self.strain)
+                self.launch_counts["build_list"] += 1
+                if nl.capacity != capacity:
+                    self._graphs.clear()  # the graphs hold the old list's arrays
+                return True
+        return False
+
+    def _evaluate(self, wanted: ObservableSet | None) -> bool:
+        """Contacts, forces and velocities at the current positions and offset;
+        observables too when ``wanted`` is given. True if the list was rebuilt."""
+        rebuilt = self._refresh_list()
+        nl, dt = self.neighbour_list, self.dtype
+        common = [nl.neighbours, nl.neighbour_count, nl.capacity, self.positions, self.radii,
+                  self.box_length, self.offset, self.n_per_system]
+        if self.law.needs_contact_numbers:
+            with self._phase("contacts"):
+                self._launch_partners(count_kernel(dt, self.law, self.lanes), common, [self.contact_number])
+        want_stress = wanted is not None and wanted.stress
+        want_energy = wanted is not None and wanted.energy
+        with self._phase("forces"):
+            if want_stress or want_energy:
+                self._pair_sums.zero_()
+            self._launch_partners(force_kernel(dt, self.law, self.lanes, self.sum_block),
+                         common + [self.shear_rate, dt(self.config.drag), int(want_stress), int(want_energy),
+                                   self.slots],
+                         [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums],
+                                  self.sum_block)
+        if wanted is None:
+            return rebuilt
+        dissipative, bubble_sums = observable_kernels(dt, self.lanes, self.sum_block)
+        with self._phase("observables"):
+            if wanted.stress:
+                self._diss_sums.zero_()
+                self._launch_partners(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
+                                                         self.n_per_system, self.slots], [self._diss_sums],
+                                      self.sum_block)
+            if wanted.needs_bubble_pass:
+                self._sums.zero_()
+                if wanted.histogram:
+                    self._histogram.zero_()
+                self._launch(bubble_sums, [self.contact_number, self.force, self.nonaffine, dt(self.config.drag),
+                                           self.n_per_system, int(wanted.contacts), int(wanted.histogram),
+                                           int(wanted.max_force), int(wanted.dissipation), self.slots],
+                             [self._sums, self._histogram])
+        return rebuilt
+
+    def _advance_box(self, time_step):
+        _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset,
+                         self._chunk_step)
+
+    def _step_launches(self, integrator: str, time_step: float, max_displacement: float = 0.0,
+                       wanted: ObservableSet | None = None):
+        """The launches of one step: evaluate at t, move the box to t+Δt, integrate."""
+        dt = self.dtype(time_step)
+        nl = self.neighbour_list
+        euler_update, heun_predict, heun_correct, restart_tracking = dynamics_kernels(self.dtype)
+        tracking = [self.strain, nl.strain_at_build]
+        limits = [self.dtype(nl.reach), self.dtype(nl.trigger), self.n_per_system, self._chunk_step]
+        flags = [nl.rebuild, self._expired_at]
+        self._evaluate(wanted)
+        with self._phase("integrate"):
+            self._advance_box(time_step)
+            if integrator == "euler":
+                self._launch(euler_update, [self.velocity, dt, self.dtype(max_displacement), self.box_length,
+                                            self.offset, self.shear_rate] + tracking + limits,
+                             [self.positions, nl.displacement] + flags)
+            else:
+                self._launch(heun_predict, [self.velocity, self.nonaffine, dt, self.box_length, self.offset]
+                             + tracking + [nl.displacement] + limits,
+                             [self.positions, self.positions_start, self.velocity_start, self.nonaffine_start]
+                             + flags)
+        if integrator != "euler":
+            if self._evaluate(None):
+                # rebuilt at the predicted point: track the move from there
+                self._launch(restart_tracking, [self.nonaffine_start, self.velocity_start, self.shear_rate, dt,
+                                                self.n_per_system], [nl.displacement])
+            with self._phase("integrate"):
+                self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,
+                                            self.nonaffine, self.shear_rate, dt, self.box_length, self.offset]
+                             + tracking + limits, [self.positions, nl.displacement] + flags)
+
+    def _use_graph(self) -> bool:
+        # a list rebuilt at every evaluation (skin 0) is the plain path. "auto":
+        # graphs (CUDA graphs; Warp's CPU graphs replay in C++) where launches
+        # cost more than the work, i.e. below GRAPH_AUTO_MAX bubbles in all; a
+        # large system's list expires every few steps somewhere, and replayed
+        # chunks would mostly be undone
+        if not self.config.graph or self.neighbour_list.skin == 0.0:
+            return False
+        return self.config.graph is True or self.n_total <= GRAPH_AUTO_MAX
+
+    def _steps(self, n: int, integrator: str, time_step: float, max_displacement: float = 0.0,
+               wanted: ObservableSet | None = None):
+        key = (integrator, time_step, max_displacement, wanted)
+        while n > 0:
+            # sorts fall on whole multiples of the interval, whatever the calls:
+            # a run continued from a checkpoint sorts where the first run did
+            k = n
+            if self.sort_interval:
+                if self.steps_done % self.sort_interval == 0 and self._sorted_at != self.steps_done:
+                    self.sort_bubbles()
+                k = min(n, self.sort_interval - self.steps_done % self.sort_interval)
+            self._run_steps(k, key)
+            n -= k
+            self.steps_done += k
+            self.time += k * time_step
+
+    def sort_bubbles(self):
+        """Re-sort each system's bubbles by cell now (storage order only;
+        every result keeps the given order). The list is rebuilt before the
+        next evaluation."""
+        with self._phase("neighbours"):
+            self.bubble_order.sort(
+                self.positions, self.box_length,
+                [self.positions_start, self.velocity_start, self.nonaffine_start, self.force, self.nonaffine,
+                 self.velocity], [self.radii], [self.contact_number])
+            self.neighbour_list.rebuild.fill_(1)
+        self.launch_counts["sort_bubbles"] += 1
+        self._sorted_at = self.steps_done
+
+    def _run_steps(self, n, key):
+        if self._use_blocks(key):
+            # one system stops at its own expiry, with its state that of its
+            # last sound step; a batch must stay in step, so it undoes and replays
+            self._chunked_steps(n, key, lambda k: self._block_steps(k, key), stops_itself=self.n_systems == 1)
+        elif self._use_graph() and self.profiler is None:
+            def replay(k):
+                graph = self._graph(key)  # looked up each time: a grown list clears the graphs
+                for _ in range(k):
+                    wp.capture_launch(graph)
+
+            self._chunked_steps(n, key, replay)
+        else:
+            for _ in range(n):
+                self._step_launches(*key)
+
+    def _use_blocks(self, key) -> bool:
+        integrator, _, max_displacement, wanted = key
+        if not self.config.system_blocks or self.profiler is not None or self.neighbour_list.skin == 0.0:
+            return False
+        if integrator != "heun" or max_displacement != 0.0 or (wanted is not None and wanted.needs_bubble_pass):
+            return False  # what blocks.py does not do
+        if self.n_per_system > SYSTEM_BLOCKS_MAX:
+            return False  # one block per system: a large system would leave the GPU idle
+        return self.config.system_blocks is True or self.device.is_cpu
+
+    def _block_steps(self, k, key):
+        """k Heun steps of every system in one launch (blocks.py); no rebuild."""
+        _, time_step, _, wanted = key
+        nl, dt = self.neighbour_list, self.dtype
+        if self._positions_predicted is None:
+            self._positions_predicted = wp.zeros_like(self.positions)
+        self._system_expired.zero_()
+        want_stress = int(wanted is not None and wanted.stress)
+        want_energy = int(wanted is not None and wanted.energy)
+        wp.launch_tiled(
+            block_step_kernel(dt, self.law), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
+                                                                                            self.device),
+            inputs=[int(k), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
+                    nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
+                    self.shear_rate64, nl.strain_at_build, self.n_per_system, dt(nl.reach), dt(nl.trigger),
+                    want_stress, want_energy, self.slots],
+            outputs=[self.positions, self.strain, self.offset64, self.offset, nl.displacement,
+                     self._positions_predicted, self.contact_number, self.force, self.velocity_start,
+                     self.nonaffine_start, self.nonaffine, self.velocity, self._pair_sums, self._diss_sums,
+                     nl.rebuild, self._expired_at, self._system_expired],
+            device=self.device)
+        self.launch_counts["heun_system_blocks"] += 1
+
+    def _chunked_steps(self, n, key, replay, stops_itself=False):
+        """n steps in chunks, each chunk run by ``replay(k)`` (k replays of a
+        captured graph of one step, or one launch of system blocks).
+
+        A chunk holds no list rebuild. Each chunk starts from a fresh or still
+        valid list; its steps record on the device the first step at which
+        the list expired (``expired_at``). A clean chunk is kept. Otherwise
+        the chunk is undone, replayed (deterministically) up to its last sound
+        step, the list rebuilt, and the run goes on from there.
+
+        ``stops_itself``: the chunk ends by itself after its last sound step
+        (system blocks of a single system): nothing to undo or replay, and the
+        chunks can be long.
+        """
+        remaining = n
+        expired = None  # known on the host after a chunk (no flag to read then), else None
+        while remaining > 0:
+            if self._refresh_list(expired):
+                self._list_age = 0
+            if stops_itself:
+                chunk = int(min(remaining, MAX_CHUNK_SELF_STOPPING))
+            else:
+                # aim the chunk at the list's expected remaining life, so that
+                # few chunks overrun it (an overrun costs the steps past expiry)
+                chunk = int(min(remaining, MAX_CHUNK, max(4, 0.8 * self._lifetime - self._list_age)))
+                for dst, src in zip(self._backup, self._state_arrays()):
+                    wp.copy(dst, src)
+            self._expired_at.fill_(_NEVER)
+            self._chunk_step.zero_()
+            replay(chunk)
+            code = int(self._expired_at.numpy()[0])
+            if code == _NEVER:
+                remaining -= chunk
+                self._list_age += chunk
+                self._lifetime = max(self._lifetime, self._list_age + 4.0)
+                expired = False
+                continue
+            expired = True
+            sound = code // 2 - 1 + code % 2
+            if not stops_itself:
+                for dst, src in zip(self._state_arrays(), self._backup):
+                    wp.copy(dst, src)
+                if sound:
+                    replay(sound)
+            remaining -= sound
+            self._lifetime = 0.5 * self._lifetime + 0.5 * max(1.0, self._list_age + sound)
+            # the device's rebuild flag is already up: the expiry raised it
+            if sound == 0 and remaining > 0:
+                # the list expired within one step of a fresh build: that step eagerly
+                self._step_launches(*key)
+                remaining -= 1
+                expired = None  # that step may have rebuilt the list, or expired it again
+
+    def _graph(self, key):
+        graph = self._graphs.get(key)
+        if graph is None:
+            self._capturing = True
+            try:
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._step_launches(*key)
+            finally:
+                self._capturing = False
+            graph = self._graphs[key] = capture.graph
+        return graph
+
+    def _state_arrays(self):
+        nl = self.neighbour_list
+        return [self.positions, self.strain, self.offset64, self.offset, nl.displacement, nl.strain_at_build]
+
+    def step(self, n: int = 1, *, reduce: ObservableSet | None = None):
+        """Advance every system by ``n`` steps of Δt with the configured integrator.
+
+        ``reduce`` names observables to reduce on the device at every step
+        (into the accumulators :meth:`observe` reads), without reading them.
+        """
+        _check_steps(n)
+        self._steps(int(n), self.config.integrator, self.config.dt, 0.0, reduce)
+
+    def relax(self, n: int, *, time_step: float, max_displacement: float):
+        """``n`` forward-Euler steps with each bubble's displacement per step
+        capped at ``max_displacement`` (mean radii): for equilibration only."""
+        _check_steps(n)
+        if not (time_step > 0 and math.isfinite(time_step)):
+            raise ValueError(f"time_step must be a finite number > 0, got {time_step!r}")
+        if not (max_displacement > 0 and math.isfinite(max_displacement)):
+            raise ValueError(f"max_displacement must be a finite number > 0, got {max_displacement!r}")
+        self._steps(int(n), "euler", float(time_step), float(max_displacement))
+
+    # --- reading --------------------------------------------------------
+
+    def observe(self, wanted: ObservableSet | None = None) -> dict:
+        """Observables of the current state (B, …) as float64 NumPy arrays."""
+        wanted = wanted or self.config.observables
+        self._evaluate(wanted)
+        return self.reduced(wanted)
+
+    def reduced(self, wanted: ObservableSet | None = None) -> dict:
+        """The observables last reduced on the device (by :meth:`observe` or by
+        ``step(reduce=…)``), without evaluating anything. After
+        ``step(n, reduce=…)`` they describe the state at the start of the
+        last step, while ``strain`` and ``time`` are those after it."""
+        wanted = wanted or self.config.observables
+        with self._phase("observables"):
+            # only what is wanted leaves the device
+            raw = combine_slots(
+                self._pair_sums.numpy() if wanted.needs_pair_pass else None,
+                self._diss_sums.numpy() if wanted.stress else None,
+                self._sums.numpy() if wanted.needs_bubble_pass else None,
+                self._histogram.numpy() if wanted.histogram else None,
+            )
+            if raw["sums"].shape[0] == 0:
+                raw["sums"] = np.zeros((self.n_systems, len(SUMS)))
+            out = derive(raw, n_per_system=self.n_per_system, box_length=self.box_length_host,
+                         shear_rate=self.shear_rate_host, wanted=wanted)
+        out["strain"] = self.strain.numpy().copy()
+        out["time"] = np.full(self.n_systems, self.time)
+        return out
+
+    def _user(self, array) -> np.ndarray:
+        """A per-bubble device array on the host, in the given bubble order
+        (flat, the engine's dtype)."""
+        values = array.numpy()
+        if self.bubble_order.sorts == 0:
+            return values.copy()
+        return to_user(values, self.bubble_order.host())
+
+    def state(self) -> dict:
+        """The full dynamical state as NumPy arrays (a checkpoint)."""
+        return {
+            "positions": self._user(self.positions).astype(np.float64).reshape(self.n_systems, self.n_per_system, 3),
+            "radii": self._user(self.radii).astype(np.float64).reshape(self.n_systems, self.n_per_system),
+            "box_length": self.box_length_host.copy(),
+            "strain": self.strain.numpy().copy(),
+            "shear_rate": self.shear_rate_host.copy(),
+            "time": self.time,
+            "steps_done": self.steps_done,
+        }
+
+    def checkpoint_state(self) -> dict:
+        """Everything needed to continue bit for bit: arrays in the engine's own
+        precision, the float64 strain and offsets, the clocks, and the
+        storage order (positions and radii are in the given order)."""
+        return {
+            "positions": self._user(self.positions),
+            "radii": self._user(self.radii),
+            "bubble_order": self.bubble_order.host().copy(),
+            "box_length": self.box_length_host.copy(),
+            "strain": self.strain.numpy().copy(),
+            "offset64": self.offset64.numpy().copy(),
+            "offset": self.offset.numpy().copy(),
+            "shear_rate": self.shear_rate_host.copy(),
+            "time": np.float64(self.time),
+            "steps_done": np.int64(self.steps_done),
+            "n_systems": np.int64(self.n_systems),
+        }
+
+    @classmethod
+    def from_checkpoint_state(cls, state: dict, config: EngineConfig):
+        """A simulation continuing exactly from :meth:`checkpoint_state`."""
+        b = int(state["n_systems"])
+        positions = np.asarray(state["positions"], dtype=np.float64).reshape(b, -1, 3)
+        radii = np.asarray(state["radii"], dtype=np.float64).reshape(b, -1)
+        sim = cls(positions, radii, state["box_length"], config, shear_rate=state["shear_rate"],
+                  strain=state["strain"])
+        expected = np.float32 if sim.dtype == wp.float32 else np.float64
+        if np.asarray(state["positions"]).dtype != expected:
+            raise ValueError(f"checkpoint holds {np.asarray(state['positions']).dtype} positions but the engine "
+                             f"computes in {config.precision}")
+        positions, radii = np.asarray(state["positions"]), np.asarray(state["radii"])
+        if "bubble_order" in state:
+            # the storage order it ran in: sums over partners come in the same order
+            order = np.asarray(state["bubble_order"])
+            sim.bubble_order.set(order)
+            positions, radii = to_storage(positions.reshape(-1, 3), order), to_storage(radii.ravel(), order)
+        sim.positions.assign(positions)
+        sim.radii.assign(radii)
+        sim.strain.assign(state["strain"])
+        sim.offset64.assign(state["offset64"])
+        sim.offset.assign(np.asarray(state["offset"]))
+        sim.time = float(state["time"])
+        sim.steps_done = int(state["steps_done"])
+        return sim
+
+    def contact_numbers(self) -> np.ndarray:
+        """n_i of the last evaluation, (B, N)."""
+        return self._user(self.contact_number).reshape(self.n_systems, self.n_per_system)
+
+    def forces(self) -> np.ndarray:
+        """F_i of the last evaluation, (B, N, 3)."""
+        return self._user(self.force).astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
+
+    def velocities(self) -> np.ndarray:
+        """v_i of the last evaluation, (B, N, 3)."""
+        return self._user(self.velocity).astype(np.float64).reshape(self.n_systems, self.n_per_system, 3)
+
+    def positions_host(self) -> np.ndarray:
+        """Bubble centres (B, N, 3), float64, in the given order."""
+        return self.positions_engine().astype(np.float64)
+
+    def positions_engine(self) -> np.ndarray:
+        """Bubble centres (B, N, 3) in the engine's precision, in the given order."""
+        return self._user(self.positions).reshape(self.n_systems, self.n_per_system, 3)
