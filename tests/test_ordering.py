@@ -111,6 +111,11 @@ def test_checkpoint_of_a_sorted_run_continues_bit_for_bit(device):
     np.testing.assert_array_equal(state["positions"].reshape(sim.positions_host().shape), sim.positions_engine())
     twin = wf.Simulation.from_checkpoint_state(state, sim.config)
     twin.set_shear_rate(0.3)
+    # restored in the storage order it ran in, read back in the given order
+    np.testing.assert_array_equal(twin.bubble_order.host(), sim.bubble_order.host())
+    np.testing.assert_array_equal(twin.positions.numpy(), sim.positions.numpy())
+    np.testing.assert_array_equal(twin.positions_host(), sim.positions_host())
+    np.testing.assert_array_equal(twin.state()["radii"], sim.state()["radii"])
     for s in (sim, twin):
         s.step(30)
         s.step(30)

@@ -105,6 +105,7 @@ class BubbleOrder:
         order: int32 (B·N,) device array; ``order[k]`` is the given index of
             the bubble stored at k (identity until the first sort).
         sorts: sorts done so far.
+        identity: whether the storage order is the given order.
     """
 
     def __init__(self, *, n_systems, n_per_system, dtype, device):
@@ -114,6 +115,7 @@ class BubbleOrder:
         n = self.n_total
         self.order = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=device)
         self.sorts = 0
+        self.identity = True  # storage order = given order: results need no permutation
         self._keys = self._values = None  # allocated at the first sort: runs that never sort pay nothing
         # the system index above the Morton bits: only as many passes as the keys have bits
         self._end_bit = 3 * MORTON_BITS + max(1, int(n_systems - 1).bit_length())
@@ -141,6 +143,7 @@ class BubbleOrder:
                 wp.launch(kernel, dim=n, inputs=[a, permutation], outputs=[scratch], device=d)
                 wp.copy(a, scratch)
         self.sorts += 1
+        self.identity = False
 
     def set(self, order: np.ndarray):
         """Adopt a stored order (a checkpoint's); the arrays must already be in it."""
@@ -152,6 +155,7 @@ class BubbleOrder:
             raise ValueError(f"bubble_order must be a permutation of 0..{self.n_total - 1} that keeps each "
                              f"system's bubbles in its own range of {n}")
         self.order.assign(order)
+        self.identity = bool(np.array_equal(order, np.arange(self.n_total)))
 
     def host(self) -> np.ndarray:
         return self.order.numpy()

@@ -623,7 +623,7 @@ class Simulation:
         """A per-bubble device array on the host, in the given bubble order
         (flat, the engine's dtype)."""
         values = array.numpy()
-        if self.bubble_order.sorts == 0:
+        if self.bubble_order.identity:
             return values.copy()
         return to_user(values, self.bubble_order.host())
 
