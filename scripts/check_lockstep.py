@@ -21,7 +21,9 @@ from warpfoam.box import np_le_min_image
 
 
 def copy_state(src, dst):
-    for name in ("positions", "strain", "offset64", "offset"):
+    # positions through the given order: the two may store their bubbles in different orders
+    dst.positions.assign(src.positions_engine().reshape(-1, 3)[dst.bubble_order.host()])
+    for name in ("strain", "offset64", "offset"):
         getattr(dst, name).assign(getattr(src, name).numpy())
     dst.time = src.time
 

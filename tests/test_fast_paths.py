@@ -115,24 +115,25 @@ def test_batched_fast_path_equals_single_plain(device, path):
 
 @pytest.mark.parametrize("law", ["approximate", "harmonic"])
 def test_system_blocks_progress_per_system_and_cover_uncovered_steps(device, law):
-    # violent motion: some systems' lists expire at the predicted point of the
-    # first step after every build (evaluated there over every partner), a
-    # gently sheared one's do not; each system goes at its own pace, and every
-    # system ends where the plain path puts it
-    specs = [wf.SystemSpec(n_bubbles=108, gas_fraction=0.95, seed=s) for s in (8, 9, 10)]
-    rates = [4.0, 0.5, 8.0]
+    # a skin so thin that the lists of fast-sheared systems expire at the
+    # predicted point of the first step after every build (evaluated there
+    # over every partner), while a slowly sheared one's do not; each system
+    # goes at its own pace, and every system ends where the plain path puts it
+    specs = [wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=s) for s in (8, 9, 10)]
+    rates = [0.5, 0.01, 1.0]
 
     def run(**engine):
-        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.05, law=law, **engine)
+        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, law=law, **engine)
         sim = wf.Simulation.from_specs(specs, cfg)
-        sim.relax(20, time_step=0.05, max_displacement=0.05)
+        sim.relax(150, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate(rates)
         sim.step(25)
         sim.step(15)
         return sim
 
     plain = run(**PLAIN)
-    blocks = run(skin=0.3, system_blocks=True)
+    assert np.abs(plain.forces()).max() < 50  # a physical state, not a blown-up one
+    blocks = run(skin=0.01, system_blocks=True)
     covered = blocks.every_partner_steps.numpy()
     assert covered[0] > 10 and covered[2] > 10 and covered[1] < covered[0]
     assert blocks.launch_counts["heun_system_blocks"] > 2
@@ -240,15 +241,16 @@ for law in ("approximate", "harmonic"):
 for law in ("approximate", "harmonic"):
     runs = []
     for blocks in (False, True):
-        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.95, seed=s) for s in (8, 9)],
-                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.05, law=law,
-                                                       skin=0.3 if blocks else 0.0, graph=False,
+        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (8, 9)],
+                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law,
+                                                       skin=0.01 if blocks else 0.0, graph=False,
                                                        system_blocks=blocks))
-        sim.relax(20, time_step=0.05, max_displacement=0.05)
-        sim.set_shear_rate([6.0, 0.3])
+        sim.relax(150, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate([1.0, 0.01])
         sim.step(20)
         runs.append(sim)
     a, b = runs
+    assert np.abs(a.forces()).max() < 50, np.abs(a.forces()).max()
     assert b.every_partner_steps.numpy()[0] > 5, b.every_partner_steps.numpy()
     out[f"uncovered steps {{law}}"] = dict(
         capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
@@ -292,7 +294,8 @@ for law in ("approximate", "harmonic"):
             runs.append(sim)
         a, b = runs
         assert b.launch_counts["heun_system_blocks"] > 0
-        assert int(b._expired_at.numpy()[0]) % 2 == 1, b._expired_at.numpy()  # expired at the end of the step
+        code = b._system_expired.numpy()[target // 256]
+        assert code == 3, b._system_expired.numpy()  # expired at the end of its first step (code 2·1 + 1)
         out[f"end-of-step expiry {{law}} B={{n_systems}}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,

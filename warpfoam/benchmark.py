@@ -183,8 +183,10 @@ def time_numpy(n_bubbles, *, steps, repeats=3):
 
 
 def _ensemble_worker(args):
-    n_bubbles, n_systems, steps = args
+    n_bubbles, n_systems, steps, variant, start = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    VARIANT.update(variant)  # a spawned process starts from the module's defaults
+    START.update(start)
     result = time_engine(n_bubbles, n_systems, "cpu", steps=steps, repeats=1, relax_steps=500)
     return result["bubble_steps_per_s"]
 
@@ -199,7 +201,7 @@ def time_cpu_ensemble(n_bubbles, n_systems, *, steps, workers=None):
     share = [n_systems // workers + (1 if k < n_systems % workers else 0) for k in range(workers)]
     share = [s for s in share if s]
     with concurrent.futures.ProcessPoolExecutor(len(share), mp_context=multiprocessing.get_context("spawn")) as pool:
-        rates = list(pool.map(_ensemble_worker, [(n_bubbles, s, steps) for s in share]))
+        rates = list(pool.map(_ensemble_worker, [(n_bubbles, s, steps, dict(VARIANT), dict(START)) for s in share]))
     total = sum(rates)
     return {"device": f"cpu x{len(share)} processes", "n_bubbles": n_bubbles, "n_systems": n_systems,
             "steps": steps, "us_per_step": n_bubbles * n_systems / total * 1e6, "bubble_steps_per_s": total,

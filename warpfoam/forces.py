@@ -154,14 +154,14 @@ def neighbour_funcs(dtype, law, every_partner=False):
     def partner_count(i: int, lane: int, lanes: int, neighbour_count: wp.array(dtype=wp.int32), capacity: int):
         """How many partners this lane visits."""
         if wp.static(every_partner):
-            return capacity - 1
+            return (capacity - 1 - lane + lanes - 1) // lanes
         return (neighbour_count[i] - lane + lanes - 1) // lanes
 
     @wp.func
     def partner(i: int, lane: int, lanes: int, m: int, neighbours: wp.array(dtype=wp.int32), capacity: int):
         """This lane's m-th partner of bubble i."""
         if wp.static(every_partner):
-            j = i - i % capacity + m
+            j = i - i % capacity + lane + m * lanes
             if j >= i:
                 j += 1
             return j
