@@ -1,18 +1,15 @@
 #!/usr/bin/env bash
-# One GPU round: the engine tests that exercise the GPU's own paths on CPU and
-# cuda:0, then the benchmark for the default engine beside its variants
+# One GPU round: the benchmark for the default engine beside its variants
 # (system blocks and block sums; bubbles sorted by cell, from the lattice's
 # order and from a shuffled one) and, if tmp_old/base holds one, an earlier
-# engine, all in one call. Results in $OUT. TESTS, SIZES, BATCHES, KERNELS,
+# engine, all in one call; then the engine tests that exercise the GPU's own
+# paths (TESTS, e.g. with -k cuda). Results in $OUT. TESTS, SIZES, BATCHES, KERNELS,
 # SORT_SIZES override.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-timeout ${TEST_LIMIT:-150} python3 -m pytest -q -p no:cacheprovider \
-  ${TESTS:-tests/test_fast_paths.py tests/test_ordering.py tests/test_engine_vs_reference.py} 2>&1 | tail -12 > "$OUT/pytest_gpu.log"
-tail -4 "$OUT/pytest_gpu.log"
 SIZES=${SIZES:-256 702464}
 BATCHES=${BATCHES:-512}
 BENCH="python3 scripts/bench.py --devices cuda:0 --no-numpy --no-ensemble"
@@ -34,6 +31,10 @@ if [ -n "${KERNELS:-}" ]; then
   timeout 60 python3 scripts/kernel_times.py --device cuda:0 --sizes $KERNELS --steps 40 > "$OUT/kernels.log" 2>&1
   grep -E "^N =|forces|contacts|dissipative|blocks" "$OUT/kernels.log"
 fi
+# the tests last: the timings come back even if the device time runs out during them
+timeout ${TEST_LIMIT:-150} python3 -m pytest -q -p no:cacheprovider \
+  ${TESTS:-tests/test_fast_paths.py tests/test_ordering.py tests/test_engine_vs_reference.py} 2>&1 | tail -12 > "$OUT/pytest_gpu.log"
+tail -4 "$OUT/pytest_gpu.log"
 # an earlier engine, with BASE_FLAGS (e.g. --blocks) and BASE_SIZES / BASE_BATCHES
 [ -d tmp_old/base ] && ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout 90 $BENCH \
     --sizes ${BASE_SIZES:-$SIZES} --batches ${BASE_BATCHES:-$BATCHES} ${BASE_FLAGS:-} \
