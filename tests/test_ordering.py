@@ -102,12 +102,19 @@ def test_sorted_run_follows_plain_path_float64(device, path):
         np.testing.assert_allclose(b[key], a[key], rtol=1e-9, atol=1e-12, err_msg=key)
 
 
-def test_checkpoint_of_a_sorted_run_continues_bit_for_bit(device):
+def test_checkpoint_of_a_sorted_run_continues_bit_for_bit(device, tmp_path):
+    import h5py
+
     cfg = dict(sort_interval=40, graph=False, system_blocks=False)
     sim = shuffled_batch(device, "float32", n=108, **cfg)
     sim.set_shear_rate(0.3)
     sim.step(75)  # sorted at steps 0 and 40; the next sort falls at 80
-    state = sim.checkpoint_state()
+    # through an HDF5 file, as the runner's checkpoints go
+    with h5py.File(tmp_path / "c.h5", "w") as f:
+        for key, value in sim.checkpoint_state().items():
+            f.create_dataset(f"state/{key}", data=value)
+    with h5py.File(tmp_path / "c.h5", "r") as f:
+        state = {key: f["state"][key][()] for key in f["state"]}
     np.testing.assert_array_equal(state["positions"].reshape(sim.positions_host().shape), sim.positions_engine())
     twin = wf.Simulation.from_checkpoint_state(state, sim.config)
     twin.set_shear_rate(0.3)
