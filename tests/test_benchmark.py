@@ -38,3 +38,16 @@ def test_smoke_mode_runs_and_writes_json(tmp_path):
     rows = data["rows"]
     assert {r["device"] for r in rows} >= {"cpu", "numpy/scipy (cpu, float64)"}
     assert all(r["bubble_steps_per_s"] > 0 for r in rows)
+
+
+def test_smoke_mode_with_a_shuffled_start_sorts_it(tmp_path):
+    # the sorting benchmark's own flags: a shuffled start, sorted every 2 steps
+    out = tmp_path / "bench.json"
+    proc = subprocess.run([sys.executable, "scripts/bench.py", "--smoke", "--devices", "cpu", "--no-numpy",
+                           "--shuffled", "--sort", "2", "--json", str(out)],
+                          capture_output=True, text=True, cwd=__import__("os").path.dirname(__file__) + "/..")
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["meta"]["start"] == {"shuffled": True} and data["meta"]["variant"]["sort_interval"] == 2
+    rows = data["rows"]
+    assert rows and all(r["shuffled"] and r["sorts"] >= 2 for r in rows)
