@@ -130,6 +130,31 @@ def lane_funcs(dtype):
 
 
 @functools.cache
+def partner_funcs(every_partner=False):
+    """(partner_count, partner): how many partners of bubble i a lane visits,
+    and its m-th one — lane l of ``lanes`` takes list entries l, l + lanes, …
+    With ``every_partner`` the "list" is every other bubble of the system in
+    ascending order (``capacity`` then passes N; the list arrays are not read)."""
+
+    @wp.func
+    def partner_count(i: int, lane: int, lanes: int, neighbour_count: wp.array(dtype=wp.int32), capacity: int):
+        if wp.static(every_partner):
+            return (capacity - 1 - lane + lanes - 1) // lanes
+        return (neighbour_count[i] - lane + lanes - 1) // lanes
+
+    @wp.func
+    def partner(i: int, lane: int, lanes: int, m: int, neighbours: wp.array(dtype=wp.int32), capacity: int):
+        if wp.static(every_partner):
+            j = i - i % capacity + lane + m * lanes
+            if j >= i:
+                j += 1
+            return j
+        return neighbours[i * capacity + lane + m * lanes]
+
+    return partner_count, partner
+
+
+@functools.cache
 def neighbour_funcs(dtype, law, every_partner=False):
     """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
 
@@ -149,23 +174,7 @@ def neighbour_funcs(dtype, law, every_partner=False):
     bubble = law.wp_bubble(dtype)
     count_here = not law.needs_contact_numbers
     zero = dtype(0.0)
-
-    @wp.func
-    def partner_count(i: int, lane: int, lanes: int, neighbour_count: wp.array(dtype=wp.int32), capacity: int):
-        """How many partners this lane visits."""
-        if wp.static(every_partner):
-            return (capacity - 1 - lane + lanes - 1) // lanes
-        return (neighbour_count[i] - lane + lanes - 1) // lanes
-
-    @wp.func
-    def partner(i: int, lane: int, lanes: int, m: int, neighbours: wp.array(dtype=wp.int32), capacity: int):
-        """This lane's m-th partner of bubble i."""
-        if wp.static(every_partner):
-            j = i - i % capacity + lane + m * lanes
-            if j >= i:
-                j += 1
-            return j
-        return neighbours[i * capacity + lane + m * lanes]
+    partner_count, partner = partner_funcs(every_partner)
 
     @wp.func
     def bubble_contacts(

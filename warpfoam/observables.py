@@ -30,7 +30,7 @@ import warp as wp
 
 from .box import box_funcs
 from .device import mat33_type, vec3_type
-from .forces import lane_funcs, padded_bubble, sum_funcs
+from .forces import lane_funcs, padded_bubble, partner_funcs, sum_funcs
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -67,6 +67,7 @@ def dissipative_funcs(dtype):
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
+    partner_count, partner = partner_funcs()
 
     @wp.func
     def bubble_dissipative(
@@ -80,8 +81,8 @@ def dissipative_funcs(dtype):
         radius_i = radii[i]
         w_i = nonaffine[i]
         stress = mat33()
-        for m in range((neighbour_count[i] - lane + lanes - 1) // lanes):
-            j = neighbours[i * capacity + lane + m * lanes]
+        for m in range(partner_count(i, lane, lanes, neighbour_count, capacity)):
+            j = partner(i, lane, lanes, m, neighbours, capacity)
             d = box.le_min_image(p - positions[j], L, off)
             s = radius_i + radii[j]
             if wp.dot(d, d) < s * s:
