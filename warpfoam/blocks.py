@@ -83,7 +83,7 @@ def block_step_kernel(dtype, law):
     add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
     bubble_dissipative = dissipative_funcs(dtype)
     dyn = dynamics_funcs(dtype)
-    list_expired, flag_expiry, heun_corrector = dyn.list_expired, dyn.flag_expiry, dyn.heun_corrector
+    list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
 
     @wp.kernel
     def heun_system_blocks(
@@ -122,7 +122,6 @@ def block_step_kernel(dtype, law):
         pair_sums: wp.array3d(dtype=wp.float64),
         diss_sums: wp.array3d(dtype=wp.float64),
         rebuild: wp.array(dtype=wp.int32),
-        expired_at: wp.array(dtype=wp.int32),
         system_expired: wp.array(dtype=wp.int32),
         steps_left: wp.array(dtype=wp.int32),
         every_partner_steps: wp.array(dtype=wp.int32),
@@ -177,7 +176,7 @@ def block_step_kernel(dtype, law):
                 positions_predicted[i] = box.le_wrap(positions[i] + velocity_start[i] * dt, L, off_new)
                 # the predicted point is evaluated with the same list: check it too
                 if list_expired(displacement[i] + nonaffine_start[i] * dt, since_build, reach, trigger):
-                    flag_expiry(rebuild, expired_at, 2 * (m + 1))
+                    rebuild[0] = 1
                     system_expired[b] = 2 * (m + 1)
             block_sync()
             uncovered = system_expired[b] == 2 * (m + 1)
@@ -218,7 +217,7 @@ def block_step_kernel(dtype, law):
                 positions[i] = position
                 displacement[i] = d
                 if list_expired(d, since_build, reach, trigger):
-                    flag_expiry(rebuild, expired_at, 2 * (m + 1) + 1)
+                    rebuild[0] = 1
                     system_expired[b] = 2 * (m + 1) + 1
             block_sync()
             if t == 0:

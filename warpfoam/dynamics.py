@@ -53,17 +53,13 @@ def dynamics_funcs(dtype):
         return dtype(2.0) * length + dtype(wp.abs(strain_since_build)) * (reach + dtype(4.0) * length) >= trigger
 
     @wp.func
-    def flag_expiry(rebuild: wp.array(dtype=wp.int32), expired_at: wp.array(dtype=wp.int32), code: int):
-        rebuild[0] = 1
-        wp.atomic_min(expired_at, 0, code)
-
-    @wp.func
     def mark_expired(rebuild: wp.array(dtype=wp.int32), expired_at: wp.array(dtype=wp.int32),
                      chunk_step: wp.array(dtype=wp.int32), after_update: int):
         # the eager path reads `rebuild`; a replayed chunk reads `expired_at`:
         # 2m for a list that expired at the predicted point of step m (steps
         # before m were sound), 2m + 1 at its end (steps up to m were sound)
-        flag_expiry(rebuild, expired_at, 2 * chunk_step[0] + after_update)
+        rebuild[0] = 1
+        wp.atomic_min(expired_at, 0, 2 * chunk_step[0] + after_update)
 
     @wp.func
     def heun_corrector(p0: vec3, v0: vec3, w0: vec3, w1: vec3, rate: dtype, dt: dtype, box_length: dtype,
@@ -74,8 +70,7 @@ def dynamics_funcs(dtype):
         position = box.le_wrap(p0 + (v0 + v1) * (half * dt), box_length, offset_new)
         return position, displacement + (w0 + w1) * (half * dt)
 
-    return SimpleNamespace(list_expired=list_expired, mark_expired=mark_expired, flag_expiry=flag_expiry,
-                           heun_corrector=heun_corrector)
+    return SimpleNamespace(list_expired=list_expired, mark_expired=mark_expired, heun_corrector=heun_corrector)
 
 
 @functools.cache

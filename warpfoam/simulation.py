@@ -37,7 +37,7 @@ SYSTEM_BLOCKS_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
 #: most steps of one launch of system blocks (each system stops where its list expires)
-MAX_CHUNK_SELF_STOPPING = 4096
+MAX_BLOCK_STEPS = 4096
 #: "auto" sorts bubbles by cell in systems of at least this many bubbles
 SORT_AUTO_MIN = 8192
 #: "auto": steps between sorts by cell
@@ -249,7 +249,6 @@ class Simulation:
         if interval == "auto":
             interval = SORT_INTERVAL_AUTO if self.n_per_system >= SORT_AUTO_MIN else 0
         self.sort_interval = int(interval)
-        self._sorted_at = -1
         # enough partial sums that at most ~256 bubbles share one address
         self.slots = min(self.n_per_system, max(REDUCTION_SLOTS, self.n_per_system // 256))
         shape = (self.n_systems, self.slots)
@@ -419,7 +418,7 @@ class Simulation:
             # a run continued from a checkpoint sorts where the first run did
             k = n
             if self.sort_interval:
-                if self.steps_done % self.sort_interval == 0 and self._sorted_at != self.steps_done:
+                if self.steps_done % self.sort_interval == 0:
                     self.sort_bubbles()
                 k = min(n, self.sort_interval - self.steps_done % self.sort_interval)
             self._run_steps(k, key)
@@ -438,7 +437,6 @@ class Simulation:
                  self.velocity], [self.radii], [self.contact_number])
             self.neighbour_list.rebuild.fill_(1)
         self.launch_counts["sort_bubbles"] += 1
-        self._sorted_at = self.steps_done
 
     def _run_steps(self, n, key):
         if self._use_blocks(key):
@@ -474,14 +472,14 @@ class Simulation:
         left, expired = n, None
         while True:
             fresh = self._refresh_list(expired)
-            chunk = int(min(left, MAX_CHUNK_SELF_STOPPING))
+            chunk = int(min(left, MAX_BLOCK_STEPS))
             self._block_steps(chunk, key, fresh)
             left = int(self._steps_left.numpy().max())
             if left == 0:
                 return
             # a system stopped short of the chunk's end only at an expiry; at
             # the chunk's end, the device's flag says whether the list expired
-            expired = None if chunk == MAX_CHUNK_SELF_STOPPING else True
+            expired = None if chunk == MAX_BLOCK_STEPS else True
 
     def _block_steps(self, k, key, fresh):
         """Up to k Heun steps of every system in one launch (blocks.py), each
@@ -504,7 +502,7 @@ class Simulation:
             outputs=[self.positions, self.strain, self.offset64, self.offset, nl.displacement,
                      self._positions_predicted, self.contact_number, self.force, self.velocity_start,
                      self.nonaffine_start, self.nonaffine, self.velocity, self._pair_sums, self._diss_sums,
-                     nl.rebuild, self._expired_at, self._system_expired, self._steps_left,
+                     nl.rebuild, self._system_expired, self._steps_left,
                      self.every_partner_steps],
             device=self.device)
         self.launch_counts["heun_system_blocks"] += 1
