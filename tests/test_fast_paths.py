@@ -43,7 +43,11 @@ def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     np.testing.assert_allclose(quick.positions_host(), plain.positions_host(), rtol=0, atol=tol)
     a, b = plain.observe(), quick.observe()
     for key in ("stress", "energy_per_bubble", "mean_contacts"):
-        np.testing.assert_allclose(b[key], a[key], rtol=1e-12, atol=1e-14)
+        # on a GPU the float64 atomics of the per-system sums add ~10^3 parts
+        # in no fixed order: a rounding of ~10^3 · 2^-52 of the largest part,
+        # which a small component feels relative to the largest one
+        atol = 1e-14 if device == "cpu" else 1e-11 * float(np.abs(a[key]).max())
+        np.testing.assert_allclose(b[key], a[key], rtol=1e-12, atol=atol)
 
 
 @pytest.mark.parametrize("integrator", ["heun", "euler"])
@@ -102,11 +106,17 @@ def test_batched_fast_path_equals_single_plain(device, path):
     specs = [wf.SystemSpec(n_bubbles=108, gas_fraction=phi, seed=s, distribution=d)
              for phi, s, d in ((0.85, 1, "wide"), (0.95, 2, "narrow"), (0.8, 3, "wide"))]
     cfg_fast = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, **path)
+    # relaxed first: sheared straight from the lattice, the loosest system
+    # amplifies a rounding of 1e-14 to O(1) within 30 steps (measured on the
+    # CPU and an H200, scripts/gpu_batch_check.py), which a GPU's fused
+    # multiply-adds would then show as a difference of paths
     batch = wf.Simulation.from_specs(specs, cfg_fast)
+    batch.relax(100, time_step=0.05, max_displacement=0.02)
     batch.set_shear_rate([0.5, 0.05, 2.0])
     batch.step(100)
     for b, spec in enumerate(specs):
         single = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, precision="float64", dt=0.02, **PLAIN))
+        single.relax(100, time_step=0.05, max_displacement=0.02)
         single.set_shear_rate([0.5, 0.05, 2.0][b])
         single.step(100)
         np.testing.assert_allclose(batch.positions_host()[b], single.positions_host()[0], rtol=0,
