@@ -1,41 +1,40 @@
 #!/usr/bin/env bash
-# One GPU round: the benchmark for the default engine beside its variants
-# (system blocks and block sums; bubbles sorted by cell, from the lattice's
-# order and from a shuffled one) and, if tmp_old/base holds one, an earlier
-# engine, all in one call; then the engine tests that exercise the GPU's own
-# paths (TESTS, e.g. with -k cuda). Results in $OUT. TESTS, SIZES, BATCHES, KERNELS,
-# SORT_SIZES override.
+# One GPU round in one device call: the benchmark for the default engine and
+# for system blocks; the skin at the largest size (SKINS); an earlier engine
+# in tmp_old/base beside them (default and system blocks); the registers and
+# occupancy of the kernels; then the engine tests that exercise the GPU's own
+# paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
+# $OUT/round.tgz (the device tool returns at most 8 files), and the summary
+# lines on stdout. SIZES, BATCHES, SKINS, TESTS, TEST_LIMIT override.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
-mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+WORK=/tmp/round
+mkdir -p "$OUT" "$WORK"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$WORK/gpu.txt"
 SIZES=${SIZES:-256 702464}
 BATCHES=${BATCHES:-512}
 BENCH="python3 scripts/bench.py --devices cuda:0 --no-numpy --no-ensemble"
 bench() {  # name, limit, extra flags
   local name=$1 limit=$2; shift 2
-  timeout "$limit" $BENCH "$@" --json "$OUT/bench_cuda_$name.json" > "$OUT/$name.log" 2>&1
-  echo "== $name $*"; grep -E "^cuda" "$OUT/$name.log" | head -12
+  timeout "$limit" $BENCH "$@" --json "$WORK/bench_cuda_$name.json" > "$WORK/$name.log" 2>&1
+  echo "== $name $*"; grep -E "^cuda" "$WORK/$name.log" | sort -u | head -12
 }
-bench default 90 --sizes $SIZES --batches $BATCHES
-# the paths not yet on by default on GPUs: system blocks (small systems) and block sums (large ones)
-bench blocks 90 --sizes $SIZES --batches $BATCHES --blocks --block-sums
-SORT_SIZES=${SORT_SIZES:-702464}
-if [ -n "$SORT_SIZES" ]; then
-  bench nosort 60 --sizes $SORT_SIZES --batches --sort 0
-  bench shuffled_nosort 60 --sizes $SORT_SIZES --batches --sort 0 --shuffled
-  bench shuffled_sort 60 --sizes $SORT_SIZES --batches --shuffled
+bench default 120 --sizes $SIZES --batches $BATCHES
+bench blocks 120 --sizes $SIZES --batches $BATCHES --blocks
+for skin in ${SKINS:-}; do bench "skin_$skin" 60 --sizes 702464 --batches --skin "$skin"; done
+if [ -d tmp_old/base ]; then
+  for flags in "" "--blocks"; do
+    ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout 120 $BENCH --sizes ${BASE_SIZES:-$SIZES} \
+        --batches ${BASE_BATCHES:-$BATCHES} $flags --json "$WORK/bench_cuda_base${flags//-/_}.json" \
+        > "$WORK/base${flags//-/_}.log" 2>&1
+      echo "== base $flags"; grep -E "^cuda" "$WORK/base${flags//-/_}.log" | sort -u | head -8 )
+  done
 fi
-if [ -n "${KERNELS:-}" ]; then
-  timeout 60 python3 scripts/kernel_times.py --device cuda:0 --sizes $KERNELS --steps 40 > "$OUT/kernels.log" 2>&1
-  grep -E "^N =|forces|contacts|dissipative|blocks" "$OUT/kernels.log"
-fi
+timeout 90 python3 scripts/kernel_registers.py --n 256 --batch 2 2>&1 | grep -v "^Warp\|^Module" | tee "$WORK/registers.txt"
+tar czf "$OUT/round.tgz" -C "$WORK" .
 # the tests last: the timings come back even if the device time runs out during them
-timeout ${TEST_LIMIT:-150} python3 -m pytest -q -p no:cacheprovider \
-  ${TESTS:-tests/test_fast_paths.py tests/test_ordering.py tests/test_engine_vs_reference.py} 2>&1 | tail -12 > "$OUT/pytest_gpu.log"
-tail -4 "$OUT/pytest_gpu.log"
-# an earlier engine, with BASE_FLAGS (e.g. --blocks) and BASE_SIZES / BASE_BATCHES
-[ -d tmp_old/base ] && ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout 90 $BENCH \
-    --sizes ${BASE_SIZES:-$SIZES} --batches ${BASE_BATCHES:-$BATCHES} ${BASE_FLAGS:-} \
-    --json "$OUT/bench_cuda_base.json" > "$OUT/base.log" 2>&1; echo "== base ${BASE_FLAGS:-}"; grep -E "^cuda" "$OUT/base.log" | head -8 )
+timeout ${TEST_LIMIT:-200} python3 -m pytest -q -p no:cacheprovider \
+  ${TESTS:-tests/test_fast_paths.py tests/test_ordering.py tests/test_neighbours.py -k cuda} 2>&1 | tail -30 > "$WORK/pytest_gpu.log"
+tail -30 "$WORK/pytest_gpu.log" | grep -E "FAILED|Error|passed|failed" | head -20
+tar czf "$OUT/round.tgz" -C "$WORK" .

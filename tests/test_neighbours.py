@@ -41,8 +41,9 @@ def boundary_configuration(rng, box_length):
     return np.concatenate([points, extra])
 
 
+@pytest.mark.parametrize("build", ["grid", "all-pairs"])
 @pytest.mark.parametrize("offset_fraction", [0.0, 1.0 / 3.0, 0.5, "below"])
-def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction):
+def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction, build):
     box_length = 9.0
     positions = boundary_configuration(rng, box_length)
     radii = rng.uniform(0.4, 1.3, size=len(positions))
@@ -51,7 +52,8 @@ def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fracti
     else:
         offset = offset_fraction * box_length
     skin = 0.2
-    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(precision=precision, device=device, skin=skin),
+    sim = wf.Simulation(positions, radii, box_length,
+                        wf.EngineConfig(precision=precision, device=device, skin=skin, list_build=build),
                         strain=offset / box_length)
     engine_offset = float(sim.offset.numpy()[0])
     sim.observe()
@@ -75,17 +77,84 @@ def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fracti
         np.testing.assert_array_equal(sim.contact_numbers()[0], n)
 
 
-def test_list_grows_when_it_overflows(device):
+@pytest.mark.parametrize("build", ["grid", "all-pairs"])
+def test_list_grows_when_it_overflows(device, build):
     # a dense cluster of tiny bubbles around big ones: more partners than the initial capacity
     rng = np.random.default_rng(5)
     positions = rng.uniform(4.0, 6.0, size=(200, 3))
     radii = np.full(200, 0.5)
     sim = wf.Simulation(positions, radii, 14.0, wf.EngineConfig(device=device, precision="float64", law="harmonic",
-                                                                skin=0.0))
+                                                                skin=0.0, list_build=build))
     sim.observe()
     assert sim.neighbour_list.capacity > 32
     expected = brute_force_pairs(sim.positions_host()[0], radii, 14.0, 0.0, 0.0)
     assert engine_pairs(sim) == expected
+
+
+ALL_PAIRS_SCRIPT = r"""
+import sys
+import numpy as np
+import warp as wp
+wp.config.enable_cpu_blocks = {cpu_blocks}
+import warpfoam as wf
+
+rng = np.random.default_rng(11)
+for trial, n in enumerate((61, 300, 333)):
+    # a batch of boxes of different sides and offsets: lanes past the end of
+    # a system, rounds with no hit and with 32, capacity overflow and regrowth
+    L = np.array([8.0, 9.5, 11.0])
+    pos = rng.uniform(0, 1, (3, n, 3)) * L[:, None, None]
+    pos[0, : n // 4, 1] = rng.uniform(0, 0.5, n // 4)  # crowd the y face of the first box
+    radii = rng.uniform(0.5, 1.4, (3, n))
+    lists = []
+    for build in ("grid", "all-pairs"):
+        sim = wf.Simulation(pos, radii, L, wf.EngineConfig(device="{device}", precision="float64", skin=0.5,
+                                                          list_build=build), strain=[0.0, 0.37, 0.9999])
+        sim.observe()
+        nl = sim.neighbour_list
+        assert nl.method == build
+        rows = nl.neighbours.numpy().reshape(-1, nl.capacity)
+        lists.append([list(rows[i, : c]) for i, c in enumerate(nl.neighbour_count.numpy())])
+        lanes = nl.lanes
+    assert lists[0] == lists[1], trial
+    print(trial, lanes, sum(map(len, lists[0])))
+print("same")
+"""
+
+
+@pytest.mark.parametrize("cpu_blocks", [False, True], ids=["one-lane", "32-lanes"])
+def test_all_pairs_build_gives_the_grid_list_in_the_same_order(device, tmp_path, cpu_blocks):
+    import os
+    import subprocess
+    import sys
+
+    if device != "cpu" and cpu_blocks:
+        pytest.skip("CPU blocks are a CPU setting")
+    script = tmp_path / "all_pairs.py"
+    script.write_text(ALL_PAIRS_SCRIPT.format(cpu_blocks=cpu_blocks, device=device))
+    env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path / "kernels"))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = done.stdout.strip().splitlines()
+    assert lines[-1] == "same"
+    lanes = {int(line.split()[1]) for line in lines[:-1]}
+    assert lanes == ({32} if cpu_blocks or device != "cpu" else {1})
+
+
+def test_list_build_auto_and_bad_values():
+    from types import SimpleNamespace
+
+    from warpfoam.neighbours import ALL_PAIRS_AUTO_MAX, list_build_method
+
+    cpu, gpu = SimpleNamespace(is_cuda=False), SimpleNamespace(is_cuda=True)
+    assert list_build_method(gpu, ALL_PAIRS_AUTO_MAX) == "all-pairs"
+    assert list_build_method(gpu, ALL_PAIRS_AUTO_MAX + 1) == "grid"
+    assert list_build_method(cpu, 256) == "grid"
+    assert list_build_method(cpu, 256, "all-pairs") == "all-pairs"
+    with pytest.raises(ValueError, match="list_build must be one of"):
+        wf.EngineConfig(list_build="cells")
+    with pytest.raises(ValueError, match="list_build must be one of"):
+        list_build_method(cpu, 256, "brute")
 
 
 @pytest.mark.parametrize("law", ["approximate", "harmonic"])

@@ -144,6 +144,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
     import warp as wp
 
     sim, wanted = _prepared(n_bubbles, n_systems, device, relax_steps=relax_steps)
+    builds = sim.neighbour_list.builds
     blocks = []
     for _ in range(repeats):
         wp.synchronize_device(sim.device)
@@ -161,6 +162,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles * n_systems / per_step,
         "us_per_step_best": min(blocks) * 1e6,
         "spread": (max(blocks) - min(blocks)) / per_step, "list_builds": sim.neighbour_list.builds,
+        "timed_list_builds": sim.neighbour_list.builds - builds, "timed_steps": repeats * steps,
         "mean_contacts": float(np.mean(sim.contact_numbers())),
     }
 
@@ -282,6 +284,8 @@ def main(argv=None):
     parser.add_argument("--block-sums", action="store_true", help="per-system sums reduced over blocks (GPUs)")
     parser.add_argument("--sort", type=int, default=None,
                         help="steps between sorts of the bubbles by cell (0: never; default: the engine's auto)")
+    parser.add_argument("--list-build", choices=("auto", "grid", "all-pairs"), default=None,
+                        help="how the Verlet list is built (default: the engine's auto)")
     parser.add_argument("--shuffled", action="store_true",
                         help="store the bubbles in a random order at the start (a well-mixed run)")
     args = parser.parse_args(argv)
@@ -299,6 +303,8 @@ def main(argv=None):
         VARIANT["block_sums"] = True
     if args.sort is not None:
         VARIANT["sort_interval"] = args.sort
+    if args.list_build is not None:
+        VARIANT["list_build"] = args.list_build
     START["shuffled"] = args.shuffled
     import warp as wp
 

@@ -169,12 +169,25 @@ def neighbour_funcs(dtype, law, every_partner=False):
     longer covers."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
+    vec2 = wp.types.vector(2, dtype)
     box = box_funcs(dtype)
     pair = law.wp_pair(dtype)
     bubble = law.wp_bubble(dtype)
     count_here = not law.needs_contact_numbers
     zero = dtype(0.0)
     partner_count, partner = partner_funcs(every_partner)
+
+    # Each loop takes its partners four at a time: the four index loads, then
+    # the four gathers of their positions and radii, are issued together, so a
+    # thread waits for one round of memory latency per four partners instead
+    # of one per partner (small systems are bound by that latency). The sums
+    # still run over partners in ascending order, as in a loop of one.
+
+    @wp.func
+    def touching(p: vec3, radius_i: dtype, q: vec3, radius_j: dtype, L: dtype, off: dtype):
+        d = box.le_min_image(p - q, L, off)
+        s = radius_i + radius_j
+        return int(wp.dot(d, d) < s * s)
 
     @wp.func
     def bubble_contacts(
@@ -185,13 +198,52 @@ def neighbour_funcs(dtype, law, every_partner=False):
         p = positions[i]
         radius_i = radii[i]
         n = int(0)
-        for m in range(partner_count(i, lane, lanes, neighbour_count, capacity)):
+        count = partner_count(i, lane, lanes, neighbour_count, capacity)
+        m = int(0)
+        while m + 4 <= count:
+            j0 = partner(i, lane, lanes, m, neighbours, capacity)
+            j1 = partner(i, lane, lanes, m + 1, neighbours, capacity)
+            j2 = partner(i, lane, lanes, m + 2, neighbours, capacity)
+            j3 = partner(i, lane, lanes, m + 3, neighbours, capacity)
+            q0, q1, q2, q3 = positions[j0], positions[j1], positions[j2], positions[j3]
+            r0, r1, r2, r3 = radii[j0], radii[j1], radii[j2], radii[j3]
+            n += touching(p, radius_i, q0, r0, L, off) + touching(p, radius_i, q1, r1, L, off)
+            n += touching(p, radius_i, q2, r2, L, off) + touching(p, radius_i, q3, r3, L, off)
+            m += 4
+        while m < count:
             j = partner(i, lane, lanes, m, neighbours, capacity)
-            d = box.le_min_image(p - positions[j], L, off)
-            s = radius_i + radii[j]
-            if wp.dot(d, d) < s * s:
-                n += 1
+            n += touching(p, radius_i, positions[j], radii[j], L, off)
+            m += 1
         return n
+
+    @wp.func
+    def add_pair(p: vec3, radius_i: dtype, terms_i: vec2, q: vec3, radius_j: dtype, n_j: int, L: dtype, off: dtype,
+                 want_stress: int, want_energy: int, f_i: vec3, n: int, energy: dtype, stress: mat33):
+        """The running sums of bubble_forces with partner j added."""
+        f_out, n_out, energy_out, stress_out = f_i, n, energy, stress
+        d = box.le_min_image(p - q, L, off)
+        s = radius_i + radius_j
+        dist2 = wp.dot(d, d)
+        if dist2 < s * s:
+            n_out += 1
+            dist = wp.sqrt(dist2)
+            xi = (s - dist) / s
+            fe = pair(radius_i, radius_j, terms_i, bubble(n_j), xi)
+            # coincident centres have no direction: no force, energy kept
+            if dist > zero:
+                f_ij = d * (fe[0] / dist)
+                f_out += f_ij
+                if want_stress != 0:
+                    stress_out += wp.outer(d, f_ij)
+            if want_energy != 0:
+                energy_out += fe[1]
+        return f_out, n_out, energy_out, stress_out
+
+    @wp.func
+    def partner_contacts(j: int, contact_number: wp.array(dtype=wp.int32)):
+        if wp.static(count_here):
+            return int(0)
+        return contact_number[j]
 
     @wp.func
     def bubble_forces(
@@ -205,35 +257,37 @@ def neighbour_funcs(dtype, law, every_partner=False):
         no contact numbers (0 otherwise)."""
         p = positions[i]
         radius_i = radii[i]
-        n_i = int(0)
-        if wp.static(not count_here):
-            n_i = contact_number[i]
-        terms_i = bubble(n_i)
+        terms_i = bubble(partner_contacts(i, contact_number))
         f_i = vec3(zero, zero, zero)
         energy = zero
         stress = mat33()
         n = int(0)
-        for m in range(partner_count(i, lane, lanes, neighbour_count, capacity)):
+        count = partner_count(i, lane, lanes, neighbour_count, capacity)
+        m = int(0)
+        while m + 4 <= count:
+            j0 = partner(i, lane, lanes, m, neighbours, capacity)
+            j1 = partner(i, lane, lanes, m + 1, neighbours, capacity)
+            j2 = partner(i, lane, lanes, m + 2, neighbours, capacity)
+            j3 = partner(i, lane, lanes, m + 3, neighbours, capacity)
+            q0, q1, q2, q3 = positions[j0], positions[j1], positions[j2], positions[j3]
+            r0, r1, r2, r3 = radii[j0], radii[j1], radii[j2], radii[j3]
+            c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
+            c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
+            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress, want_energy,
+                                              f_i, n, energy, stress)
+            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off, want_stress, want_energy,
+                                              f_i, n, energy, stress)
+            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off, want_stress, want_energy,
+                                              f_i, n, energy, stress)
+            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off, want_stress, want_energy,
+                                              f_i, n, energy, stress)
+            m += 4
+        while m < count:
             j = partner(i, lane, lanes, m, neighbours, capacity)
-            d = box.le_min_image(p - positions[j], L, off)
-            s = radius_i + radii[j]
-            dist2 = wp.dot(d, d)
-            if dist2 < s * s:
-                n += 1
-                n_j = int(0)
-                if wp.static(not count_here):
-                    n_j = contact_number[j]
-                dist = wp.sqrt(dist2)
-                xi = (s - dist) / s
-                fe = pair(radius_i, radii[j], terms_i, bubble(n_j), xi)
-                # coincident centres have no direction: no force, energy kept
-                if dist > zero:
-                    f_ij = d * (fe[0] / dist)
-                    f_i += f_ij
-                    if want_stress != 0:
-                        stress += wp.outer(d, f_ij)
-                if want_energy != 0:
-                    energy += fe[1]
+            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, positions[j], radii[j],
+                                              partner_contacts(j, contact_number), L, off, want_stress,
+                                              want_energy, f_i, n, energy, stress)
+            m += 1
         if wp.static(not count_here):
             n = 0
         return f_i, n, energy, stress

@@ -23,6 +23,15 @@ Scheme (argued here once):
   fixed order, so a run is reproducible bit for bit on the CPU, and a system
   gives the same numbers alone or in a batch.
 
+Small systems on a GPU build their lists without the grid ("all-pairs"):
+a bubble's 32 lanes test every bubble of its system, 32 candidates a round,
+and a prefix sum over the round's hits writes them in ascending order. A
+system of a few hundred bubbles fills only 3 cells an axis, so a grid query
+visits the whole system anyway, one candidate after another in one thread;
+the lanes take the same tests 32 at a time. With L > 2 × reach the minimum
+image finds exactly the pairs the image queries do, so both builds give the
+same list.
+
 Coordinates handed to ``build`` must lie in [0, L)³ (the integrators keep
 them there).
 """
@@ -140,6 +149,80 @@ def neighbour_kernels(dtype):
     return scale_positions, build_list, reset_tracking
 
 
+@functools.cache
+def all_pairs_kernel(dtype, lanes):
+    """``build_list_all_pairs`` for ``lanes`` threads per bubble (a block each)."""
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+
+    @wp.kernel
+    def build_list_all_pairs(
+        positions: wp.array(dtype=vec3),
+        radii: wp.array(dtype=dtype),
+        box_length: wp.array(dtype=dtype),
+        offset: wp.array(dtype=dtype),
+        n_per_system: int,
+        skin: dtype,
+        capacity: int,
+        neighbours: wp.array(dtype=wp.int32),
+        neighbour_count: wp.array(dtype=wp.int32),
+        overflow: wp.array(dtype=wp.int32),
+    ):
+        i, lane = int(0), int(0)
+        if wp.static(lanes > 1):
+            i, lane = wp.tid()
+        else:
+            i = wp.tid()
+        b = i // n_per_system
+        first = b * n_per_system
+        last = first + n_per_system
+        L = box_length[b]
+        off = offset[b]
+        p = positions[i]
+        radius_i = radii[i]
+        count = int(0)
+        for start in range(first, last, lanes):
+            j = start + lane
+            hit = int(0)
+            if j < last and j != i:
+                d = box.le_min_image(p - positions[j], L, off)
+                cut = radius_i + radii[j] + skin
+                hit = int(wp.dot(d, d) < cut * cut)
+            slot = count
+            if wp.static(lanes > 1):
+                # this lane's place among the round's hits, in ascending j
+                hits = wp.tile(hit)
+                slot = count + wp.untile(wp.tile_scan_inclusive(hits)) - hit
+                count += wp.tile_sum(hits)[0]
+            else:
+                count += hit
+            if hit != 0 and slot < capacity:
+                neighbours[i * capacity + slot] = j
+        if lane == 0:
+            neighbour_count[i] = wp.min(count, capacity)
+            if count > capacity:
+                wp.atomic_max(overflow, 0, count)
+
+    return build_list_all_pairs
+
+
+#: lanes of the all-pairs build, and the largest system it serves under "auto"
+ALL_PAIRS_LANES = 32
+ALL_PAIRS_AUTO_MAX = 4096
+LIST_BUILDS = ("auto", "grid", "all-pairs")
+
+
+def list_build_method(device, n_per_system, method="auto") -> str:
+    """"grid" or "all-pairs": "auto" gives all-pairs on a GPU for systems of
+    up to 4096 bubbles (there a grid query visits most of the system, one
+    candidate at a time), the grid elsewhere."""
+    if method not in LIST_BUILDS:
+        raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {method!r}")
+    if method == "auto":
+        return "all-pairs" if device.is_cuda and n_per_system <= ALL_PAIRS_AUTO_MAX else "grid"
+    return method
+
+
 def grid_dimension(box_lengths, reach_max: float) -> int:
     """Cells per axis: the largest count whose width (in scaled units) still
     covers the longest reach in the smallest box."""
@@ -168,7 +251,8 @@ class NeighbourList:
             build overflows it.
     """
 
-    def __init__(self, *, n_systems, n_per_system, dtype, device, box_lengths, radius_max, skin, capacity=32):
+    def __init__(self, *, n_systems, n_per_system, dtype, device, box_lengths, radius_max, skin, capacity=32,
+                 method="auto"):
         self.n_systems = n_systems
         self.n_per_system = n_per_system
         self.n_total = n_systems * n_per_system
@@ -177,12 +261,16 @@ class NeighbourList:
         self.radius_max = float(radius_max)
         self.skin = float(skin)
         self.capacity = int(capacity)
+        self.method = list_build_method(device, n_per_system, method)
+        # one lane per bubble where a block is one thread (the CPU, unless wp.config.enable_cpu_blocks)
+        self.lanes = 1 if device.is_cpu and not wp.config.enable_cpu_blocks else ALL_PAIRS_LANES
         self.dims = grid_dimension(box_lengths, 2.0 * self.radius_max + self.skin)
-        self.grid = wp.HashGrid(self.dims, self.dims, self.dims, device=device, dtype=dtype)
-        self.grid.reserve(self.n_total, with_groups=True)
-        self.scaled = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
-        groups = np.repeat(np.arange(n_systems, dtype=np.int32), n_per_system)
-        self.groups = wp.array(groups, dtype=wp.int32, device=device)
+        if self.method == "grid":
+            self.grid = wp.HashGrid(self.dims, self.dims, self.dims, device=device, dtype=dtype)
+            self.grid.reserve(self.n_total, with_groups=True)
+            self.scaled = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
+            groups = np.repeat(np.arange(n_systems, dtype=np.int32), n_per_system)
+            self.groups = wp.array(groups, dtype=wp.int32, device=device)
         self.neighbour_count = wp.zeros(self.n_total, dtype=wp.int32, device=device)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
         self.neighbours = wp.zeros(self.n_total * self.capacity, dtype=wp.int32, device=device)
@@ -197,13 +285,23 @@ class NeighbourList:
     def launch_build(self, positions, radii, box_length, offset, strain):
         """Launch a rebuild (no host synchronisation; safe inside a graph)."""
         scale, build, reset = neighbour_kernels(self.dtype)
-        wp.launch(scale, dim=self.n_total, inputs=[positions, box_length, self.n_per_system],
-                  outputs=[self.scaled], device=self.device)
-        self.grid.build(self.scaled, 1.0 / self.dims, groups=self.groups)
-        wp.launch(build, dim=self.n_total,
-                  inputs=[self.grid.id, positions, radii, box_length, offset, self.n_per_system,
-                          self.dtype(self.radius_max), self.dtype(self.skin), self.capacity],
-                  outputs=[self.neighbours, self.neighbour_count, self.overflow], device=self.device)
+        if self.method == "all-pairs":
+            kernel = all_pairs_kernel(self.dtype, self.lanes)
+            inputs = [positions, radii, box_length, offset, self.n_per_system, self.dtype(self.skin), self.capacity]
+            outputs = [self.neighbours, self.neighbour_count, self.overflow]
+            if self.lanes > 1:
+                wp.launch_tiled(kernel, dim=[self.n_total], inputs=inputs, outputs=outputs, block_dim=self.lanes,
+                                device=self.device)
+            else:
+                wp.launch(kernel, dim=self.n_total, inputs=inputs, outputs=outputs, device=self.device)
+        else:
+            wp.launch(scale, dim=self.n_total, inputs=[positions, box_length, self.n_per_system],
+                      outputs=[self.scaled], device=self.device)
+            self.grid.build(self.scaled, 1.0 / self.dims, groups=self.groups)
+            wp.launch(build, dim=self.n_total,
+                      inputs=[self.grid.id, positions, radii, box_length, offset, self.n_per_system,
+                              self.dtype(self.radius_max), self.dtype(self.skin), self.capacity],
+                      outputs=[self.neighbours, self.neighbour_count, self.overflow], device=self.device)
         wp.launch(reset, dim=self.n_total, inputs=[strain, self.n_systems],
                   outputs=[self.displacement, self.strain_at_build, self.rebuild, self.build_count],
                   device=self.device)

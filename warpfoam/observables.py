@@ -70,6 +70,16 @@ def dissipative_funcs(dtype):
     partner_count, partner = partner_funcs()
 
     @wp.func
+    def add_dissipative(p: vec3, radius_i: dtype, w_i: vec3, q: vec3, radius_j: dtype, w_j: vec3, L: dtype,
+                        off: dtype, rate: dtype, drag: dtype, stress: mat33):
+        out = stress
+        d = box.le_min_image(p - q, L, off)
+        s = radius_i + radius_j
+        if wp.dot(d, d) < s * s:
+            out += wp.outer(d, box.image_relative_velocity(w_i, w_j, d, rate) * drag)
+        return out
+
+    @wp.func
     def bubble_dissipative(
         i: int, lane: int, lanes: int,
         neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
@@ -81,13 +91,27 @@ def dissipative_funcs(dtype):
         radius_i = radii[i]
         w_i = nonaffine[i]
         stress = mat33()
-        for m in range(partner_count(i, lane, lanes, neighbour_count, capacity)):
+        # four partners at a time, as in the force loop (forces.py)
+        count = partner_count(i, lane, lanes, neighbour_count, capacity)
+        m = int(0)
+        while m + 4 <= count:
+            j0 = partner(i, lane, lanes, m, neighbours, capacity)
+            j1 = partner(i, lane, lanes, m + 1, neighbours, capacity)
+            j2 = partner(i, lane, lanes, m + 2, neighbours, capacity)
+            j3 = partner(i, lane, lanes, m + 3, neighbours, capacity)
+            q0, q1, q2, q3 = positions[j0], positions[j1], positions[j2], positions[j3]
+            r0, r1, r2, r3 = radii[j0], radii[j1], radii[j2], radii[j3]
+            u0, u1, u2, u3 = nonaffine[j0], nonaffine[j1], nonaffine[j2], nonaffine[j3]
+            stress = add_dissipative(p, radius_i, w_i, q0, r0, u0, L, off, rate, drag, stress)
+            stress = add_dissipative(p, radius_i, w_i, q1, r1, u1, L, off, rate, drag, stress)
+            stress = add_dissipative(p, radius_i, w_i, q2, r2, u2, L, off, rate, drag, stress)
+            stress = add_dissipative(p, radius_i, w_i, q3, r3, u3, L, off, rate, drag, stress)
+            m += 4
+        while m < count:
             j = partner(i, lane, lanes, m, neighbours, capacity)
-            d = box.le_min_image(p - positions[j], L, off)
-            s = radius_i + radii[j]
-            if wp.dot(d, d) < s * s:
-                relative = box.image_relative_velocity(w_i, nonaffine[j], d, rate)
-                stress += wp.outer(d, relative * drag)
+            stress = add_dissipative(p, radius_i, w_i, positions[j], radii[j], nonaffine[j], L, off, rate, drag,
+                                     stress)
+            m += 1
         return stress
 
     return bubble_dissipative

@@ -23,7 +23,7 @@ from .dynamics import dynamics_kernels
 from .blocks import block_step_kernel, block_threads
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
 from .laws import ApproximateLaw, contact_law
-from .neighbours import NeighbourList
+from .neighbours import LIST_BUILDS, NeighbourList
 from .ordering import BubbleOrder, to_storage, to_user
 from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, observable_kernels
 
@@ -100,6 +100,10 @@ class EngineConfig:
             an integer >= 0 (0 never sorts) or "auto" (every 1000 steps for
             systems of at least 8192 bubbles, else never). Results come back
             in the given order whatever the storage order.
+        list_build: how the Verlet list is built (neighbours.py): "grid"
+            (a hash grid), "all-pairs" (32 lanes per bubble test every bubble
+            of its system) or "auto" (all-pairs on a GPU for systems of up to
+            4096 bubbles, else the grid). Both give the same list.
     """
 
     law: object = dataclasses.field(default_factory=ApproximateLaw)
@@ -115,6 +119,7 @@ class EngineConfig:
     system_blocks: bool | str = "auto"
     block_sums: bool = False
     sort_interval: int | str = "auto"
+    list_build: str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "law", contact_law(self.law))
@@ -138,6 +143,8 @@ class EngineConfig:
                                              or self.sort_interval < 0):
             raise ValueError(f"sort_interval must be 'auto' or an integer >= 0 (steps; 0 never sorts), "
                              f"got {self.sort_interval!r}")
+        if self.list_build not in LIST_BUILDS:
+            raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {self.list_build!r}")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
                                              or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
             raise ValueError(f"partner_lanes must be 'auto' or a power of two from 1 to 64, "
@@ -241,6 +248,7 @@ class Simulation:
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
+            method=self.config.list_build,
         )
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,

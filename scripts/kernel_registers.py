@@ -1,0 +1,60 @@
+"""Registers, local (spill) memory and resident blocks per SM of the engine's
+kernels on a GPU, from the CUDA driver (cuFuncGetAttribute and the occupancy
+calculator), after a few steps of the benchmark's state have loaded them.
+
+    python scripts/kernel_registers.py --device cuda:0 --n 256 --batch 2
+"""
+
+import argparse
+import ctypes
+
+import warp as wp
+
+from warpfoam import benchmark
+from warpfoam.blocks import block_step_kernel, block_threads
+from warpfoam.forces import count_kernel, force_kernel
+from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel
+
+NUM_REGS, LOCAL_BYTES, SHARED_BYTES = 4, 3, 1
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--n", type=int, default=256)
+    parser.add_argument("--batch", type=int, default=2)
+    args = parser.parse_args()
+    cuda = ctypes.CDLL("libcuda.so.1")
+    for blocks in (True, False):
+        benchmark.VARIANT["system_blocks"] = blocks
+        sim, wanted = benchmark._prepared(args.n, args.batch, args.device, relax_steps=50, warmup=20)
+        kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block), sim.lanes),
+                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes), sim.lanes)}
+        if blocks:
+            kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law),
+                                              block_threads(sim.n_per_system, sim.device))}
+        if sim.neighbour_list.method == "all-pairs":
+            kernels["build_list_all_pairs"] = (all_pairs_kernel(sim.dtype, ALL_PAIRS_LANES), ALL_PAIRS_LANES)
+        for name, (kernel, threads) in kernels.items():
+            for (_, block_dim), module_exec in kernel.module.execs.items():
+                try:
+                    function = ctypes.c_void_p(module_exec.get_kernel_hooks(kernel).forward)
+                except Exception:  # not compiled into this block size's module
+                    continue
+                values = {}
+                for key, attribute in (("registers", NUM_REGS), ("local bytes", LOCAL_BYTES),
+                                       ("shared bytes", SHARED_BYTES)):
+                    out = ctypes.c_int()
+                    cuda.cuFuncGetAttribute(ctypes.byref(out), attribute, function)
+                    values[key] = out.value
+                resident = ctypes.c_int()
+                cuda.cuOccupancyMaxActiveBlocksPerMultiprocessor(ctypes.byref(resident), function, threads,
+                                                                 ctypes.c_size_t(0))
+                print(f"{name:22s} module block_dim {block_dim:4d}  launched with {threads:4d} threads: "
+                      + ", ".join(f"{k} {v}" for k, v in values.items())
+                      + f", resident blocks/SM {resident.value}", flush=True)
+
+
+if __name__ == "__main__":
+    wp.init()
+    main()
