@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # One GPU round in one device call: the benchmark for the default engine and
-# for system blocks; the skin at the largest size (SKINS); an earlier engine
+# for system blocks (or the variants in RUNS); the skin at the largest size (SKINS); an earlier engine
 # in tmp_old/base beside them (default and system blocks); the registers and
 # occupancy of the kernels; then the engine tests that exercise the GPU's own
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
 # $OUT/round.tgz (the device tool returns at most 8 files), and the summary
-# lines on stdout. SIZES, BATCHES, SKINS, TESTS, TEST_LIMIT override.
+# lines on stdout. RUNS, SIZES, BATCHES, SKINS, TESTS, TEST_LIMIT, BASE_SIZES,
+# BASE_BATCHES override; NO_BASE=1 skips the earlier engine, NO_TESTS=1 the tests.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
@@ -20,10 +21,14 @@ bench() {  # name, limit, extra flags
   timeout "$limit" $BENCH "$@" --json "$WORK/bench_cuda_$name.json" > "$WORK/$name.log" 2>&1
   echo "== $name $*"; grep -E "^cuda" "$WORK/$name.log" | sort -u | head -12
 }
-bench default 120 --sizes $SIZES --batches $BATCHES
-bench blocks 120 --sizes $SIZES --batches $BATCHES --blocks
+# RUNS: "name:flags;name:flags", each timed at SIZES and BATCHES
+RUNS=${RUNS:-"default:;blocks:--blocks"}
+IFS=';' read -ra runs <<< "$RUNS"
+for run in "${runs[@]}"; do
+  bench "${run%%:*}" 120 --sizes $SIZES --batches $BATCHES ${run#*:}
+done
 for skin in ${SKINS:-}; do bench "skin_$skin" 60 --sizes 702464 --batches --skin "$skin"; done
-if [ -d tmp_old/base ]; then
+if [ -d tmp_old/base ] && [ -z "${NO_BASE:-}" ]; then
   for flags in "" "--blocks"; do
     ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout 120 $BENCH --sizes ${BASE_SIZES:-$SIZES} \
         --batches ${BASE_BATCHES:-$BATCHES} $flags --json "$WORK/bench_cuda_base${flags//-/_}.json" \
@@ -34,6 +39,7 @@ fi
 timeout 90 python3 scripts/kernel_registers.py --n 256 --batch 2 2>&1 | grep -v "^Warp\|^Module" | tee "$WORK/registers.txt"
 tar czf "$OUT/round.tgz" -C "$WORK" .
 # the tests last: the timings come back even if the device time runs out during them
+[ -n "${NO_TESTS:-}" ] && exit 0
 timeout ${TEST_LIMIT:-200} python3 -m pytest -q -p no:cacheprovider \
   ${TESTS:-tests/test_fast_paths.py tests/test_ordering.py tests/test_neighbours.py -k cuda} 2>&1 | tail -30 > "$WORK/pytest_gpu.log"
 tail -30 "$WORK/pytest_gpu.log" | grep -E "FAILED|Error|passed|failed" | head -20
