@@ -17,7 +17,7 @@ from warpfoam.box import _advance_kernel
 from warpfoam.dynamics import dynamics_kernels
 from warpfoam.forces import PARTNER_LANES, SUM_BLOCK, count_kernel, force_kernel
 from warpfoam.laws import contact_law
-from warpfoam.neighbours import neighbour_kernels
+from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, neighbour_kernels
 from warpfoam.observables import observable_kernels
 from warpfoam.ordering import _kernels as ordering_kernels
 
@@ -27,7 +27,7 @@ BLOCK_DIMS = {
     "warpfoam.observables": (256, PARTNER_LANES),
     "warpfoam.blocks": (32, 128, 256),
     "warpfoam.dynamics": (256,),
-    "warpfoam.neighbours": (256,),
+    "warpfoam.neighbours": (256, ALL_PAIRS_LANES),
     "warpfoam.box": (256,),
     "warpfoam.ordering": (256,),
 }
@@ -45,8 +45,28 @@ def build_all_variants():
     for dtype in (wp.float32, wp.float64):
         dynamics_kernels(dtype)
         neighbour_kernels(dtype)
+        all_pairs_kernel(dtype, ALL_PAIRS_LANES)
+        all_pairs_kernel(dtype, 1)
         _advance_kernel(dtype)
         ordering_kernels(dtype)
+
+
+def fast_variants():
+    """(kernel, block sizes) of the fast-math kernels, each in a module of its
+    own (float32 only; the source is that of the variants above, so one law
+    suffices to show that the fast modules build)."""
+    law = contact_law("approximate")
+    return [(force_kernel(wp.float32, law, PARTNER_LANES, 0, True), (PARTNER_LANES,)),
+            (force_kernel(wp.float32, law, 1, 0, True), (256,)),
+            (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),
+            (observable_kernels(wp.float32, PARTNER_LANES, 0, True)[0], (PARTNER_LANES,)),
+            (block_step_kernel(wp.float32, law, True), (256,))]
+
+
+def compile_module(module, block_dim, arch, target):
+    module.options["block_dim"] = block_dim
+    wp.compile_aot_module(module, arch=arch, module_dir=target, use_ptx=False)
+    return glob.glob(os.path.join(target, "*.cubin"))
 
 
 def main(argv=None):
@@ -62,12 +82,15 @@ def main(argv=None):
     for name in args.modules:
         module = wp.get_module(name)
         for block_dim in BLOCK_DIMS[name]:
-            module.options["block_dim"] = block_dim
-            target = os.path.join(out, f"{name}_{block_dim}")
-            wp.compile_aot_module(module, arch=args.arch, module_dir=target, use_ptx=False)
-            cubins = glob.glob(os.path.join(target, "*.cubin"))
+            cubins = compile_module(module, block_dim, args.arch, os.path.join(out, f"{name}_{block_dim}"))
             print(f"{name:<22} block {block_dim:4d}: {len(module.kernels)} kernels (every variant) compiled for sm_{args.arch} "
                   f"({', '.join(os.path.basename(c) for c in cubins)})")
+    for number, (kernel, block_dims) in enumerate(fast_variants()):
+        assert kernel.module.options["fast_math"], kernel.key
+        for block_dim in block_dims:
+            cubins = compile_module(kernel.module, block_dim, args.arch, os.path.join(out, f"fast{number}_{block_dim}"))
+            print(f"fast math {kernel.key.rsplit('__', 1)[-1]:<12} block {block_dim:4d}: 1 kernel compiled for "
+                  f"sm_{args.arch} ({', '.join(os.path.basename(c) for c in cubins)})")
     return 0
 
 

@@ -1,16 +1,13 @@
-"""What fast single-precision math costs in accuracy: forces at one state
-and a sheared trajectory, float32 against float64 on the same device. Run it
-once plain and once with --fast-math (the option is per compiled module, so
-one process holds one kind) and compare the two lines.
+"""What fast single-precision math costs in accuracy on a GPU: forces at one
+state and a sheared trajectory, float32 with IEEE math and with fast math,
+each against float64 on the same device from the same state.
 
-    python scripts/fast_math_error.py --device cuda:0 [--fast-math]
+    python scripts/fast_math_error.py --device cuda:0
 """
 
 import argparse
-import importlib
 
 import numpy as np
-import warp as wp
 
 
 def main():
@@ -18,31 +15,31 @@ def main():
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--n", type=int, default=1372)
     parser.add_argument("--steps", type=int, default=500)
-    parser.add_argument("--fast-math", action="store_true")
     args = parser.parse_args()
     import warpfoam as wf
     from warpfoam import benchmark
 
-    if args.fast_math:
-        for name in ("blocks", "dynamics", "forces", "neighbours", "observables", "ordering"):
-            wp.set_module_options({"fast_math": True}, module=importlib.import_module(f"warpfoam.{name}"))
     start, _ = benchmark._prepared(args.n, 1, args.device, precision="float64", relax_steps=2000)
     state = start.state()
     runs = {}
-    for precision in ("float64", "float32"):
-        cfg = wf.EngineConfig(device=args.device, precision=precision, dt=benchmark.DT)
+    for name, precision, fast in (("float64", "float64", False), ("float32 IEEE", "float32", False),
+                                  ("float32 fast", "float32", True)):
+        cfg = wf.EngineConfig(device=args.device, precision=precision, dt=benchmark.DT, fast_math=fast)
         sim = wf.Simulation(state["positions"], state["radii"], state["box_length"], cfg,
                             strain=state["strain"], shear_rate=benchmark.RATE)
+        assert sim.fast_math == (fast and sim.device.is_cuda)
         sim.observe()
         force = sim.forces().copy()
         sim.step(args.steps)
-        runs[precision] = (force, sim.positions_host(), sim.observe()["stress"])
-    (f64, r64, s64), (f32, r32, s32) = runs["float64"], runs["float32"]
+        runs[name] = (force, sim.positions_host(), sim.observe()["stress"])
+    f64, r64, s64 = runs["float64"]
     scale = np.abs(f64).max()
-    print(f"fast_math={args.fast_math:d} N={args.n}: force error max {np.abs(f32 - f64).max() / scale:.2e} "
-          f"(of max |F|), rms {np.sqrt(np.mean((f32 - f64) ** 2)) / np.sqrt(np.mean(f64 ** 2)):.2e}; after "
-          f"{args.steps} steps max |dr| {np.abs(r32 - r64).max():.2e}, stress_xy {s32[0, 0, 1]:.6f} vs "
-          f"{s64[0, 0, 1]:.6f} (float64)", flush=True)
+    for name in ("float32 IEEE", "float32 fast"):
+        f32, r32, s32 = runs[name]
+        print(f"{name}, N={args.n}: force error max {np.abs(f32 - f64).max() / scale:.2e} (of max |F|), rms "
+              f"{np.sqrt(np.mean((f32 - f64) ** 2)) / np.sqrt(np.mean(f64 ** 2)):.2e}; after {args.steps} steps "
+              f"max |dr| {np.abs(r32 - r64).max():.2e}, stress_xy {s32[0, 0, 1]:.6f} (float64 {s64[0, 0, 1]:.6f})",
+              flush=True)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
 # $OUT/round.tgz (the device tool returns at most 8 files), and the summary
 # lines on stdout. RUNS, SIZES, BATCHES, SKINS, TESTS, TEST_LIMIT, BASE_SIZES,
-# BASE_BATCHES override; NO_BASE=1 skips the earlier engine, NO_TESTS=1 the tests.
+# BASE_BATCHES, BASE_RUNS, RUN_LIMIT, BASE_LIMIT override; NO_BASE=1 skips the earlier engine, NO_TESTS=1 the tests.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
@@ -25,15 +25,17 @@ bench() {  # name, limit, extra flags
 RUNS=${RUNS:-"default:;blocks:--blocks"}
 IFS=';' read -ra runs <<< "$RUNS"
 for run in "${runs[@]}"; do
-  bench "${run%%:*}" 120 --sizes $SIZES --batches $BATCHES ${run#*:}
+  bench "${run%%:*}" ${RUN_LIMIT:-120} --sizes $SIZES --batches $BATCHES ${run#*:}
 done
 for skin in ${SKINS:-}; do bench "skin_$skin" 60 --sizes 702464 --batches --skin "$skin"; done
 if [ -d tmp_old/base ] && [ -z "${NO_BASE:-}" ]; then
-  for flags in "" "--blocks"; do
-    ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout 120 $BENCH --sizes ${BASE_SIZES:-$SIZES} \
-        --batches ${BASE_BATCHES:-$BATCHES} $flags --json "$WORK/bench_cuda_base${flags//-/_}.json" \
-        > "$WORK/base${flags//-/_}.log" 2>&1
-      echo "== base $flags"; grep -E "^cuda" "$WORK/base${flags//-/_}.log" | sort -u | head -8 )
+  # BASE_RUNS: "name:flags;…" for the earlier engine, as RUNS
+  IFS=';' read -ra base_runs <<< "${BASE_RUNS:-"default:;blocks:--blocks"}"
+  for run in "${base_runs[@]}"; do
+    name=base_${run%%:*}
+    ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout ${BASE_LIMIT:-120} $BENCH --sizes ${BASE_SIZES:-$SIZES} \
+        --batches ${BASE_BATCHES:-$BATCHES} ${run#*:} --json "$WORK/bench_cuda_$name.json" > "$WORK/$name.log" 2>&1
+      echo "== $name ${run#*:}"; grep -E "^cuda" "$WORK/$name.log" | sort -u | head -12 )
   done
 fi
 timeout 90 python3 scripts/kernel_registers.py --n 256 --batch 2 2>&1 | grep -v "^Warp\|^Module" | tee "$WORK/registers.txt"

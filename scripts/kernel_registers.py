@@ -28,10 +28,10 @@ def main():
     for blocks in (True, False):
         benchmark.VARIANT["system_blocks"] = blocks
         sim, wanted = benchmark._prepared(args.n, args.batch, args.device, relax_steps=50, warmup=20)
-        kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block), sim.lanes),
-                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes), sim.lanes)}
+        kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math), sim.lanes),
+                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math), sim.lanes)}
         if blocks:
-            kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law),
+            kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math),
                                               block_threads(sim.n_per_system, sim.device))}
         if sim.neighbour_list.method == "all-pairs":
             kernels["build_list_all_pairs"] = (all_pairs_kernel(sim.dtype, ALL_PAIRS_LANES), ALL_PAIRS_LANES)

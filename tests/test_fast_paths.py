@@ -354,3 +354,39 @@ def test_thread_blocks_give_the_one_thread_result(device, tmp_path):
         assert r["contacts"] == 0, (name, r)
         for key in ("stress", "energy_per_bubble", "mean_contacts", "max_force", "strain"):
             assert r.get(key, 0.0) < 1e-9, (name, key, r)
+
+
+def test_fast_math_is_single_precision_on_gpus_only(device):
+    import warp as wp
+
+    from warpfoam.device import fast_math_for
+
+    cpu = wp.get_device("cpu")
+    assert not fast_math_for("auto", cpu, wp.float32) and not fast_math_for(True, cpu, wp.float32)
+    with pytest.raises(ValueError, match="fast_math must be"):
+        wf.EngineConfig(fast_math="yes")
+    with pytest.raises(ValueError, match="fast_math must be"):
+        fast_math_for(1, cpu, wp.float32)
+    spec = wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=4)
+    runs = {}
+    for precision, fast in (("float64", True), ("float32", False), ("float32", True)):
+        sim = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, precision=precision, dt=0.02,
+                                                             fast_math=fast))
+        assert sim.fast_math == (fast and precision == "float32" and device != "cpu")
+        sim.relax(100, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate(0.1)
+        sim.observe()
+        force = sim.forces().copy()
+        sim.step(200)
+        runs[precision, fast] = force, sim.positions_host()
+    (f64, r64), (f_ieee, r_ieee), (f_fast, r_fast) = runs["float64", True], runs["float32", False], runs["float32", True]
+    if device == "cpu":  # no fast math on the CPU: the same kernels, bit for bit
+        np.testing.assert_array_equal(f_fast, f_ieee)
+        np.testing.assert_array_equal(r_fast, r_ieee)
+        return
+    # float32's own rounding of the overlaps dominates: fast math adds at most
+    # as much again to the forces, and the trajectories stay as close
+    scale = np.abs(f64).max()
+    error_ieee, error_fast = np.abs(f_ieee - f64).max() / scale, np.abs(f_fast - f64).max() / scale
+    assert error_ieee < 1e-3 and error_fast < 2 * error_ieee, (error_ieee, error_fast)
+    assert np.abs(r_fast - r64).max() < 1e-3 and np.abs(r_ieee - r64).max() < 1e-3

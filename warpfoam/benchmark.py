@@ -286,8 +286,8 @@ def main(argv=None):
                         help="steps between sorts of the bubbles by cell (0: never; default: the engine's auto)")
     parser.add_argument("--list-build", choices=("auto", "grid", "all-pairs"), default=None,
                         help="how the Verlet list is built (default: the engine's auto)")
-    parser.add_argument("--fast-math", action="store_true",
-                        help="compile the engine's CUDA kernels with fast single-precision math")
+    parser.add_argument("--no-fast-math", action="store_true",
+                        help="IEEE single-precision math on GPUs (default: fast math for float32 there)")
     parser.add_argument("--shuffled", action="store_true",
                         help="store the bubbles in a random order at the start (a well-mixed run)")
     args = parser.parse_args(argv)
@@ -305,13 +305,8 @@ def main(argv=None):
         VARIANT["block_sums"] = True
     if args.sort is not None:
         VARIANT["sort_interval"] = args.sort
-    if args.fast_math:
-        import importlib
-
-        import warp as wp
-
-        for name in ("blocks", "dynamics", "forces", "neighbours", "observables", "ordering"):
-            wp.set_module_options({"fast_math": True}, module=importlib.import_module(f"warpfoam.{name}"))
+    if args.no_fast_math:
+        VARIANT["fast_math"] = False
     if args.list_build is not None:
         VARIANT["list_build"] = args.list_build
     START["shuffled"] = args.shuffled

@@ -41,7 +41,7 @@ import functools
 import warp as wp
 
 from .box import box_funcs, strain_offset
-from .device import mat33_type, vec3_type
+from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
 from .forces import neighbour_funcs, sum_funcs
 from .observables import dissipative_funcs
@@ -70,7 +70,7 @@ def block_threads(n_per_system: int, device) -> int:
 
 
 @functools.cache
-def block_step_kernel(dtype, law):
+def block_step_kernel(dtype, law, fast=False):
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
@@ -85,7 +85,7 @@ def block_step_kernel(dtype, law):
     dyn = dynamics_funcs(dtype)
     list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
 
-    @wp.kernel
+    @engine_kernel(fast)
     def heun_system_blocks(
         steps: int,
         fresh: int,

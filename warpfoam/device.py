@@ -7,6 +7,8 @@ names a device itself.
 
 from __future__ import annotations
 
+import functools
+
 import warp as wp
 
 PRECISIONS = ("float32", "float64")
@@ -54,3 +56,24 @@ def vec3_type(dtype):
 def mat33_type(dtype):
     """The 3x3 matrix type of a Warp scalar type."""
     return wp.types.matrix((3, 3), dtype)
+
+
+def fast_math_for(setting, device, dtype) -> bool:
+    """Whether kernels for ``device`` and ``dtype`` use CUDA's fast
+    single-precision math: ``setting`` True or "auto" gives it for float32
+    on a GPU; float64 and the CPU always compute to IEEE rules."""
+    if not (isinstance(setting, bool) or setting == "auto"):
+        raise ValueError(f"fast_math must be 'auto', True or False, got {setting!r}")
+    return setting is not False and device.is_cuda and dtype == wp.float32
+
+
+def engine_kernel(fast: bool = False):
+    """The kernel decorator of the hot loops. ``fast``: compile the kernel in
+    a module of its own with fast math (approximate single-precision
+    division, square root and powers, denormals flushed to zero); Warp's
+    fast_math is a per-module CUDA option that leaves double precision and
+    the CPU untouched."""
+    if not fast:
+        return wp.kernel
+    return functools.partial(wp.kernel, module="unique",
+                             module_options={"fast_math": True, "enable_backward": False})

@@ -38,7 +38,7 @@ from types import SimpleNamespace
 import warp as wp
 
 from .box import box_funcs
-from .device import mat33_type, vec3_type
+from .device import engine_kernel, mat33_type, vec3_type
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -315,12 +315,13 @@ def neighbour_funcs(dtype, law, every_partner=False):
 
 
 @functools.cache
-def count_kernel(dtype, law, lanes=1):
-    """``count_contacts`` for ``lanes`` threads per bubble."""
+def count_kernel(dtype, law, lanes=1, fast=False):
+    """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
+    math, see ``device.engine_kernel``)."""
     vec3 = vec3_type(dtype)
     loops = neighbour_funcs(dtype, law)
 
-    @wp.kernel
+    @engine_kernel(fast)
     def count_contacts(
         neighbours: wp.array(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
@@ -350,10 +351,11 @@ def count_kernel(dtype, law, lanes=1):
 
 
 @functools.cache
-def force_kernel(dtype, law, lanes=1, sum_block=0):
+def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
-    lane) reduces the per-system sums over blocks of that many bubbles."""
+    lane) reduces the per-system sums over blocks of that many bubbles;
+    ``fast``: fast math (``device.engine_kernel``)."""
     vec3 = vec3_type(dtype)
     box = box_funcs(dtype)
     loops = neighbour_funcs(dtype, law)
@@ -365,7 +367,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0):
     block_sum_vec3, block_sum_mat33, add_block_sums = (
         lanes_of.block_sum_vec3, lanes_of.block_sum_mat33, lanes_of.add_block_sums)
 
-    @wp.kernel
+    @engine_kernel(fast)
     def pair_forces(
         neighbours: wp.array(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),

@@ -29,7 +29,7 @@ import numpy as np
 import warp as wp
 
 from .box import box_funcs
-from .device import mat33_type, vec3_type
+from .device import engine_kernel, mat33_type, vec3_type
 from .forces import lane_funcs, padded_bubble, partner_funcs, sum_funcs
 
 # no adjoints are needed: skipping them halves compile time
@@ -118,7 +118,7 @@ def dissipative_funcs(dtype):
 
 
 @functools.cache
-def observable_kernels(dtype, lanes=1, sum_block=0):
+def observable_kernels(dtype, lanes=1, sum_block=0, fast=False):
     if lanes > 1 and sum_block > 0:
         raise ValueError(f"block sums need one lane per bubble, got lanes={lanes}, sum_block={sum_block}")
     vec3 = vec3_type(dtype)
@@ -128,7 +128,7 @@ def observable_kernels(dtype, lanes=1, sum_block=0):
     add_block_sums = lane_funcs(dtype).add_block_sums if sum_block > 0 else None
     zero = dtype(0.0)
 
-    @wp.kernel
+    @engine_kernel(fast)
     def dissipative_stress(
         neighbours: wp.array(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),

@@ -18,7 +18,7 @@ import warp as wp
 
 from . import box as _box
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
-from .device import resolve_device, resolve_precision, vec3_type
+from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
 from .blocks import block_step_kernel, block_threads
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
@@ -86,8 +86,8 @@ class EngineConfig:
             from Python) or "auto" (graphs for up to 20 000 bubbles in all).
         system_blocks: run Heun steps of systems of up to 2048 bubbles as one
             launch per chunk of steps, a block of threads per system
-            (blocks.py): True (on every device), False, or "auto" (on the CPU;
-            on a GPU only when asked for, until measured there).
+            (blocks.py): True or "auto" (wherever they apply, on every
+            device: measured faster on the CPU and on an H100) or False.
         block_sums: on a GPU, reduce the per-system sums (stress, energy) of
             systems of at least 256 bubbles over blocks of 256 before the
             atomics (forces.py); off until measured on a GPU.
@@ -104,6 +104,12 @@ class EngineConfig:
             (a hash grid), "all-pairs" (32 lanes per bubble test every bubble
             of its system) or "auto" (all-pairs on a GPU for systems of up to
             4096 bubbles, else the grid). Both give the same list.
+        fast_math: compile the neighbour loops for float32 on a GPU with
+            CUDA's fast single-precision math (approximate division, square
+            root and powers; denormals flushed to zero): "auto" or True (on),
+            or False (IEEE rules). float64 and the CPU are IEEE either way.
+            On an H100 it makes the step 1.2-1.3x faster, and float32 forces
+            stay as far from float64 as they are without it (docs/PERFORMANCE.md).
     """
 
     law: object = dataclasses.field(default_factory=ApproximateLaw)
@@ -120,6 +126,7 @@ class EngineConfig:
     block_sums: bool = False
     sort_interval: int | str = "auto"
     list_build: str = "auto"
+    fast_math: bool | str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "law", contact_law(self.law))
@@ -143,6 +150,8 @@ class EngineConfig:
                                              or self.sort_interval < 0):
             raise ValueError(f"sort_interval must be 'auto' or an integer >= 0 (steps; 0 never sorts), "
                              f"got {self.sort_interval!r}")
+        if not (isinstance(self.fast_math, bool) or self.fast_math == "auto"):
+            raise ValueError(f"fast_math must be 'auto', True or False, got {self.fast_math!r}")
         if self.list_build not in LIST_BUILDS:
             raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {self.list_build!r}")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
@@ -189,6 +198,7 @@ class Simulation:
         self.n_systems, self.n_per_system = radii.shape
         self.n_total = self.n_systems * self.n_per_system
         self.lanes = partner_lanes(self.device, self.n_total, self.config.partner_lanes)
+        self.fast_math = fast_math_for(self.config.fast_math, self.device, self.dtype)
         self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system) if self.config.block_sums else 0
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
@@ -343,20 +353,20 @@ class Simulation:
                   self.box_length, self.offset, self.n_per_system]
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
-                self._launch_partners(count_kernel(dt, self.law, self.lanes), common, [self.contact_number])
+                self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math), common, [self.contact_number])
         want_stress = wanted is not None and wanted.stress
         want_energy = wanted is not None and wanted.energy
         with self._phase("forces"):
             if want_stress or want_energy:
                 self._pair_sums.zero_()
-            self._launch_partners(force_kernel(dt, self.law, self.lanes, self.sum_block),
+            self._launch_partners(force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math),
                          common + [self.shear_rate, dt(self.config.drag), int(want_stress), int(want_energy),
                                    self.slots],
                          [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums],
                                   self.sum_block)
         if wanted is None:
             return rebuilt
-        dissipative, bubble_sums = observable_kernels(dt, self.lanes, self.sum_block)
+        dissipative, bubble_sums = observable_kernels(dt, self.lanes, self.sum_block, self.fast_math)
         with self._phase("observables"):
             if wanted.stress:
                 self._diss_sums.zero_()
@@ -468,7 +478,7 @@ class Simulation:
             return False  # what blocks.py does not do
         if self.n_per_system > SYSTEM_BLOCKS_MAX:
             return False  # one block per system: a large system would leave the GPU idle
-        return self.config.system_blocks is True or self.device.is_cpu
+        return True  # True or "auto"
 
     def _block_run(self, n, key):
         """n Heun steps of every system as system blocks. Each launch runs
@@ -501,7 +511,7 @@ class Simulation:
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         wp.launch_tiled(
-            block_step_kernel(dt, self.law), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
+            block_step_kernel(dt, self.law, self.fast_math), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
                                                                                             self.device),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
                     nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
