@@ -6,9 +6,9 @@ of some ten launches and of the dependent loads in each. Here one block of
 threads owns one system and runs whole steps, ``steps`` of them per launch,
 with a block barrier between the phases of a step:
 
-    contacts at r → forces, w0, v0 (+ contact stress, energy)
-    → dissipative stress; predicted r* = r + v0 Δt
-    → contacts at r* → forces at r*, corrected r' → the box advanced to t + Δt
+    contacts at r → forces, w0, v0 (+ contact stress, energy), predicted
+    r* = r + v0 Δt → dissipative stress at r and contacts at r* (one walk of
+    the list) → forces at r*, corrected r' → the box advanced to t + Δt
 
 Each bubble's arithmetic is the same ``@wp.func`` as in the per-step kernels
 (forces.py, observables.py, dynamics.py), in the same order, so a run gives
@@ -51,6 +51,9 @@ wp.set_module_options({"enable_backward": False})
 
 #: most threads a system's block gets (bubbles beyond take turns)
 BLOCK_THREADS_MAX = 256
+#: cap on a thread's registers on CUDA devices (None: the compiler's choice;
+#: 126 on an H100, two blocks of 256 threads per SM)
+BLOCK_MAX_REGISTERS = None
 
 
 @wp.func_native("WP_TILE_SYNC();")
@@ -70,7 +73,7 @@ def block_threads(n_per_system: int, device) -> int:
 
 
 @functools.cache
-def block_step_kernel(dtype, law, fast=False):
+def block_step_kernel(dtype, law, fast=False, max_registers=None):
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
@@ -81,11 +84,12 @@ def block_step_kernel(dtype, law, fast=False):
     count_here = loops.count_here
     sums = sum_funcs(dtype)
     add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
-    bubble_dissipative = dissipative_funcs(dtype)
+    diss = dissipative_funcs(dtype)
+    bubble_dissipative, dissipative_and_contacts = diss.bubble_dissipative, diss.bubble_dissipative_and_contacts
     dyn = dynamics_funcs(dtype)
     list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
 
-    @engine_kernel(fast)
+    @engine_kernel(fast, max_registers)
     def heun_system_blocks(
         steps: int,
         fresh: int,
@@ -157,25 +161,20 @@ def block_step_kernel(dtype, law, fast=False):
                     contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity, positions,
                                                         radii, L, off)
             block_sync()
-            # forces at r: w0, v0 and the pair sums
+            # forces at r: w0, v0 and the pair sums; the predicted point (it
+            # needs only this bubble's v0), and whether the list covers it
             for i in range(first + t, last, threads):
                 f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity, positions, radii,
                                                      L, off, contact_number, want_stress, want_energy)
                 n = settled_contacts(i, n, contact_number)
                 w0 = drag_velocity(f, n, drag)
                 nonaffine_start[i] = w0
-                velocity_start[i] = w0 + box.streaming_velocity(positions[i][1], rate)
+                v0 = w0 + box.streaming_velocity(positions[i][1], rate)
+                velocity_start[i] = v0
                 add_pair_sums(pair_sums, b, (i - first) % slots, want_stress, want_energy, stress, energy)
-            block_sync()
-            # dissipative stress at r (needs every w0); the predicted point
-            for i in range(first + t, last, threads):
-                if want_stress != 0:
-                    add_stress_sums(diss_sums, b, (i - first) % slots,
-                                    bubble_dissipative(i, 0, 1, neighbours, neighbour_count, capacity, positions,
-                                                       radii, L, off, rate, nonaffine_start, drag))
-                positions_predicted[i] = box.le_wrap(positions[i] + velocity_start[i] * dt, L, off_new)
+                positions_predicted[i] = box.le_wrap(positions[i] + v0 * dt, L, off_new)
                 # the predicted point is evaluated with the same list: check it too
-                if list_expired(displacement[i] + nonaffine_start[i] * dt, since_build, reach, trigger):
+                if list_expired(displacement[i] + w0 * dt, since_build, reach, trigger):
                     rebuild[0] = 1
                     system_expired[b] = 2 * (m + 1)
             block_sync()
@@ -184,9 +183,23 @@ def block_step_kernel(dtype, law, fast=False):
                 break  # the list does not cover this step: stop before it
             if uncovered and t == 0:
                 every_partner_steps[b] = every_partner_steps[b] + 1
-            # contacts at r* (over every partner where the list does not reach)
-            if wp.static(not count_here):
-                for i in range(first + t, last, threads):
+            # dissipative stress at r (needs every w0) and contacts at r* (over
+            # every partner where the list does not reach): one walk of the
+            # list where both are wanted from it
+            for i in range(first + t, last, threads):
+                if wp.static(not count_here):
+                    if want_stress != 0 and not uncovered:
+                        stress, n = dissipative_and_contacts(i, neighbours, neighbour_count, capacity, positions,
+                                                             positions_predicted, radii, L, off, off_new, rate,
+                                                             nonaffine_start, drag)
+                        add_stress_sums(diss_sums, b, (i - first) % slots, stress)
+                        contact_number[i] = n
+                        continue
+                if want_stress != 0:
+                    add_stress_sums(diss_sums, b, (i - first) % slots,
+                                    bubble_dissipative(i, 0, 1, neighbours, neighbour_count, capacity, positions,
+                                                       radii, L, off, rate, nonaffine_start, drag))
+                if wp.static(not count_here):
                     if uncovered:
                         contact_number[i] = every.bubble_contacts(i, 0, 1, neighbours, neighbour_count, n_per_system,
                                                                   positions_predicted, radii, L, off_new)

@@ -67,13 +67,14 @@ def fast_math_for(setting, device, dtype) -> bool:
     return setting is not False and device.is_cuda and dtype == wp.float32
 
 
-def engine_kernel(fast: bool = False):
+def engine_kernel(fast: bool = False, max_registers: int | None = None):
     """The kernel decorator of the hot loops. ``fast``: compile the kernel in
     a module of its own with fast math (approximate single-precision
     division, square root and powers, denormals flushed to zero); Warp's
     fast_math is a per-module CUDA option that leaves double precision and
-    the CPU untouched."""
-    if not fast:
-        return wp.kernel
-    return functools.partial(wp.kernel, module="unique",
-                             module_options={"fast_math": True, "enable_backward": False})
+    the CPU untouched. ``max_registers``: cap a CUDA thread's registers (more
+    resident blocks, at the risk of spills)."""
+    options = {} if max_registers is None else {"cuda_max_registers": int(max_registers)}
+    if fast:
+        options.update(module="unique", module_options={"fast_math": True, "enable_backward": False})
+    return functools.partial(wp.kernel, **options) if options else wp.kernel

@@ -155,6 +155,21 @@ def partner_funcs(every_partner=False):
 
 
 @functools.cache
+def touching_func(dtype):
+    """touching(r_i, R_i, r_j, R_j, L, offset): 1 if the bubbles overlap, else 0."""
+    box = box_funcs(dtype)
+    vec3 = vec3_type(dtype)
+
+    @wp.func
+    def touching(p: vec3, radius_i: dtype, q: vec3, radius_j: dtype, L: dtype, off: dtype):
+        d = box.le_min_image(p - q, L, off)
+        s = radius_i + radius_j
+        return int(wp.dot(d, d) < s * s)
+
+    return touching
+
+
+@functools.cache
 def neighbour_funcs(dtype, law, every_partner=False):
     """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
 
@@ -183,11 +198,7 @@ def neighbour_funcs(dtype, law, every_partner=False):
     # of one per partner (small systems are bound by that latency). The sums
     # still run over partners in ascending order, as in a loop of one.
 
-    @wp.func
-    def touching(p: vec3, radius_i: dtype, q: vec3, radius_j: dtype, L: dtype, off: dtype):
-        d = box.le_min_image(p - q, L, off)
-        s = radius_i + radius_j
-        return int(wp.dot(d, d) < s * s)
+    touching = touching_func(dtype)
 
     @wp.func
     def bubble_contacts(

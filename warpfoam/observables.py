@@ -24,13 +24,14 @@ max_i |F_i| and the dissipation rate Σ_i b n_i |v_i − u(r_i)|².
 
 import dataclasses
 import functools
+from types import SimpleNamespace
 
 import numpy as np
 import warp as wp
 
 from .box import box_funcs
 from .device import engine_kernel, mat33_type, vec3_type
-from .forces import lane_funcs, padded_bubble, partner_funcs, sum_funcs
+from .forces import lane_funcs, padded_bubble, partner_funcs, sum_funcs, touching_func
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -114,7 +115,53 @@ def dissipative_funcs(dtype):
             m += 1
         return stress
 
-    return bubble_dissipative
+    touching = touching_func(dtype)
+
+    @wp.func
+    def bubble_dissipative_and_contacts(
+        i: int, neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=vec3), positions_next: wp.array(dtype=vec3), radii: wp.array(dtype=dtype),
+        L: dtype, off: dtype, off_next: dtype, rate: dtype, nonaffine: wp.array(dtype=vec3), drag: dtype,
+    ):
+        """(bubble_dissipative at r, the contact number at r_next) in one walk
+        of the list (one lane): system blocks take the dissipative stress at
+        r and the contacts at the predicted point together. The same
+        arithmetic, partner by partner, as the two loops apart."""
+        p = positions[i]
+        p_next = positions_next[i]
+        radius_i = radii[i]
+        w_i = nonaffine[i]
+        stress = mat33()
+        n = int(0)
+        count = partner_count(i, 0, 1, neighbour_count, capacity)
+        m = int(0)
+        while m + 4 <= count:
+            j0 = partner(i, 0, 1, m, neighbours, capacity)
+            j1 = partner(i, 0, 1, m + 1, neighbours, capacity)
+            j2 = partner(i, 0, 1, m + 2, neighbours, capacity)
+            j3 = partner(i, 0, 1, m + 3, neighbours, capacity)
+            q0, q1, q2, q3 = positions[j0], positions[j1], positions[j2], positions[j3]
+            s0, s1, s2, s3 = positions_next[j0], positions_next[j1], positions_next[j2], positions_next[j3]
+            r0, r1, r2, r3 = radii[j0], radii[j1], radii[j2], radii[j3]
+            u0, u1, u2, u3 = nonaffine[j0], nonaffine[j1], nonaffine[j2], nonaffine[j3]
+            stress = add_dissipative(p, radius_i, w_i, q0, r0, u0, L, off, rate, drag, stress)
+            stress = add_dissipative(p, radius_i, w_i, q1, r1, u1, L, off, rate, drag, stress)
+            stress = add_dissipative(p, radius_i, w_i, q2, r2, u2, L, off, rate, drag, stress)
+            stress = add_dissipative(p, radius_i, w_i, q3, r3, u3, L, off, rate, drag, stress)
+            n += touching(p_next, radius_i, s0, r0, L, off_next) + touching(p_next, radius_i, s1, r1, L, off_next)
+            n += touching(p_next, radius_i, s2, r2, L, off_next) + touching(p_next, radius_i, s3, r3, L, off_next)
+            m += 4
+        while m < count:
+            j = partner(i, 0, 1, m, neighbours, capacity)
+            radius_j = radii[j]
+            stress = add_dissipative(p, radius_i, w_i, positions[j], radius_j, nonaffine[j], L, off, rate, drag,
+                                     stress)
+            n += touching(p_next, radius_i, positions_next[j], radius_j, L, off_next)
+            m += 1
+        return stress, n
+
+    return SimpleNamespace(bubble_dissipative=bubble_dissipative,
+                           bubble_dissipative_and_contacts=bubble_dissipative_and_contacts)
 
 
 @functools.cache
@@ -122,7 +169,7 @@ def observable_kernels(dtype, lanes=1, sum_block=0, fast=False):
     if lanes > 1 and sum_block > 0:
         raise ValueError(f"block sums need one lane per bubble, got lanes={lanes}, sum_block={sum_block}")
     vec3 = vec3_type(dtype)
-    bubble_dissipative = dissipative_funcs(dtype)
+    bubble_dissipative = dissipative_funcs(dtype).bubble_dissipative
     add_stress_sums = sum_funcs(dtype).add_stress_sums
     block_sum_mat33 = lane_funcs(dtype).block_sum_mat33 if lanes > 1 else None
     add_block_sums = lane_funcs(dtype).add_block_sums if sum_block > 0 else None

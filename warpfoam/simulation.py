@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 import warp as wp
 
+from . import blocks as _blocks
 from . import box as _box
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
 from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
@@ -511,7 +512,7 @@ class Simulation:
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         wp.launch_tiled(
-            block_step_kernel(dt, self.law, self.fast_math), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
+            block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
                                                                                             self.device),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
                     nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
