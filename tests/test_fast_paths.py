@@ -367,14 +367,18 @@ def test_fast_math_is_single_precision_on_gpus_only(device):
         wf.EngineConfig(fast_math="yes")
     with pytest.raises(ValueError, match="fast_math must be"):
         fast_math_for(1, cpu, wp.float32)
-    spec = wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=4)
+    # one start for all three: relaxed from the lattice in float64 (each
+    # precision relaxing on its own would amplify its rounding differently;
+    # on an H100 fast math then ended 8 % away in force after 100 steps)
+    start = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=4),
+                                     wf.EngineConfig(device=device, precision="float64"))
+    start.relax(300, time_step=0.05, max_displacement=0.02)
+    state = start.state()
     runs = {}
     for precision, fast in (("float64", True), ("float32", False), ("float32", True)):
-        sim = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, precision=precision, dt=0.02,
-                                                             fast_math=fast))
+        cfg = wf.EngineConfig(device=device, precision=precision, dt=0.02, fast_math=fast)
+        sim = wf.Simulation(state["positions"], state["radii"], state["box_length"], cfg, shear_rate=0.1)
         assert sim.fast_math == (fast and precision == "float32" and device != "cpu")
-        sim.relax(100, time_step=0.05, max_displacement=0.02)
-        sim.set_shear_rate(0.1)
         sim.observe()
         force = sim.forces().copy()
         sim.step(200)

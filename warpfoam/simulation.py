@@ -21,7 +21,7 @@ from . import box as _box
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
 from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
-from .blocks import block_step_kernel, block_threads
+from .blocks import BLOCK_THREADS_MAX, block_step_kernel, block_threads
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
 from .laws import ApproximateLaw, contact_law
 from .neighbours import LIST_BUILDS, NeighbourList
@@ -87,8 +87,9 @@ class EngineConfig:
             from Python) or "auto" (graphs for up to 20 000 bubbles in all).
         system_blocks: run Heun steps of systems of up to 2048 bubbles as one
             launch per chunk of steps, a block of threads per system
-            (blocks.py): True or "auto" (wherever they apply, on every
-            device: measured faster on the CPU and on an H100) or False.
+            (blocks.py): True (wherever they apply), False, or "auto" (on
+            the CPU; on a GPU for systems of up to 256 bubbles, one thread
+            each: measured faster there on an H100, slower for 1372).
         block_sums: on a GPU, reduce the per-system sums (stress, energy) of
             systems of at least 256 bubbles over blocks of 256 before the
             atomics (forces.py); off until measured on a GPU.
@@ -479,7 +480,10 @@ class Simulation:
             return False  # what blocks.py does not do
         if self.n_per_system > SYSTEM_BLOCKS_MAX:
             return False  # one block per system: a large system would leave the GPU idle
-        return True  # True or "auto"
+        # on a GPU a block's 256 threads take one bubble each up to 256
+        # bubbles; beyond, they take turns, and one system of 1372 ran at
+        # 152 us a step against 84 us on the per-step kernels (H100)
+        return self.config.system_blocks is True or self.device.is_cpu or self.n_per_system <= BLOCK_THREADS_MAX
 
     def _block_run(self, n, key):
         """n Heun steps of every system as system blocks. Each launch runs
