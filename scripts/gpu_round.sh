@@ -22,7 +22,7 @@ bench() {  # name, limit, extra flags
   echo "== $name $*"; grep -E "^cuda" "$WORK/$name.log" | sort -u | head -12
 }
 # RUNS: "name:flags;name:flags", each timed at SIZES and BATCHES
-RUNS=${RUNS:-"default:;blocks:--blocks"}
+RUNS=${RUNS:-"default:;columns:--list-layout columns"}
 IFS=';' read -ra runs <<< "$RUNS"
 for run in "${runs[@]}"; do
   bench "${run%%:*}" ${RUN_LIMIT:-120} --sizes $SIZES --batches $BATCHES ${run#*:}

@@ -28,9 +28,11 @@ def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="a
                                   dict(skin=0.05, graph=True, system_blocks=False),
                                   dict(skin=1.0, graph=True, system_blocks=False),
                                   dict(skin=0.3, system_blocks=True),
-                                  dict(skin=0.05, system_blocks=True)],
+                                  dict(skin=0.05, system_blocks=True),
+                                  dict(skin=0.3, graph=True, system_blocks=False, list_layout="columns"),
+                                  dict(skin=0.05, system_blocks=True, list_layout="columns")],
                          ids=["verlet", "verlet+graph", "thin-skin+graph", "wide-skin+graph", "system-blocks",
-                              "thin-skin+system-blocks"])
+                              "thin-skin+system-blocks", "columns+graph", "columns+thin-skin+system-blocks"])
 def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     # γ̇ = 1 for 300 steps of 0.02: strain 6, so the offset wraps six times and
     # the list is rebuilt many times
@@ -70,8 +72,8 @@ def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin
         offset = float(sim.offset64.numpy()[0])
         # the list as it stands must hold every pair in contact now
         nl = sim.neighbour_list
-        lists, counts = nl.neighbours.numpy(), nl.neighbour_count.numpy()
-        listed = [set(lists[i * nl.capacity: i * nl.capacity + counts[i]]) for i in range(108)]
+        lists, counts = nl.partners_host()
+        listed = [set(lists[i, : counts[i]]) for i in range(108)]
         expected = contact_numbers_of(pos, radii, sim.box_length_host[0], offset)
         from warpfoam.box import np_le_min_image
 
@@ -203,8 +205,9 @@ wp.config.enable_cpu_blocks = {cpu_blocks}
 import warpfoam as wf
 
 def run(lanes, law, skin):
+    # four lanes read a list stored by columns, the others one stored by rows
     cfg = wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law, skin=skin, graph=False,
-                          partner_lanes=lanes)
+                          partner_lanes=lanes, list_layout="columns" if lanes == 4 else "rows")
     # a wide skin needs a larger box for the minimum image
     sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108 if skin < 1 else 256, gas_fraction=0.9, seed=3), cfg)
     assert sim.lanes == lanes, sim.lanes
@@ -234,7 +237,8 @@ for law in ("approximate", "harmonic"):
     runs = []
     for blocks in (False, True):
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
-                                       wf.EngineConfig(system_blocks=blocks, graph=False, **cfg))
+                                       wf.EngineConfig(system_blocks=blocks, graph=False,
+                                                       list_layout="columns" if blocks else "rows", **cfg))
         sim.relax(30, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([1.0, 0.2])
         wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)

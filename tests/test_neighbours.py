@@ -23,9 +23,8 @@ def brute_force_pairs(positions, radii, box_length, offset, skin):
 
 
 def engine_pairs(sim):
-    nl = sim.neighbour_list
-    lists, counts = nl.neighbours.numpy(), nl.neighbour_count.numpy()
-    return {(i, int(j)) for i in range(sim.n_total) for j in lists[i * nl.capacity: i * nl.capacity + counts[i]]}
+    lists, counts = sim.neighbour_list.partners_host()
+    return {(i, int(j)) for i in range(sim.n_total) for j in lists[i, : counts[i]]}
 
 
 def boundary_configuration(rng, box_length):
@@ -41,9 +40,10 @@ def boundary_configuration(rng, box_length):
     return np.concatenate([points, extra])
 
 
-@pytest.mark.parametrize("build", ["grid", "all-pairs"])
+@pytest.mark.parametrize("build,layout", [("grid", "rows"), ("all-pairs", "rows"), ("grid", "columns"),
+                                          ("all-pairs", "columns")])
 @pytest.mark.parametrize("offset_fraction", [0.0, 1.0 / 3.0, 0.5, "below"])
-def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction, build):
+def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction, build, layout):
     box_length = 9.0
     positions = boundary_configuration(rng, box_length)
     radii = rng.uniform(0.4, 1.3, size=len(positions))
@@ -53,7 +53,8 @@ def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fracti
         offset = offset_fraction * box_length
     skin = 0.2
     sim = wf.Simulation(positions, radii, box_length,
-                        wf.EngineConfig(precision=precision, device=device, skin=skin, list_build=build),
+                        wf.EngineConfig(precision=precision, device=device, skin=skin, list_build=build,
+                                        list_layout=layout),
                         strain=offset / box_length)
     engine_offset = float(sim.offset.numpy()[0])
     sim.observe()
@@ -77,14 +78,14 @@ def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fracti
         np.testing.assert_array_equal(sim.contact_numbers()[0], n)
 
 
-@pytest.mark.parametrize("build", ["grid", "all-pairs"])
-def test_list_grows_when_it_overflows(device, build):
+@pytest.mark.parametrize("build,layout", [("grid", "rows"), ("all-pairs", "columns")])
+def test_list_grows_when_it_overflows(device, build, layout):
     # a dense cluster of tiny bubbles around big ones: more partners than the initial capacity
     rng = np.random.default_rng(5)
     positions = rng.uniform(4.0, 6.0, size=(200, 3))
     radii = np.full(200, 0.5)
     sim = wf.Simulation(positions, radii, 14.0, wf.EngineConfig(device=device, precision="float64", law="harmonic",
-                                                                skin=0.0, list_build=build))
+                                                                skin=0.0, list_build=build, list_layout=layout))
     sim.observe()
     assert sim.neighbour_list.capacity > 32
     expected = brute_force_pairs(sim.positions_host()[0], radii, 14.0, 0.0, 0.0)
@@ -107,16 +108,17 @@ for trial, n in enumerate((61, 300, 333)):
     pos[0, : n // 4, 1] = rng.uniform(0, 0.5, n // 4)  # crowd the y face of the first box
     radii = rng.uniform(0.5, 1.4, (3, n))
     lists = []
-    for build in ("grid", "all-pairs"):
+    for build, layout in (("grid", "rows"), ("all-pairs", "rows"), ("all-pairs", "columns"), ("grid", "columns")):
         sim = wf.Simulation(pos, radii, L, wf.EngineConfig(device="{device}", precision="float64", skin=0.5,
-                                                          list_build=build), strain=[0.0, 0.37, 0.9999])
+                                                          list_build=build, list_layout=layout),
+                            strain=[0.0, 0.37, 0.9999])
         sim.observe()
         nl = sim.neighbour_list
         assert nl.method == build
-        rows = nl.neighbours.numpy().reshape(-1, nl.capacity)
-        lists.append([list(rows[i, : c]) for i, c in enumerate(nl.neighbour_count.numpy())])
+        rows, counts = nl.partners_host()
+        lists.append([list(rows[i, : c]) for i, c in enumerate(counts)])
         lanes = nl.lanes
-    assert lists[0] == lists[1], trial
+    assert lists[0] == lists[1] == lists[2] == lists[3], trial
     print(trial, lanes, sum(map(len, lists[0])))
 print("same")
 """
@@ -155,6 +157,8 @@ def test_list_build_auto_and_bad_values():
         wf.EngineConfig(list_build="cells")
     with pytest.raises(ValueError, match="list_build must be one of"):
         list_build_method(cpu, 256, "brute")
+    with pytest.raises(ValueError, match="list_layout must be one of"):
+        wf.EngineConfig(list_layout="transposed")
 
 
 @pytest.mark.parametrize("law", ["approximate", "harmonic"])

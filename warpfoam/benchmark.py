@@ -286,6 +286,8 @@ def main(argv=None):
                         help="steps between sorts of the bubbles by cell (0: never; default: the engine's auto)")
     parser.add_argument("--list-build", choices=("auto", "grid", "all-pairs"), default=None,
                         help="how the Verlet list is built (default: the engine's auto)")
+    parser.add_argument("--list-layout", choices=("rows", "columns"), default=None,
+                        help="how the Verlet list is stored (default: the engine's)")
     parser.add_argument("--block-registers", type=int, default=None,
                         help="cap on a thread's registers in system blocks on GPUs (an experiment)")
     parser.add_argument("--no-fast-math", action="store_true",
@@ -309,6 +311,8 @@ def main(argv=None):
         VARIANT["sort_interval"] = args.sort
     if args.no_fast_math:
         VARIANT["fast_math"] = False
+    if args.list_layout is not None:
+        VARIANT["list_layout"] = args.list_layout
     if args.block_registers is not None:
         from . import blocks
 

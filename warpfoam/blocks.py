@@ -96,7 +96,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None):
         dt: dtype,
         dt64: wp.float64,
         drag: dtype,
-        neighbours: wp.array(dtype=wp.int32),
+        neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         capacity: int,
         radii: wp.array(dtype=dtype),

@@ -143,13 +143,13 @@ def partner_funcs(every_partner=False):
         return (neighbour_count[i] - lane + lanes - 1) // lanes
 
     @wp.func
-    def partner(i: int, lane: int, lanes: int, m: int, neighbours: wp.array(dtype=wp.int32), capacity: int):
+    def partner(i: int, lane: int, lanes: int, m: int, neighbours: wp.array2d(dtype=wp.int32), capacity: int):
         if wp.static(every_partner):
             j = i - i % capacity + lane + m * lanes
             if j >= i:
                 j += 1
             return j
-        return neighbours[i * capacity + lane + m * lanes]
+        return neighbours[i, lane + m * lanes]
 
     return partner_count, partner
 
@@ -203,7 +203,7 @@ def neighbour_funcs(dtype, law, every_partner=False):
     @wp.func
     def bubble_contacts(
         i: int, lane: int, lanes: int,
-        neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
         positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
     ):
         p = positions[i]
@@ -259,7 +259,7 @@ def neighbour_funcs(dtype, law, every_partner=False):
     @wp.func
     def bubble_forces(
         i: int, lane: int, lanes: int,
-        neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
         positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
         contact_number: wp.array(dtype=wp.int32), want_stress: int, want_energy: int,
     ):
@@ -334,7 +334,7 @@ def count_kernel(dtype, law, lanes=1, fast=False):
 
     @engine_kernel(fast)
     def count_contacts(
-        neighbours: wp.array(dtype=wp.int32),
+        neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         capacity: int,
         positions: wp.array(dtype=vec3),
@@ -380,7 +380,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False):
 
     @engine_kernel(fast)
     def pair_forces(
-        neighbours: wp.array(dtype=wp.int32),
+        neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         capacity: int,
         positions: wp.array(dtype=vec3),

@@ -82,7 +82,7 @@ def neighbour_kernels(dtype):
         radius_max: dtype,
         skin: dtype,
         capacity: int,
-        neighbours: wp.array(dtype=wp.int32),
+        neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         overflow: wp.array(dtype=wp.int32),
     ):
@@ -112,19 +112,18 @@ def neighbour_kernels(dtype):
                         cut = radius_i + radii[j] + skin
                         if wp.dot(d, d) < cut * cut:
                             if count < capacity:
-                                neighbours[i * capacity + count] = j
+                                neighbours[i, count] = j
                             count += 1
         stored = wp.min(count, capacity)
         # canonical order (ascending j): sums over partners then come out the
         # same whatever the grid's layout, the batch or the device's threads
-        base = i * capacity
         for a in range(1, stored):
-            key = neighbours[base + a]
+            key = neighbours[i, a]
             c = a - 1
-            while c >= 0 and neighbours[base + c] > key:
-                neighbours[base + c + 1] = neighbours[base + c]
+            while c >= 0 and neighbours[i, c] > key:
+                neighbours[i, c + 1] = neighbours[i, c]
                 c -= 1
-            neighbours[base + c + 1] = key
+            neighbours[i, c + 1] = key
         neighbour_count[i] = stored
         if count > capacity:
             wp.atomic_max(overflow, 0, count)
@@ -164,7 +163,7 @@ def all_pairs_kernel(dtype, lanes):
         n_per_system: int,
         skin: dtype,
         capacity: int,
-        neighbours: wp.array(dtype=wp.int32),
+        neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         overflow: wp.array(dtype=wp.int32),
     ):
@@ -197,7 +196,7 @@ def all_pairs_kernel(dtype, lanes):
             else:
                 count += hit
             if hit != 0 and slot < capacity:
-                neighbours[i * capacity + slot] = j
+                neighbours[i, slot] = j
         if lane == 0:
             neighbour_count[i] = wp.min(count, capacity)
             if count > capacity:
@@ -210,6 +209,7 @@ def all_pairs_kernel(dtype, lanes):
 ALL_PAIRS_LANES = 32
 ALL_PAIRS_AUTO_MAX = 4096
 LIST_BUILDS = ("auto", "grid", "all-pairs")
+LIST_LAYOUTS = ("rows", "columns")
 
 
 def list_build_method(device, n_per_system, method="auto") -> str:
@@ -244,15 +244,17 @@ class NeighbourList:
     evaluation. With skin = 0 it is rebuilt at every evaluation.
 
     Attributes:
-        neighbours: int32 (B·N·capacity,), partners of bubble i at
-            ``[i·capacity, i·capacity + neighbour_count[i])``.
+        neighbours: int32 (B·N, capacity), partners of bubble i at
+            ``[i, :neighbour_count[i]]``; stored by rows, or by columns
+            (``layout="columns"``: the m-th partners of consecutive bubbles
+            side by side, for loops of one thread per bubble on a GPU).
         neighbour_count: int32 (B·N,).
         capacity: partners stored per bubble; grows (with a rebuild) when a
             build overflows it.
     """
 
     def __init__(self, *, n_systems, n_per_system, dtype, device, box_lengths, radius_max, skin, capacity=32,
-                 method="auto"):
+                 method="auto", layout="rows"):
         self.n_systems = n_systems
         self.n_per_system = n_per_system
         self.n_total = n_systems * n_per_system
@@ -273,7 +275,10 @@ class NeighbourList:
             self.groups = wp.array(groups, dtype=wp.int32, device=device)
         self.neighbour_count = wp.zeros(self.n_total, dtype=wp.int32, device=device)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
-        self.neighbours = wp.zeros(self.n_total * self.capacity, dtype=wp.int32, device=device)
+        if layout not in LIST_LAYOUTS:
+            raise ValueError(f"list_layout must be one of {LIST_LAYOUTS}, got {layout!r}")
+        self.layout = layout
+        self.neighbours = self._allocate(self.capacity)
         self.build_count = wp.zeros(1, dtype=wp.int32, device=device)
         self.displacement = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
         self.strain_at_build = wp.zeros(n_systems, dtype=wp.float64, device=device)
@@ -320,7 +325,24 @@ class NeighbourList:
                 return
             self.grow(needed)
 
+    def _allocate(self, capacity):
+        """The (B·N, capacity) list: its rows contiguous ("rows"), or a
+        transposed view of a (capacity, B·N) array ("columns"), so that the
+        m-th partners of consecutive bubbles are contiguous."""
+        if self.layout == "rows":
+            return wp.zeros((self.n_total, capacity), dtype=wp.int32, device=self.device)
+        return wp.zeros((capacity, self.n_total), dtype=wp.int32, device=self.device).transpose()
+
+    def partners_host(self):
+        """(lists, counts) on the host: lists (B·N, capacity) int32, bubble
+        i's partners in ``lists[i, :counts[i]]`` (storage order)."""
+        if self.layout == "rows":
+            lists = self.neighbours.numpy()
+        else:
+            lists = self.neighbours.transpose().numpy().T
+        return np.ascontiguousarray(lists), self.neighbour_count.numpy()
+
     def grow(self, needed: int):
         self.capacity = int(math.ceil(needed * 1.25 / 8.0) * 8)
-        self.neighbours = wp.zeros(self.n_total * self.capacity, dtype=wp.int32, device=self.device)
+        self.neighbours = self._allocate(self.capacity)
         self.overflow.zero_()

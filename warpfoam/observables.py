@@ -83,7 +83,7 @@ def dissipative_funcs(dtype):
     @wp.func
     def bubble_dissipative(
         i: int, lane: int, lanes: int,
-        neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
         positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype, rate: dtype,
         nonaffine: wp.array(dtype=vec3), drag: dtype,
     ):
@@ -119,7 +119,7 @@ def dissipative_funcs(dtype):
 
     @wp.func
     def bubble_dissipative_and_contacts(
-        i: int, neighbours: wp.array(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        i: int, neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
         positions: wp.array(dtype=vec3), positions_next: wp.array(dtype=vec3), radii: wp.array(dtype=dtype),
         L: dtype, off: dtype, off_next: dtype, rate: dtype, nonaffine: wp.array(dtype=vec3), drag: dtype,
     ):
@@ -177,7 +177,7 @@ def observable_kernels(dtype, lanes=1, sum_block=0, fast=False):
 
     @engine_kernel(fast)
     def dissipative_stress(
-        neighbours: wp.array(dtype=wp.int32),
+        neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         capacity: int,
         positions: wp.array(dtype=vec3),

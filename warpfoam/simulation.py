@@ -24,7 +24,7 @@ from .dynamics import dynamics_kernels
 from .blocks import BLOCK_THREADS_MAX, block_step_kernel, block_threads
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
 from .laws import ApproximateLaw, contact_law
-from .neighbours import LIST_BUILDS, NeighbourList
+from .neighbours import LIST_BUILDS, LIST_LAYOUTS, NeighbourList
 from .ordering import BubbleOrder, to_storage, to_user
 from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, observable_kernels
 
@@ -106,6 +106,11 @@ class EngineConfig:
             (a hash grid), "all-pairs" (32 lanes per bubble test every bubble
             of its system) or "auto" (all-pairs on a GPU for systems of up to
             4096 bubbles, else the grid). Both give the same list.
+        list_layout: how the list is stored (neighbours.py): "rows" (each
+            bubble's partners contiguous; the default) or "columns" (the m-th
+            partners of consecutive bubbles contiguous, so that a warp's
+            threads, one bubble each, read one line instead of 32; not yet
+            measured on a GPU, see docs/PERFORMANCE.md). Same results.
         fast_math: compile the neighbour loops for float32 on a GPU with
             CUDA's fast single-precision math (approximate division, square
             root and powers; denormals flushed to zero): "auto" or True (on),
@@ -128,6 +133,7 @@ class EngineConfig:
     block_sums: bool = False
     sort_interval: int | str = "auto"
     list_build: str = "auto"
+    list_layout: str = "rows"
     fast_math: bool | str = "auto"
 
     def __post_init__(self):
@@ -154,6 +160,8 @@ class EngineConfig:
                              f"got {self.sort_interval!r}")
         if not (isinstance(self.fast_math, bool) or self.fast_math == "auto"):
             raise ValueError(f"fast_math must be 'auto', True or False, got {self.fast_math!r}")
+        if self.list_layout not in LIST_LAYOUTS:
+            raise ValueError(f"list_layout must be one of {LIST_LAYOUTS}, got {self.list_layout!r}")
         if self.list_build not in LIST_BUILDS:
             raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {self.list_build!r}")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
@@ -260,7 +268,7 @@ class Simulation:
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
-            method=self.config.list_build,
+            method=self.config.list_build, layout=self.config.list_layout,
         )
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
