@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# One GPU round in one device call: the benchmark for the default engine and
-# for system blocks (or the variants in RUNS); the skin at the largest size (SKINS); an earlier engine
+# One GPU round in one call: the benchmark for the default engine and for the
+# variants in RUNS (by default the list stored by columns); the skin at the largest size (SKINS); an earlier engine
 # in tmp_old/base beside them (default and system blocks); the registers and
 # occupancy of the kernels; then the engine tests that exercise the GPU's own
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
-# $OUT/round.tgz (the device tool returns at most 8 files), and the summary
+# $OUT/round.tgz (one file to copy back), and the summary
 # lines on stdout. RUNS, SIZES, BATCHES, SKINS, TESTS, TEST_LIMIT, BASE_SIZES,
-# BASE_BATCHES, BASE_RUNS, RUN_LIMIT, BASE_LIMIT override; NO_BASE=1 skips the earlier engine, NO_TESTS=1 the tests.
+# BASE_BATCHES, BASE_RUNS, RUN_LIMIT, BASE_LIMIT, WARP_SITE (where warp-lang is
+# installed, if not on the path) override; NO_BASE=1 skips the earlier engine, NO_TESTS=1 the tests.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
@@ -33,14 +34,14 @@ if [ -d tmp_old/base ] && [ -z "${NO_BASE:-}" ]; then
   IFS=';' read -ra base_runs <<< "${BASE_RUNS:-"default:;blocks:--blocks"}"
   for run in "${base_runs[@]}"; do
     name=base_${run%%:*}
-    ( cd tmp_old/base && PYTHONPATH=/tmp/site:$PWD timeout ${BASE_LIMIT:-120} $BENCH --sizes ${BASE_SIZES:-$SIZES} \
+    ( cd tmp_old/base && PYTHONPATH=${WARP_SITE:-/tmp/site}:$PWD timeout ${BASE_LIMIT:-120} $BENCH --sizes ${BASE_SIZES:-$SIZES} \
         --batches ${BASE_BATCHES:-$BATCHES} ${run#*:} --json "$WORK/bench_cuda_$name.json" > "$WORK/$name.log" 2>&1
       echo "== $name ${run#*:}"; grep -E "^cuda" "$WORK/$name.log" | sort -u | head -12 )
   done
 fi
 timeout 90 python3 scripts/kernel_registers.py --n 256 --batch 2 2>&1 | grep -v "^Warp\|^Module" | tee "$WORK/registers.txt"
 tar czf "$OUT/round.tgz" -C "$WORK" .
-# the tests last: the timings come back even if the device time runs out during them
+# the tests last: the timings are archived even if the machine's time runs out during them
 [ -n "${NO_TESTS:-}" ] && exit 0
 timeout ${TEST_LIMIT:-200} python3 -m pytest -q -p no:cacheprovider \
   ${TESTS:-tests/test_fast_paths.py tests/test_ordering.py tests/test_neighbours.py -k cuda} 2>&1 | tail -30 > "$WORK/pytest_gpu.log"

@@ -392,8 +392,17 @@ def test_fast_math_is_single_precision_on_gpus_only(device):
         np.testing.assert_array_equal(f_fast, f_ieee)
         np.testing.assert_array_equal(r_fast, r_ieee)
         return
-    # float32's own rounding of the overlaps dominates: fast math adds at most
-    # as much again to the forces, and the trajectories stay as close
+    # the fast kernels are really compiled so (and compute differently)...
+    import warp as wp
+
+    from warpfoam.forces import force_kernel
+
+    law = wf.EngineConfig().law
+    assert force_kernel(wp.float32, law, 32, 0, True).module.options["fast_math"]
+    assert not force_kernel(wp.float32, law, 32, 0, False).module.options["fast_math"]
+    assert np.any(f_fast != f_ieee)
+    # ...but float32's own rounding of the overlaps dominates: fast math adds
+    # at most as much again to the forces, and the trajectories stay as close
     scale = np.abs(f64).max()
     error_ieee, error_fast = np.abs(f_ieee - f64).max() / scale, np.abs(f_fast - f64).max() / scale
     assert error_ieee < 1e-3 and error_fast < 2 * error_ieee, (error_ieee, error_fast)

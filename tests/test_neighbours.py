@@ -146,17 +146,22 @@ def test_all_pairs_build_gives_the_grid_list_in_the_same_order(device, tmp_path,
 def test_list_build_auto_and_bad_values():
     from types import SimpleNamespace
 
-    from warpfoam.neighbours import ALL_PAIRS_AUTO_MAX, list_build_method
+    from warpfoam.neighbours import ALL_PAIRS_AUTO_MAX_CELLS, list_build_method
 
     cpu, gpu = SimpleNamespace(is_cuda=False), SimpleNamespace(is_cuda=True)
-    assert list_build_method(gpu, ALL_PAIRS_AUTO_MAX) == "all-pairs"
-    assert list_build_method(gpu, ALL_PAIRS_AUTO_MAX + 1) == "grid"
-    assert list_build_method(cpu, 256) == "grid"
-    assert list_build_method(cpu, 256, "all-pairs") == "all-pairs"
+    assert list_build_method(gpu, ALL_PAIRS_AUTO_MAX_CELLS) == "all-pairs"
+    assert list_build_method(gpu, ALL_PAIRS_AUTO_MAX_CELLS + 1) == "grid"
+    assert list_build_method(cpu, 3) == "grid"
+    assert list_build_method(cpu, 3, "all-pairs") == "all-pairs"
+    # the benchmark's N = 256 gets 3 cells an axis (all-pairs on a GPU), 1372 more
+    for n, cells in ((256, 3), (1372, 5)):
+        sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=0),
+                                       wf.EngineConfig(device="cpu"))
+        assert sim.neighbour_list.dims == cells, (n, sim.neighbour_list.dims)
     with pytest.raises(ValueError, match="list_build must be one of"):
         wf.EngineConfig(list_build="cells")
     with pytest.raises(ValueError, match="list_build must be one of"):
-        list_build_method(cpu, 256, "brute")
+        list_build_method(cpu, 3, "brute")
     with pytest.raises(ValueError, match="list_layout must be one of"):
         wf.EngineConfig(list_layout="transposed")
 

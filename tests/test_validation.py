@@ -54,6 +54,13 @@ def test_other_bad_config():
         wf.EngineConfig(partner_lanes=3)
     with pytest.raises(ValueError, match="system_blocks must be 'auto', True or False, got 'yes'"):
         wf.EngineConfig(system_blocks="yes")
+    # 1 == True in Python: an integer must not pass for a boolean
+    with pytest.raises(ValueError, match="system_blocks must be 'auto', True or False, got 1"):
+        wf.EngineConfig(system_blocks=1)
+    with pytest.raises(ValueError, match="graph must be 'auto', True or False, got 0"):
+        wf.EngineConfig(graph=0)
+    with pytest.raises(ValueError, match="fast_math must be 'auto', True or False, got 1"):
+        wf.EngineConfig(fast_math=1)
     with pytest.raises(ValueError, match="block_sums must be True or False, got 1"):
         wf.EngineConfig(block_sums=1)
     with pytest.raises(ValueError, match="relative_width must be in"):

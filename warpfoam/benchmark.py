@@ -140,6 +140,12 @@ def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=300
     return sim, stress_only
 
 
+def _blocks_module():
+    from . import blocks
+
+    return blocks
+
+
 def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3000):
     import warp as wp
 
@@ -157,6 +163,8 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
     assert np.all(np.isfinite(stress)) and np.any(stress != 0), "no finite stress: the benchmark state is broken"
     return {
         "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
+        "block_registers": _blocks_module().BLOCK_MAX_REGISTERS, "fast_math": sim.fast_math,
+        "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
         "steps": steps,
         "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles * n_systems / per_step,
@@ -316,6 +324,8 @@ def main(argv=None):
     if args.block_registers is not None:
         from . import blocks
 
+        if args.block_registers < 1:
+            parser.error(f"--block-registers must be an integer >= 1, got {args.block_registers}")
         blocks.BLOCK_MAX_REGISTERS = args.block_registers
     if args.list_build is not None:
         VARIANT["list_build"] = args.list_build

@@ -51,8 +51,9 @@ wp.set_module_options({"enable_backward": False})
 
 #: most threads a system's block gets (bubbles beyond take turns)
 BLOCK_THREADS_MAX = 256
-#: cap on a thread's registers on CUDA devices (None: the compiler's choice;
-#: 126 on an H100, two blocks of 256 threads per SM)
+#: cap on a thread's registers on CUDA devices (None: the compiler's choice,
+#: 110 in float32 with fast math on an H100, two blocks of 256 threads an SM;
+#: caps of 80 and 64 gained nothing there)
 BLOCK_MAX_REGISTERS = None
 
 

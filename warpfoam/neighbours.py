@@ -30,7 +30,9 @@ system of a few hundred bubbles fills only 3 cells an axis, so a grid query
 visits the whole system anyway, one candidate after another in one thread;
 the lanes take the same tests 32 at a time. With L > 2 × reach the minimum
 image finds exactly the pairs the image queries do, so both builds give the
-same list.
+same list (up to pairs within rounding of the listing cut R_i + R_j + skin,
+which the two compute in a different order across a y face; such a pair is a
+skin away from contact).
 
 Coordinates handed to ``build`` must lie in [0, L)³ (the integrators keep
 them there).
@@ -205,21 +207,23 @@ def all_pairs_kernel(dtype, lanes):
     return build_list_all_pairs
 
 
-#: lanes of the all-pairs build, and the largest system it serves under "auto"
+#: lanes of the all-pairs build, and the most grid cells an axis at which
+#: "auto" builds without the grid (at 3 a query visits the whole system)
 ALL_PAIRS_LANES = 32
-ALL_PAIRS_AUTO_MAX = 4096
+ALL_PAIRS_AUTO_MAX_CELLS = 3
 LIST_BUILDS = ("auto", "grid", "all-pairs")
 LIST_LAYOUTS = ("rows", "columns")
 
 
-def list_build_method(device, n_per_system, method="auto") -> str:
-    """"grid" or "all-pairs": "auto" gives all-pairs on a GPU for systems of
-    up to 4096 bubbles (there a grid query visits most of the system, one
-    candidate at a time), the grid elsewhere."""
+def list_build_method(device, grid_cells, method="auto") -> str:
+    """"grid" or "all-pairs": "auto" gives all-pairs on a GPU when the grid
+    would have at most 3 cells an axis (``grid_cells``), where every grid
+    query walks the whole system one candidate at a time; the grid elsewhere.
+    (Measured: N = 256, 3 cells an axis, ~480 µs a grid build on an H200.)"""
     if method not in LIST_BUILDS:
         raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {method!r}")
     if method == "auto":
-        return "all-pairs" if device.is_cuda and n_per_system <= ALL_PAIRS_AUTO_MAX else "grid"
+        return "all-pairs" if device.is_cuda and grid_cells <= ALL_PAIRS_AUTO_MAX_CELLS else "grid"
     return method
 
 
@@ -263,10 +267,10 @@ class NeighbourList:
         self.radius_max = float(radius_max)
         self.skin = float(skin)
         self.capacity = int(capacity)
-        self.method = list_build_method(device, n_per_system, method)
+        self.dims = grid_dimension(box_lengths, 2.0 * self.radius_max + self.skin)
+        self.method = list_build_method(device, self.dims, method)
         # one lane per bubble where a block is one thread (the CPU, unless wp.config.enable_cpu_blocks)
         self.lanes = 1 if device.is_cpu and not wp.config.enable_cpu_blocks else ALL_PAIRS_LANES
-        self.dims = grid_dimension(box_lengths, 2.0 * self.radius_max + self.skin)
         if self.method == "grid":
             self.grid = wp.HashGrid(self.dims, self.dims, self.dims, device=device, dtype=dtype)
             self.grid.reserve(self.n_total, with_groups=True)

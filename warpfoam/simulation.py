@@ -104,8 +104,10 @@ class EngineConfig:
             in the given order whatever the storage order.
         list_build: how the Verlet list is built (neighbours.py): "grid"
             (a hash grid), "all-pairs" (32 lanes per bubble test every bubble
-            of its system) or "auto" (all-pairs on a GPU for systems of up to
-            4096 bubbles, else the grid). Both give the same list.
+            of its system) or "auto" (all-pairs on a GPU where the grid would
+            have at most 3 cells an axis, as for N = 256; else the grid). Both
+            give the same list (up to pairs within rounding of the listing
+            cut, a skin away from contact).
         list_layout: how the list is stored (neighbours.py): "rows" (each
             bubble's partners contiguous; the default) or "columns" (the m-th
             partners of consecutive bubbles contiguous, so that a warp's
@@ -113,10 +115,12 @@ class EngineConfig:
             measured on a GPU, see docs/PERFORMANCE.md). Same results.
         fast_math: compile the neighbour loops for float32 on a GPU with
             CUDA's fast single-precision math (approximate division, square
-            root and powers; denormals flushed to zero): "auto" or True (on),
-            or False (IEEE rules). float64 and the CPU are IEEE either way.
-            On an H100 it makes the step 1.2-1.3x faster, and float32 forces
-            stay as far from float64 as they are without it (docs/PERFORMANCE.md).
+            root and powers; denormals flushed to zero), and in system blocks
+            the whole step: "auto" or True (on), or False (IEEE rules).
+            float64 and the CPU are IEEE either way. On an H100 it made system
+            blocks 1.32x and N = 702464 1.24x faster (the 32-lane per-step
+            kernels of small systems gained nothing), and float32 forces stay
+            as far from float64 as they are without it (docs/PERFORMANCE.md).
     """
 
     law: object = dataclasses.field(default_factory=ApproximateLaw)
@@ -147,10 +151,10 @@ class EngineConfig:
         if isinstance(self.skin, bool) or not isinstance(self.skin, (int, float)) or not (0 <= self.skin < math.inf):
             raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
         resolve_precision(self.precision)
-        if self.graph not in ("auto", True, False):
-            raise ValueError(f"graph must be 'auto', True or False, got {self.graph!r}")
-        if self.system_blocks not in ("auto", True, False):
-            raise ValueError(f"system_blocks must be 'auto', True or False, got {self.system_blocks!r}")
+        for name in ("graph", "system_blocks"):
+            value = getattr(self, name)
+            if not (isinstance(value, bool) or value == "auto"):
+                raise ValueError(f"{name} must be 'auto', True or False, got {value!r}")
         if not isinstance(self.block_sums, bool):
             raise ValueError(f"block_sums must be True or False, got {self.block_sums!r}")
         if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
