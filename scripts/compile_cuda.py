@@ -12,7 +12,7 @@ import tempfile
 
 import warp as wp
 
-from warpfoam.blocks import block_step_kernel
+from warpfoam.blocks import block_step_kernel, pack_kernel
 from warpfoam.box import _advance_kernel
 from warpfoam.dynamics import dynamics_kernels
 from warpfoam.forces import PARTNER_LANES, SUM_BLOCK, count_kernel, force_kernel
@@ -42,12 +42,14 @@ def build_all_variants():
                 count_kernel(dtype, law, lanes)
                 observable_kernels(dtype, lanes, sum_block)
             block_step_kernel(dtype, law)
+            block_step_kernel(dtype, law, False, None, True)  # packed gathers
     for dtype in (wp.float32, wp.float64):
         dynamics_kernels(dtype)
         neighbour_kernels(dtype)
         all_pairs_kernel(dtype, ALL_PAIRS_LANES)
         all_pairs_kernel(dtype, 1)
         _advance_kernel(dtype)
+        pack_kernel(dtype)
         ordering_kernels(dtype)
 
 
@@ -60,7 +62,8 @@ def fast_variants():
             (force_kernel(wp.float32, law, 1, 0, True), (256,)),
             (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),
             (observable_kernels(wp.float32, PARTNER_LANES, 0, True)[0], (PARTNER_LANES,)),
-            (block_step_kernel(wp.float32, law, True), (256,))]
+            (block_step_kernel(wp.float32, law, True), (256,)),
+            (block_step_kernel(wp.float32, law, True, None, True), (256,))]
 
 
 def compile_module(module, block_dim, arch, target):

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One GPU round in one call: the benchmark for the default engine and for the
-# variants in RUNS (by default the list stored by columns); the skin at the largest size (SKINS); an earlier engine
+# variants in RUNS (by default the list stored by columns and packed gathers); the skin at the largest size (SKINS); an earlier engine
 # in tmp_old/base beside them (default and system blocks); the registers and
 # occupancy of the kernels; then the engine tests that exercise the GPU's own
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
@@ -23,7 +23,7 @@ bench() {  # name, limit, extra flags
   echo "== $name $*"; grep -E "^cuda" "$WORK/$name.log" | sort -u | head -12
 }
 # RUNS: "name:flags;name:flags", each timed at SIZES and BATCHES
-RUNS=${RUNS:-"default:;columns:--list-layout columns"}
+RUNS=${RUNS:-"default:;columns:--list-layout columns;packed:--packed-gathers;columns_packed:--list-layout columns --packed-gathers"}
 IFS=';' read -ra runs <<< "$RUNS"
 for run in "${runs[@]}"; do
   bench "${run%%:*}" ${RUN_LIMIT:-120} --sizes $SIZES --batches $BATCHES ${run#*:}

@@ -30,9 +30,11 @@ def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="a
                                   dict(skin=0.3, system_blocks=True),
                                   dict(skin=0.05, system_blocks=True),
                                   dict(skin=0.3, graph=True, system_blocks=False, list_layout="columns"),
-                                  dict(skin=0.05, system_blocks=True, list_layout="columns")],
+                                  dict(skin=0.05, system_blocks=True, list_layout="columns"),
+                                  dict(skin=0.05, system_blocks=True, packed_gathers=True)],
                          ids=["verlet", "verlet+graph", "thin-skin+graph", "wide-skin+graph", "system-blocks",
-                              "thin-skin+system-blocks", "columns+graph", "columns+thin-skin+system-blocks"])
+                              "thin-skin+system-blocks", "columns+graph", "columns+thin-skin+system-blocks",
+                              "packed+thin-skin+system-blocks"])
 def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     # γ̇ = 1 for 300 steps of 0.02: strain 6, so the offset wraps six times and
     # the list is rebuilt many times
@@ -238,7 +240,8 @@ for law in ("approximate", "harmonic"):
     for blocks in (False, True):
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
                                        wf.EngineConfig(system_blocks=blocks, graph=False,
-                                                       list_layout="columns" if blocks else "rows", **cfg))
+                                                       list_layout="columns" if blocks else "rows",
+                                                       packed_gathers=blocks, **cfg))
         sim.relax(30, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([1.0, 0.2])
         wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)

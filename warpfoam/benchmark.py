@@ -296,6 +296,8 @@ def main(argv=None):
                         help="how the Verlet list is built (default: the engine's auto)")
     parser.add_argument("--list-layout", choices=("rows", "columns"), default=None,
                         help="how the Verlet list is stored (default: the engine's)")
+    parser.add_argument("--packed-gathers", action="store_true",
+                        help="system blocks gather (x, y, z, R) in one load per partner")
     parser.add_argument("--block-registers", type=int, default=None,
                         help="cap on a thread's registers in system blocks on GPUs (an experiment)")
     parser.add_argument("--no-fast-math", action="store_true",
@@ -321,6 +323,8 @@ def main(argv=None):
         VARIANT["fast_math"] = False
     if args.list_layout is not None:
         VARIANT["list_layout"] = args.list_layout
+    if args.packed_gathers:
+        VARIANT["packed_gathers"] = True
     if args.block_registers is not None:
         from . import blocks
 

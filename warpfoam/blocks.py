@@ -43,7 +43,7 @@ import warp as wp
 from .box import box_funcs, strain_offset
 from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
-from .forces import neighbour_funcs, sum_funcs
+from .forces import gather_funcs, neighbour_funcs, sum_funcs
 from .observables import dissipative_funcs
 
 # no adjoints are needed: skipping them halves compile time
@@ -74,18 +74,41 @@ def block_threads(n_per_system: int, device) -> int:
 
 
 @functools.cache
-def block_step_kernel(dtype, law, fast=False, max_registers=None):
+def pack_kernel(dtype):
+    """``pack_points``: (x, y, z, R) points from positions and radii, for the
+    packed gathers of system blocks."""
     vec3 = vec3_type(dtype)
+    point, _ = gather_funcs(dtype, True)
+
+    @wp.kernel
+    def pack_points(positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), points: wp.array(dtype=point)):
+        i = wp.tid()
+        p = positions[i]
+        points[i] = point(p[0], p[1], p[2], radii[i])
+
+    return pack_points
+
+
+@functools.cache
+def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False):
+    """The system-block kernel for ``law`` in ``dtype``; ``fast``: fast math
+    (device.engine_kernel); ``max_registers``: a register cap; ``packed``: the
+    neighbour walks gather (x, y, z, R) points (``points``,
+    ``points_predicted``, kept beside the positions) instead of positions and
+    radii apart. Unpacked, ``points`` and ``points_predicted`` are the
+    position arrays themselves."""
+    vec3 = vec3_type(dtype)
+    point, _ = gather_funcs(dtype, packed)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
-    loops = neighbour_funcs(dtype, law)
-    every = neighbour_funcs(dtype, law, every_partner=True)
+    loops = neighbour_funcs(dtype, law, packed=packed)
+    every = neighbour_funcs(dtype, law, every_partner=True, packed=packed)
     bubble_contacts, bubble_forces, drag_velocity = loops.bubble_contacts, loops.bubble_forces, loops.drag_velocity
     settled_contacts = loops.settled_contacts
     count_here = loops.count_here
     sums = sum_funcs(dtype)
     add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
-    diss = dissipative_funcs(dtype)
+    diss = dissipative_funcs(dtype, packed)
     bubble_dissipative, dissipative_and_contacts = diss.bubble_dissipative, diss.bubble_dissipative_and_contacts
     dyn = dynamics_funcs(dtype)
     list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
@@ -130,6 +153,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None):
         system_expired: wp.array(dtype=wp.int32),
         steps_left: wp.array(dtype=wp.int32),
         every_partner_steps: wp.array(dtype=wp.int32),
+        points: wp.array(dtype=point),
+        points_predicted: wp.array(dtype=point),
     ):
         # system_expired[b] holds the code of the system's last expiry (0
         # none): 2m at the predicted point of step m (from 1), 2m + 1 at its end
@@ -159,13 +184,13 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None):
             # contacts at r
             if wp.static(not count_here):
                 for i in range(first + t, last, threads):
-                    contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity, positions,
+                    contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity, points,
                                                         radii, L, off)
             block_sync()
             # forces at r: w0, v0 and the pair sums; the predicted point (it
             # needs only this bubble's v0), and whether the list covers it
             for i in range(first + t, last, threads):
-                f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity, positions, radii,
+                f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity, points, radii,
                                                      L, off, contact_number, want_stress, want_energy)
                 n = settled_contacts(i, n, contact_number)
                 w0 = drag_velocity(f, n, drag)
@@ -173,7 +198,10 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None):
                 v0 = w0 + box.streaming_velocity(positions[i][1], rate)
                 velocity_start[i] = v0
                 add_pair_sums(pair_sums, b, (i - first) % slots, want_stress, want_energy, stress, energy)
-                positions_predicted[i] = box.le_wrap(positions[i] + v0 * dt, L, off_new)
+                predicted = box.le_wrap(positions[i] + v0 * dt, L, off_new)
+                positions_predicted[i] = predicted
+                if wp.static(packed):
+                    points_predicted[i] = point(predicted[0], predicted[1], predicted[2], radii[i])
                 # the predicted point is evaluated with the same list: check it too
                 if list_expired(displacement[i] + w0 * dt, since_build, reach, trigger):
                     rebuild[0] = 1
@@ -190,23 +218,23 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None):
             for i in range(first + t, last, threads):
                 if wp.static(not count_here):
                     if want_stress != 0 and not uncovered:
-                        stress, n = dissipative_and_contacts(i, neighbours, neighbour_count, capacity, positions,
-                                                             positions_predicted, radii, L, off, off_new, rate,
+                        stress, n = dissipative_and_contacts(i, neighbours, neighbour_count, capacity, points,
+                                                             points_predicted, radii, L, off, off_new, rate,
                                                              nonaffine_start, drag)
                         add_stress_sums(diss_sums, b, (i - first) % slots, stress)
                         contact_number[i] = n
                         continue
                 if want_stress != 0:
                     add_stress_sums(diss_sums, b, (i - first) % slots,
-                                    bubble_dissipative(i, 0, 1, neighbours, neighbour_count, capacity, positions,
+                                    bubble_dissipative(i, 0, 1, neighbours, neighbour_count, capacity, points,
                                                        radii, L, off, rate, nonaffine_start, drag))
                 if wp.static(not count_here):
                     if uncovered:
                         contact_number[i] = every.bubble_contacts(i, 0, 1, neighbours, neighbour_count, n_per_system,
-                                                                  positions_predicted, radii, L, off_new)
+                                                                  points_predicted, radii, L, off_new)
                     else:
                         contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity,
-                                                            positions_predicted, radii, L, off_new)
+                                                            points_predicted, radii, L, off_new)
             # for every law: the flag read above must be read by all threads
             # before any thread can raise it again at the end of this step
             block_sync()
@@ -215,11 +243,11 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None):
                 f, n, energy, stress = vec3(), int(0), dtype(0.0), mat33()
                 if uncovered:
                     f, n, energy, stress = every.bubble_forces(i, 0, 1, neighbours, neighbour_count, n_per_system,
-                                                               positions_predicted, radii, L, off_new,
+                                                               points_predicted, radii, L, off_new,
                                                                contact_number, 0, 0)
                 else:
                     f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity,
-                                                         positions_predicted, radii, L, off_new, contact_number,
+                                                         points_predicted, radii, L, off_new, contact_number,
                                                          0, 0)
                 n = settled_contacts(i, n, contact_number)
                 w1 = drag_velocity(f, n, drag)
@@ -229,6 +257,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None):
                 position, d = heun_corrector(positions[i], velocity_start[i], nonaffine_start[i], w1, rate, dt, L,
                                              off_new, displacement[i])
                 positions[i] = position
+                if wp.static(packed):
+                    points[i] = point(position[0], position[1], position[2], radii[i])
                 displacement[i] = d
                 if list_expired(d, since_build, reach, trigger):
                     rebuild[0] = 1

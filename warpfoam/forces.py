@@ -155,6 +155,28 @@ def partner_funcs(every_partner=False):
 
 
 @functools.cache
+def gather_funcs(dtype, packed=False):
+    """(point type, gather): ``gather(points, radii, j)`` gives (r_j, R_j)
+    from a vec3 array of positions and an array of radii, or, with
+    ``packed``, from one vec4 array of (x, y, z, R): one 16-byte load per
+    partner instead of four 4-byte ones (``radii`` is then not read)."""
+    vec3 = vec3_type(dtype)
+    point = wp.types.vector(4, dtype) if packed else vec3
+
+    if packed:
+        @wp.func
+        def gather(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j: int):
+            q = points[j]
+            return vec3(q[0], q[1], q[2]), q[3]
+    else:
+        @wp.func
+        def gather(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j: int):
+            return points[j], radii[j]
+
+    return point, gather
+
+
+@functools.cache
 def touching_func(dtype):
     """touching(r_i, R_i, r_j, R_j, L, offset): 1 if the bubbles overlap, else 0."""
     box = box_funcs(dtype)
@@ -170,7 +192,7 @@ def touching_func(dtype):
 
 
 @functools.cache
-def neighbour_funcs(dtype, law, every_partner=False):
+def neighbour_funcs(dtype, law, every_partner=False, packed=False):
     """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
 
     Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
@@ -181,7 +203,10 @@ def neighbour_funcs(dtype, law, every_partner=False):
     arrays are not read). The contacts, and the order in which they are
     summed, are those of any valid list, so the sums are the same to the last
     bit: system blocks use it for a step whose predicted point the list no
-    longer covers."""
+    longer covers.
+
+    ``packed``: the loops take ``positions`` as (x, y, z, R) points
+    (``gather_funcs``); the sums are the same to the last bit."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     vec2 = wp.types.vector(2, dtype)
@@ -191,6 +216,7 @@ def neighbour_funcs(dtype, law, every_partner=False):
     count_here = not law.needs_contact_numbers
     zero = dtype(0.0)
     partner_count, partner = partner_funcs(every_partner)
+    point, gather = gather_funcs(dtype, packed)
 
     # Each loop takes its partners four at a time: the four index loads, then
     # the four gathers of their positions and radii, are issued together, so a
@@ -204,10 +230,9 @@ def neighbour_funcs(dtype, law, every_partner=False):
     def bubble_contacts(
         i: int, lane: int, lanes: int,
         neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
-        positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
+        positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
     ):
-        p = positions[i]
-        radius_i = radii[i]
+        p, radius_i = gather(positions, radii, i)
         n = int(0)
         count = partner_count(i, lane, lanes, neighbour_count, capacity)
         m = int(0)
@@ -216,14 +241,17 @@ def neighbour_funcs(dtype, law, every_partner=False):
             j1 = partner(i, lane, lanes, m + 1, neighbours, capacity)
             j2 = partner(i, lane, lanes, m + 2, neighbours, capacity)
             j3 = partner(i, lane, lanes, m + 3, neighbours, capacity)
-            q0, q1, q2, q3 = positions[j0], positions[j1], positions[j2], positions[j3]
-            r0, r1, r2, r3 = radii[j0], radii[j1], radii[j2], radii[j3]
+            q0, r0 = gather(positions, radii, j0)
+            q1, r1 = gather(positions, radii, j1)
+            q2, r2 = gather(positions, radii, j2)
+            q3, r3 = gather(positions, radii, j3)
             n += touching(p, radius_i, q0, r0, L, off) + touching(p, radius_i, q1, r1, L, off)
             n += touching(p, radius_i, q2, r2, L, off) + touching(p, radius_i, q3, r3, L, off)
             m += 4
         while m < count:
             j = partner(i, lane, lanes, m, neighbours, capacity)
-            n += touching(p, radius_i, positions[j], radii[j], L, off)
+            q, radius_j = gather(positions, radii, j)
+            n += touching(p, radius_i, q, radius_j, L, off)
             m += 1
         return n
 
@@ -260,14 +288,13 @@ def neighbour_funcs(dtype, law, every_partner=False):
     def bubble_forces(
         i: int, lane: int, lanes: int,
         neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
-        positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
+        positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
         contact_number: wp.array(dtype=wp.int32), want_stress: int, want_energy: int,
     ):
         """(F_i, contacts found, pair energy Σ_j E_ij, Σ_j r_ij ⊗ F_ij) of
         this lane's partners; contacts are counted only for a law that needs
         no contact numbers (0 otherwise)."""
-        p = positions[i]
-        radius_i = radii[i]
+        p, radius_i = gather(positions, radii, i)
         terms_i = bubble(partner_contacts(i, contact_number))
         f_i = vec3(zero, zero, zero)
         energy = zero
@@ -280,8 +307,10 @@ def neighbour_funcs(dtype, law, every_partner=False):
             j1 = partner(i, lane, lanes, m + 1, neighbours, capacity)
             j2 = partner(i, lane, lanes, m + 2, neighbours, capacity)
             j3 = partner(i, lane, lanes, m + 3, neighbours, capacity)
-            q0, q1, q2, q3 = positions[j0], positions[j1], positions[j2], positions[j3]
-            r0, r1, r2, r3 = radii[j0], radii[j1], radii[j2], radii[j3]
+            q0, r0 = gather(positions, radii, j0)
+            q1, r1 = gather(positions, radii, j1)
+            q2, r2 = gather(positions, radii, j2)
+            q3, r3 = gather(positions, radii, j3)
             c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
             c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
             f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress, want_energy,
@@ -295,9 +324,9 @@ def neighbour_funcs(dtype, law, every_partner=False):
             m += 4
         while m < count:
             j = partner(i, lane, lanes, m, neighbours, capacity)
-            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, positions[j], radii[j],
-                                              partner_contacts(j, contact_number), L, off, want_stress,
-                                              want_energy, f_i, n, energy, stress)
+            q, radius_j = gather(positions, radii, j)
+            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q, radius_j, partner_contacts(j, contact_number),
+                                              L, off, want_stress, want_energy, f_i, n, energy, stress)
             m += 1
         if wp.static(not count_here):
             n = 0

@@ -31,7 +31,7 @@ import warp as wp
 
 from .box import box_funcs
 from .device import engine_kernel, mat33_type, vec3_type
-from .forces import lane_funcs, padded_bubble, partner_funcs, sum_funcs, touching_func
+from .forces import gather_funcs, lane_funcs, padded_bubble, partner_funcs, sum_funcs, touching_func
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -64,11 +64,15 @@ class ObservableSet:
 
 
 @functools.cache
-def dissipative_funcs(dtype):
+def dissipative_funcs(dtype, packed=False):
+    """bubble_dissipative, and its walk fused with the contacts at a second
+    set of positions; ``packed``: positions as (x, y, z, R) points
+    (forces.gather_funcs)."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
     partner_count, partner = partner_funcs()
+    point, gather = gather_funcs(dtype, packed)
 
     @wp.func
     def add_dissipative(p: vec3, radius_i: dtype, w_i: vec3, q: vec3, radius_j: dtype, w_j: vec3, L: dtype,
@@ -84,12 +88,11 @@ def dissipative_funcs(dtype):
     def bubble_dissipative(
         i: int, lane: int, lanes: int,
         neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
-        positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), L: dtype, off: dtype, rate: dtype,
+        positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype, rate: dtype,
         nonaffine: wp.array(dtype=vec3), drag: dtype,
     ):
         """Σ_j r_ij ⊗ b (v_j − v_i) over bubble i's contacts (this lane's share)."""
-        p = positions[i]
-        radius_i = radii[i]
+        p, radius_i = gather(positions, radii, i)
         w_i = nonaffine[i]
         stress = mat33()
         # four partners at a time, as in the force loop (forces.py)
@@ -100,8 +103,10 @@ def dissipative_funcs(dtype):
             j1 = partner(i, lane, lanes, m + 1, neighbours, capacity)
             j2 = partner(i, lane, lanes, m + 2, neighbours, capacity)
             j3 = partner(i, lane, lanes, m + 3, neighbours, capacity)
-            q0, q1, q2, q3 = positions[j0], positions[j1], positions[j2], positions[j3]
-            r0, r1, r2, r3 = radii[j0], radii[j1], radii[j2], radii[j3]
+            q0, r0 = gather(positions, radii, j0)
+            q1, r1 = gather(positions, radii, j1)
+            q2, r2 = gather(positions, radii, j2)
+            q3, r3 = gather(positions, radii, j3)
             u0, u1, u2, u3 = nonaffine[j0], nonaffine[j1], nonaffine[j2], nonaffine[j3]
             stress = add_dissipative(p, radius_i, w_i, q0, r0, u0, L, off, rate, drag, stress)
             stress = add_dissipative(p, radius_i, w_i, q1, r1, u1, L, off, rate, drag, stress)
@@ -110,8 +115,8 @@ def dissipative_funcs(dtype):
             m += 4
         while m < count:
             j = partner(i, lane, lanes, m, neighbours, capacity)
-            stress = add_dissipative(p, radius_i, w_i, positions[j], radii[j], nonaffine[j], L, off, rate, drag,
-                                     stress)
+            q, radius_j = gather(positions, radii, j)
+            stress = add_dissipative(p, radius_i, w_i, q, radius_j, nonaffine[j], L, off, rate, drag, stress)
             m += 1
         return stress
 
@@ -120,16 +125,15 @@ def dissipative_funcs(dtype):
     @wp.func
     def bubble_dissipative_and_contacts(
         i: int, neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
-        positions: wp.array(dtype=vec3), positions_next: wp.array(dtype=vec3), radii: wp.array(dtype=dtype),
+        positions: wp.array(dtype=point), positions_next: wp.array(dtype=point), radii: wp.array(dtype=dtype),
         L: dtype, off: dtype, off_next: dtype, rate: dtype, nonaffine: wp.array(dtype=vec3), drag: dtype,
     ):
         """(bubble_dissipative at r, the contact number at r_next) in one walk
         of the list (one lane): system blocks take the dissipative stress at
         r and the contacts at the predicted point together. The same
         arithmetic, partner by partner, as the two loops apart."""
-        p = positions[i]
-        p_next = positions_next[i]
-        radius_i = radii[i]
+        p, radius_i = gather(positions, radii, i)
+        p_next, _ = gather(positions_next, radii, i)
         w_i = nonaffine[i]
         stress = mat33()
         n = int(0)
@@ -140,9 +144,14 @@ def dissipative_funcs(dtype):
             j1 = partner(i, 0, 1, m + 1, neighbours, capacity)
             j2 = partner(i, 0, 1, m + 2, neighbours, capacity)
             j3 = partner(i, 0, 1, m + 3, neighbours, capacity)
-            q0, q1, q2, q3 = positions[j0], positions[j1], positions[j2], positions[j3]
-            s0, s1, s2, s3 = positions_next[j0], positions_next[j1], positions_next[j2], positions_next[j3]
-            r0, r1, r2, r3 = radii[j0], radii[j1], radii[j2], radii[j3]
+            q0, r0 = gather(positions, radii, j0)
+            q1, r1 = gather(positions, radii, j1)
+            q2, r2 = gather(positions, radii, j2)
+            q3, r3 = gather(positions, radii, j3)
+            s0, _ = gather(positions_next, radii, j0)
+            s1, _ = gather(positions_next, radii, j1)
+            s2, _ = gather(positions_next, radii, j2)
+            s3, _ = gather(positions_next, radii, j3)
             u0, u1, u2, u3 = nonaffine[j0], nonaffine[j1], nonaffine[j2], nonaffine[j3]
             stress = add_dissipative(p, radius_i, w_i, q0, r0, u0, L, off, rate, drag, stress)
             stress = add_dissipative(p, radius_i, w_i, q1, r1, u1, L, off, rate, drag, stress)
@@ -153,10 +162,10 @@ def dissipative_funcs(dtype):
             m += 4
         while m < count:
             j = partner(i, 0, 1, m, neighbours, capacity)
-            radius_j = radii[j]
-            stress = add_dissipative(p, radius_i, w_i, positions[j], radius_j, nonaffine[j], L, off, rate, drag,
-                                     stress)
-            n += touching(p_next, radius_i, positions_next[j], radius_j, L, off_next)
+            q, radius_j = gather(positions, radii, j)
+            q_next, _ = gather(positions_next, radii, j)
+            stress = add_dissipative(p, radius_i, w_i, q, radius_j, nonaffine[j], L, off, rate, drag, stress)
+            n += touching(p_next, radius_i, q_next, radius_j, L, off_next)
             m += 1
         return stress, n
 

@@ -21,7 +21,7 @@ from . import box as _box
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
 from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
-from .blocks import BLOCK_THREADS_MAX, block_step_kernel, block_threads
+from .blocks import BLOCK_THREADS_MAX, block_step_kernel, block_threads, pack_kernel
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
 from .laws import ApproximateLaw, contact_law
 from .neighbours import LIST_BUILDS, LIST_LAYOUTS, NeighbourList
@@ -113,6 +113,11 @@ class EngineConfig:
             partners of consecutive bubbles contiguous, so that a warp's
             threads, one bubble each, read one line instead of 32; not yet
             measured on a GPU, see docs/PERFORMANCE.md). Same results.
+        packed_gathers: system blocks keep (x, y, z, R) of each bubble in
+            one 16-byte point beside the positions, so that a walk gathers
+            one load per partner instead of four (True or False, the
+            default; not yet measured on a GPU, see docs/PERFORMANCE.md).
+            Same results.
         fast_math: compile the neighbour loops for float32 on a GPU with
             CUDA's fast single-precision math (approximate division, square
             root and powers; denormals flushed to zero), and in system blocks
@@ -138,6 +143,7 @@ class EngineConfig:
     sort_interval: int | str = "auto"
     list_build: str = "auto"
     list_layout: str = "rows"
+    packed_gathers: bool = False
     fast_math: bool | str = "auto"
 
     def __post_init__(self):
@@ -164,6 +170,8 @@ class EngineConfig:
                              f"got {self.sort_interval!r}")
         if not (isinstance(self.fast_math, bool) or self.fast_math == "auto"):
             raise ValueError(f"fast_math must be 'auto', True or False, got {self.fast_math!r}")
+        if not isinstance(self.packed_gathers, bool):
+            raise ValueError(f"packed_gathers must be True or False, got {self.packed_gathers!r}")
         if self.list_layout not in LIST_LAYOUTS:
             raise ValueError(f"list_layout must be one of {LIST_LAYOUTS}, got {self.list_layout!r}")
         if self.list_build not in LIST_BUILDS:
@@ -268,6 +276,7 @@ class Simulation:
         # steps of system blocks whose predicted point was evaluated over every partner
         self.every_partner_steps = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
         self._positions_predicted = None  # allocated on the first use of system blocks
+        self._points = self._points_predicted = None  # (x, y, z, R), for packed gathers
         self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
@@ -524,11 +533,21 @@ class Simulation:
         nl, dt = self.neighbour_list, self.dtype
         if self._positions_predicted is None:
             self._positions_predicted = wp.zeros_like(self.positions)
+        packed = self.config.packed_gathers
+        points, points_predicted = self.positions, self._positions_predicted
+        if packed:
+            if self._points is None:
+                point = wp.types.vector(4, dt)
+                self._points = wp.zeros(self.n_total, dtype=point, device=self.device)
+                self._points_predicted = wp.zeros(self.n_total, dtype=point, device=self.device)
+            points, points_predicted = self._points, self._points_predicted
+            wp.launch(pack_kernel(dt), dim=self.n_total, inputs=[self.positions, self.radii], outputs=[points],
+                      device=self.device)
         self._system_expired.zero_()
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         wp.launch_tiled(
-            block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
+            block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
                                                                                             self.device),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
                     nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
@@ -538,7 +557,7 @@ class Simulation:
                      self._positions_predicted, self.contact_number, self.force, self.velocity_start,
                      self.nonaffine_start, self.nonaffine, self.velocity, self._pair_sums, self._diss_sums,
                      nl.rebuild, self._system_expired, self._steps_left,
-                     self.every_partner_steps],
+                     self.every_partner_steps, points, points_predicted],
             device=self.device)
         self.launch_counts["heun_system_blocks"] += 1
 
