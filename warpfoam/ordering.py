@@ -117,6 +117,7 @@ class BubbleOrder:
         self.sorts = 0
         self.identity = True  # storage order = given order: results need no permutation
         self._keys = self._values = None  # allocated at the first sort: runs that never sort pay nothing
+        self._host = None  # host copy of ``order``, read once per sort rather than per result
         # the system index above the Morton bits: only as many passes as the keys have bits
         self._end_bit = 3 * MORTON_BITS + max(1, int(n_systems - 1).bit_length())
 
@@ -144,6 +145,7 @@ class BubbleOrder:
                 wp.copy(a, scratch)
         self.sorts += 1
         self.identity = False
+        self._host = None
 
     def set(self, order: np.ndarray):
         """Adopt a stored order (a checkpoint's); the arrays must already be in it."""
@@ -156,9 +158,14 @@ class BubbleOrder:
                              f"system's bubbles in its own range of {n}")
         self.order.assign(order)
         self.identity = bool(np.array_equal(order, np.arange(self.n_total)))
+        self._host = None
 
     def host(self) -> np.ndarray:
-        return self.order.numpy()
+        """``order`` on the host (read-only; copied from the device once per sort)."""
+        if self._host is None:
+            self._host = self.order.numpy().copy()
+            self._host.setflags(write=False)
+        return self._host
 
 
 def to_user(values: np.ndarray, order: np.ndarray) -> np.ndarray:
