@@ -6,11 +6,9 @@ timed steps, with the stress reduced every step and with nothing reduced.
 """
 
 import argparse
-import collections
-import time
 
-import warp as wp
 
+from kernel_times import timed_steps  # scripts/ is on the path when run as a script
 from warpfoam import benchmark
 
 
@@ -28,17 +26,8 @@ def main():
         for reduce in (wanted, None):
             builds, launches = sim.neighbour_list.builds, sim.launch_counts["heun_system_blocks"]
             every = int(sim.every_partner_steps.numpy().sum())
-            wp.synchronize_device(sim.device)
-            t0 = time.perf_counter()
-            sim.step(args.steps, reduce=reduce)
-            wp.synchronize_device(sim.device)
-            wall = (time.perf_counter() - t0) / args.steps * 1e6
-            wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-            sim.step(args.steps, reduce=reduce)
-            results = wp.timing_end()
-            per = collections.defaultdict(float)
-            for r in results:
-                per[r.name.split("_cuda_kernel")[0][:40]] += r.elapsed / args.steps * 1e3
+            wall, per = timed_steps(sim, args.steps, reduce)
+            per = {name: ms / args.steps * 1e3 for name, (ms, _) in per.items()}
             top = sorted(per.items(), key=lambda kv: -kv[1])[:4]
             print(f"N={args.n} B={batch} stress={reduce is not None:d} wall {wall:7.1f} us/step  "
                   f"device {sum(per.values()):7.1f} us/step  builds {(sim.neighbour_list.builds - builds) / 2} "

@@ -17,6 +17,24 @@ import warp as wp
 from warpfoam import benchmark
 
 
+def timed_steps(sim, steps, reduce):
+    """(wall µs per step of ``steps`` steps, {kernel: [device ms, calls]} of
+    ``steps`` more, from CUDA events)."""
+    wp.synchronize_device(sim.device)
+    t0 = time.perf_counter()
+    sim.step(steps, reduce=reduce)
+    wp.synchronize_device(sim.device)
+    wall = (time.perf_counter() - t0) / steps * 1e6
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    sim.step(steps, reduce=reduce)
+    per = collections.defaultdict(lambda: [0.0, 0])
+    for r in wp.timing_end():
+        name = r.name.split("__")[-1] if "__" in r.name else r.name
+        per[name][0] += r.elapsed
+        per[name][1] += 1
+    return wall, per
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda:0")
@@ -28,19 +46,7 @@ def main():
     for n in args.sizes:
         sim, wanted = benchmark._prepared(n, args.batch, args.device, relax_steps=3000)
         builds = sim.neighbour_list.builds
-        wp.synchronize_device(sim.device)
-        t0 = time.perf_counter()
-        sim.step(args.steps, reduce=wanted)
-        wp.synchronize_device(sim.device)
-        wall = (time.perf_counter() - t0) / args.steps * 1e6
-        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-        sim.step(args.steps, reduce=wanted)
-        results = wp.timing_end()
-        per = collections.defaultdict(lambda: [0.0, 0])
-        for r in results:
-            name = r.name.split("__")[-1] if "__" in r.name else r.name
-            per[name][0] += r.elapsed
-            per[name][1] += 1
+        wall, per = timed_steps(sim, args.steps, wanted)
         total = sum(v[0] for v in per.values()) * 1e3 / args.steps
         print(f"N = {n} x B = {args.batch}: wall {wall:.1f} us/step (eager), device {total:.1f} us/step, "
               f"{sim.neighbour_list.builds - builds} list builds in {2 * args.steps} steps")

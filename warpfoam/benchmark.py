@@ -140,14 +140,10 @@ def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=300
     return sim, stress_only
 
 
-def _blocks_module():
-    from . import blocks
-
-    return blocks
-
-
 def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3000):
     import warp as wp
+
+    from . import blocks as system_blocks
 
     sim, wanted = _prepared(n_bubbles, n_systems, device, relax_steps=relax_steps)
     builds = sim.neighbour_list.builds
@@ -163,7 +159,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
     assert np.all(np.isfinite(stress)) and np.any(stress != 0), "no finite stress: the benchmark state is broken"
     return {
         "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
-        "block_registers": _blocks_module().BLOCK_MAX_REGISTERS, "fast_math": sim.fast_math,
+        "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
         "steps": steps,
@@ -305,34 +301,24 @@ def main(argv=None):
     parser.add_argument("--shuffled", action="store_true",
                         help="store the bubbles in a random order at the start (a well-mixed run)")
     args = parser.parse_args(argv)
-    if args.skin is not None:
-        VARIANT["skin"] = args.skin
-    if args.no_graph:
-        VARIANT["graph"] = False
-    if args.lanes is not None:
-        VARIANT["partner_lanes"] = args.lanes
-    if args.no_blocks:
-        VARIANT["system_blocks"] = False
-    if args.blocks:
-        VARIANT["system_blocks"] = True
-    if args.block_sums:
-        VARIANT["block_sums"] = True
-    if args.sort is not None:
-        VARIANT["sort_interval"] = args.sort
-    if args.no_fast_math:
-        VARIANT["fast_math"] = False
-    if args.list_layout is not None:
-        VARIANT["list_layout"] = args.list_layout
-    if args.packed_gathers:
-        VARIANT["packed_gathers"] = True
+    # flag -> engine setting: the flag's value, or a fixed one for a switch
+    for flag, setting, fixed in (("skin", "skin", None), ("no_graph", "graph", False),
+                                 ("lanes", "partner_lanes", None), ("no_blocks", "system_blocks", False),
+                                 ("blocks", "system_blocks", True), ("block_sums", "block_sums", True),
+                                 ("sort", "sort_interval", None), ("no_fast_math", "fast_math", False),
+                                 ("list_build", "list_build", None), ("list_layout", "list_layout", None),
+                                 ("packed_gathers", "packed_gathers", True)):
+        given = getattr(args, flag)
+        if fixed is None and given is not None:
+            VARIANT[setting] = given
+        elif fixed is not None and given:
+            VARIANT[setting] = fixed
     if args.block_registers is not None:
         from . import blocks
 
         if args.block_registers < 1:
             parser.error(f"--block-registers must be an integer >= 1, got {args.block_registers}")
         blocks.BLOCK_MAX_REGISTERS = args.block_registers
-    if args.list_build is not None:
-        VARIANT["list_build"] = args.list_build
     START["shuffled"] = args.shuffled
     import warp as wp
 

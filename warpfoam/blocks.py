@@ -78,7 +78,7 @@ def pack_kernel(dtype):
     """``pack_points``: (x, y, z, R) points from positions and radii, for the
     packed gathers of system blocks."""
     vec3 = vec3_type(dtype)
-    point, _ = gather_funcs(dtype, True)
+    point = gather_funcs(dtype, True).point
 
     @wp.kernel
     def pack_points(positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), points: wp.array(dtype=point)):
@@ -98,7 +98,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False):
     radii apart. Unpacked, ``points`` and ``points_predicted`` are the
     position arrays themselves."""
     vec3 = vec3_type(dtype)
-    point, _ = gather_funcs(dtype, packed)
+    point = gather_funcs(dtype, packed).point
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
     loops = neighbour_funcs(dtype, law, packed=packed)

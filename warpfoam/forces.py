@@ -131,8 +131,8 @@ def lane_funcs(dtype):
 
 @functools.cache
 def partner_funcs(every_partner=False):
-    """(partner_count, partner): how many partners of bubble i a lane visits,
-    and its m-th one — lane l of ``lanes`` takes list entries l, l + lanes, …
+    """(partner_count, partner, four_partners): how many partners of bubble i
+    a lane visits, its m-th one, and its m-th to (m + 3)-th — lane l of ``lanes`` takes list entries l, l + lanes, …
     With ``every_partner`` the "list" is every other bubble of the system in
     ascending order (``capacity`` then passes N; the list arrays are not read)."""
 
@@ -151,12 +151,18 @@ def partner_funcs(every_partner=False):
             return j
         return neighbours[i, lane + m * lanes]
 
-    return partner_count, partner
+    @wp.func
+    def four_partners(i: int, lane: int, lanes: int, m: int, neighbours: wp.array2d(dtype=wp.int32), capacity: int):
+        """Partners m … m + 3 of this lane (m + 3 < its partner count)."""
+        return (partner(i, lane, lanes, m, neighbours, capacity), partner(i, lane, lanes, m + 1, neighbours, capacity),
+                partner(i, lane, lanes, m + 2, neighbours, capacity), partner(i, lane, lanes, m + 3, neighbours, capacity))
+
+    return partner_count, partner, four_partners
 
 
 @functools.cache
 def gather_funcs(dtype, packed=False):
-    """(point type, gather): ``gather(points, radii, j)`` gives (r_j, R_j)
+    """(point, gather, gather_four): ``gather(points, radii, j)`` gives (r_j, R_j)
     from a vec3 array of positions and an array of radii, or, with
     ``packed``, from one vec4 array of (x, y, z, R): one 16-byte load per
     partner instead of four 4-byte ones (``radii`` is then not read)."""
@@ -173,7 +179,16 @@ def gather_funcs(dtype, packed=False):
         def gather(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j: int):
             return points[j], radii[j]
 
-    return point, gather
+    @wp.func
+    def gather_four(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j0: int, j1: int, j2: int, j3: int):
+        """(r, R) of four partners, their loads issued together."""
+        q0, r0 = gather(points, radii, j0)
+        q1, r1 = gather(points, radii, j1)
+        q2, r2 = gather(points, radii, j2)
+        q3, r3 = gather(points, radii, j3)
+        return q0, r0, q1, r1, q2, r2, q3, r3
+
+    return SimpleNamespace(point=point, gather=gather, gather_four=gather_four)
 
 
 @functools.cache
@@ -215,16 +230,16 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
     bubble = law.wp_bubble(dtype)
     count_here = not law.needs_contact_numbers
     zero = dtype(0.0)
-    partner_count, partner = partner_funcs(every_partner)
-    point, gather = gather_funcs(dtype, packed)
+    partner_count, partner, four_partners = partner_funcs(every_partner)
+    gathers = gather_funcs(dtype, packed)
+    point, gather, gather_four = gathers.point, gathers.gather, gathers.gather_four
+    touching = touching_func(dtype)
 
     # Each loop takes its partners four at a time: the four index loads, then
     # the four gathers of their positions and radii, are issued together, so a
     # thread waits for one round of memory latency per four partners instead
     # of one per partner (small systems are bound by that latency). The sums
     # still run over partners in ascending order, as in a loop of one.
-
-    touching = touching_func(dtype)
 
     @wp.func
     def bubble_contacts(
@@ -237,14 +252,8 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
         count = partner_count(i, lane, lanes, neighbour_count, capacity)
         m = int(0)
         while m + 4 <= count:
-            j0 = partner(i, lane, lanes, m, neighbours, capacity)
-            j1 = partner(i, lane, lanes, m + 1, neighbours, capacity)
-            j2 = partner(i, lane, lanes, m + 2, neighbours, capacity)
-            j3 = partner(i, lane, lanes, m + 3, neighbours, capacity)
-            q0, r0 = gather(positions, radii, j0)
-            q1, r1 = gather(positions, radii, j1)
-            q2, r2 = gather(positions, radii, j2)
-            q3, r3 = gather(positions, radii, j3)
+            j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
+            q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
             n += touching(p, radius_i, q0, r0, L, off) + touching(p, radius_i, q1, r1, L, off)
             n += touching(p, radius_i, q2, r2, L, off) + touching(p, radius_i, q3, r3, L, off)
             m += 4
@@ -303,14 +312,8 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
         count = partner_count(i, lane, lanes, neighbour_count, capacity)
         m = int(0)
         while m + 4 <= count:
-            j0 = partner(i, lane, lanes, m, neighbours, capacity)
-            j1 = partner(i, lane, lanes, m + 1, neighbours, capacity)
-            j2 = partner(i, lane, lanes, m + 2, neighbours, capacity)
-            j3 = partner(i, lane, lanes, m + 3, neighbours, capacity)
-            q0, r0 = gather(positions, radii, j0)
-            q1, r1 = gather(positions, radii, j1)
-            q2, r2 = gather(positions, radii, j2)
-            q3, r3 = gather(positions, radii, j3)
+            j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
+            q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
             c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
             c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
             f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress, want_energy,

@@ -157,21 +157,19 @@ class EngineConfig:
         if isinstance(self.skin, bool) or not isinstance(self.skin, (int, float)) or not (0 <= self.skin < math.inf):
             raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
         resolve_precision(self.precision)
-        for name in ("graph", "system_blocks"):
+        # isinstance, not `in (True, False)`: 1 == True would pass for a boolean
+        for name in ("graph", "system_blocks", "fast_math"):
             value = getattr(self, name)
             if not (isinstance(value, bool) or value == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {value!r}")
-        if not isinstance(self.block_sums, bool):
-            raise ValueError(f"block_sums must be True or False, got {self.block_sums!r}")
+        for name in ("block_sums", "packed_gathers"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
                                              or not isinstance(self.sort_interval, (int, np.integer))
                                              or self.sort_interval < 0):
             raise ValueError(f"sort_interval must be 'auto' or an integer >= 0 (steps; 0 never sorts), "
                              f"got {self.sort_interval!r}")
-        if not (isinstance(self.fast_math, bool) or self.fast_math == "auto"):
-            raise ValueError(f"fast_math must be 'auto', True or False, got {self.fast_math!r}")
-        if not isinstance(self.packed_gathers, bool):
-            raise ValueError(f"packed_gathers must be True or False, got {self.packed_gathers!r}")
         if self.list_layout not in LIST_LAYOUTS:
             raise ValueError(f"list_layout must be one of {LIST_LAYOUTS}, got {self.list_layout!r}")
         if self.list_build not in LIST_BUILDS:
@@ -546,9 +544,9 @@ class Simulation:
         self._system_expired.zero_()
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
+        kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed)
         wp.launch_tiled(
-            block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed), dim=[self.n_systems], block_dim=block_threads(self.n_per_system,
-                                                                                            self.device),
+            kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
                     nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
                     self.shear_rate64, nl.strain_at_build, self.n_per_system, dt(nl.reach), dt(nl.trigger),
