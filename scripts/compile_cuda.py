@@ -25,7 +25,7 @@ from warpfoam.ordering import _kernels as ordering_kernels
 BLOCK_DIMS = {
     "warpfoam.forces": (256, PARTNER_LANES),
     "warpfoam.observables": (256, PARTNER_LANES),
-    "warpfoam.blocks": (32, 128, 256),
+    "warpfoam.blocks": (32, 128, 256, 512, 1024),
     "warpfoam.dynamics": (256,),
     "warpfoam.neighbours": (256, ALL_PAIRS_LANES),
     "warpfoam.box": (256,),
@@ -43,6 +43,8 @@ def build_all_variants():
                 observable_kernels(dtype, lanes, sum_block)
             block_step_kernel(dtype, law)
             block_step_kernel(dtype, law, False, None, True)  # packed gathers
+            for lanes in (2, 4):
+                block_step_kernel(dtype, law, False, None, False, lanes)
     for dtype in (wp.float32, wp.float64):
         dynamics_kernels(dtype)
         neighbour_kernels(dtype)
@@ -63,7 +65,9 @@ def fast_variants():
             (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),
             (observable_kernels(wp.float32, PARTNER_LANES, 0, True)[0], (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True), (256,)),
-            (block_step_kernel(wp.float32, law, True, None, True), (256,))]
+            (block_step_kernel(wp.float32, law, True, None, True), (256,)),
+            (block_step_kernel(wp.float32, law, True, None, False, 2), (512,)),
+            (block_step_kernel(wp.float32, law, True, None, True, 4), (1024,))]
 
 
 def compile_module(module, block_dim, arch, target):

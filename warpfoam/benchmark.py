@@ -159,7 +159,8 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
     assert np.all(np.isfinite(stress)) and np.any(stress != 0), "no finite stress: the benchmark state is broken"
     return {
         "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
-        "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "fast_math": sim.fast_math,
+        "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "block_lanes": sim.block_lanes,
+        "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
         "steps": steps,
@@ -294,6 +295,8 @@ def main(argv=None):
                         help="how the Verlet list is stored (default: the engine's)")
     parser.add_argument("--packed-gathers", action="store_true",
                         help="system blocks gather (x, y, z, R) in one load per partner")
+    parser.add_argument("--block-lanes", type=int, default=None, choices=(1, 2, 4),
+                        help="threads per bubble in system blocks (default: the engine's auto)")
     parser.add_argument("--block-registers", type=int, default=None,
                         help="cap on a thread's registers in system blocks on GPUs (an experiment)")
     parser.add_argument("--no-fast-math", action="store_true",
@@ -307,7 +310,7 @@ def main(argv=None):
                                  ("blocks", "system_blocks", True), ("block_sums", "block_sums", True),
                                  ("sort", "sort_interval", None), ("no_fast_math", "fast_math", False),
                                  ("list_build", "list_build", None), ("list_layout", "list_layout", None),
-                                 ("packed_gathers", "packed_gathers", True)):
+                                 ("packed_gathers", "packed_gathers", True), ("block_lanes", "block_lanes", None)):
         given = getattr(args, flag)
         if fixed is None and given is not None:
             VARIANT[setting] = given

@@ -37,6 +37,7 @@ stress and energy sums; anything else runs on the per-step kernels.
 
 
 import functools
+from types import SimpleNamespace
 
 import warp as wp
 
@@ -64,13 +65,93 @@ def block_sync():
     ...
 
 
-def block_threads(n_per_system: int, device) -> int:
-    """Threads of a system's block: the system rounded up to whole warps, at
-    most ``BLOCK_THREADS_MAX`` (a CPU block is one thread unless
-    ``wp.config.enable_cpu_blocks`` is set)."""
+#: threads per bubble that system blocks can give (``block_lanes``): the
+#: lanes of a group split the bubble's partners and sum their parts
+BLOCK_LANES = (1, 2, 4)
+
+# The sum over a group of `lanes` adjacent threads (lanes a power of two that
+# divides 32), returned to every thread of the group: a butterfly of warp
+# shuffles on CUDA. A CPU block (enable_cpu_blocks, fibers of one OS thread
+# that run a launch's blocks one after another) does the same butterfly
+# through a buffer with barriers between the rounds, so that its sums come
+# out in the very order of the GPU's. Every thread of the block must call it.
+_LANE_SUM = """
+#if defined(__CUDA_ARCH__)
+    const unsigned base = (threadIdx.x & 31u) & ~(unsigned)(lanes - 1);
+    const unsigned mask = ((1u << lanes) - 1u) << base;
+    TYPE s = x;
+    for (int k = 1; k < lanes; k <<= 1)
+        s += __shfl_xor_sync(mask, s, k);
+    return s;
+#else
+    static TYPE buffer[1024];
+    TYPE s = x;
+    for (int k = 1; k < lanes; k <<= 1) {
+        buffer[thread] = s;
+        WP_TILE_SYNC();
+        s += buffer[thread ^ k];
+        WP_TILE_SYNC();
+    }
+    return s;
+#endif
+"""
+
+
+@wp.func_native(_LANE_SUM.replace("TYPE", "float"))
+def lane_sum_f32(x: wp.float32, thread: int, lanes: int) -> wp.float32:
+    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
+    ...
+
+
+@wp.func_native(_LANE_SUM.replace("TYPE", "double"))
+def lane_sum_f64(x: wp.float64, thread: int, lanes: int) -> wp.float64:
+    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
+    ...
+
+
+@wp.func_native(_LANE_SUM.replace("TYPE", "int"))
+def lane_sum_i32(x: int, thread: int, lanes: int) -> int:
+    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
+    ...
+
+
+@functools.cache
+def lane_sum_funcs(dtype):
+    """Group sums of a scalar, an int, a vec3 and a 3x3 matrix in ``dtype``."""
+    vec3 = vec3_type(dtype)
+    mat33 = mat33_type(dtype)
+    real = lane_sum_f32 if dtype == wp.float32 else lane_sum_f64
+
+    @wp.func
+    def lane_sum_vec3(v: vec3, thread: int, lanes: int):
+        return vec3(real(v[0], thread, lanes), real(v[1], thread, lanes), real(v[2], thread, lanes))
+
+    @wp.func
+    def lane_sum_mat33(a: mat33, thread: int, lanes: int):
+        out = mat33()
+        for r in range(3):
+            for c in range(3):
+                out[r, c] = real(a[r, c], thread, lanes)
+        return out
+
+    return SimpleNamespace(real=real, int=lane_sum_i32, vec3=lane_sum_vec3, mat33=lane_sum_mat33)
+
+
+@wp.func
+def round_bubble(first: int, local: int, n_per_system: int, lane: int):
+    """(bubble, whether this thread keeps its results) of a group's bubble
+    ``local`` of its system: groups past the end compute the system's last
+    bubble again and keep nothing, and only lane 0 of a group writes."""
+    return first + wp.min(local, n_per_system - 1), local < n_per_system and lane == 0
+
+
+def block_threads(n_per_system: int, device, lanes: int = 1) -> int:
+    """Threads of a system's block: ``lanes`` per bubble, for the system
+    rounded up to whole warps, at most ``BLOCK_THREADS_MAX`` groups (a CPU
+    block is one thread unless ``wp.config.enable_cpu_blocks`` is set)."""
     if device.is_cpu and not wp.config.enable_cpu_blocks:
         return 1
-    return min(BLOCK_THREADS_MAX, -(-n_per_system // 32) * 32)
+    return lanes * min(BLOCK_THREADS_MAX, -(-n_per_system // 32) * 32)
 
 
 @functools.cache
@@ -90,13 +171,18 @@ def pack_kernel(dtype):
 
 
 @functools.cache
-def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False):
+def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, lanes=1):
     """The system-block kernel for ``law`` in ``dtype``; ``fast``: fast math
     (device.engine_kernel); ``max_registers``: a register cap; ``packed``: the
     neighbour walks gather (x, y, z, R) points (``points``,
     ``points_predicted``, kept beside the positions) instead of positions and
     radii apart. Unpacked, ``points`` and ``points_predicted`` are the
-    position arrays themselves."""
+    position arrays themselves. ``lanes``: threads per bubble (BLOCK_LANES),
+    lane l walking list entries l, l + lanes, … and the group summing its
+    parts; the kernel is then compiled for blocks of up to
+    ``lanes · BLOCK_THREADS_MAX`` threads."""
+    if lanes not in BLOCK_LANES:
+        raise ValueError(f"lanes must be one of {BLOCK_LANES}, got {lanes!r}")
     vec3 = vec3_type(dtype)
     point = gather_funcs(dtype, packed).point
     mat33 = mat33_type(dtype)
@@ -112,8 +198,11 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False):
     bubble_dissipative, dissipative_and_contacts = diss.bubble_dissipative, diss.bubble_dissipative_and_contacts
     dyn = dynamics_funcs(dtype)
     list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
+    group_sum = lane_sum_funcs(dtype)
+    split = lanes > 1
+    bound = lanes * BLOCK_THREADS_MAX if split else None
 
-    @engine_kernel(fast, max_registers)
+    @engine_kernel(fast, max_registers, bound)
     def heun_system_blocks(
         steps: int,
         fresh: int,
@@ -159,9 +248,13 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False):
         # system_expired[b] holds the code of the system's last expiry (0
         # none): 2m at the predicted point of step m (from 1), 2m + 1 at its end
         b, t = wp.tid()
-        threads = wp.block_dim()
+        # groups of `lanes` adjacent threads take the system's bubbles in
+        # turn; every thread runs the same rounds, as the group sums need
+        lane = t % lanes
+        groups = wp.block_dim() // lanes
+        group = t // lanes
+        rounds = (n_per_system + groups - 1) // groups
         first = b * n_per_system
-        last = first + n_per_system
         L = box_length[b]
         rate = shear_rate[b]
         todo = steps_left[b]
@@ -176,36 +269,50 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False):
             off_new = dtype(offset64_new)
             since_build = strain_new - strain_at_build[b]
             if want_stress != 0 or want_energy != 0:
-                for k in range(t, slots * 10, threads):
+                for k in range(t, slots * 10, wp.block_dim()):
                     pair_sums[b, k // 10, k % 10] = wp.float64(0.0)
             if want_stress != 0:
-                for k in range(t, slots * 9, threads):
+                for k in range(t, slots * 9, wp.block_dim()):
                     diss_sums[b, k // 9, k % 9] = wp.float64(0.0)
             # contacts at r
             if wp.static(not count_here):
-                for i in range(first + t, last, threads):
-                    contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity, points,
-                                                        radii, L, off)
+                for k in range(rounds):
+                    i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
+                    n = bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity, points, radii, L, off)
+                    if wp.static(split):
+                        n = group_sum.int(n, t, lanes)
+                    if keep:
+                        contact_number[i] = n
             block_sync()
             # forces at r: w0, v0 and the pair sums; the predicted point (it
             # needs only this bubble's v0), and whether the list covers it
-            for i in range(first + t, last, threads):
-                f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity, points, radii,
-                                                     L, off, contact_number, want_stress, want_energy)
-                n = settled_contacts(i, n, contact_number)
-                w0 = drag_velocity(f, n, drag)
-                nonaffine_start[i] = w0
-                v0 = w0 + box.streaming_velocity(positions[i][1], rate)
-                velocity_start[i] = v0
-                add_pair_sums(pair_sums, b, (i - first) % slots, want_stress, want_energy, stress, energy)
-                predicted = box.le_wrap(positions[i] + v0 * dt, L, off_new)
-                positions_predicted[i] = predicted
-                if wp.static(packed):
-                    points_predicted[i] = point(predicted[0], predicted[1], predicted[2], radii[i])
-                # the predicted point is evaluated with the same list: check it too
-                if list_expired(displacement[i] + w0 * dt, since_build, reach, trigger):
-                    rebuild[0] = 1
-                    system_expired[b] = 2 * (m + 1)
+            for k in range(rounds):
+                i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
+                f, n, energy, stress = bubble_forces(i, lane, lanes, neighbours, neighbour_count, capacity, points,
+                                                     radii, L, off, contact_number, want_stress, want_energy)
+                if wp.static(split):
+                    f = group_sum.vec3(f, t, lanes)
+                    if wp.static(count_here):
+                        n = group_sum.int(n, t, lanes)
+                    if want_stress != 0:
+                        stress = group_sum.mat33(stress, t, lanes)
+                    if want_energy != 0:
+                        energy = group_sum.real(energy, t, lanes)
+                if keep:
+                    n = settled_contacts(i, n, contact_number)
+                    w0 = drag_velocity(f, n, drag)
+                    nonaffine_start[i] = w0
+                    v0 = w0 + box.streaming_velocity(positions[i][1], rate)
+                    velocity_start[i] = v0
+                    add_pair_sums(pair_sums, b, (i - first) % slots, want_stress, want_energy, stress, energy)
+                    predicted = box.le_wrap(positions[i] + v0 * dt, L, off_new)
+                    positions_predicted[i] = predicted
+                    if wp.static(packed):
+                        points_predicted[i] = point(predicted[0], predicted[1], predicted[2], radii[i])
+                    # the predicted point is evaluated with the same list: check it too
+                    if list_expired(displacement[i] + w0 * dt, since_build, reach, trigger):
+                        rebuild[0] = 1
+                        system_expired[b] = 2 * (m + 1)
             block_sync()
             uncovered = system_expired[b] == 2 * (m + 1)
             if uncovered and not (m == 0 and fresh != 0):
@@ -215,54 +322,71 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False):
             # dissipative stress at r (needs every w0) and contacts at r* (over
             # every partner where the list does not reach): one walk of the
             # list where both are wanted from it
-            for i in range(first + t, last, threads):
+            for k in range(rounds):
+                i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
+                stress, n = mat33(), int(0)
+                fused = False
                 if wp.static(not count_here):
-                    if want_stress != 0 and not uncovered:
-                        stress, n = dissipative_and_contacts(i, neighbours, neighbour_count, capacity, points,
-                                                             points_predicted, radii, L, off, off_new, rate,
-                                                             nonaffine_start, drag)
+                    fused = want_stress != 0 and not uncovered
+                if fused:
+                    stress, n = dissipative_and_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
+                                                         points, points_predicted, radii, L, off, off_new, rate,
+                                                         nonaffine_start, drag)
+                else:
+                    if want_stress != 0:
+                        stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, points,
+                                                    radii, L, off, rate, nonaffine_start, drag)
+                    if wp.static(not count_here):
+                        if uncovered:
+                            n = every.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, n_per_system,
+                                                      points_predicted, radii, L, off_new)
+                        else:
+                            n = bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
+                                                points_predicted, radii, L, off_new)
+                if wp.static(split):
+                    if want_stress != 0:
+                        stress = group_sum.mat33(stress, t, lanes)
+                    if wp.static(not count_here):
+                        n = group_sum.int(n, t, lanes)
+                if keep:
+                    if want_stress != 0:
                         add_stress_sums(diss_sums, b, (i - first) % slots, stress)
+                    if wp.static(not count_here):
                         contact_number[i] = n
-                        continue
-                if want_stress != 0:
-                    add_stress_sums(diss_sums, b, (i - first) % slots,
-                                    bubble_dissipative(i, 0, 1, neighbours, neighbour_count, capacity, points,
-                                                       radii, L, off, rate, nonaffine_start, drag))
-                if wp.static(not count_here):
-                    if uncovered:
-                        contact_number[i] = every.bubble_contacts(i, 0, 1, neighbours, neighbour_count, n_per_system,
-                                                                  points_predicted, radii, L, off_new)
-                    else:
-                        contact_number[i] = bubble_contacts(i, 0, 1, neighbours, neighbour_count, capacity,
-                                                            points_predicted, radii, L, off_new)
             # for every law: the flag read above must be read by all threads
             # before any thread can raise it again at the end of this step
             block_sync()
             # forces at r*, and the corrector (it reads r of its own bubble only)
-            for i in range(first + t, last, threads):
+            for k in range(rounds):
+                i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
                 f, n, energy, stress = vec3(), int(0), dtype(0.0), mat33()
                 if uncovered:
-                    f, n, energy, stress = every.bubble_forces(i, 0, 1, neighbours, neighbour_count, n_per_system,
-                                                               points_predicted, radii, L, off_new,
+                    f, n, energy, stress = every.bubble_forces(i, lane, lanes, neighbours, neighbour_count,
+                                                               n_per_system, points_predicted, radii, L, off_new,
                                                                contact_number, 0, 0)
                 else:
-                    f, n, energy, stress = bubble_forces(i, 0, 1, neighbours, neighbour_count, capacity,
+                    f, n, energy, stress = bubble_forces(i, lane, lanes, neighbours, neighbour_count, capacity,
                                                          points_predicted, radii, L, off_new, contact_number,
                                                          0, 0)
-                n = settled_contacts(i, n, contact_number)
-                w1 = drag_velocity(f, n, drag)
-                force[i] = f
-                nonaffine[i] = w1
-                velocity[i] = w1 + box.streaming_velocity(positions_predicted[i][1], rate)
-                position, d = heun_corrector(positions[i], velocity_start[i], nonaffine_start[i], w1, rate, dt, L,
-                                             off_new, displacement[i])
-                positions[i] = position
-                if wp.static(packed):
-                    points[i] = point(position[0], position[1], position[2], radii[i])
-                displacement[i] = d
-                if list_expired(d, since_build, reach, trigger):
-                    rebuild[0] = 1
-                    system_expired[b] = 2 * (m + 1) + 1
+                if wp.static(split):
+                    f = group_sum.vec3(f, t, lanes)
+                    if wp.static(count_here):
+                        n = group_sum.int(n, t, lanes)
+                if keep:
+                    n = settled_contacts(i, n, contact_number)
+                    w1 = drag_velocity(f, n, drag)
+                    force[i] = f
+                    nonaffine[i] = w1
+                    velocity[i] = w1 + box.streaming_velocity(positions_predicted[i][1], rate)
+                    position, d = heun_corrector(positions[i], velocity_start[i], nonaffine_start[i], w1, rate, dt,
+                                                 L, off_new, displacement[i])
+                    positions[i] = position
+                    if wp.static(packed):
+                        points[i] = point(position[0], position[1], position[2], radii[i])
+                    displacement[i] = d
+                    if list_expired(d, since_build, reach, trigger):
+                        rebuild[0] = 1
+                        system_expired[b] = 2 * (m + 1) + 1
             block_sync()
             if t == 0:
                 strain[b] = strain_new

@@ -119,12 +119,13 @@ def dissipative_funcs(dtype, packed=False):
 
     @wp.func
     def bubble_dissipative_and_contacts(
-        i: int, neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        i: int, lane: int, lanes: int,
+        neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
         positions: wp.array(dtype=point), positions_next: wp.array(dtype=point), radii: wp.array(dtype=dtype),
         L: dtype, off: dtype, off_next: dtype, rate: dtype, nonaffine: wp.array(dtype=vec3), drag: dtype,
     ):
         """(bubble_dissipative at r, the contact number at r_next) in one walk
-        of the list (one lane): system blocks take the dissipative stress at
+        of the list (this lane's share): system blocks take the dissipative stress at
         r and the contacts at the predicted point together. The same
         arithmetic, partner by partner, as the two loops apart."""
         p, radius_i = gather(positions, radii, i)
@@ -132,10 +133,10 @@ def dissipative_funcs(dtype, packed=False):
         w_i = nonaffine[i]
         stress = mat33()
         n = int(0)
-        count = partner_count(i, 0, 1, neighbour_count, capacity)
+        count = partner_count(i, lane, lanes, neighbour_count, capacity)
         m = int(0)
         while m + 4 <= count:
-            j0, j1, j2, j3 = four_partners(i, 0, 1, m, neighbours, capacity)
+            j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
             q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
             s0, _, s1, _, s2, _, s3, _ = gather_four(positions_next, radii, j0, j1, j2, j3)
             u0, u1, u2, u3 = nonaffine[j0], nonaffine[j1], nonaffine[j2], nonaffine[j3]
@@ -147,7 +148,7 @@ def dissipative_funcs(dtype, packed=False):
             n += touching(p_next, radius_i, s2, r2, L, off_next) + touching(p_next, radius_i, s3, r3, L, off_next)
             m += 4
         while m < count:
-            j = partner(i, 0, 1, m, neighbours, capacity)
+            j = partner(i, lane, lanes, m, neighbours, capacity)
             q, radius_j = gather(positions, radii, j)
             q_next, _ = gather(positions_next, radii, j)
             stress = add_dissipative(p, radius_i, w_i, q, radius_j, nonaffine[j], L, off, rate, drag, stress)

@@ -21,7 +21,7 @@ from . import box as _box
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
 from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
-from .blocks import BLOCK_THREADS_MAX, block_step_kernel, block_threads, pack_kernel
+from .blocks import BLOCK_LANES, BLOCK_THREADS_MAX, block_step_kernel, block_threads, pack_kernel
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
 from .laws import ApproximateLaw, contact_law
 from .neighbours import LIST_BUILDS, LIST_LAYOUTS, NeighbourList
@@ -90,6 +90,12 @@ class EngineConfig:
             (blocks.py): True (wherever they apply), False, or "auto" (on
             the CPU; on a GPU for systems of up to 256 bubbles, one thread
             each: measured faster there on an H100, slower for 1372).
+        block_lanes: threads per bubble in system blocks: 1, 2 or 4 (the
+            lanes split the bubble's partners and sum their parts with warp
+            shuffles, so that one small system keeps more of its SM busy), or
+            "auto" (1; the other counts are not yet measured on a GPU, see
+            docs/PERFORMANCE.md). A CPU block is one thread unless
+            ``wp.config.enable_cpu_blocks`` is set, so there any count gives 1.
         block_sums: on a GPU, reduce the per-system sums (stress, energy) of
             systems of at least 256 bubbles over blocks of 256 before the
             atomics (forces.py); off until measured on a GPU.
@@ -139,6 +145,7 @@ class EngineConfig:
     graph: bool | str = "auto"
     partner_lanes: int | str = "auto"
     system_blocks: bool | str = "auto"
+    block_lanes: int | str = "auto"
     block_sums: bool = False
     sort_interval: int | str = "auto"
     list_build: str = "auto"
@@ -174,10 +181,21 @@ class EngineConfig:
             raise ValueError(f"list_layout must be one of {LIST_LAYOUTS}, got {self.list_layout!r}")
         if self.list_build not in LIST_BUILDS:
             raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {self.list_build!r}")
+        if self.block_lanes != "auto" and (isinstance(self.block_lanes, bool) or self.block_lanes not in BLOCK_LANES):
+            raise ValueError(f"block_lanes must be 'auto' or one of {BLOCK_LANES}, got {self.block_lanes!r}")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
                                              or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
             raise ValueError(f"partner_lanes must be 'auto' or a power of two from 1 to 64, "
                              f"got {self.partner_lanes!r}")
+
+
+def system_block_lanes(device, setting="auto") -> int:
+    """Threads per bubble of system blocks: 1 on a CPU without
+    ``wp.config.enable_cpu_blocks`` (a CPU block is one thread) and for
+    "auto"; else the count asked for."""
+    if setting == "auto" or (device.is_cpu and not wp.config.enable_cpu_blocks):
+        return 1
+    return int(setting)
 
 
 def _check_steps(n):
@@ -219,6 +237,7 @@ class Simulation:
         self.n_total = self.n_systems * self.n_per_system
         self.lanes = partner_lanes(self.device, self.n_total, self.config.partner_lanes)
         self.fast_math = fast_math_for(self.config.fast_math, self.device, self.dtype)
+        self.block_lanes = system_block_lanes(self.device, self.config.block_lanes)
         self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system) if self.config.block_sums else 0
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
@@ -544,9 +563,10 @@ class Simulation:
         self._system_expired.zero_()
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
-        kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed)
+        kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed,
+                                   self.block_lanes)
         wp.launch_tiled(
-            kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device),
+            kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device, self.block_lanes),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
                     nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
                     self.shear_rate64, nl.strain_at_build, self.n_per_system, dt(nl.reach), dt(nl.trigger),
