@@ -233,46 +233,53 @@ for law in ("approximate", "harmonic"):
                 contacts=int(np.abs(many.contact_numbers() - one.contact_numbers()).max()),
                 **{{k: float(np.max(np.abs(obs_many[k] - obs_one[k]) / (np.abs(obs_one[k]) + 1e-300)))
                    for k in ("stress", "energy_per_bubble", "mean_contacts", "max_force")}})
-# system blocks with real multi-thread blocks (barriers between phases)
+# system blocks with real multi-thread blocks (barriers between phases), one
+# lane per bubble and groups of 2 and 4 lanes (group sums; with 4 lanes the
+# 500 bubbles take two rounds of 256 groups)
 for law in ("approximate", "harmonic"):
     cfg = dict(device="{device}", precision="float64", dt=0.02, law=law, skin=0.3)
+    engines = [dict(system_blocks=False), dict(system_blocks=True, list_layout="columns", packed_gathers=True),
+               dict(system_blocks=True, block_lanes=2), dict(system_blocks=True, block_lanes=4,
+                                                             list_layout="columns", packed_gathers=True)]
     runs = []
-    for blocks in (False, True):
+    for engine in engines:
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
-                                       wf.EngineConfig(system_blocks=blocks, graph=False,
-                                                       list_layout="columns" if blocks else "rows",
-                                                       packed_gathers=blocks, **cfg))
+                                       wf.EngineConfig(graph=False, **engine, **cfg))
         sim.relax(30, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([1.0, 0.2])
         wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
         sim.step(80, reduce=wanted)
         runs.append((sim, sim.reduced(wanted)))
-    (a, oa), (b, ob) = runs
-    assert b.launch_counts["heun_system_blocks"] > 0
-    out[f"blocks {{law}}"] = dict(
-        capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
-        contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
-        **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300))) for k in ("stress", "energy_per_bubble")}})
+    a, oa = runs[0]
+    for engine, (b, ob) in zip(engines[1:], runs[1:]):
+        assert b.launch_counts["heun_system_blocks"] > 0
+        assert b.block_lanes == engine.get("block_lanes", 1), b.block_lanes
+        out[f"blocks {{law}} lanes {{b.block_lanes}}"] = dict(
+            capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+            contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0,
+            mean_contacts=0.0, **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300)))
+                                  for k in ("stress", "energy_per_bubble")}})
 # violent motion: predicted points the list does not cover, evaluated over every
 # partner by many threads, and systems that progress each at its own pace
 for law in ("approximate", "harmonic"):
     runs = []
-    for blocks in (False, True):
+    for blocks, lanes in ((False, 1), (True, 1), (True, 4)):
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (8, 9)],
                                        wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law,
                                                        skin=0.01 if blocks else 0.0, graph=False,
-                                                       system_blocks=blocks))
+                                                       system_blocks=blocks, block_lanes=lanes))
         sim.relax(150, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([1.0, 0.01])
         sim.step(20)
         runs.append(sim)
-    a, b = runs
+    a = runs[0]
     assert np.abs(a.forces()).max() < 50, np.abs(a.forces()).max()
-    assert b.every_partner_steps.numpy()[0] > 5, b.every_partner_steps.numpy()
-    out[f"uncovered steps {{law}}"] = dict(
-        capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
-        contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
-        stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
+    for b in runs[1:]:
+        assert b.every_partner_steps.numpy()[0] > 5, b.every_partner_steps.numpy()
+        out[f"uncovered steps {{law}} lanes {{b.block_lanes}}"] = dict(
+            capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+            contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
+            stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
 # a list that expires only at the end of a step (code 2m + 1): every thread of a
 # system block must finish that step, the box included. One bubble's recorded
 # displacement is set so that its end-of-step test alone trips.
@@ -341,7 +348,8 @@ print(json.dumps(out))
 def test_thread_blocks_give_the_one_thread_result(device, tmp_path):
     # several threads per bubble (the GPU's default for small systems) and
     # system blocks of many threads (500 bubbles: 256 threads, two bubbles
-    # each, barriers between phases) against one thread per bubble: the same
+    # each, barriers between phases; groups of 2 and 4 lanes a bubble) against
+    # one thread per bubble: the same
     # trajectories up to the order of the sums; and per-system sums reduced
     # over blocks of bubbles equal each bubble's own atomics. The CPU runs real
     # multi-thread blocks only with enable_cpu_blocks, set in a fresh process.
