@@ -23,16 +23,23 @@ def main():
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--n", type=int, default=256)
     parser.add_argument("--batch", type=int, default=2)
+    parser.add_argument("--block-lanes", type=int, default=1, choices=(1, 2, 4))
+    parser.add_argument("--packed-gathers", action="store_true")
     args = parser.parse_args()
+    benchmark.VARIANT["block_lanes"] = args.block_lanes
+    benchmark.VARIANT["packed_gathers"] = args.packed_gathers
     cuda = ctypes.CDLL("libcuda.so.1")
     for blocks in (True, False):
         benchmark.VARIANT["system_blocks"] = blocks
         sim, wanted = benchmark._prepared(args.n, args.batch, args.device, relax_steps=50, warmup=20)
-        kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math), sim.lanes),
-                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math), sim.lanes)}
+        packed = sim.config.packed_gathers
+        kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed),
+                                   sim.lanes),
+                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), sim.lanes)}
         if blocks:
-            kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math),
-                                              block_threads(sim.n_per_system, sim.device))}
+            kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,
+                                                                sim.block_lanes),
+                                              block_threads(sim.n_per_system, sim.device, sim.block_lanes))}
         if sim.neighbour_list.method == "all-pairs":
             kernels["build_list_all_pairs"] = (all_pairs_kernel(sim.dtype, ALL_PAIRS_LANES), ALL_PAIRS_LANES)
         for name, (kernel, threads) in kernels.items():

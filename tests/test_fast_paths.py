@@ -31,10 +31,13 @@ def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="a
                                   dict(skin=0.05, system_blocks=True),
                                   dict(skin=0.3, graph=True, system_blocks=False, list_layout="columns"),
                                   dict(skin=0.05, system_blocks=True, list_layout="columns"),
-                                  dict(skin=0.05, system_blocks=True, packed_gathers=True)],
+                                  dict(skin=0.05, system_blocks=True, packed_gathers=True),
+                                  dict(skin=0.05, graph=True, system_blocks=False, packed_gathers=True),
+                                  dict(skin=0.3, graph=False, system_blocks=False, packed_gathers=True,
+                                       list_layout="columns")],
                          ids=["verlet", "verlet+graph", "thin-skin+graph", "wide-skin+graph", "system-blocks",
                               "thin-skin+system-blocks", "columns+graph", "columns+thin-skin+system-blocks",
-                              "packed+thin-skin+system-blocks"])
+                              "packed+thin-skin+system-blocks", "packed+thin-skin+graph", "packed+columns"])
 def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     # γ̇ = 1 for 300 steps of 0.02: strain 6, so the offset wraps six times and
     # the list is rebuilt many times
@@ -207,9 +210,11 @@ wp.config.enable_cpu_blocks = {cpu_blocks}
 import warpfoam as wf
 
 def run(lanes, law, skin):
-    # four lanes read a list stored by columns, the others one stored by rows
+    # four lanes read a list stored by columns, the others one stored by rows;
+    # 32 lanes gather packed points
     cfg = wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law, skin=skin, graph=False,
-                          partner_lanes=lanes, list_layout="columns" if lanes == 4 else "rows")
+                          partner_lanes=lanes, list_layout="columns" if lanes == 4 else "rows",
+                          packed_gathers=lanes == 32)
     # a wide skin needs a larger box for the minimum image
     sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108 if skin < 1 else 256, gas_fraction=0.9, seed=3), cfg)
     assert sim.lanes == lanes, sim.lanes

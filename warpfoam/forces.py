@@ -358,18 +358,19 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
 
 
 @functools.cache
-def count_kernel(dtype, law, lanes=1, fast=False):
+def count_kernel(dtype, law, lanes=1, fast=False, packed=False):
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
-    math, see ``device.engine_kernel``)."""
-    vec3 = vec3_type(dtype)
-    loops = neighbour_funcs(dtype, law)
+    math, see ``device.engine_kernel``; ``packed``: ``positions`` are
+    (x, y, z, R) points, ``gather_funcs``)."""
+    point = gather_funcs(dtype, packed).point
+    loops = neighbour_funcs(dtype, law, packed=packed)
 
     @engine_kernel(fast)
     def count_contacts(
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         capacity: int,
-        positions: wp.array(dtype=vec3),
+        positions: wp.array(dtype=point),
         radii: wp.array(dtype=dtype),
         box_length: wp.array(dtype=dtype),
         offset: wp.array(dtype=dtype),
@@ -394,14 +395,16 @@ def count_kernel(dtype, law, lanes=1, fast=False):
 
 
 @functools.cache
-def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False):
+def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
-    ``fast``: fast math (``device.engine_kernel``)."""
+    ``fast``: fast math (``device.engine_kernel``); ``packed``:
+    ``positions`` are (x, y, z, R) points (``gather_funcs``)."""
     vec3 = vec3_type(dtype)
+    point = gather_funcs(dtype, packed).point
     box = box_funcs(dtype)
-    loops = neighbour_funcs(dtype, law)
+    loops = neighbour_funcs(dtype, law, packed=packed)
     count_here = loops.count_here
     add_pair_sums = sum_funcs(dtype).add_pair_sums
     # tile functions only where they are used: a module without tiles stays lean on the CPU
@@ -415,7 +418,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False):
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         capacity: int,
-        positions: wp.array(dtype=vec3),
+        positions: wp.array(dtype=point),
         radii: wp.array(dtype=dtype),
         box_length: wp.array(dtype=dtype),
         offset: wp.array(dtype=dtype),

@@ -161,11 +161,14 @@ def dissipative_funcs(dtype, packed=False):
 
 
 @functools.cache
-def observable_kernels(dtype, lanes=1, sum_block=0, fast=False):
+def observable_kernels(dtype, lanes=1, sum_block=0, fast=False, packed=False):
+    """(dissipative_stress, bubble_sums); ``packed``: the dissipative walk
+    takes (x, y, z, R) points as positions (forces.gather_funcs)."""
     if lanes > 1 and sum_block > 0:
         raise ValueError(f"block sums need one lane per bubble, got lanes={lanes}, sum_block={sum_block}")
     vec3 = vec3_type(dtype)
-    bubble_dissipative = dissipative_funcs(dtype).bubble_dissipative
+    point = gather_funcs(dtype, packed).point
+    bubble_dissipative = dissipative_funcs(dtype, packed).bubble_dissipative
     add_stress_sums = sum_funcs(dtype).add_stress_sums
     block_sum_mat33 = lane_funcs(dtype).block_sum_mat33 if lanes > 1 else None
     add_block_sums = lane_funcs(dtype).add_block_sums if sum_block > 0 else None
@@ -176,7 +179,7 @@ def observable_kernels(dtype, lanes=1, sum_block=0, fast=False):
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         capacity: int,
-        positions: wp.array(dtype=vec3),
+        positions: wp.array(dtype=point),
         radii: wp.array(dtype=dtype),
         box_length: wp.array(dtype=dtype),
         offset: wp.array(dtype=dtype),

@@ -119,11 +119,12 @@ class EngineConfig:
             partners of consecutive bubbles contiguous, so that a warp's
             threads, one bubble each, read one line instead of 32; not yet
             measured on a GPU, see docs/PERFORMANCE.md). Same results.
-        packed_gathers: system blocks keep (x, y, z, R) of each bubble in
-            one 16-byte point beside the positions, so that a walk gathers
-            one load per partner instead of four (True or False, the
-            default; not yet measured on a GPU, see docs/PERFORMANCE.md).
-            Same results.
+        packed_gathers: the neighbour walks gather (x, y, z, R) of each
+            partner from one 16-byte point kept beside the positions (packed
+            before each evaluation of the per-step kernels; system blocks
+            write them where they write positions), one load per partner
+            instead of four (True or False, the default; not yet measured on
+            a GPU, see docs/PERFORMANCE.md). Same results.
         fast_math: compile the neighbour loops for float32 on a GPU with
             CUDA's fast single-precision math (approximate division, square
             root and powers; denormals flushed to zero), and in system blocks
@@ -389,24 +390,27 @@ class Simulation:
         observables too when ``wanted`` is given. True if the list was rebuilt."""
         rebuilt = self._refresh_list()
         nl, dt = self.neighbour_list, self.dtype
-        common = [nl.neighbours, nl.neighbour_count, nl.capacity, self.positions, self.radii,
+        packed = self.config.packed_gathers
+        points = self._pack_points() if packed else self.positions
+        common = [nl.neighbours, nl.neighbour_count, nl.capacity, points, self.radii,
                   self.box_length, self.offset, self.n_per_system]
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
-                self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math), common, [self.contact_number])
+                self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed), common,
+                                      [self.contact_number])
         want_stress = wanted is not None and wanted.stress
         want_energy = wanted is not None and wanted.energy
         with self._phase("forces"):
             if want_stress or want_energy:
                 self._pair_sums.zero_()
-            self._launch_partners(force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math),
+            self._launch_partners(force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed),
                          common + [self.shear_rate, dt(self.config.drag), int(want_stress), int(want_energy),
                                    self.slots],
                          [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums],
                                   self.sum_block)
         if wanted is None:
             return rebuilt
-        dissipative, bubble_sums = observable_kernels(dt, self.lanes, self.sum_block, self.fast_math)
+        dissipative, bubble_sums = observable_kernels(dt, self.lanes, self.sum_block, self.fast_math, packed)
         with self._phase("observables"):
             if wanted.stress:
                 self._diss_sums.zero_()
@@ -422,6 +426,14 @@ class Simulation:
                                            int(wanted.max_force), int(wanted.dissipation), self.slots],
                              [self._sums, self._histogram])
         return rebuilt
+
+    def _pack_points(self):
+        """(x, y, z, R) of every bubble, packed from the positions and radii
+        for the packed gathers (``EngineConfig.packed_gathers``)."""
+        if self._points is None:
+            self._points = wp.zeros(self.n_total, dtype=wp.types.vector(4, self.dtype), device=self.device)
+        self._launch(pack_kernel(self.dtype), [self.positions, self.radii], [self._points])
+        return self._points
 
     def _advance_box(self, time_step):
         _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset,
@@ -553,13 +565,10 @@ class Simulation:
         packed = self.config.packed_gathers
         points, points_predicted = self.positions, self._positions_predicted
         if packed:
-            if self._points is None:
-                point = wp.types.vector(4, dt)
-                self._points = wp.zeros(self.n_total, dtype=point, device=self.device)
-                self._points_predicted = wp.zeros(self.n_total, dtype=point, device=self.device)
-            points, points_predicted = self._points, self._points_predicted
-            wp.launch(pack_kernel(dt), dim=self.n_total, inputs=[self.positions, self.radii], outputs=[points],
-                      device=self.device)
+            points = self._pack_points()
+            if self._points_predicted is None:
+                self._points_predicted = wp.zeros_like(points)
+            points_predicted = self._points_predicted
         self._system_expired.zero_()
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
