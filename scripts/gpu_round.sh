@@ -6,7 +6,7 @@
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
 # $OUT/round.tgz (one file to copy back), and the summary
 # lines on stdout. RUNS, SIZES, BATCHES, SKINS, TESTS, TEST_LIMIT, BASE_SIZES,
-# BASE_BATCHES, BASE_RUNS, RUN_LIMIT, BASE_LIMIT, WARP_SITE (where warp-lang is
+# BASE_BATCHES, BASE_RUNS, RUN_LIMIT, BASE_LIMIT, REGISTERS, WARP_SITE (where warp-lang is
 # installed, if not on the path) override; NO_BASE=1 skips the earlier engine, NO_TESTS=1 the tests.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
@@ -21,6 +21,7 @@ bench() {  # name, limit, extra flags
   local name=$1 limit=$2; shift 2
   timeout "$limit" $BENCH "$@" --json "$WORK/bench_cuda_$name.json" > "$WORK/$name.log" 2>&1
   echo "== $name $*"; grep -E "^cuda" "$WORK/$name.log" | sort -u | head -12
+  tar czf "$OUT/round.tgz" -C "$WORK" .  # what is done so far survives a timeout
 }
 # RUNS: "name:flags;name:flags", each timed at SIZES and BATCHES
 RUNS=${RUNS:-"default:;columns:--list-layout columns;packed:--packed-gathers;columns_packed:--list-layout columns --packed-gathers"}
@@ -37,9 +38,14 @@ if [ -d tmp_old/base ] && [ -z "${NO_BASE:-}" ]; then
     ( cd tmp_old/base && PYTHONPATH=${WARP_SITE:-/tmp/site}:$PWD timeout ${BASE_LIMIT:-120} $BENCH --sizes ${BASE_SIZES:-$SIZES} \
         --batches ${BASE_BATCHES:-$BATCHES} ${run#*:} --json "$WORK/bench_cuda_$name.json" > "$WORK/$name.log" 2>&1
       echo "== $name ${run#*:}"; grep -E "^cuda" "$WORK/$name.log" | sort -u | head -12 )
+    tar czf "$OUT/round.tgz" -C "$WORK" .
   done
 fi
-timeout 90 python3 scripts/kernel_registers.py --n 256 --batch 2 2>&1 | grep -v "^Warp\|^Module" | tee "$WORK/registers.txt"
+# REGISTERS: "flags;flags" for kernel_registers.py, each after --n 256 --batch 2
+IFS=';' read -ra register_runs <<< "${REGISTERS:-" "}"
+for flags in "${register_runs[@]}"; do
+  timeout 90 python3 scripts/kernel_registers.py --n 256 --batch 2 $flags 2>&1 | grep -v "^Warp\|^Module" | tee -a "$WORK/registers.txt"
+done
 tar czf "$OUT/round.tgz" -C "$WORK" .
 # the tests last: the timings are archived even if the machine's time runs out during them
 [ -n "${NO_TESTS:-}" ] && exit 0
