@@ -189,6 +189,42 @@ def test_reduce_every_step_matches_observe(device, path):
         np.testing.assert_allclose(got[key], ref[key], rtol=1e-12, atol=1e-15, err_msg=key)
 
 
+@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
+@pytest.mark.parametrize("graph", [False, True], ids=["eager", "graph"])
+def test_fused_walk_gives_the_separate_walks_sums(device, graph, packed):
+    # Heun with the stress reduced at every step: the dissipative stress at t
+    # taken in the walk of the contacts at the predicted point, against a
+    # walk of its own; a thin skin under fast shear makes lists expire at
+    # predicted points, where the stress at t is taken apart from the old list
+    wanted = wf.ObservableSet(stress=True, energy=True, contacts=True, max_force=False)
+
+    def run(fused):
+        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.1, graph=graph,
+                              system_blocks=False, fused_walks=fused, packed_gathers=packed)
+        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=s) for s in (3, 4)],
+                                       cfg)
+        sim.relax(100, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate([0.3, 0.05])
+        out = []
+        for _ in range(40):
+            sim.step(1, reduce=wanted)
+            out.append(sim.reduced(wanted))
+        return sim, out
+
+    (fused, got), (apart, ref) = run(True), run(False)
+    assert fused.launch_counts["dissipative_and_contacts"] > 0
+    assert apart.launch_counts["dissipative_and_contacts"] == 0
+    if not graph:  # eager steps see the expiries at predicted points
+        assert 0 < fused.launch_counts["dissipative_stress"] < fused.launch_counts["dissipative_and_contacts"]
+    tol = 0.0 if device == "cpu" else 1e-9
+    np.testing.assert_allclose(fused.positions_host(), apart.positions_host(), rtol=0, atol=tol)
+    for a, b in zip(got, ref):
+        for key in ("stress_dissipative", "stress_contact", "energy_per_bubble", "mean_contacts"):
+            atol = 0.0 if device == "cpu" else 1e-11 * float(np.abs(b[key]).max())
+            np.testing.assert_allclose(a[key], b[key], rtol=0 if device == "cpu" else 1e-12, atol=atol,
+                                       err_msg=key)
+
+
 @pytest.mark.skipif(not __import__("warp").is_cuda_available(), reason="compares the CPU with a CUDA device")
 def test_long_plain_relaxation_agrees_across_devices():
     # the benchmark's relaxation, long enough for rounding to decorrelate the

@@ -160,6 +160,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
     return {
         "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
         "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "block_lanes": sim.block_lanes,
+        "packed_gathers": sim.config.packed_gathers, "fused_walks": sim.config.fused_walks,
         "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
@@ -295,6 +296,8 @@ def main(argv=None):
                         help="how the Verlet list is stored (default: the engine's)")
     parser.add_argument("--packed-gathers", action="store_true",
                         help="system blocks gather (x, y, z, R) in one load per partner")
+    parser.add_argument("--no-fused-walks", action="store_true",
+                        help="per-step Heun walks the list apart for the dissipative stress")
     parser.add_argument("--block-lanes", type=int, default=None, choices=(1, 2, 4),
                         help="threads per bubble in system blocks (default: the engine's auto)")
     parser.add_argument("--block-registers", type=int, default=None,
@@ -310,7 +313,8 @@ def main(argv=None):
                                  ("blocks", "system_blocks", True), ("block_sums", "block_sums", True),
                                  ("sort", "sort_interval", None), ("no_fast_math", "fast_math", False),
                                  ("list_build", "list_build", None), ("list_layout", "list_layout", None),
-                                 ("packed_gathers", "packed_gathers", True), ("block_lanes", "block_lanes", None)):
+                                 ("packed_gathers", "packed_gathers", True), ("block_lanes", "block_lanes", None),
+                                 ("no_fused_walks", "fused_walks", False)):
         given = getattr(args, flag)
         if fixed is None and given is not None:
             VARIANT[setting] = given

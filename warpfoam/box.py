@@ -131,10 +131,12 @@ def _advance_kernel(dtype):
         offset: wp.array(dtype=wp.float64),
         offset_compute: wp.array(dtype=dtype),
         chunk_step: wp.array(dtype=wp.int32),
+        offset_before: wp.array(dtype=dtype),
     ):
         # Strain accumulates in float64 on the device (graph-safe); the offset is
         # derived from it, never accumulated, so it cannot drift.
         b = wp.tid()
+        offset_before[b] = offset_compute[b]
         s = strain[b] + shear_rate[b] * dt
         strain[b] = s
         off = strain_offset(s, box_length[b])
@@ -146,15 +148,17 @@ def _advance_kernel(dtype):
     return advance_box_kernel
 
 
-def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute, chunk_step):
+def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute, chunk_step, offset_before):
     """Advance strain γ = γ̇ t by ``γ̇ dt`` per system and refresh the offsets.
 
     ``strain``, ``offset`` (float64, shape (B,)) and ``offset_compute`` (the
-    same offset in the compute precision) are updated in place, and the step
-    counter ``chunk_step`` advanced.
+    same offset in the compute precision) are updated in place, the step
+    counter ``chunk_step`` advanced, and the offset of time t kept in
+    ``offset_before`` (compute precision) for a walk at t after the move.
     """
     wp.launch(_advance_kernel(offset_compute.dtype), dim=strain.shape[0], inputs=[shear_rate, box_length,
-              wp.float64(dt)], outputs=[strain, offset, offset_compute, chunk_step], device=strain.device)
+              wp.float64(dt)], outputs=[strain, offset, offset_compute, chunk_step, offset_before],
+              device=strain.device)
 
 
 # --- NumPy versions, for construction and host-side checks -----------------

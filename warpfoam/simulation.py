@@ -26,7 +26,8 @@ from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, 
 from .laws import ApproximateLaw, contact_law
 from .neighbours import LIST_BUILDS, LIST_LAYOUTS, NeighbourList
 from .ordering import BubbleOrder, to_storage, to_user
-from .observables import HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, observable_kernels
+from .observables import (HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive,
+                          dissipative_and_contacts_kernel, observable_kernels)
 
 INTEGRATORS = ("heun", "euler")
 #: least partial sums per system for the observables (see forces.py)
@@ -125,6 +126,11 @@ class EngineConfig:
             write them where they write positions), one load per partner
             instead of four (True or False, the default; not yet measured on
             a GPU, see docs/PERFORMANCE.md). Same results.
+        fused_walks: per-step Heun with the stress wanted takes the
+            dissipative stress at t in the same walk of the list as the
+            contacts at the predicted point (True, the default; system blocks
+            always do), instead of a walk of its own (False). The same sums,
+            partner by partner.
         fast_math: compile the neighbour loops for float32 on a GPU with
             CUDA's fast single-precision math (approximate division, square
             root and powers; denormals flushed to zero), and in system blocks
@@ -152,6 +158,7 @@ class EngineConfig:
     list_build: str = "auto"
     list_layout: str = "rows"
     packed_gathers: bool = False
+    fused_walks: bool = True
     fast_math: bool | str = "auto"
 
     def __post_init__(self):
@@ -170,7 +177,7 @@ class EngineConfig:
             value = getattr(self, name)
             if not (isinstance(value, bool) or value == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {value!r}")
-        for name in ("block_sums", "packed_gathers"):
+        for name in ("block_sums", "packed_gathers", "fused_walks"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
@@ -267,6 +274,7 @@ class Simulation:
         self.strain = wp.array(strain, dtype=wp.float64, device=d)
         self.offset64 = wp.array(offset, dtype=wp.float64, device=d)
         self.offset = wp.array(offset.astype(np_dtype), dtype=self.dtype, device=d)
+        self._offset_start = wp.zeros_like(self.offset)  # the offset at the start of the step being made
         self.shear_rate64 = wp.zeros(self.n_systems, dtype=wp.float64, device=d)
         self.shear_rate = wp.zeros(self.n_systems, dtype=self.dtype, device=d)
         self.set_shear_rate(shear_rate)
@@ -385,19 +393,43 @@ class Simulation:
                 return True
         return False
 
-    def _evaluate(self, wanted: ObservableSet | None) -> bool:
+    def _evaluate(self, wanted: ObservableSet | None, defer_dissipative: bool = False,
+                  dissipative_start: bool = False) -> bool:
         """Contacts, forces and velocities at the current positions and offset;
-        observables too when ``wanted`` is given. True if the list was rebuilt."""
-        rebuilt = self._refresh_list()
+        observables too when ``wanted`` is given. True if the list was rebuilt.
+
+        For Heun with the stress wanted (``_step_launches``): the first
+        evaluation ``defer_dissipative``, and the second, at the predicted
+        point, takes the dissipative stress of the step's start
+        (``dissipative_start``) in the same walk of the list as its contacts,
+        or apart, with the old list, where the list is rebuilt here."""
         nl, dt = self.neighbour_list, self.dtype
         packed = self.config.packed_gathers
-        points = self._pack_points() if packed else self.positions
+        expired = None
+        if dissipative_start and not self._capturing:
+            expired = nl.skin == 0.0 or bool(nl.rebuild.numpy()[0])
+            if expired:
+                self._dissipative_at_start(packed)
+                dissipative_start = False
+        rebuilt = self._refresh_list(expired)
+        # the start's points stay where the fused walk reads them
+        points = self._pack_points(dissipative_start) if packed else self.positions
         common = [nl.neighbours, nl.neighbour_count, nl.capacity, points, self.radii,
                   self.box_length, self.offset, self.n_per_system]
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
-                self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed), common,
-                                      [self.contact_number])
+                if dissipative_start:
+                    self._diss_sums.zero_()
+                    fused = dissipative_and_contacts_kernel(dt, self.lanes, self.sum_block, self.fast_math, packed)
+                    start = self._points if packed else self.positions_start
+                    self._launch_partners(fused, common[:3] + [start, points, self.radii, self.box_length,
+                                                               self._offset_start, self.offset, self.shear_rate,
+                                                               self.nonaffine_start, dt(self.config.drag),
+                                                               self.n_per_system, self.slots],
+                                          [self.contact_number, self._diss_sums], self.sum_block)
+                else:
+                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed), common,
+                                          [self.contact_number])
         want_stress = wanted is not None and wanted.stress
         want_energy = wanted is not None and wanted.energy
         with self._phase("forces"):
@@ -412,7 +444,7 @@ class Simulation:
             return rebuilt
         dissipative, bubble_sums = observable_kernels(dt, self.lanes, self.sum_block, self.fast_math, packed)
         with self._phase("observables"):
-            if wanted.stress:
+            if wanted.stress and not defer_dissipative:
                 self._diss_sums.zero_()
                 self._launch_partners(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
                                                          self.n_per_system, self.slots], [self._diss_sums],
@@ -427,17 +459,33 @@ class Simulation:
                              [self._sums, self._histogram])
         return rebuilt
 
-    def _pack_points(self):
+    def _pack_points(self, second: bool = False):
         """(x, y, z, R) of every bubble, packed from the positions and radii
-        for the packed gathers (``EngineConfig.packed_gathers``)."""
+        for the packed gathers (``EngineConfig.packed_gathers``), into the
+        first or (``second``) the second array of points."""
         if self._points is None:
             self._points = wp.zeros(self.n_total, dtype=wp.types.vector(4, self.dtype), device=self.device)
-        self._launch(pack_kernel(self.dtype), [self.positions, self.radii], [self._points])
-        return self._points
+            self._points_predicted = wp.zeros_like(self._points)
+        points = self._points_predicted if second else self._points
+        self._launch(pack_kernel(self.dtype), [self.positions, self.radii], [points])
+        return points
+
+    def _dissipative_at_start(self, packed):
+        """The dissipative stress of a Heun step's start, after the predictor
+        (positions, w0 and offset of time t), in a pass of its own."""
+        nl, dt = self.neighbour_list, self.dtype
+        dissipative = observable_kernels(dt, self.lanes, self.sum_block, self.fast_math, packed)[0]
+        self._diss_sums.zero_()
+        with self._phase("observables"):
+            self._launch_partners(dissipative, [nl.neighbours, nl.neighbour_count, nl.capacity,
+                                                self._points if packed else self.positions_start, self.radii,
+                                                self.box_length, self._offset_start, self.shear_rate,
+                                                self.nonaffine_start, dt(self.config.drag), self.n_per_system,
+                                                self.slots], [self._diss_sums], self.sum_block)
 
     def _advance_box(self, time_step):
         _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset,
-                         self._chunk_step)
+                         self._chunk_step, self._offset_start)
 
     def _step_launches(self, integrator: str, time_step: float, max_displacement: float = 0.0,
                        wanted: ObservableSet | None = None):
@@ -448,7 +496,11 @@ class Simulation:
         tracking = [self.strain, nl.strain_at_build]
         limits = [self.dtype(nl.reach), self.dtype(nl.trigger), self.n_per_system, self._chunk_step]
         flags = [nl.rebuild, self._expired_at]
-        self._evaluate(wanted)
+        # Heun's stress at t from the walk that finds the contacts at the
+        # predicted point (one walk of the list fewer)
+        defer = (integrator != "euler" and wanted is not None and wanted.stress and self.config.fused_walks
+                 and self.law.needs_contact_numbers and nl.skin > 0.0)
+        self._evaluate(wanted, defer_dissipative=defer)
         with self._phase("integrate"):
             self._advance_box(time_step)
             if integrator == "euler":
@@ -461,7 +513,7 @@ class Simulation:
                              [self.positions, self.positions_start, self.velocity_start, self.nonaffine_start]
                              + flags)
         if integrator != "euler":
-            if self._evaluate(None):
+            if self._evaluate(None, dissipative_start=defer):
                 # rebuilt at the predicted point: track the move from there
                 self._launch(restart_tracking, [self.nonaffine_start, self.velocity_start, self.shear_rate, dt,
                                                 self.n_per_system], [nl.displacement])
