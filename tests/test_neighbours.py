@@ -162,8 +162,24 @@ def test_list_build_auto_and_bad_values():
         wf.EngineConfig(list_build="cells")
     with pytest.raises(ValueError, match="list_build must be one of"):
         list_build_method(cpu, 3, "brute")
-    with pytest.raises(ValueError, match="list_layout must be one of"):
+    with pytest.raises(ValueError, match="list_layout must be 'auto' or one of"):
         wf.EngineConfig(list_layout="transposed")
+
+
+def test_list_layout_auto_is_columns_where_one_thread_walks_a_bubble(device):
+    def layout(**engine):
+        sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=1),
+                                       wf.EngineConfig(device=device, **engine))
+        return sim.neighbour_list.layout, sim.lanes
+
+    # system blocks step a small system wherever they may run
+    assert layout()[0] == "columns"
+    # per-step kernels only: columns for one lane a bubble (the CPU), rows
+    # for the many lanes of a small system on a GPU
+    got, lanes = layout(system_blocks=False)
+    assert got == ("columns" if lanes == 1 else "rows"), (got, lanes)
+    assert layout(system_blocks=False, partner_lanes=1)[0] == "columns"
+    assert layout(list_layout="rows")[0] == "rows"
 
 
 @pytest.mark.parametrize("law", ["approximate", "harmonic"])

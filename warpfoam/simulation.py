@@ -93,9 +93,11 @@ class EngineConfig:
             each: measured faster there on an H100, slower for 1372).
         block_lanes: threads per bubble in system blocks: 1, 2 or 4 (the
             lanes split the bubble's partners and sum their parts with warp
-            shuffles, so that one small system keeps more of its SM busy), or
-            "auto" (1; the other counts are not yet measured on a GPU, see
-            docs/PERFORMANCE.md). A CPU block is one thread unless
+            shuffles), or "auto" (1). On an H100, 2 lanes gained nothing for
+            one system of 256 over the list by columns (28.2 against 28.4 us a
+            step) and lost 1.27x for 512 systems; 4 lanes (1024 threads of at
+            most 64 registers, which spill) lost everywhere
+            (docs/PERFORMANCE.md). A CPU block is one thread unless
             ``wp.config.enable_cpu_blocks`` is set, so there any count gives 1.
         block_sums: on a GPU, reduce the per-system sums (stress, energy) of
             systems of at least 256 bubbles over blocks of 256 before the
@@ -116,16 +118,21 @@ class EngineConfig:
             give the same list (up to pairs within rounding of the listing
             cut, a skin away from contact).
         list_layout: how the list is stored (neighbours.py): "rows" (each
-            bubble's partners contiguous; the default) or "columns" (the m-th
-            partners of consecutive bubbles contiguous, so that a warp's
-            threads, one bubble each, read one line instead of 32; not yet
-            measured on a GPU, see docs/PERFORMANCE.md). Same results.
+            bubble's partners contiguous), "columns" (the m-th partners of
+            consecutive bubbles contiguous, so that a warp's threads, one
+            bubble each, read one line instead of 32) or "auto" (columns
+            wherever one thread walks a bubble's partners: system blocks and
+            one-lane per-step kernels; rows where the per-step kernels give a
+            bubble several lanes). Same results. On an H100 columns made
+            system blocks 1.11-1.16x and N = 702464 1.03x faster
+            (docs/PERFORMANCE.md).
         packed_gathers: the neighbour walks gather (x, y, z, R) of each
             partner from one 16-byte point kept beside the positions (packed
             before each evaluation of the per-step kernels; system blocks
             write them where they write positions), one load per partner
-            instead of four (True or False, the default; not yet measured on
-            a GPU, see docs/PERFORMANCE.md). Same results.
+            instead of four (True or False, the default). Same results. On an
+            H100 it was slower everywhere (system blocks 1.03-1.07x, N =
+            702464 1.11x; docs/PERFORMANCE.md), as on the CPU.
         fused_walks: per-step Heun with the stress wanted takes the
             dissipative stress at t in the same walk of the list as the
             contacts at the predicted point (True, the default; system blocks
@@ -156,7 +163,7 @@ class EngineConfig:
     block_sums: bool = False
     sort_interval: int | str = "auto"
     list_build: str = "auto"
-    list_layout: str = "rows"
+    list_layout: str = "auto"
     packed_gathers: bool = False
     fused_walks: bool = True
     fast_math: bool | str = "auto"
@@ -185,8 +192,8 @@ class EngineConfig:
                                              or self.sort_interval < 0):
             raise ValueError(f"sort_interval must be 'auto' or an integer >= 0 (steps; 0 never sorts), "
                              f"got {self.sort_interval!r}")
-        if self.list_layout not in LIST_LAYOUTS:
-            raise ValueError(f"list_layout must be one of {LIST_LAYOUTS}, got {self.list_layout!r}")
+        if self.list_layout != "auto" and self.list_layout not in LIST_LAYOUTS:
+            raise ValueError(f"list_layout must be 'auto' or one of {LIST_LAYOUTS}, got {self.list_layout!r}")
         if self.list_build not in LIST_BUILDS:
             raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {self.list_build!r}")
         if self.block_lanes != "auto" and (isinstance(self.block_lanes, bool) or self.block_lanes not in BLOCK_LANES):
@@ -307,7 +314,7 @@ class Simulation:
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
-            method=self.config.list_build, layout=self.config.list_layout,
+            method=self.config.list_build, layout=self._list_layout(),
         )
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
@@ -573,6 +580,21 @@ class Simulation:
         else:
             for _ in range(n):
                 self._step_launches(*key)
+
+    def _list_layout(self) -> str:
+        """The list's layout: "auto" stores it by columns wherever one thread
+        walks a bubble's partners (system blocks, and the per-step kernels
+        with one lane), where that measured 1.11-1.16x faster in system blocks
+        and 1.03x at N = 702464 on an H100; by rows where the per-step
+        kernels give a bubble many lanes (they then read one row together)."""
+        if self.config.list_layout != "auto":
+            return self.config.list_layout
+        config = self.config
+        blocks_may_run = (config.system_blocks is not False and config.skin > 0.0
+                          and self.n_per_system <= SYSTEM_BLOCKS_MAX
+                          and (config.system_blocks is True or self.device.is_cpu
+                               or self.n_per_system <= BLOCK_THREADS_MAX))
+        return "columns" if self.lanes == 1 or blocks_may_run else "rows"
 
     def _use_blocks(self, key) -> bool:
         integrator, _, max_displacement, wanted = key
