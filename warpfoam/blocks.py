@@ -69,8 +69,8 @@ def block_sync():
 #: lanes of a group split the bubble's partners and sum their parts
 BLOCK_LANES = (1, 2, 4)
 
-# The sum over a group of `lanes` adjacent threads (lanes a power of two that
-# divides 32), returned to every thread of the group: a butterfly of warp
+# The sum over a group of `lanes` adjacent threads (lanes a power of two up
+# to 32, a whole warp), returned to every thread of the group: a butterfly of warp
 # shuffles on CUDA. A CPU block (enable_cpu_blocks, fibers of one OS thread
 # that run a launch's blocks one after another) does the same butterfly
 # through a buffer with barriers between the rounds, so that its sums come
@@ -78,7 +78,7 @@ BLOCK_LANES = (1, 2, 4)
 _LANE_SUM = """
 #if defined(__CUDA_ARCH__)
     const unsigned base = (threadIdx.x & 31u) & ~(unsigned)(lanes - 1);
-    const unsigned mask = ((1u << lanes) - 1u) << base;
+    const unsigned mask = lanes >= 32 ? 0xffffffffu : ((1u << lanes) - 1u) << base;
     TYPE s = x;
     for (int k = 1; k < lanes; k <<= 1)
         s += __shfl_xor_sync(mask, s, k);
@@ -135,6 +135,45 @@ def lane_sum_funcs(dtype):
         return out
 
     return SimpleNamespace(real=real, int=lane_sum_i32, vec3=lane_sum_vec3, mat33=lane_sum_mat33)
+
+
+#: threads whose per-system sums are added together before the atomics
+WARP = 32
+
+
+@functools.cache
+def warp_sum_funcs(dtype):
+    """The per-system sums of system blocks (forces.sum_funcs) reduced over
+    each warp first: every thread of the warp calls, with zeros for a
+    bubble it does not keep, and the warp's first thread adds the warp's
+    total in float64, one atomic per warp and entry instead of one per
+    bubble (4864 float64 atomics a step for a system of 256 otherwise)."""
+    mat33 = mat33_type(dtype)
+    half = dtype(0.5)
+
+    @wp.func
+    def warp_add(sums: wp.array3d(dtype=wp.float64), b: int, slot: int, entry: int, value: dtype, thread: int):
+        total = lane_sum_f64(wp.float64(half * value), thread, WARP)
+        if thread % WARP == 0:
+            wp.atomic_add(sums, b, slot, entry, total)
+
+    @wp.func
+    def add_pair_sums_warp(pair_sums: wp.array3d(dtype=wp.float64), b: int, slot: int, want_stress: int,
+                           want_energy: int, stress: mat33, energy: dtype, thread: int):
+        if want_stress != 0:
+            for a in range(3):
+                for c in range(3):
+                    warp_add(pair_sums, b, slot, 3 * a + c, stress[a, c], thread)
+        if want_energy != 0:
+            warp_add(pair_sums, b, slot, 9, energy, thread)
+
+    @wp.func
+    def add_stress_sums_warp(sums: wp.array3d(dtype=wp.float64), b: int, slot: int, stress: mat33, thread: int):
+        for a in range(3):
+            for c in range(3):
+                warp_add(sums, b, slot, 3 * a + c, stress[a, c], thread)
+
+    return SimpleNamespace(add_pair_sums=add_pair_sums_warp, add_stress_sums=add_stress_sums_warp)
 
 
 @wp.func
@@ -199,6 +238,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     dyn = dynamics_funcs(dtype)
     list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
     group_sum = lane_sum_funcs(dtype)
+    warp_sums = warp_sum_funcs(dtype)
     split = lanes > 1
     bound = lanes * BLOCK_THREADS_MAX if split else None
 
@@ -254,6 +294,11 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
         groups = wp.block_dim() // lanes
         group = t // lanes
         rounds = (n_per_system + groups - 1) // groups
+        # per-system sums over whole warps first where the block has them
+        # (not in a one-thread CPU block); warp w of round k adds to slot
+        # (w + k · warps) mod slots
+        by_warp = wp.block_dim() >= WARP
+        warps = wp.block_dim() // WARP
         first = b * n_per_system
         L = box_length[b]
         rate = shear_rate[b]
@@ -304,7 +349,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                     nonaffine_start[i] = w0
                     v0 = w0 + box.streaming_velocity(positions[i][1], rate)
                     velocity_start[i] = v0
-                    add_pair_sums(pair_sums, b, (i - first) % slots, want_stress, want_energy, stress, energy)
+                    if not by_warp:
+                        add_pair_sums(pair_sums, b, (i - first) % slots, want_stress, want_energy, stress, energy)
                     predicted = box.le_wrap(positions[i] + v0 * dt, L, off_new)
                     positions_predicted[i] = predicted
                     if wp.static(packed):
@@ -313,6 +359,11 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                     if list_expired(displacement[i] + w0 * dt, since_build, reach, trigger):
                         rebuild[0] = 1
                         system_expired[b] = 2 * (m + 1)
+                if by_warp:
+                    if not keep:
+                        stress, energy = mat33(), dtype(0.0)
+                    warp_sums.add_pair_sums(pair_sums, b, (t // WARP + k * warps) % slots, want_stress, want_energy,
+                                            stress, energy, t)
             block_sync()
             uncovered = system_expired[b] == 2 * (m + 1)
             if uncovered and not (m == 0 and fresh != 0):
@@ -349,10 +400,14 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                     if wp.static(not count_here):
                         n = group_sum.int(n, t, lanes)
                 if keep:
-                    if want_stress != 0:
+                    if want_stress != 0 and not by_warp:
                         add_stress_sums(diss_sums, b, (i - first) % slots, stress)
                     if wp.static(not count_here):
                         contact_number[i] = n
+                if want_stress != 0 and by_warp:
+                    if not keep:
+                        stress = mat33()
+                    warp_sums.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, stress, t)
             # for every law: the flag read above must be read by all threads
             # before any thread can raise it again at the end of this step
             block_sync()
