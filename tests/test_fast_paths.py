@@ -366,22 +366,36 @@ for law in ("approximate", "harmonic"):
             contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,
             strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
 
-# per-system sums reduced over blocks of 256 bubbles (blocks straddle systems
-# of 500) against each bubble adding its own, at one state
-sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
-                               wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3, graph=False,
-                                               system_blocks=False, partner_lanes=1, block_sums=True))
-sim.relax(30, time_step=0.05, max_displacement=0.02)
-sim.set_shear_rate([0.3, 0.1, 1.0])
-sim.step(5)
-assert sim.sum_block == 256, sim.sum_block
-wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
-blocked = sim.observe(wanted)
-sim.sum_block = 0
-single = sim.observe(wanted)
-out["block sums"] = dict(capacity=0, positions=0.0, contacts=0, max_force=0.0, mean_contacts=0.0,
-                         **{{k: float(np.max(np.abs(blocked[k] - single[k])) / np.abs(single[k]).max())
-                            for k in ("stress", "energy_per_bubble")}})
+# per-system sums added over warps (warps straddle systems of 500 and of 108;
+# blocks of 256 threads hold up to four systems of 108) against each bubble
+# adding its own: at one state, and in Heun steps that reduce the stress
+# (the walk of the dissipative stress with the contacts at the predicted point)
+for n in (500, 108):
+    sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
+                                   wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
+                                                   graph=False, system_blocks=False, partner_lanes=1,
+                                                   block_sums=True))
+    sim.relax(30, time_step=0.05, max_displacement=0.02)
+    sim.set_shear_rate([0.3, 0.1, 1.0])
+    sim.step(5)
+    assert sim.sum_block == 256, sim.sum_block
+    wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+    state = sim.checkpoint_state()
+    blocked = sim.observe(wanted)
+    sim.step(3, reduce=wanted)
+    blocked_step = sim.reduced(wanted)
+    twin = Simulation.from_checkpoint_state(state, sim.config)
+    twin.sum_block = 0
+    single = twin.observe(wanted)
+    twin.step(3, reduce=wanted)
+    single_step = twin.reduced(wanted)
+    assert sim.launch_counts["dissipative_and_contacts"] > 0
+    out[f"block sums {{n}}"] = dict(
+        capacity=0, positions=float(np.abs(sim.positions_host() - twin.positions_host()).max()), contacts=0,
+        max_force=0.0, mean_contacts=0.0,
+        **{{k: max(float(np.max(np.abs(blocked[k] - single[k])) / np.abs(single[k]).max()),
+                   float(np.max(np.abs(blocked_step[k] - single_step[k])) / np.abs(single_step[k]).max()))
+           for k in ("stress", "energy_per_bubble")}})
 print(json.dumps(out))
 """
 

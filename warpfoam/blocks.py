@@ -44,7 +44,7 @@ import warp as wp
 from .box import box_funcs, strain_offset
 from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
-from .forces import gather_funcs, neighbour_funcs, sum_funcs
+from .forces import WARP, gather_funcs, lane_sum_f32, lane_sum_f64, lane_sum_i32, neighbour_funcs, sum_funcs
 from .observables import dissipative_funcs
 
 # no adjoints are needed: skipping them halves compile time
@@ -69,52 +69,6 @@ def block_sync():
 #: lanes of a group split the bubble's partners and sum their parts
 BLOCK_LANES = (1, 2, 4)
 
-# The sum over a group of `lanes` adjacent threads (lanes a power of two up
-# to 32, a whole warp), returned to every thread of the group: a butterfly of warp
-# shuffles on CUDA. A CPU block (enable_cpu_blocks, fibers of one OS thread
-# that run a launch's blocks one after another) does the same butterfly
-# through a buffer with barriers between the rounds, so that its sums come
-# out in the very order of the GPU's. Every thread of the block must call it.
-_LANE_SUM = """
-#if defined(__CUDA_ARCH__)
-    const unsigned base = (threadIdx.x & 31u) & ~(unsigned)(lanes - 1);
-    const unsigned mask = lanes >= 32 ? 0xffffffffu : ((1u << lanes) - 1u) << base;
-    TYPE s = x;
-    for (int k = 1; k < lanes; k <<= 1)
-        s += __shfl_xor_sync(mask, s, k);
-    return s;
-#else
-    static TYPE buffer[1024];
-    TYPE s = x;
-    for (int k = 1; k < lanes; k <<= 1) {
-        buffer[thread] = s;
-        WP_TILE_SYNC();
-        s += buffer[thread ^ k];
-        WP_TILE_SYNC();
-    }
-    return s;
-#endif
-"""
-
-
-@wp.func_native(_LANE_SUM.replace("TYPE", "float"))
-def lane_sum_f32(x: wp.float32, thread: int, lanes: int) -> wp.float32:
-    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
-    ...
-
-
-@wp.func_native(_LANE_SUM.replace("TYPE", "double"))
-def lane_sum_f64(x: wp.float64, thread: int, lanes: int) -> wp.float64:
-    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
-    ...
-
-
-@wp.func_native(_LANE_SUM.replace("TYPE", "int"))
-def lane_sum_i32(x: int, thread: int, lanes: int) -> int:
-    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
-    ...
-
-
 @functools.cache
 def lane_sum_funcs(dtype):
     """Group sums of a scalar, an int, a vec3 and a 3x3 matrix in ``dtype``."""
@@ -135,10 +89,6 @@ def lane_sum_funcs(dtype):
         return out
 
     return SimpleNamespace(real=real, int=lane_sum_i32, vec3=lane_sum_vec3, mat33=lane_sum_mat33)
-
-
-#: threads whose per-system sums are added together before the atomics
-WARP = 32
 
 
 @functools.cache

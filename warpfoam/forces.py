@@ -51,6 +51,56 @@ def padded_bubble(thread: int, n_total: int):
     return wp.min(thread, n_total - 1), thread < n_total
 
 
+#: threads of a warp: per-system sums are added over a warp before the atomics
+WARP = 32
+
+# The sum over a group of `lanes` adjacent threads (lanes a power of two up
+# to 32, a whole warp), returned to every thread of the group: a butterfly of warp
+# shuffles on CUDA. A CPU block (enable_cpu_blocks, fibers of one OS thread
+# that run a launch's blocks one after another) does the same butterfly
+# through a buffer with barriers between the rounds, so that its sums come
+# out in the very order of the GPU's. Every thread of the block must call it;
+# ``thread`` is its index in the block.
+_LANE_SUM = """
+#if defined(__CUDA_ARCH__)
+    const unsigned base = (threadIdx.x & 31u) & ~(unsigned)(lanes - 1);
+    const unsigned mask = lanes >= 32 ? 0xffffffffu : ((1u << lanes) - 1u) << base;
+    TYPE s = x;
+    for (int k = 1; k < lanes; k <<= 1)
+        s += __shfl_xor_sync(mask, s, k);
+    return s;
+#else
+    static TYPE buffer[1024];
+    TYPE s = x;
+    for (int k = 1; k < lanes; k <<= 1) {
+        buffer[thread] = s;
+        WP_TILE_SYNC();
+        s += buffer[thread ^ k];
+        WP_TILE_SYNC();
+    }
+    return s;
+#endif
+"""
+
+
+@wp.func_native(_LANE_SUM.replace("TYPE", "float"))
+def lane_sum_f32(x: wp.float32, thread: int, lanes: int) -> wp.float32:
+    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
+    ...
+
+
+@wp.func_native(_LANE_SUM.replace("TYPE", "double"))
+def lane_sum_f64(x: wp.float64, thread: int, lanes: int) -> wp.float64:
+    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
+    ...
+
+
+@wp.func_native(_LANE_SUM.replace("TYPE", "int"))
+def lane_sum_i32(x: int, thread: int, lanes: int) -> int:
+    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
+    ...
+
+
 @functools.cache
 def lane_funcs(dtype):
     """Block sums over the lanes that share a bubble's partners."""
@@ -71,59 +121,47 @@ def lane_funcs(dtype):
                 out[a, c] = t[a, c]
         return out
 
-    @wp.func
-    def block_sum_mat33d(m: wp.mat33d):
-        t = wp.tile_sum(wp.tile(m), axis=2)
-        out = wp.mat33d()
-        for a in range(3):
-            for c in range(3):
-                out[a, c] = t[a, c]
-        return out
-
     half = dtype(0.5)
+    zero64 = wp.float64(0.0)
 
     @wp.func
-    def split_block(thread: int, n_total: int, n_per_system: int, valid: bool, b: int):
-        """(first system of this thread's block, its slot, whether this thread
-        adds to the first system, whether the block reaches a second one)."""
-        size = wp.block_dim()
-        start = thread - thread % size
-        b0 = start // n_per_system
-        end = wp.min(start + size, n_total) - 1
-        return b0, start // size, valid and b == b0, end // n_per_system != b0
+    def warp_add(sums: wp.array3d(dtype=wp.float64), b0: int, slot: int, entry: int, value: wp.float64,
+                 first: bool, second: bool, straddles: bool, thread: int):
+        """The warp's totals of ``value`` for its first system and (where it
+        reaches one) the next, added by the warp's first thread."""
+        in_block = thread % wp.block_dim()
+        s0 = lane_sum_f64(wp.where(first, value, zero64), in_block, WARP)
+        s1 = zero64
+        if straddles:  # the same for every thread of the warp
+            s1 = lane_sum_f64(wp.where(second, value, zero64), in_block, WARP)
+        if thread % WARP == 0:
+            wp.atomic_add(sums, b0, slot, entry, s0)
+            if straddles:
+                wp.atomic_add(sums, b0 + 1, slot, entry, s1)
 
     @wp.func
     def add_block_sums(sums: wp.array3d(dtype=wp.float64), thread: int, n_total: int, n_per_system: int,
                        slots: int, valid: bool, b: int, want_stress: int, want_energy: int, stress: mat33,
                        energy: dtype, energy_index: int):
-        """Half of each thread's pair sums, reduced over the block first: one
-        atomic per entry per block instead of one per bubble. A block holds
-        bubbles of at most two systems (n_per_system >= block size). The
-        block sums run in float64, as every per-system sum does."""
-        b0, block, first, straddles = split_block(thread, n_total, n_per_system, valid, b)
+        """Half of each thread's pair sums, added over its warp first (float64
+        shuffles): one atomic per entry per warp instead of one per bubble.
+        Every thread of the warp must call (the launch is padded to whole
+        blocks); a warp holds bubbles of at most two systems
+        (n_per_system >= 32). The sums run in float64, as every per-system
+        sum does."""
+        start = thread - thread % WARP
+        b0 = start // n_per_system
+        straddles = (wp.min(start + WARP, n_total) - 1) // n_per_system != b0
+        first = valid and b == b0
         second = valid and not first
-        slot = block % slots
+        slot = (start // WARP) % slots
         if want_stress != 0:
-            stress64 = wp.mat33d()
             for a in range(3):
                 for c in range(3):
-                    stress64[a, c] = wp.float64(half * stress[a, c])
-            s0 = block_sum_mat33d(wp.where(first, stress64, wp.mat33d()))
-            s1 = block_sum_mat33d(wp.where(second, stress64, wp.mat33d()))
-            if thread % wp.block_dim() == 0:
-                for a in range(3):
-                    for c in range(3):
-                        wp.atomic_add(sums, b0, slot, 3 * a + c, s0[a, c])
-                        if straddles:
-                            wp.atomic_add(sums, b0 + 1, slot, 3 * a + c, s1[a, c])
+                    warp_add(sums, b0, slot, 3 * a + c, wp.float64(half * stress[a, c]), first, second, straddles,
+                             thread)
         if want_energy != 0:
-            energy64 = wp.float64(half * energy)
-            e0 = wp.tile_sum(wp.tile(wp.where(first, energy64, wp.float64(0.0))))[0]
-            e1 = wp.tile_sum(wp.tile(wp.where(second, energy64, wp.float64(0.0))))[0]
-            if thread % wp.block_dim() == 0:
-                wp.atomic_add(sums, b0, slot, energy_index, e0)
-                if straddles:
-                    wp.atomic_add(sums, b0 + 1, slot, energy_index, e1)
+            warp_add(sums, b0, slot, energy_index, wp.float64(half * energy), first, second, straddles, thread)
 
     return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33,
                            add_block_sums=add_block_sums)
@@ -517,16 +555,17 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
     return int(lanes)
 
 
-#: bubbles per block of the per-system sums of large systems on CUDA devices
+#: threads per block of the launches whose per-system sums are added over warps
 SUM_BLOCK = 256
 
 
 def sum_block_size(device, lanes, n_per_system) -> int:
-    """Bubbles whose pair sums are reduced in one block before the atomics:
-    256 for one lane per bubble on a GPU (or with CPU blocks) in systems of at
-    least 256 bubbles (a block then spans at most two systems), else 0 (each
-    bubble adds its own)."""
-    if lanes > 1 or n_per_system < SUM_BLOCK or (device.is_cpu and not wp.config.enable_cpu_blocks):
+    """Threads per block of a launch padded to whole blocks, so that the
+    per-system sums can be added over each warp before the atomics: 256 for
+    one lane per bubble on a GPU (or with CPU blocks) in systems of at least
+    32 bubbles (a warp then spans at most two systems), else 0 (each bubble
+    adds its own)."""
+    if lanes > 1 or n_per_system < WARP or (device.is_cpu and not wp.config.enable_cpu_blocks):
         return 0
     return SUM_BLOCK
 

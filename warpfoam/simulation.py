@@ -99,9 +99,13 @@ class EngineConfig:
             most 64 registers, which spill) lost everywhere
             (docs/PERFORMANCE.md). A CPU block is one thread unless
             ``wp.config.enable_cpu_blocks`` is set, so there any count gives 1.
-        block_sums: on a GPU, reduce the per-system sums (stress, energy) of
-            systems of at least 256 bubbles over blocks of 256 before the
-            atomics (forces.py); off until measured on a GPU.
+        block_sums: in the per-step kernels with one lane a bubble on a
+            GPU, add the per-system sums (stress, energy) of systems of at
+            least 32 bubbles over each warp before the atomics (float64
+            shuffles, forces.py): one atomic per warp and entry. Off until
+            measured on a GPU (the v4 form, block reductions through shared
+            memory, was 16 % slower at N = 702464). System blocks always add
+            over warps.
         partner_lanes: threads that share one bubble's neighbour loop
             (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
             from 1 to 64.
