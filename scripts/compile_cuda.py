@@ -48,6 +48,7 @@ def build_all_variants():
             block_step_kernel(dtype, law, False, None, True)  # packed gathers
             for lanes in (2, 4):
                 block_step_kernel(dtype, law, False, None, False, lanes)
+            block_step_kernel(dtype, law, False, None, False, 1, True)  # rebuilds inside the blocks
     for dtype in (wp.float32, wp.float64):
         dynamics_kernels(dtype)
         neighbour_kernels(dtype)
@@ -71,6 +72,7 @@ def fast_variants():
             (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),
             (observable_kernels(wp.float32, PARTNER_LANES, 0, True)[0], (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True), (256,)),
+            (block_step_kernel(wp.float32, law, True, None, False, 1, True), (256,)),
             (block_step_kernel(wp.float32, law, True, None, True), (256,)),
             (block_step_kernel(wp.float32, law, True, None, False, 2), (512,)),
             (block_step_kernel(wp.float32, law, True, None, True, 4), (1024,))]

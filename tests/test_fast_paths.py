@@ -32,12 +32,15 @@ def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="a
                                   dict(skin=0.3, graph=True, system_blocks=False, list_layout="columns"),
                                   dict(skin=0.05, system_blocks=True, list_layout="columns"),
                                   dict(skin=0.05, system_blocks=True, packed_gathers=True),
+                                  dict(skin=0.05, system_blocks=True, block_rebuilds=True),
+                                  dict(skin=0.3, system_blocks=True, block_rebuilds=True, list_layout="rows"),
                                   dict(skin=0.05, graph=True, system_blocks=False, packed_gathers=True),
                                   dict(skin=0.3, graph=False, system_blocks=False, packed_gathers=True,
                                        list_layout="columns")],
                          ids=["verlet", "verlet+graph", "thin-skin+graph", "wide-skin+graph", "system-blocks",
                               "thin-skin+system-blocks", "columns+graph", "columns+thin-skin+system-blocks",
-                              "packed+thin-skin+system-blocks", "packed+thin-skin+graph", "packed+columns"])
+                              "packed+thin-skin+system-blocks", "thin-skin+system-blocks+rebuilds",
+                              "rows+system-blocks+rebuilds", "packed+thin-skin+graph", "packed+columns"])
 def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     # γ̇ = 1 for 300 steps of 0.02: strain 6, so the offset wraps six times and
     # the list is rebuilt many times
@@ -143,6 +146,8 @@ def test_system_blocks_progress_per_system_and_cover_uncovered_steps(device, law
         cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, law=law, **engine)
         sim = wf.Simulation.from_specs(specs, cfg)
         sim.relax(150, time_step=0.05, max_displacement=0.02)
+        sim.launch_counts.clear()
+        sim.builds_before = sim.neighbour_list.builds
         sim.set_shear_rate(rates)
         sim.step(25)
         sim.step(15)
@@ -150,13 +155,44 @@ def test_system_blocks_progress_per_system_and_cover_uncovered_steps(device, law
 
     plain = run(**PLAIN)
     assert np.abs(plain.forces()).max() < 50  # a physical state, not a blown-up one
-    blocks = run(skin=0.01, system_blocks=True)
-    covered = blocks.every_partner_steps.numpy()
-    assert covered[0] > 10 and covered[2] > 10 and covered[1] < covered[0]
-    assert blocks.launch_counts["heun_system_blocks"] > 2
+    for rebuilds in (False, True):
+        blocks = run(skin=0.01, system_blocks=True, block_rebuilds=rebuilds)
+        covered = blocks.every_partner_steps.numpy()
+        assert covered[0] > 10 and covered[2] > 10 and covered[1] < covered[0]
+        # rebuilt inside the blocks: one launch per call of step(), and the
+        # host builds only before each
+        launches = blocks.launch_counts["heun_system_blocks"]
+        assert launches == 2 if rebuilds else launches > 2, launches
+        if rebuilds:
+            assert blocks.launch_counts["build_list"] <= 2 < blocks.neighbour_list.builds - blocks.builds_before
+        np.testing.assert_allclose(blocks.positions_host(), plain.positions_host(), rtol=0,
+                                   atol=0.0 if device == "cpu" else 1e-9)
+        np.testing.assert_array_equal(blocks.strain.numpy(), plain.strain.numpy())
+
+
+def test_system_blocks_grow_a_list_that_overflows_inside_a_block(device):
+    # rebuilt inside system blocks with too small a capacity: the block stops
+    # there, the host grows the list, and the run goes on exactly
+    def run(**engine):
+        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, **engine)
+        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=s) for s in (3, 4)],
+                                       cfg)
+        sim.relax(150, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate([0.5, 0.2])
+        sim.step(5)
+        if engine.get("system_blocks"):
+            sim.observe()  # a fresh list (the host's build), valid for the next steps
+            counts = sim.neighbour_list.neighbour_count.numpy()
+            sim.neighbour_list.capacity = int(counts.min())  # below what most bubbles hold
+        sim.step(60)
+        return sim
+
+    plain = run(**PLAIN)
+    blocks = run(skin=0.05, system_blocks=True, block_rebuilds=True)
+    assert blocks.neighbour_list.capacity > int(blocks.neighbour_list.neighbour_count.numpy().min())
+    assert blocks.launch_counts["heun_system_blocks"] >= 3  # stopped at the overflow, relaunched
     np.testing.assert_allclose(blocks.positions_host(), plain.positions_host(), rtol=0,
                                atol=0.0 if device == "cpu" else 1e-9)
-    np.testing.assert_array_equal(blocks.strain.numpy(), plain.strain.numpy())
 
 
 @pytest.mark.parametrize("path", CHUNKED, ids=CHUNKED_IDS)
@@ -281,7 +317,9 @@ for law in ("approximate", "harmonic"):
     cfg = dict(device="{device}", precision="float64", dt=0.02, law=law, skin=0.3)
     engines = [dict(system_blocks=False), dict(system_blocks=True, list_layout="columns", packed_gathers=True),
                dict(system_blocks=True, block_lanes=2), dict(system_blocks=True, block_lanes=4,
-                                                             list_layout="columns", packed_gathers=True)]
+                                                             list_layout="columns", packed_gathers=True),
+               dict(system_blocks=True, block_rebuilds=True), dict(system_blocks=True, block_rebuilds=True,
+                                                                    block_lanes=2)]
     runs = []
     for engine in engines:
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
@@ -295,7 +333,7 @@ for law in ("approximate", "harmonic"):
     for engine, (b, ob) in zip(engines[1:], runs[1:]):
         assert b.launch_counts["heun_system_blocks"] > 0
         assert b.block_lanes == engine.get("block_lanes", 1), b.block_lanes
-        out[f"blocks {{law}} lanes {{b.block_lanes}}"] = dict(
+        out[f"blocks {{law}} lanes {{b.block_lanes}} rebuilds {{b.block_rebuilds}}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0,
             mean_contacts=0.0, **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300)))
@@ -304,11 +342,12 @@ for law in ("approximate", "harmonic"):
 # partner by many threads, and systems that progress each at its own pace
 for law in ("approximate", "harmonic"):
     runs = []
-    for blocks, lanes in ((False, 1), (True, 1), (True, 4)):
+    for blocks, lanes, rebuilds in ((False, 1, False), (True, 1, False), (True, 4, False), (True, 1, True)):
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (8, 9)],
                                        wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law,
                                                        skin=0.01 if blocks else 0.0, graph=False,
-                                                       system_blocks=blocks, block_lanes=lanes))
+                                                       system_blocks=blocks, block_lanes=lanes,
+                                                       block_rebuilds=rebuilds))
         sim.relax(150, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([1.0, 0.01])
         sim.step(20)
@@ -317,7 +356,7 @@ for law in ("approximate", "harmonic"):
     assert np.abs(a.forces()).max() < 50, np.abs(a.forces()).max()
     for b in runs[1:]:
         assert b.every_partner_steps.numpy()[0] > 5, b.every_partner_steps.numpy()
-        out[f"uncovered steps {{law}} lanes {{b.block_lanes}}"] = dict(
+        out[f"uncovered steps {{law}} lanes {{b.block_lanes}} rebuilds {{b.block_rebuilds}}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
             stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))

@@ -161,6 +161,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
         "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "block_lanes": sim.block_lanes,
         "packed_gathers": sim.config.packed_gathers, "fused_walks": sim.config.fused_walks,
+        "block_rebuilds": sim.block_rebuilds, "block_sums": sim.sum_block > 0,
         "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
@@ -287,7 +288,7 @@ def main(argv=None):
     parser.add_argument("--lanes", type=int, default=None, help="threads per bubble in the neighbour loops")
     parser.add_argument("--no-blocks", action="store_true", help="no system blocks (one launch per kernel per step)")
     parser.add_argument("--blocks", action="store_true", help="system blocks wherever they apply (also on GPUs)")
-    parser.add_argument("--block-sums", action="store_true", help="per-system sums reduced over blocks (GPUs)")
+    parser.add_argument("--block-sums", action="store_true", help="per-system sums added over warps before the atomics (per-step kernels, GPUs)")
     parser.add_argument("--sort", type=int, default=None,
                         help="steps between sorts of the bubbles by cell (0: never; default: the engine's auto)")
     parser.add_argument("--list-build", choices=("auto", "grid", "all-pairs"), default=None,
@@ -298,6 +299,8 @@ def main(argv=None):
                         help="system blocks gather (x, y, z, R) in one load per partner")
     parser.add_argument("--no-fused-walks", action="store_true",
                         help="per-step Heun walks the list apart for the dissipative stress")
+    parser.add_argument("--no-block-rebuilds", action="store_true",
+                        help="system blocks stop where a list expires, for the host to rebuild")
     parser.add_argument("--block-lanes", type=int, default=None, choices=(1, 2, 4),
                         help="threads per bubble in system blocks (default: the engine's auto)")
     parser.add_argument("--block-registers", type=int, default=None,
@@ -314,7 +317,8 @@ def main(argv=None):
                                  ("sort", "sort_interval", None), ("no_fast_math", "fast_math", False),
                                  ("list_build", "list_build", None), ("list_layout", "list_layout", None),
                                  ("packed_gathers", "packed_gathers", True), ("block_lanes", "block_lanes", None),
-                                 ("no_fused_walks", "fused_walks", False)):
+                                 ("no_fused_walks", "fused_walks", False),
+                                 ("no_block_rebuilds", "block_rebuilds", False)):
         given = getattr(args, flag)
         if fixed is None and given is not None:
             VARIANT[setting] = given

@@ -44,6 +44,7 @@ import warp as wp
 from .box import box_funcs, strain_offset
 from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
+from .neighbours import all_pairs_func
 from .forces import WARP, gather_funcs, lane_sum_f32, lane_sum_f64, lane_sum_i32, neighbour_funcs, sum_funcs
 from .observables import dissipative_funcs
 
@@ -160,7 +161,7 @@ def pack_kernel(dtype):
 
 
 @functools.cache
-def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, lanes=1):
+def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, lanes=1, rebuilds=False):
     """The system-block kernel for ``law`` in ``dtype``; ``fast``: fast math
     (device.engine_kernel); ``max_registers``: a register cap; ``packed``: the
     neighbour walks gather (x, y, z, R) points (``points``,
@@ -169,7 +170,10 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     position arrays themselves. ``lanes``: threads per bubble (BLOCK_LANES),
     lane l walking list entries l, l + lanes, … and the group summing its
     parts; the kernel is then compiled for blocks of up to
-    ``lanes · BLOCK_THREADS_MAX`` threads."""
+    ``lanes · BLOCK_THREADS_MAX`` threads. ``rebuilds``: where a system's list
+    expires, its block rebuilds it (every other bubble of the system tested,
+    neighbours.all_pairs_func) and goes on, instead of stopping for the
+    host to rebuild; it stops only where the list overflows its capacity."""
     if lanes not in BLOCK_LANES:
         raise ValueError(f"lanes must be one of {BLOCK_LANES}, got {lanes!r}")
     vec3 = vec3_type(dtype)
@@ -189,6 +193,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
     group_sum = lane_sum_funcs(dtype)
     warp_sums = warp_sum_funcs(dtype)
+    all_pairs_list = all_pairs_func(dtype)
+    zero3 = vec3(dtype(0.0), dtype(0.0), dtype(0.0))
     split = lanes > 1
     bound = lanes * BLOCK_THREADS_MAX if split else None
 
@@ -234,6 +240,9 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
         every_partner_steps: wp.array(dtype=wp.int32),
         points: wp.array(dtype=point),
         points_predicted: wp.array(dtype=point),
+        skin: dtype,
+        overflow: wp.array(dtype=wp.int32),
+        build_count: wp.array(dtype=wp.int32),
     ):
         # system_expired[b] holds the code of the system's last expiry (0
         # none): 2m at the predicted point of step m (from 1), 2m + 1 at its end
@@ -254,10 +263,35 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
         rate = shear_rate[b]
         todo = steps_left[b]
         done = int(0)
-        for m in range(steps):
+        fresh_now = bool(fresh != 0)  # the list was built for the step about to be made
+        restart = bool(False)  # the list did not cover the predicted point of the step begun
+        while done < steps and done < todo:
             # read after a barrier: every thread of the block sees the same flag
-            if system_expired[b] % 2 == 1 or m >= todo:
-                break
+            if system_expired[b] % 2 == 1 or restart:
+                if wp.static(not rebuilds):
+                    break
+                # the system's list, rebuilt here at r (as the host would)
+                for k in range(rounds):
+                    i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
+                    if keep:
+                        found = all_pairs_list(i, first, first + n_per_system, positions, radii, L, offset[b],
+                                               skin, capacity, neighbours)
+                        neighbour_count[i] = wp.min(found, capacity)
+                        displacement[i] = zero3
+                        if found > capacity:
+                            wp.atomic_max(overflow, 0, found)
+                            system_expired[b] = -1
+                block_sync()
+                if system_expired[b] < 0:
+                    break  # more partners than the list holds: the host grows it
+                block_sync()  # every thread has read the flag
+                if t == 0:
+                    system_expired[b] = 0
+                    strain_at_build[b] = strain[b]
+                    wp.atomic_add(build_count, 0, 1)
+                fresh_now = True
+                restart = False
+                block_sync()
             off = offset[b]
             strain_new = strain[b] + shear_rate64[b] * dt64
             offset64_new = strain_offset(strain_new, box_length64[b])
@@ -308,16 +342,22 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                     # the predicted point is evaluated with the same list: check it too
                     if list_expired(displacement[i] + w0 * dt, since_build, reach, trigger):
                         rebuild[0] = 1
-                        system_expired[b] = 2 * (m + 1)
+                        system_expired[b] = 2 * (done + 1)
                 if by_warp:
                     if not keep:
                         stress, energy = mat33(), dtype(0.0)
                     warp_sums.add_pair_sums(pair_sums, b, (t // WARP + k * warps) % slots, want_stress, want_energy,
                                             stress, energy, t)
             block_sync()
-            uncovered = system_expired[b] == 2 * (m + 1)
-            if uncovered and not (m == 0 and fresh != 0):
-                break  # the list does not cover this step: stop before it
+            uncovered = system_expired[b] == 2 * (done + 1)
+            if uncovered and not fresh_now:
+                # the list does not cover this step: rebuild and begin it
+                # again, or stop before it for the host to rebuild
+                restart = True
+                if wp.static(rebuilds):
+                    block_sync()  # every thread has read the flag
+                    continue
+                break
             if uncovered and t == 0:
                 every_partner_steps[b] = every_partner_steps[b] + 1
             # dissipative stress at r (needs every w0) and contacts at r* (over
@@ -391,13 +431,14 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                     displacement[i] = d
                     if list_expired(d, since_build, reach, trigger):
                         rebuild[0] = 1
-                        system_expired[b] = 2 * (m + 1) + 1
+                        system_expired[b] = 2 * (done + 1) + 1
             block_sync()
             if t == 0:
                 strain[b] = strain_new
                 offset64[b] = offset64_new
                 offset[b] = off_new
             done += 1
+            fresh_now = False
             block_sync()
         block_sync()  # every thread has read steps_left[b]
         if t == 0:

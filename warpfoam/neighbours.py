@@ -151,10 +151,40 @@ def neighbour_kernels(dtype):
 
 
 @functools.cache
+def all_pairs_func(dtype):
+    """``all_pairs_list``: bubble i's list by one thread, every other bubble
+    of its system tested in ascending order (the all-pairs build with one
+    lane; system blocks rebuild a system's list with it)."""
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+
+    @wp.func
+    def all_pairs_list(i: int, first: int, last: int, positions: wp.array(dtype=vec3),
+                       radii: wp.array(dtype=dtype), L: dtype, off: dtype, skin: dtype, capacity: int,
+                       neighbours: wp.array2d(dtype=wp.int32)):
+        """Partners found (the first ``capacity`` stored in ``neighbours[i]``)."""
+        p = positions[i]
+        radius_i = radii[i]
+        count = int(0)
+        for j in range(first, last):
+            if j != i:
+                d = box.le_min_image(p - positions[j], L, off)
+                cut = radius_i + radii[j] + skin
+                if wp.dot(d, d) < cut * cut:
+                    if count < capacity:
+                        neighbours[i, count] = j
+                    count += 1
+        return count
+
+    return all_pairs_list
+
+
+@functools.cache
 def all_pairs_kernel(dtype, lanes):
     """``build_list_all_pairs`` for ``lanes`` threads per bubble (a block each)."""
     vec3 = vec3_type(dtype)
     box = box_funcs(dtype)
+    one_lane = all_pairs_func(dtype)
 
     @wp.kernel
     def build_list_all_pairs(
@@ -179,26 +209,25 @@ def all_pairs_kernel(dtype, lanes):
         last = first + n_per_system
         L = box_length[b]
         off = offset[b]
-        p = positions[i]
-        radius_i = radii[i]
         count = int(0)
-        for start in range(first, last, lanes):
-            j = start + lane
-            hit = int(0)
-            if j < last and j != i:
-                d = box.le_min_image(p - positions[j], L, off)
-                cut = radius_i + radii[j] + skin
-                hit = int(wp.dot(d, d) < cut * cut)
-            slot = count
-            if wp.static(lanes > 1):
+        if wp.static(lanes == 1):
+            count = one_lane(i, first, last, positions, radii, L, off, skin, capacity, neighbours)
+        else:
+            p = positions[i]
+            radius_i = radii[i]
+            for start in range(first, last, lanes):
+                j = start + lane
+                hit = int(0)
+                if j < last and j != i:
+                    d = box.le_min_image(p - positions[j], L, off)
+                    cut = radius_i + radii[j] + skin
+                    hit = int(wp.dot(d, d) < cut * cut)
                 # this lane's place among the round's hits, in ascending j
                 hits = wp.tile(hit)
                 slot = count + wp.untile(wp.tile_scan_inclusive(hits)) - hit
                 count += wp.tile_sum(hits)[0]
-            else:
-                count += hit
-            if hit != 0 and slot < capacity:
-                neighbours[i, slot] = j
+                if hit != 0 and slot < capacity:
+                    neighbours[i, slot] = j
         if lane == 0:
             neighbour_count[i] = wp.min(count, capacity)
             if count > capacity:

@@ -99,6 +99,12 @@ class EngineConfig:
             most 64 registers, which spill) lost everywhere
             (docs/PERFORMANCE.md). A CPU block is one thread unless
             ``wp.config.enable_cpu_blocks`` is set, so there any count gives 1.
+        block_rebuilds: where a system's list expires inside system blocks,
+            its block rebuilds it (every other bubble of the system tested)
+            and goes on, instead of stopping for the host to rebuild every
+            list: True, False, or "auto" (where the list is built that way
+            anyway: small systems on a GPU, list_build "all-pairs"). A block
+            stops only where a list outgrows its capacity.
         block_sums: in the per-step kernels with one lane a bubble on a
             GPU, add the per-system sums (stress, energy) of systems of at
             least 32 bubbles over each warp before the atomics (float64
@@ -164,6 +170,7 @@ class EngineConfig:
     partner_lanes: int | str = "auto"
     system_blocks: bool | str = "auto"
     block_lanes: int | str = "auto"
+    block_rebuilds: bool | str = "auto"
     block_sums: bool = False
     sort_interval: int | str = "auto"
     list_build: str = "auto"
@@ -184,7 +191,7 @@ class EngineConfig:
             raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
         resolve_precision(self.precision)
         # isinstance, not `in (True, False)`: 1 == True would pass for a boolean
-        for name in ("graph", "system_blocks", "fast_math"):
+        for name in ("graph", "system_blocks", "fast_math", "block_rebuilds"):
             value = getattr(self, name)
             if not (isinstance(value, bool) or value == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {value!r}")
@@ -320,6 +327,10 @@ class Simulation:
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
             method=self.config.list_build, layout=self._list_layout(),
         )
+        # system blocks rebuild an expired list themselves where it is built
+        # without a grid anyway (every other bubble of the system tested)
+        rebuilds = self.config.block_rebuilds
+        self.block_rebuilds = (self.neighbour_list.method == "all-pairs") if rebuilds == "auto" else rebuilds
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
                                         device=d)
@@ -651,7 +662,7 @@ class Simulation:
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed,
-                                   self.block_lanes)
+                                   self.block_lanes, self.block_rebuilds)
         wp.launch_tiled(
             kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device, self.block_lanes),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
@@ -662,7 +673,7 @@ class Simulation:
                      self._positions_predicted, self.contact_number, self.force, self.velocity_start,
                      self.nonaffine_start, self.nonaffine, self.velocity, self._pair_sums, self._diss_sums,
                      nl.rebuild, self._system_expired, self._steps_left,
-                     self.every_partner_steps, points, points_predicted],
+                     self.every_partner_steps, points, points_predicted, dt(nl.skin), nl.overflow, nl.build_count],
             device=self.device)
         self.launch_counts["heun_system_blocks"] += 1
 
