@@ -318,8 +318,8 @@ for law in ("approximate", "harmonic"):
     engines = [dict(system_blocks=False), dict(system_blocks=True, list_layout="columns", packed_gathers=True),
                dict(system_blocks=True, block_lanes=2), dict(system_blocks=True, block_lanes=4,
                                                              list_layout="columns", packed_gathers=True),
-               dict(system_blocks=True, block_rebuilds=True), dict(system_blocks=True, block_rebuilds=True,
-                                                                    block_lanes=2)]
+               dict(system_blocks=True, block_rebuilds=True, block_sums=True),
+               dict(system_blocks=True, block_rebuilds=True, block_lanes=2, block_sums=True)]
     runs = []
     for engine in engines:
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
@@ -333,7 +333,7 @@ for law in ("approximate", "harmonic"):
     for engine, (b, ob) in zip(engines[1:], runs[1:]):
         assert b.launch_counts["heun_system_blocks"] > 0
         assert b.block_lanes == engine.get("block_lanes", 1), b.block_lanes
-        out[f"blocks {{law}} lanes {{b.block_lanes}} rebuilds {{b.block_rebuilds}}"] = dict(
+        out[f"blocks {{law}} lanes {{b.block_lanes}} rebuilds {{b.block_rebuilds}} warp sums {{b.config.block_sums}}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0,
             mean_contacts=0.0, **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300)))
@@ -343,11 +343,12 @@ for law in ("approximate", "harmonic"):
 for law in ("approximate", "harmonic"):
     runs = []
     for blocks, lanes, rebuilds in ((False, 1, False), (True, 1, False), (True, 4, False), (True, 1, True)):
+        # (with rebuilds inside the blocks, also the warp sums)
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (8, 9)],
                                        wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law,
                                                        skin=0.01 if blocks else 0.0, graph=False,
                                                        system_blocks=blocks, block_lanes=lanes,
-                                                       block_rebuilds=rebuilds))
+                                                       block_rebuilds=rebuilds, block_sums=rebuilds))
         sim.relax(150, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([1.0, 0.01])
         sim.step(20)

@@ -65,7 +65,7 @@ def test_other_bad_config():
         wf.EngineConfig(packed_gathers="yes")
     with pytest.raises(ValueError, match="block_sums must be True or False, got 1"):
         wf.EngineConfig(block_sums=1)
-    with pytest.raises(ValueError, match="block_rebuilds must be 'auto', True or False, got 1"):
+    with pytest.raises(ValueError, match="block_rebuilds must be True or False, got 1"):
         wf.EngineConfig(block_rebuilds=1)
     for lanes in (3, 8, True, "2"):
         with pytest.raises(ValueError, match=r"block_lanes must be 'auto' or one of \(1, 2, 4\)"):

@@ -288,7 +288,7 @@ def main(argv=None):
     parser.add_argument("--lanes", type=int, default=None, help="threads per bubble in the neighbour loops")
     parser.add_argument("--no-blocks", action="store_true", help="no system blocks (one launch per kernel per step)")
     parser.add_argument("--blocks", action="store_true", help="system blocks wherever they apply (also on GPUs)")
-    parser.add_argument("--block-sums", action="store_true", help="per-system sums added over warps before the atomics (per-step kernels, GPUs)")
+    parser.add_argument("--block-sums", action="store_true", help="per-system sums added over warps before the atomics (system blocks; per-step kernels on GPUs)")
     parser.add_argument("--sort", type=int, default=None,
                         help="steps between sorts of the bubbles by cell (0: never; default: the engine's auto)")
     parser.add_argument("--list-build", choices=("auto", "grid", "all-pairs"), default=None,
@@ -299,8 +299,8 @@ def main(argv=None):
                         help="system blocks gather (x, y, z, R) in one load per partner")
     parser.add_argument("--no-fused-walks", action="store_true",
                         help="per-step Heun walks the list apart for the dissipative stress")
-    parser.add_argument("--no-block-rebuilds", action="store_true",
-                        help="system blocks stop where a list expires, for the host to rebuild")
+    parser.add_argument("--block-rebuilds", action="store_true",
+                        help="system blocks rebuild an expired list themselves")
     parser.add_argument("--block-lanes", type=int, default=None, choices=(1, 2, 4),
                         help="threads per bubble in system blocks (default: the engine's auto)")
     parser.add_argument("--block-registers", type=int, default=None,
@@ -318,7 +318,7 @@ def main(argv=None):
                                  ("list_build", "list_build", None), ("list_layout", "list_layout", None),
                                  ("packed_gathers", "packed_gathers", True), ("block_lanes", "block_lanes", None),
                                  ("no_fused_walks", "fused_walks", False),
-                                 ("no_block_rebuilds", "block_rebuilds", False)):
+                                 ("block_rebuilds", "block_rebuilds", True)):
         given = getattr(args, flag)
         if fixed is None and given is not None:
             VARIANT[setting] = given

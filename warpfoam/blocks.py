@@ -161,7 +161,8 @@ def pack_kernel(dtype):
 
 
 @functools.cache
-def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, lanes=1, rebuilds=False):
+def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, lanes=1, rebuilds=False,
+                      warp_sums=False):
     """The system-block kernel for ``law`` in ``dtype``; ``fast``: fast math
     (device.engine_kernel); ``max_registers``: a register cap; ``packed``: the
     neighbour walks gather (x, y, z, R) points (``points``,
@@ -173,7 +174,9 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     ``lanes · BLOCK_THREADS_MAX`` threads. ``rebuilds``: where a system's list
     expires, its block rebuilds it (every other bubble of the system tested,
     neighbours.all_pairs_func) and goes on, instead of stopping for the
-    host to rebuild; it stops only where the list overflows its capacity."""
+    host to rebuild; it stops only where the list overflows its capacity.
+    ``warp_sums``: the per-system sums are added over each warp before the
+    atomics (``warp_sum_funcs``; in blocks of at least a warp)."""
     if lanes not in BLOCK_LANES:
         raise ValueError(f"lanes must be one of {BLOCK_LANES}, got {lanes!r}")
     vec3 = vec3_type(dtype)
@@ -192,7 +195,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     dyn = dynamics_funcs(dtype)
     list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
     group_sum = lane_sum_funcs(dtype)
-    warp_sums = warp_sum_funcs(dtype)
+    by_warps = warp_sum_funcs(dtype)
     all_pairs_list = all_pairs_func(dtype)
     zero3 = vec3(dtype(0.0), dtype(0.0), dtype(0.0))
     split = lanes > 1
@@ -256,7 +259,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
         # per-system sums over whole warps first where the block has them
         # (not in a one-thread CPU block); warp w of round k adds to slot
         # (w + k · warps) mod slots
-        by_warp = wp.block_dim() >= WARP
+        by_warp = wp.static(warp_sums) and wp.block_dim() >= WARP
         warps = wp.block_dim() // WARP
         first = b * n_per_system
         L = box_length[b]
@@ -346,7 +349,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 if by_warp:
                     if not keep:
                         stress, energy = mat33(), dtype(0.0)
-                    warp_sums.add_pair_sums(pair_sums, b, (t // WARP + k * warps) % slots, want_stress, want_energy,
+                    by_warps.add_pair_sums(pair_sums, b, (t // WARP + k * warps) % slots, want_stress, want_energy,
                                             stress, energy, t)
             block_sync()
             uncovered = system_expired[b] == 2 * (done + 1)
@@ -397,7 +400,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 if want_stress != 0 and by_warp:
                     if not keep:
                         stress = mat33()
-                    warp_sums.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, stress, t)
+                    by_warps.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, stress, t)
             # for every law: the flag read above must be read by all threads
             # before any thread can raise it again at the end of this step
             block_sync()

@@ -100,18 +100,20 @@ class EngineConfig:
             (docs/PERFORMANCE.md). A CPU block is one thread unless
             ``wp.config.enable_cpu_blocks`` is set, so there any count gives 1.
         block_rebuilds: where a system's list expires inside system blocks,
-            its block rebuilds it (every other bubble of the system tested)
-            and goes on, instead of stopping for the host to rebuild every
-            list: True, False, or "auto" (where the list is built that way
-            anyway: small systems on a GPU, list_build "all-pairs"). A block
-            stops only where a list outgrows its capacity.
-        block_sums: in the per-step kernels with one lane a bubble on a
-            GPU, add the per-system sums (stress, energy) of systems of at
-            least 32 bubbles over each warp before the atomics (float64
-            shuffles, forces.py): one atomic per warp and entry. Off until
-            measured on a GPU (the v4 form, block reductions through shared
-            memory, was 16 % slower at N = 702464). System blocks always add
-            over warps.
+            its block rebuilds it (every other bubble of the system tested,
+            the all-pairs build with one thread a bubble: the same list) and
+            goes on, instead of stopping for the host to rebuild every list;
+            a block then stops only where a list outgrows its capacity. True
+            or False (the default until measured on a GPU; meant for small
+            systems on a GPU, whose lists are built all-pairs anyway).
+        block_sums: add the per-system sums (stress, energy) over each warp
+            with float64 shuffles before the atomics, one atomic per warp and
+            entry: in system blocks (blocks of at least a warp) and in the
+            per-step kernels with one lane a bubble on a GPU, for systems of
+            at least 32 bubbles (forces.py). True or False (the default
+            until measured on a GPU: the earlier form, block reductions
+            through shared memory, was 16 % slower at N = 702464 on an
+            H100). One-thread CPU blocks always add each bubble's own.
         partner_lanes: threads that share one bubble's neighbour loop
             (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
             from 1 to 64.
@@ -170,7 +172,7 @@ class EngineConfig:
     partner_lanes: int | str = "auto"
     system_blocks: bool | str = "auto"
     block_lanes: int | str = "auto"
-    block_rebuilds: bool | str = "auto"
+    block_rebuilds: bool = False
     block_sums: bool = False
     sort_interval: int | str = "auto"
     list_build: str = "auto"
@@ -191,11 +193,11 @@ class EngineConfig:
             raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
         resolve_precision(self.precision)
         # isinstance, not `in (True, False)`: 1 == True would pass for a boolean
-        for name in ("graph", "system_blocks", "fast_math", "block_rebuilds"):
+        for name in ("graph", "system_blocks", "fast_math"):
             value = getattr(self, name)
             if not (isinstance(value, bool) or value == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {value!r}")
-        for name in ("block_sums", "packed_gathers", "fused_walks"):
+        for name in ("block_sums", "packed_gathers", "fused_walks", "block_rebuilds"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
@@ -327,10 +329,7 @@ class Simulation:
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
             method=self.config.list_build, layout=self._list_layout(),
         )
-        # system blocks rebuild an expired list themselves where it is built
-        # without a grid anyway (every other bubble of the system tested)
-        rebuilds = self.config.block_rebuilds
-        self.block_rebuilds = (self.neighbour_list.method == "all-pairs") if rebuilds == "auto" else rebuilds
+        self.block_rebuilds = self.config.block_rebuilds
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
                                         device=d)
@@ -662,7 +661,7 @@ class Simulation:
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed,
-                                   self.block_lanes, self.block_rebuilds)
+                                   self.block_lanes, self.block_rebuilds, self.config.block_sums)
         wp.launch_tiled(
             kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device, self.block_lanes),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
