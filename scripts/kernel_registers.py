@@ -25,7 +25,11 @@ def main():
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--block-lanes", type=int, default=1, choices=(1, 2, 4))
     parser.add_argument("--packed-gathers", action="store_true")
+    parser.add_argument("--block-sums", action="store_true")
+    parser.add_argument("--block-rebuilds", action="store_true")
     args = parser.parse_args()
+    benchmark.VARIANT["block_sums"] = args.block_sums
+    benchmark.VARIANT["block_rebuilds"] = args.block_rebuilds
     benchmark.VARIANT["block_lanes"] = args.block_lanes
     benchmark.VARIANT["packed_gathers"] = args.packed_gathers
     cuda = ctypes.CDLL("libcuda.so.1")
@@ -38,7 +42,8 @@ def main():
                    "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), sim.lanes)}
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,
-                                                                sim.block_lanes),
+                                                                sim.block_lanes, sim.block_rebuilds,
+                                                                sim.config.block_sums),
                                               block_threads(sim.n_per_system, sim.device, sim.block_lanes))}
         if sim.neighbour_list.method == "all-pairs":
             kernels["build_list_all_pairs"] = (all_pairs_kernel(sim.dtype, ALL_PAIRS_LANES), ALL_PAIRS_LANES)

@@ -180,16 +180,17 @@ def test_system_blocks_grow_a_list_that_overflows_inside_a_block(device):
         sim.relax(150, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([0.5, 0.2])
         sim.step(5)
+        sim.small_capacity = 0
         if engine.get("system_blocks"):
             sim.observe()  # a fresh list (the host's build), valid for the next steps
-            counts = sim.neighbour_list.neighbour_count.numpy()
-            sim.neighbour_list.capacity = int(counts.min())  # below what most bubbles hold
+            sim.small_capacity = int(sim.neighbour_list.neighbour_count.numpy().min())  # below most bubbles' counts
+            sim.neighbour_list.capacity = sim.small_capacity
         sim.step(60)
         return sim
 
     plain = run(**PLAIN)
     blocks = run(skin=0.05, system_blocks=True, block_rebuilds=True)
-    assert blocks.neighbour_list.capacity > int(blocks.neighbour_list.neighbour_count.numpy().min())
+    assert blocks.neighbour_list.capacity > blocks.small_capacity
     assert blocks.launch_counts["heun_system_blocks"] >= 3  # stopped at the overflow, relaunched
     np.testing.assert_allclose(blocks.positions_host(), plain.positions_host(), rtol=0,
                                atol=0.0 if device == "cpu" else 1e-9)
@@ -327,12 +328,17 @@ for law in ("approximate", "harmonic"):
         sim.relax(30, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([1.0, 0.2])
         wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+        builds = sim.neighbour_list.builds
         sim.step(80, reduce=wanted)
+        sim.timed_builds = sim.neighbour_list.builds - builds
         runs.append((sim, sim.reduced(wanted)))
     a, oa = runs[0]
     for engine, (b, ob) in zip(engines[1:], runs[1:]):
         assert b.launch_counts["heun_system_blocks"] > 0
         assert b.block_lanes == engine.get("block_lanes", 1), b.block_lanes
+        if b.block_rebuilds:  # the lists expired and were rebuilt inside one launch
+            assert b.launch_counts["heun_system_blocks"] == 1 and b.timed_builds > 2, (
+                b.launch_counts, b.timed_builds)
         out[f"blocks {{law}} lanes {{b.block_lanes}} rebuilds {{b.block_rebuilds}} warp sums {{b.config.block_sums}}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0,
@@ -351,16 +357,18 @@ for law in ("approximate", "harmonic"):
                                                        block_rebuilds=rebuilds, block_sums=rebuilds))
         sim.relax(150, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([1.0, 0.01])
-        sim.step(20)
-        runs.append(sim)
-    a = runs[0]
+        wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+        sim.step(20, reduce=wanted)
+        runs.append((sim, sim.reduced(wanted)))
+    a, oa = runs[0]
     assert np.abs(a.forces()).max() < 50, np.abs(a.forces()).max()
-    for b in runs[1:]:
+    for b, ob in runs[1:]:
         assert b.every_partner_steps.numpy()[0] > 5, b.every_partner_steps.numpy()
         out[f"uncovered steps {{law}} lanes {{b.block_lanes}} rebuilds {{b.block_rebuilds}}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
-            stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
+            strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()),
+            **{{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max()) for k in ("stress", "energy_per_bubble")}})
 # a list that expires only at the end of a step (code 2m + 1): every thread of a
 # system block must finish that step, the box included. One bubble's recorded
 # displacement is set so that its end-of-step test alone trips.
@@ -375,10 +383,10 @@ for law in ("approximate", "harmonic"):
         state = base.checkpoint_state()
         state["shear_rate"] = np.full(n_systems, 0.0)
 
-        def make(blocks):
+        def make(blocks, rebuilds=False):
             sim = Simulation.from_checkpoint_state(state, wf.EngineConfig(
                 device="{device}", precision="float64", dt=0.02, law=law, skin=0.3, graph=False,
-                system_blocks=blocks))
+                system_blocks=blocks, block_rebuilds=rebuilds))
             sim.observe()  # builds the list
             return sim
 
@@ -405,6 +413,56 @@ for law in ("approximate", "harmonic"):
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,
             strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
+        # the same expiry with the list rebuilt inside the block, where bubble
+        # 0's partners outgrow the capacity: thread 0 finds the overflow first,
+        # and every thread must still see the expiry that sent it to rebuild
+        runs = []
+        for blocks in (False, True):
+            sim = make(blocks, rebuilds=blocks)
+            disp = np.zeros((sim.n_total, 3))
+            disp[target] = d
+            sim.neighbour_list.displacement.assign(disp)
+            small = int(sim.neighbour_list.neighbour_count.numpy()[0]) - 1
+            if blocks:
+                sim.neighbour_list.capacity = small
+            sim.step(3)
+            runs.append(sim)
+        a, b = runs
+        assert b.neighbour_list.capacity > small and b.launch_counts["heun_system_blocks"] >= 2
+        out[f"end-of-step expiry, overflow in the block {{law}} B={{n_systems}}"] = dict(
+            capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+            contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,
+            strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
+
+# a list rebuilt inside real multi-thread blocks that outgrows its capacity:
+# the block stops there for the host to grow the list (lists expire at the
+# ends of steps as well as at predicted points under this shear)
+for law in ("approximate", "harmonic"):
+    runs = []
+    for blocks in (False, True):
+        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=s) for s in (5, 6)],
+                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law,
+                                                       skin=0.05 if blocks else 0.0, graph=False,
+                                                       system_blocks=blocks, block_rebuilds=blocks,
+                                                       block_sums=blocks))
+        sim.relax(100, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate([0.5, 0.2])
+        sim.step(5)
+        small = 0
+        if blocks:
+            sim.observe()  # a fresh list, valid for the next steps
+            small = int(sim.neighbour_list.neighbour_count.numpy().min())
+            sim.neighbour_list.capacity = small
+            sim.launch_counts.clear()
+        sim.step(40)
+        runs.append((sim, small))
+    (a, _), (b, small) = runs
+    assert b.neighbour_list.capacity > small and b.launch_counts["heun_system_blocks"] >= 2, (
+        b.neighbour_list.capacity, small, b.launch_counts)
+    out[f"overflow in blocks {{law}}"] = dict(
+        capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+        contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
+        stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
 
 # per-system sums added over warps (warps straddle systems of 500 and of 108;
 # blocks of 256 threads hold up to four systems of 108) against each bubble
@@ -464,6 +522,49 @@ def test_thread_blocks_give_the_one_thread_result(device, tmp_path):
         assert r["contacts"] == 0, (name, r)
         for key in ("stress", "energy_per_bubble", "mean_contacts", "max_force", "strain"):
             assert r.get(key, 0.0) < 1e-9, (name, key, r)
+
+
+BOUNDS_SCRIPT = r"""
+import warp as wp
+wp.config.enable_cpu_blocks = True
+wp.config.mode = "debug"  # every array index checked against its bounds
+import warpfoam as wf
+
+wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+# per-step kernels with warp sums: launches padded past the last bubble, warps
+# that straddle systems (108 and 500 are not multiples of 32)
+for n in (108, 500):
+    sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
+                                   wf.EngineConfig(device="cpu", precision="float64", dt=0.02, graph=False,
+                                                   system_blocks=False, partner_lanes=1, block_sums=True))
+    assert sim.sum_block == 256
+    sim.relax(5, time_step=0.05, max_displacement=0.02)
+    sim.set_shear_rate(0.5)
+    sim.step(3, reduce=wanted)
+    sim.observe(wanted)
+# system blocks with warp sums and lists rebuilt inside the blocks
+sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=s) for s in (1, 2)],
+                               wf.EngineConfig(device="cpu", precision="float64", dt=0.02, skin=0.05,
+                                               system_blocks=True, block_sums=True, block_rebuilds=True))
+sim.relax(5, time_step=0.05, max_displacement=0.02)
+sim.set_shear_rate(0.5)
+sim.step(10, reduce=wanted)
+assert sim.launch_counts["heun_system_blocks"] > 0
+print("in bounds")
+"""
+
+
+def test_warp_sums_and_block_rebuilds_stay_inside_their_arrays(tmp_path):
+    # Warp's debug mode checks every index; an access out of bounds aborts
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "bounds.py"
+    script.write_text(BOUNDS_SCRIPT)
+    env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path / "kernels"))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=900)
+    assert done.returncode == 0 and "in bounds" in done.stdout, (done.stdout[-2000:], done.stderr[-3000:])
 
 
 def test_fast_math_is_single_precision_on_gpus_only(device):

@@ -67,7 +67,9 @@ def test_other_bad_config():
         wf.EngineConfig(block_sums=1)
     with pytest.raises(ValueError, match="block_rebuilds must be True or False, got 1"):
         wf.EngineConfig(block_rebuilds=1)
-    for lanes in (3, 8, True, "2"):
+    with pytest.raises(ValueError, match="partner_lanes must be 'auto' or a power of two"):
+        wf.EngineConfig(partner_lanes=4.0)
+    for lanes in (3, 8, True, "2", 2.0):
         with pytest.raises(ValueError, match=r"block_lanes must be 'auto' or one of \(1, 2, 4\)"):
             wf.EngineConfig(block_lanes=lanes)
     with pytest.raises(ValueError, match="relative_width must be in"):

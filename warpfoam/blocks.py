@@ -248,7 +248,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
         build_count: wp.array(dtype=wp.int32),
     ):
         # system_expired[b] holds the code of the system's last expiry (0
-        # none): 2m at the predicted point of step m (from 1), 2m + 1 at its end
+        # none): 2m at the predicted point of step m (from 1), 2m + 1 at its
+        # end, -1 where a list rebuilt in the block outgrew its capacity
         b, t = wp.tid()
         # groups of `lanes` adjacent threads take the system's bubbles in
         # turn; every thread runs the same rounds, as the group sums need
@@ -273,6 +274,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
             if system_expired[b] % 2 == 1 or restart:
                 if wp.static(not rebuilds):
                     break
+                # every thread has read the flag before any thread changes it
+                block_sync()
                 # the system's list, rebuilt here at r (as the host would)
                 for k in range(rounds):
                     i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
@@ -344,7 +347,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                         points_predicted[i] = point(predicted[0], predicted[1], predicted[2], radii[i])
                     # the predicted point is evaluated with the same list: check it too
                     if list_expired(displacement[i] + w0 * dt, since_build, reach, trigger):
-                        rebuild[0] = 1
+                        if wp.static(not rebuilds):
+                            rebuild[0] = 1
                         system_expired[b] = 2 * (done + 1)
                 if by_warp:
                     if not keep:
@@ -433,7 +437,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                         points[i] = point(position[0], position[1], position[2], radii[i])
                     displacement[i] = d
                     if list_expired(d, since_build, reach, trigger):
-                        rebuild[0] = 1
+                        if wp.static(not rebuilds):
+                            rebuild[0] = 1
                         system_expired[b] = 2 * (done + 1) + 1
             block_sync()
             if t == 0:
@@ -446,5 +451,12 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
         block_sync()  # every thread has read steps_left[b]
         if t == 0:
             steps_left[b] = todo - done
+            if wp.static(rebuilds):
+                # the host rebuilds only a list left expired at the end of the
+                # last step (an even code there is a list still valid at r) or
+                # one that outgrew its capacity
+                code = system_expired[b]
+                if code < 0 or code % 2 == 1:
+                    rebuild[0] = 1
 
     return heun_system_blocks

@@ -126,15 +126,15 @@ def lane_funcs(dtype):
 
     @wp.func
     def warp_add(sums: wp.array3d(dtype=wp.float64), b0: int, slot: int, entry: int, value: wp.float64,
-                 first: bool, second: bool, straddles: bool, thread: int):
+                 first: bool, second: bool, straddles: bool, padding: bool, thread: int):
         """The warp's totals of ``value`` for its first system and (where it
-        reaches one) the next, added by the warp's first thread."""
+        reaches one) the next, added by the warp's first thread. Every
+        thread of the block makes the same two sums (a CPU block's sums
+        are barriers of the whole block); a warp of padding adds nothing."""
         in_block = thread % wp.block_dim()
         s0 = lane_sum_f64(wp.where(first, value, zero64), in_block, WARP)
-        s1 = zero64
-        if straddles:  # the same for every thread of the warp
-            s1 = lane_sum_f64(wp.where(second, value, zero64), in_block, WARP)
-        if thread % WARP == 0:
+        s1 = lane_sum_f64(wp.where(second, value, zero64), in_block, WARP)
+        if thread % WARP == 0 and not padding:
             wp.atomic_add(sums, b0, slot, entry, s0)
             if straddles:
                 wp.atomic_add(sums, b0 + 1, slot, entry, s1)
@@ -150,7 +150,8 @@ def lane_funcs(dtype):
         (n_per_system >= 32). The sums run in float64, as every per-system
         sum does."""
         start = thread - thread % WARP
-        b0 = start // n_per_system
+        padding = start >= n_total  # a warp wholly past the last bubble
+        b0 = wp.min(start, n_total - 1) // n_per_system
         straddles = (wp.min(start + WARP, n_total) - 1) // n_per_system != b0
         first = valid and b == b0
         second = valid and not first
@@ -159,9 +160,10 @@ def lane_funcs(dtype):
             for a in range(3):
                 for c in range(3):
                     warp_add(sums, b0, slot, 3 * a + c, wp.float64(half * stress[a, c]), first, second, straddles,
-                             thread)
+                             padding, thread)
         if want_energy != 0:
-            warp_add(sums, b0, slot, energy_index, wp.float64(half * energy), first, second, straddles, thread)
+            warp_add(sums, b0, slot, energy_index, wp.float64(half * energy), first, second, straddles, padding,
+                     thread)
 
     return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33,
                            add_block_sums=add_block_sums)

@@ -209,9 +209,11 @@ class EngineConfig:
             raise ValueError(f"list_layout must be 'auto' or one of {LIST_LAYOUTS}, got {self.list_layout!r}")
         if self.list_build not in LIST_BUILDS:
             raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {self.list_build!r}")
-        if self.block_lanes != "auto" and (isinstance(self.block_lanes, bool) or self.block_lanes not in BLOCK_LANES):
+        if self.block_lanes != "auto" and (not isinstance(self.block_lanes, (int, np.integer))
+                                           or isinstance(self.block_lanes, bool) or self.block_lanes not in BLOCK_LANES):
             raise ValueError(f"block_lanes must be 'auto' or one of {BLOCK_LANES}, got {self.block_lanes!r}")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
+                                             or not isinstance(self.partner_lanes, (int, np.integer))
                                              or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
             raise ValueError(f"partner_lanes must be 'auto' or a power of two from 1 to 64, "
                              f"got {self.partner_lanes!r}")
@@ -322,7 +324,12 @@ class Simulation:
         # steps of system blocks whose predicted point was evaluated over every partner
         self.every_partner_steps = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
         self._positions_predicted = None  # allocated on the first use of system blocks
-        self._points = self._points_predicted = None  # (x, y, z, R), for packed gathers
+        # (x, y, z, R) of every bubble, for packed gathers (allocated here, not
+        # where a graph may be being captured)
+        self._points = self._points_predicted = None
+        if self.config.packed_gathers:
+            self._points = wp.zeros(n, dtype=wp.types.vector(4, self.dtype), device=d)
+            self._points_predicted = wp.zeros_like(self._points)
         self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
@@ -484,9 +491,6 @@ class Simulation:
         """(x, y, z, R) of every bubble, packed from the positions and radii
         for the packed gathers (``EngineConfig.packed_gathers``), into the
         first or (``second``) the second array of points."""
-        if self._points is None:
-            self._points = wp.zeros(self.n_total, dtype=wp.types.vector(4, self.dtype), device=self.device)
-            self._points_predicted = wp.zeros_like(self._points)
         points = self._points_predicted if second else self._points
         self._launch(pack_kernel(self.dtype), [self.positions, self.radii], [points])
         return points
@@ -654,8 +658,6 @@ class Simulation:
         points, points_predicted = self.positions, self._positions_predicted
         if packed:
             points = self._pack_points()
-            if self._points_predicted is None:
-                self._points_predicted = wp.zeros_like(points)
             points_predicted = self._points_predicted
         self._system_expired.zero_()
         want_stress = int(wanted is not None and wanted.stress)
