@@ -151,12 +151,28 @@ def neighbour_kernels(dtype):
 
 
 @functools.cache
+def listed_func(dtype):
+    """listed(r_i, R_i, r_j, R_j, L, offset, skin): whether the all-pairs
+    builds list the pair (minimum image closer than R_i + R_j + skin)."""
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+
+    @wp.func
+    def listed(p: vec3, radius_i: dtype, q: vec3, radius_j: dtype, L: dtype, off: dtype, skin: dtype):
+        d = box.le_min_image(p - q, L, off)
+        cut = radius_i + radius_j + skin
+        return wp.dot(d, d) < cut * cut
+
+    return listed
+
+
+@functools.cache
 def all_pairs_func(dtype):
     """``all_pairs_list``: bubble i's list by one thread, every other bubble
     of its system tested in ascending order (the all-pairs build with one
     lane; system blocks rebuild a system's list with it)."""
     vec3 = vec3_type(dtype)
-    box = box_funcs(dtype)
+    listed = listed_func(dtype)
 
     @wp.func
     def all_pairs_list(i: int, first: int, last: int, positions: wp.array(dtype=vec3),
@@ -168,9 +184,7 @@ def all_pairs_func(dtype):
         count = int(0)
         for j in range(first, last):
             if j != i:
-                d = box.le_min_image(p - positions[j], L, off)
-                cut = radius_i + radii[j] + skin
-                if wp.dot(d, d) < cut * cut:
+                if listed(p, radius_i, positions[j], radii[j], L, off, skin):
                     if count < capacity:
                         neighbours[i, count] = j
                     count += 1
@@ -183,7 +197,7 @@ def all_pairs_func(dtype):
 def all_pairs_kernel(dtype, lanes):
     """``build_list_all_pairs`` for ``lanes`` threads per bubble (a block each)."""
     vec3 = vec3_type(dtype)
-    box = box_funcs(dtype)
+    listed = listed_func(dtype)
     one_lane = all_pairs_func(dtype)
 
     @wp.kernel
@@ -219,9 +233,7 @@ def all_pairs_kernel(dtype, lanes):
                 j = start + lane
                 hit = int(0)
                 if j < last and j != i:
-                    d = box.le_min_image(p - positions[j], L, off)
-                    cut = radius_i + radii[j] + skin
-                    hit = int(wp.dot(d, d) < cut * cut)
+                    hit = int(listed(p, radius_i, positions[j], radii[j], L, off, skin))
                 # this lane's place among the round's hits, in ascending j
                 hits = wp.tile(hit)
                 slot = count + wp.untile(wp.tile_scan_inclusive(hits)) - hit

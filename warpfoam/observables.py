@@ -161,14 +161,22 @@ def dissipative_funcs(dtype, packed=False):
 
 
 @functools.cache
-def observable_kernels(dtype, lanes=1, sum_block=0, fast=False, packed=False):
-    """(dissipative_stress, bubble_sums); ``packed``: the dissipative walk
-    takes (x, y, z, R) points as positions (forces.gather_funcs)."""
+def dissipative_kernel(dtype, lanes=1, sum_block=0, fast=False, packed=False, with_contacts=False):
+    """``dissipative_stress``: Σ r_ij ⊗ b (v_j − v_i) per system at
+    ``positions`` and ``offset``, with the non-affine velocities
+    ``nonaffine``. ``with_contacts`` (for a law that needs contact numbers):
+    the same walk also counts the contacts at ``positions_next`` and
+    ``offset_next`` into ``contact_number`` (Heun's stress at t with the
+    contacts at the predicted point: the same sums, partner by partner, as
+    this kernel and ``forces.count_kernel`` apart); without it those three
+    are not read. ``packed``: positions as (x, y, z, R) points
+    (forces.gather_funcs)."""
     if lanes > 1 and sum_block > 0:
         raise ValueError(f"block sums need one lane per bubble, got lanes={lanes}, sum_block={sum_block}")
     vec3 = vec3_type(dtype)
+    mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
-    bubble_dissipative = dissipative_funcs(dtype, packed).bubble_dissipative
+    walks = dissipative_funcs(dtype, packed)
     add_stress_sums = sum_funcs(dtype).add_stress_sums
     block_sum_mat33 = lane_funcs(dtype).block_sum_mat33 if lanes > 1 else None
     add_block_sums = lane_funcs(dtype).add_block_sums if sum_block > 0 else None
@@ -180,14 +188,17 @@ def observable_kernels(dtype, lanes=1, sum_block=0, fast=False, packed=False):
         neighbour_count: wp.array(dtype=wp.int32),
         capacity: int,
         positions: wp.array(dtype=point),
+        positions_next: wp.array(dtype=point),
         radii: wp.array(dtype=dtype),
         box_length: wp.array(dtype=dtype),
         offset: wp.array(dtype=dtype),
+        offset_next: wp.array(dtype=dtype),
         shear_rate: wp.array(dtype=dtype),
         nonaffine: wp.array(dtype=vec3),
         drag: dtype,
         n_per_system: int,
         slots: int,
+        contact_number: wp.array(dtype=wp.int32),
         diss_sums: wp.array3d(dtype=wp.float64),
     ):
         i, lane = int(0), int(0)
@@ -200,8 +211,19 @@ def observable_kernels(dtype, lanes=1, sum_block=0, fast=False, packed=False):
         if wp.static(sum_block > 0):
             i, valid = padded_bubble(thread, n_total)  # whole blocks, as in pair_forces
         b = i // n_per_system
-        stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
-                                    box_length[b], offset[b], shear_rate[b], nonaffine, drag)
+        stress = mat33()
+        if wp.static(with_contacts):
+            n = int(0)
+            stress, n = walks.bubble_dissipative_and_contacts(
+                i, lane, lanes, neighbours, neighbour_count, capacity, positions, positions_next, radii,
+                box_length[b], offset[b], offset_next[b], shear_rate[b], nonaffine, drag)
+            if wp.static(lanes > 1):
+                n = wp.tile_sum(wp.tile(n))[0]
+            if lane == 0 and valid:
+                contact_number[i] = n
+        else:
+            stress = walks.bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, positions,
+                                              radii, box_length[b], offset[b], shear_rate[b], nonaffine, drag)
         # lanes share a bubble's partners, as in the force loop (forces.py)
         if wp.static(lanes > 1):
             stress = block_sum_mat33(stress)
@@ -209,6 +231,16 @@ def observable_kernels(dtype, lanes=1, sum_block=0, fast=False, packed=False):
             add_block_sums(diss_sums, thread, n_total, n_per_system, slots, valid, b, 1, 0, stress, zero, 0)
         elif lane == 0:
             add_stress_sums(diss_sums, b, (i - b * n_per_system) % slots, stress)
+
+    return dissipative_stress
+
+
+@functools.cache
+def observable_kernels(dtype, lanes=1, sum_block=0, fast=False, packed=False):
+    """(dissipative_stress, bubble_sums): ``dissipative_kernel`` without the
+    contacts, and the per-bubble sums."""
+    vec3 = vec3_type(dtype)
+    dissipative_stress = dissipative_kernel(dtype, lanes, sum_block, fast, packed)
 
     @wp.kernel
     def bubble_sums(
@@ -243,67 +275,6 @@ def observable_kernels(dtype, lanes=1, sum_block=0, fast=False, packed=False):
             wp.atomic_add(sums, b, slot, 3, wp.float64(drag * dtype(n) * wp.dot(w, w)))
 
     return dissipative_stress, bubble_sums
-
-
-@functools.cache
-def dissipative_and_contacts_kernel(dtype, lanes=1, sum_block=0, fast=False, packed=False):
-    """``dissipative_and_contacts``: the dissipative stress at the start of a
-    Heun step (positions, w0 and offset of time t) and the contact numbers at
-    its predicted point in one walk of the list, for a law that needs
-    contact numbers; the same sums, partner by partner, as the two passes
-    apart (``observable_kernels`` and ``forces.count_kernel``)."""
-    if lanes > 1 and sum_block > 0:
-        raise ValueError(f"block sums need one lane per bubble, got lanes={lanes}, sum_block={sum_block}")
-    vec3 = vec3_type(dtype)
-    point = gather_funcs(dtype, packed).point
-    walk = dissipative_funcs(dtype, packed).bubble_dissipative_and_contacts
-    add_stress_sums = sum_funcs(dtype).add_stress_sums
-    block_sum_mat33 = lane_funcs(dtype).block_sum_mat33 if lanes > 1 else None
-    add_block_sums = lane_funcs(dtype).add_block_sums if sum_block > 0 else None
-    zero = dtype(0.0)
-
-    @engine_kernel(fast)
-    def dissipative_and_contacts(
-        neighbours: wp.array2d(dtype=wp.int32),
-        neighbour_count: wp.array(dtype=wp.int32),
-        capacity: int,
-        positions_start: wp.array(dtype=point),
-        positions: wp.array(dtype=point),
-        radii: wp.array(dtype=dtype),
-        box_length: wp.array(dtype=dtype),
-        offset_start: wp.array(dtype=dtype),
-        offset: wp.array(dtype=dtype),
-        shear_rate: wp.array(dtype=dtype),
-        nonaffine_start: wp.array(dtype=vec3),
-        drag: dtype,
-        n_per_system: int,
-        slots: int,
-        contact_number: wp.array(dtype=wp.int32),
-        diss_sums: wp.array3d(dtype=wp.float64),
-    ):
-        i, lane = int(0), int(0)
-        if wp.static(lanes > 1):
-            i, lane = wp.tid()
-        else:
-            i = wp.tid()
-        thread, n_total = i, contact_number.shape[0]
-        valid = True
-        if wp.static(sum_block > 0):
-            i, valid = padded_bubble(thread, n_total)
-        b = i // n_per_system
-        stress, n = walk(i, lane, lanes, neighbours, neighbour_count, capacity, positions_start, positions, radii,
-                         box_length[b], offset_start[b], offset[b], shear_rate[b], nonaffine_start, drag)
-        if wp.static(lanes > 1):
-            stress = block_sum_mat33(stress)
-            n = wp.tile_sum(wp.tile(n))[0]
-        if lane == 0 and valid:
-            contact_number[i] = n
-        if wp.static(sum_block > 0):
-            add_block_sums(diss_sums, thread, n_total, n_per_system, slots, valid, b, 1, 0, stress, zero, 0)
-        elif lane == 0:
-            add_stress_sums(diss_sums, b, (i - b * n_per_system) % slots, stress)
-
-    return dissipative_and_contacts
 
 
 def combine_slots(pair_sums, diss_sums, sums, histogram) -> dict:

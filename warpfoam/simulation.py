@@ -26,8 +26,8 @@ from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, 
 from .laws import ApproximateLaw, contact_law
 from .neighbours import LIST_BUILDS, LIST_LAYOUTS, NeighbourList
 from .ordering import BubbleOrder, to_storage, to_user
-from .observables import (HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive,
-                          dissipative_and_contacts_kernel, observable_kernels)
+from .observables import (HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, dissipative_kernel,
+                          observable_kernels)
 
 INTEGRATORS = ("heun", "euler")
 #: least partial sums per system for the observables (see forces.py)
@@ -336,7 +336,6 @@ class Simulation:
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
             method=self.config.list_build, layout=self._list_layout(),
         )
-        self.block_rebuilds = self.config.block_rebuilds
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
                                         device=d)
@@ -394,10 +393,11 @@ class Simulation:
         wp.launch(kernel, dim=self.n_total, inputs=inputs, outputs=outputs, device=self.device)
         self.launch_counts[kernel.key.rsplit("__", 1)[-1]] += 1
 
-    def _launch_partners(self, kernel, inputs, outputs, sum_block=0):
-        """A neighbour loop: ``self.lanes`` threads per bubble."""
+    def _launch_partners(self, kernel, inputs, outputs, sum_block=0, name=None):
+        """A neighbour loop: ``self.lanes`` threads per bubble (counted under
+        ``name``, by default the kernel's)."""
         launch_partners(kernel, self.n_total, self.lanes, inputs, outputs, self.device, sum_block)
-        self.launch_counts[kernel.key.rsplit("__", 1)[-1]] += 1
+        self.launch_counts[name or kernel.key.rsplit("__", 1)[-1]] += 1
 
     def _phase(self, name):
         return self.profiler.phase(name) if self.profiler is not None else contextlib.nullcontext()
@@ -437,7 +437,10 @@ class Simulation:
         if dissipative_start and not self._capturing:
             expired = nl.skin == 0.0 or bool(nl.rebuild.numpy()[0])
             if expired:
-                self._dissipative_at_start(packed)
+                # the stress at t, apart, from the list that covered t
+                with self._phase("observables"):
+                    self._dissipative(self._points if packed else self.positions_start, self._offset_start,
+                                      self.nonaffine_start, packed)
                 dissipative_start = False
         rebuilt = self._refresh_list(expired)
         # the start's points stay where the fused walk reads them
@@ -447,14 +450,8 @@ class Simulation:
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
                 if dissipative_start:
-                    self._diss_sums.zero_()
-                    fused = dissipative_and_contacts_kernel(dt, self.lanes, self.sum_block, self.fast_math, packed)
-                    start = self._points if packed else self.positions_start
-                    self._launch_partners(fused, common[:3] + [start, points, self.radii, self.box_length,
-                                                               self._offset_start, self.offset, self.shear_rate,
-                                                               self.nonaffine_start, dt(self.config.drag),
-                                                               self.n_per_system, self.slots],
-                                          [self.contact_number, self._diss_sums], self.sum_block)
+                    self._dissipative(self._points if packed else self.positions_start, self._offset_start,
+                                      self.nonaffine_start, packed, contacts_at=(points, self.offset))
                 else:
                     self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed), common,
                                           [self.contact_number])
@@ -470,13 +467,10 @@ class Simulation:
                                   self.sum_block)
         if wanted is None:
             return rebuilt
-        dissipative, bubble_sums = observable_kernels(dt, self.lanes, self.sum_block, self.fast_math, packed)
+        bubble_sums = observable_kernels(dt, self.lanes, self.sum_block, self.fast_math, packed)[1]
         with self._phase("observables"):
             if wanted.stress and not defer_dissipative:
-                self._diss_sums.zero_()
-                self._launch_partners(dissipative, common[:-1] + [self.shear_rate, self.nonaffine, dt(self.config.drag),
-                                                         self.n_per_system, self.slots], [self._diss_sums],
-                                      self.sum_block)
+                self._dissipative(points, self.offset, self.nonaffine, packed)
             if wanted.needs_bubble_pass:
                 self._sums.zero_()
                 if wanted.histogram:
@@ -495,18 +489,20 @@ class Simulation:
         self._launch(pack_kernel(self.dtype), [self.positions, self.radii], [points])
         return points
 
-    def _dissipative_at_start(self, packed):
-        """The dissipative stress of a Heun step's start, after the predictor
-        (positions, w0 and offset of time t), in a pass of its own."""
+    def _dissipative(self, positions, offset, nonaffine, packed, contacts_at=None):
+        """The dissipative stress at ``positions`` and ``offset`` with the
+        non-affine velocities ``nonaffine``, into the per-system sums; with
+        ``contacts_at`` = (positions, offset) also the contact numbers there,
+        in the same walk of the list (observables.dissipative_kernel)."""
         nl, dt = self.neighbour_list, self.dtype
-        dissipative = observable_kernels(dt, self.lanes, self.sum_block, self.fast_math, packed)[0]
+        kernel = dissipative_kernel(dt, self.lanes, self.sum_block, self.fast_math, packed, contacts_at is not None)
+        positions_next, offset_next = contacts_at or (positions, offset)
         self._diss_sums.zero_()
-        with self._phase("observables"):
-            self._launch_partners(dissipative, [nl.neighbours, nl.neighbour_count, nl.capacity,
-                                                self._points if packed else self.positions_start, self.radii,
-                                                self.box_length, self._offset_start, self.shear_rate,
-                                                self.nonaffine_start, dt(self.config.drag), self.n_per_system,
-                                                self.slots], [self._diss_sums], self.sum_block)
+        self._launch_partners(kernel, [nl.neighbours, nl.neighbour_count, nl.capacity, positions, positions_next,
+                                       self.radii, self.box_length, offset, offset_next, self.shear_rate, nonaffine,
+                                       dt(self.config.drag), self.n_per_system, self.slots],
+                              [self.contact_number, self._diss_sums], self.sum_block,
+                              name="dissipative_and_contacts" if contacts_at is not None else None)
 
     def _advance_box(self, time_step):
         _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset,
@@ -607,25 +603,28 @@ class Simulation:
         kernels give a bubble many lanes (they then read one row together)."""
         if self.config.list_layout != "auto":
             return self.config.list_layout
-        config = self.config
-        blocks_may_run = (config.system_blocks is not False and config.skin > 0.0
-                          and self.n_per_system <= SYSTEM_BLOCKS_MAX
-                          and (config.system_blocks is True or self.device.is_cpu
-                               or self.n_per_system <= BLOCK_THREADS_MAX))
-        return "columns" if self.lanes == 1 or blocks_may_run else "rows"
+        return "columns" if self.lanes == 1 or self._blocks_may_run() else "rows"
 
-    def _use_blocks(self, key) -> bool:
-        integrator, _, max_displacement, wanted = key
-        if not self.config.system_blocks or self.profiler is not None or self.neighbour_list.skin == 0.0:
+    def _blocks_may_run(self) -> bool:
+        """Whether system blocks may step these systems at all (the steps they
+        take are decided per call, ``_use_blocks``)."""
+        config = self.config
+        if not config.system_blocks or config.skin == 0.0:
             return False
-        if integrator != "heun" or max_displacement != 0.0 or (wanted is not None and wanted.needs_bubble_pass):
-            return False  # what blocks.py does not do
         if self.n_per_system > SYSTEM_BLOCKS_MAX:
             return False  # one block per system: a large system would leave the GPU idle
         # on a GPU a block's 256 threads take one bubble each up to 256
         # bubbles; beyond, they take turns, and one system of 1372 ran at
         # 152 us a step against 84 us on the per-step kernels (H100)
-        return self.config.system_blocks is True or self.device.is_cpu or self.n_per_system <= BLOCK_THREADS_MAX
+        return config.system_blocks is True or self.device.is_cpu or self.n_per_system <= BLOCK_THREADS_MAX
+
+    def _use_blocks(self, key) -> bool:
+        integrator, _, max_displacement, wanted = key
+        if not self._blocks_may_run() or self.profiler is not None:
+            return False
+        # what blocks.py does not do
+        return integrator == "heun" and max_displacement == 0.0 and not (wanted is not None
+                                                                        and wanted.needs_bubble_pass)
 
     def _block_run(self, n, key):
         """n Heun steps of every system as system blocks. Each launch runs
@@ -663,7 +662,7 @@ class Simulation:
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed,
-                                   self.block_lanes, self.block_rebuilds, self.config.block_sums)
+                                   self.block_lanes, self.config.block_rebuilds, self.config.block_sums)
         wp.launch_tiled(
             kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device, self.block_lanes),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
