@@ -330,6 +330,8 @@ class Simulation:
         if self.config.packed_gathers:
             self._points = wp.zeros(n, dtype=wp.types.vector(4, self.dtype), device=d)
             self._points_predicted = wp.zeros_like(self._points)
+            # the float32 gathers load a point in one 128-bit load (forces._LOAD_POINT)
+            assert all(a.ptr % 16 == 0 and a.is_contiguous for a in (self._points, self._points_predicted))
         self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
