@@ -39,6 +39,7 @@ import warp as wp
 
 from .box import box_funcs
 from .device import engine_kernel, mat33_type, vec3_type
+from .loads import load_func
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -175,6 +176,7 @@ def partner_funcs(every_partner=False):
     a lane visits, its m-th one, and its m-th to (m + 3)-th — lane l of ``lanes`` takes list entries l, l + lanes, …
     With ``every_partner`` the "list" is every other bubble of the system in
     ascending order (``capacity`` then passes N; the list arrays are not read)."""
+    load_entry = load_func(wp.int32, 2)
 
     @wp.func
     def partner_count(i: int, lane: int, lanes: int, neighbour_count: wp.array(dtype=wp.int32), capacity: int):
@@ -189,7 +191,7 @@ def partner_funcs(every_partner=False):
             if j >= i:
                 j += 1
             return j
-        return neighbours[i, lane + m * lanes]
+        return load_entry(neighbours, i, lane + m * lanes)
 
     @wp.func
     def four_partners(i: int, lane: int, lanes: int, m: int, neighbours: wp.array2d(dtype=wp.int32), capacity: int):
@@ -227,24 +229,33 @@ def gather_funcs(dtype, packed=False):
     """(point, gather, gather_four): ``gather(points, radii, j)`` gives (r_j, R_j)
     from a vec3 array of positions and an array of radii, or, with
     ``packed``, from one vec4 array of (x, y, z, R): one 16-byte load per
-    partner instead of four 4-byte ones (``radii`` is then not read)."""
+    partner instead of four 4-byte ones (``radii`` is then not read);
+    ``gather_position(points, j)`` gives r_j alone."""
     vec3 = vec3_type(dtype)
     point = wp.types.vector(4, dtype) if packed else vec3
 
-    if packed and dtype == wp.float32:
+    # loads without Warp's index arithmetic (loads.py); a float32 point in one 128-bit load
+    load_point = load_point_f32 if packed and dtype == wp.float32 else load_func(point)
+    load_radius = load_func(dtype)
+
+    if packed:
         @wp.func
         def gather(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j: int):
-            q = load_point_f32(points, j)
+            q = load_point(points, j)
             return vec3(q[0], q[1], q[2]), q[3]
-    elif packed:
+
         @wp.func
-        def gather(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j: int):
-            q = points[j]
-            return vec3(q[0], q[1], q[2]), q[3]
+        def gather_position(points: wp.array(dtype=point), j: int):
+            q = load_point(points, j)
+            return vec3(q[0], q[1], q[2])
     else:
         @wp.func
         def gather(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j: int):
-            return points[j], radii[j]
+            return load_point(points, j), load_radius(radii, j)
+
+        @wp.func
+        def gather_position(points: wp.array(dtype=point), j: int):
+            return load_point(points, j)
 
     @wp.func
     def gather_four(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j0: int, j1: int, j2: int, j3: int):
@@ -255,7 +266,7 @@ def gather_funcs(dtype, packed=False):
         q3, r3 = gather(points, radii, j3)
         return q0, r0, q1, r1, q2, r2, q3, r3
 
-    return SimpleNamespace(point=point, gather=gather, gather_four=gather_four)
+    return SimpleNamespace(point=point, gather=gather, gather_four=gather_four, gather_position=gather_position)
 
 
 @functools.cache
@@ -301,6 +312,7 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
     gathers = gather_funcs(dtype, packed)
     point, gather, gather_four = gathers.point, gathers.gather, gathers.gather_four
     touching = touching_func(dtype)
+    load_count = load_func(wp.int32)
 
     # Each loop takes its partners four at a time: the four index loads, then
     # the four gathers of their positions and radii, are issued together, so a
@@ -358,7 +370,7 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
     def partner_contacts(j: int, contact_number: wp.array(dtype=wp.int32)):
         if wp.static(count_here):
             return int(0)
-        return contact_number[j]
+        return load_count(contact_number, j)
 
     @wp.func
     def bubble_forces(

@@ -32,6 +32,7 @@ import warp as wp
 from .box import box_funcs
 from .device import engine_kernel, mat33_type, vec3_type
 from .forces import gather_funcs, lane_funcs, padded_bubble, partner_funcs, sum_funcs, touching_func
+from .loads import load_func
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -74,6 +75,8 @@ def dissipative_funcs(dtype, packed=False):
     partner_count, partner, four_partners = partner_funcs()
     gathers = gather_funcs(dtype, packed)
     point, gather, gather_four = gathers.point, gathers.gather, gathers.gather_four
+    gather_position = gathers.gather_position
+    load_velocity = load_func(vec3)
 
     @wp.func
     def add_dissipative(p: vec3, radius_i: dtype, w_i: vec3, q: vec3, radius_j: dtype, w_j: vec3, L: dtype,
@@ -102,7 +105,8 @@ def dissipative_funcs(dtype, packed=False):
         while m + 4 <= count:
             j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
             q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-            u0, u1, u2, u3 = nonaffine[j0], nonaffine[j1], nonaffine[j2], nonaffine[j3]
+            u0, u1 = load_velocity(nonaffine, j0), load_velocity(nonaffine, j1)
+            u2, u3 = load_velocity(nonaffine, j2), load_velocity(nonaffine, j3)
             stress = add_dissipative(p, radius_i, w_i, q0, r0, u0, L, off, rate, drag, stress)
             stress = add_dissipative(p, radius_i, w_i, q1, r1, u1, L, off, rate, drag, stress)
             stress = add_dissipative(p, radius_i, w_i, q2, r2, u2, L, off, rate, drag, stress)
@@ -111,7 +115,8 @@ def dissipative_funcs(dtype, packed=False):
         while m < count:
             j = partner(i, lane, lanes, m, neighbours, capacity)
             q, radius_j = gather(positions, radii, j)
-            stress = add_dissipative(p, radius_i, w_i, q, radius_j, nonaffine[j], L, off, rate, drag, stress)
+            stress = add_dissipative(p, radius_i, w_i, q, radius_j, load_velocity(nonaffine, j), L, off, rate, drag,
+                                     stress)
             m += 1
         return stress
 
@@ -138,8 +143,10 @@ def dissipative_funcs(dtype, packed=False):
         while m + 4 <= count:
             j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
             q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-            s0, _, s1, _, s2, _, s3, _ = gather_four(positions_next, radii, j0, j1, j2, j3)
-            u0, u1, u2, u3 = nonaffine[j0], nonaffine[j1], nonaffine[j2], nonaffine[j3]
+            s0, s1 = gather_position(positions_next, j0), gather_position(positions_next, j1)
+            s2, s3 = gather_position(positions_next, j2), gather_position(positions_next, j3)
+            u0, u1 = load_velocity(nonaffine, j0), load_velocity(nonaffine, j1)
+            u2, u3 = load_velocity(nonaffine, j2), load_velocity(nonaffine, j3)
             stress = add_dissipative(p, radius_i, w_i, q0, r0, u0, L, off, rate, drag, stress)
             stress = add_dissipative(p, radius_i, w_i, q1, r1, u1, L, off, rate, drag, stress)
             stress = add_dissipative(p, radius_i, w_i, q2, r2, u2, L, off, rate, drag, stress)
@@ -150,8 +157,9 @@ def dissipative_funcs(dtype, packed=False):
         while m < count:
             j = partner(i, lane, lanes, m, neighbours, capacity)
             q, radius_j = gather(positions, radii, j)
-            q_next, _ = gather(positions_next, radii, j)
-            stress = add_dissipative(p, radius_i, w_i, q, radius_j, nonaffine[j], L, off, rate, drag, stress)
+            q_next = gather_position(positions_next, j)
+            stress = add_dissipative(p, radius_i, w_i, q, radius_j, load_velocity(nonaffine, j), L, off, rate, drag,
+                                     stress)
             n += touching(p_next, radius_i, q_next, radius_j, L, off_next)
             m += 1
         return stress, n
