@@ -213,7 +213,7 @@ _LOAD_POINT = """
     const float4 q = reinterpret_cast<const float4*>(points.data)[j];
     return wp::vec4f(q.x, q.y, q.z, q.w);
 #else
-    return points.data[j];
+    return wp::index(points, j);
 #endif
 """
 

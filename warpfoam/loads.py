@@ -8,7 +8,7 @@ list entry to the partner's data. The walks' indices are never negative, so
 ``load_func(dtype)(a, i)`` reads ``a[i]`` with one widening multiply-add
 (``load_func(dtype, 2)(a, i, j)`` reads ``a[i, j]``, for any strides, so a
 list stored by rows or by columns alike). The value is the same, so results
-are the same to the last bit. Bounds are still asserted in Warp's debug
+are the same to the last bit. On the CPU they are Warp's own indexing. Bounds are still asserted in Warp's debug
 mode (``wp.config.mode = "debug"``), where ``assert`` is compiled in.
 """
 
@@ -17,32 +17,32 @@ import warp as wp
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
 
-# the byte offset i * stride as one 32 x 32 -> 64-bit multiply (mul.wide.s32) on CUDA
-_OFFSET = """
+# CUDA: the byte offset i * stride as one 32 x 32 -> 64-bit multiply
+# (mul.wide.s32). The CPU keeps Warp's own indexing: there the raw load was
+# slower (1372 bubbles, 1.06-1.13x in two pairs of runs), and the wrap costs
+# a CPU next to nothing.
+_LOAD_1D = """
 #if defined(__CUDA_ARCH__)
-    long long OUT;
-    asm("mul.wide.s32 %0, %1, %2;" : "=l"(OUT) : "r"(INDEX), "r"(STRIDE));
+    assert(i >= 0 && i < a.shape[0]);
+    long long o;
+    asm("mul.wide.s32 %0, %1, %2;" : "=l"(o) : "r"(i), "r"(a.strides[0]));
+    return *reinterpret_cast<const TYPE*>(reinterpret_cast<const char*>(a.data) + o);
 #else
-    const long long OUT = (long long)INDEX * STRIDE;
+    return wp::index(a, i);
 #endif
 """
 
-
-def _offset(out, index, stride):
-    return _OFFSET.replace("OUT", out).replace("INDEX", index).replace("STRIDE", stride)
-
-
-_LOAD_1D = ("""
-    assert(i >= 0 && i < a.shape[0]);
-""" + _offset("o", "i", "a.strides[0]") + """
-    return *reinterpret_cast<const TYPE*>(reinterpret_cast<const char*>(a.data) + o);
-""")
-
-_LOAD_2D = ("""
+_LOAD_2D = """
+#if defined(__CUDA_ARCH__)
     assert(i >= 0 && i < a.shape[0] && j >= 0 && j < a.shape[1]);
-""" + _offset("oi", "i", "a.strides[0]") + _offset("oj", "j", "a.strides[1]") + """
+    long long oi, oj;
+    asm("mul.wide.s32 %0, %1, %2;" : "=l"(oi) : "r"(i), "r"(a.strides[0]));
+    asm("mul.wide.s32 %0, %1, %2;" : "=l"(oj) : "r"(j), "r"(a.strides[1]));
     return *reinterpret_cast<const TYPE*>(reinterpret_cast<const char*>(a.data) + oi + oj);
-""")
+#else
+    return wp::index(a, i, j);
+#endif
+"""
 
 
 # (the decorator is written out each time: Warp recognises a native
