@@ -24,22 +24,26 @@ def main():
     parser.add_argument("--n", type=int, default=256)
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--block-lanes", type=int, default=1, choices=(1, 2, 4))
-    parser.add_argument("--packed-gathers", action="store_true")
-    parser.add_argument("--block-sums", action="store_true")
-    parser.add_argument("--block-rebuilds", action="store_true")
+    # each on or off, or the engine's default where neither is given
+    for name in ("packed-gathers", "block-sums", "block-rebuilds"):
+        parser.add_argument(f"--{name}", action="store_true")
+        parser.add_argument(f"--no-{name}", action="store_true")
     args = parser.parse_args()
-    benchmark.VARIANT["block_sums"] = args.block_sums
-    benchmark.VARIANT["block_rebuilds"] = args.block_rebuilds
+    for name in ("block_sums", "block_rebuilds", "packed_gathers"):
+        if getattr(args, name):
+            benchmark.VARIANT[name] = True
+        elif getattr(args, "no_" + name):
+            benchmark.VARIANT[name] = False
     benchmark.VARIANT["block_lanes"] = args.block_lanes
-    benchmark.VARIANT["packed_gathers"] = args.packed_gathers
     cuda = ctypes.CDLL("libcuda.so.1")
     for blocks in (True, False):
         benchmark.VARIANT["system_blocks"] = blocks
         sim, wanted = benchmark._prepared(args.n, args.batch, args.device, relax_steps=50, warmup=20)
-        packed = sim.config.packed_gathers
+        packed = sim.packed_steps
         kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed),
                                    sim.lanes),
                    "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), sim.lanes)}
+        packed = sim.packed_blocks
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,
                                                                 sim.block_lanes, sim.config.block_rebuilds,

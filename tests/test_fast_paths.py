@@ -614,3 +614,20 @@ def test_fast_math_is_single_precision_on_gpus_only(device):
     error_ieee, error_fast = np.abs(f_ieee - f64).max() / scale, np.abs(f_fast - f64).max() / scale
     assert error_ieee < 1e-3 and error_fast < 2 * error_ieee, (error_ieee, error_fast)
     assert np.abs(r_fast - r64).max() < 1e-3 and np.abs(r_ieee - r64).max() < 1e-3
+
+
+def test_packed_gathers_auto_packs_for_system_blocks_on_gpus_only(device):
+    spec = wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=3)
+    auto = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device))
+    assert (auto.packed_blocks, auto.packed_steps) == (device != "cpu", False)
+    on = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, packed_gathers=True))
+    off = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, packed_gathers=False))
+    assert (on.packed_blocks, on.packed_steps, off.packed_blocks, off.packed_steps) == (True, True, False, False)
+    assert off._points is None and on._points.shape == (108,)
+    # the same trajectory whichever walks gather packed points
+    for sim in (on, off):
+        sim.relax(50, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate(0.5)
+        sim.step(40)
+    np.testing.assert_allclose(on.positions_host(), off.positions_host(), rtol=0,
+                               atol=0.0 if device == "cpu" else 1e-5)

@@ -61,7 +61,7 @@ def test_other_bad_config():
         wf.EngineConfig(graph=0)
     with pytest.raises(ValueError, match="fast_math must be 'auto', True or False, got 1"):
         wf.EngineConfig(fast_math=1)
-    with pytest.raises(ValueError, match="packed_gathers must be True or False, got 'yes'"):
+    with pytest.raises(ValueError, match="packed_gathers must be 'auto', True or False, got 'yes'"):
         wf.EngineConfig(packed_gathers="yes")
     with pytest.raises(ValueError, match="block_sums must be True or False, got 1"):
         wf.EngineConfig(block_sums=1)

@@ -160,7 +160,8 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
     return {
         "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
         "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "block_lanes": sim.block_lanes,
-        "packed_gathers": sim.config.packed_gathers, "fused_walks": sim.config.fused_walks,
+        "packed_gathers": sim.config.packed_gathers, "packed_blocks": sim.packed_blocks,
+        "packed_steps": sim.packed_steps, "fused_walks": sim.config.fused_walks,
         "block_rebuilds": sim.config.block_rebuilds, "block_sums": sim.config.block_sums,
         "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
@@ -288,7 +289,8 @@ def main(argv=None):
     parser.add_argument("--lanes", type=int, default=None, help="threads per bubble in the neighbour loops")
     parser.add_argument("--no-blocks", action="store_true", help="no system blocks (one launch per kernel per step)")
     parser.add_argument("--blocks", action="store_true", help="system blocks wherever they apply (also on GPUs)")
-    parser.add_argument("--block-sums", action="store_true", help="per-system sums added over warps before the atomics (system blocks; per-step kernels on GPUs)")
+    parser.add_argument("--block-sums", action="store_true", help="per-system sums added over warps before the atomics (system blocks; per-step kernels on GPUs; the default)")
+    parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
     parser.add_argument("--sort", type=int, default=None,
                         help="steps between sorts of the bubbles by cell (0: never; default: the engine's auto)")
     parser.add_argument("--list-build", choices=("auto", "grid", "all-pairs"), default=None,
@@ -296,11 +298,14 @@ def main(argv=None):
     parser.add_argument("--list-layout", choices=("rows", "columns"), default=None,
                         help="how the Verlet list is stored (default: the engine's)")
     parser.add_argument("--packed-gathers", action="store_true",
-                        help="system blocks gather (x, y, z, R) in one load per partner")
+                        help="every walk gathers (x, y, z, R) in one load per partner (default: system blocks on GPUs)")
+    parser.add_argument("--no-packed-gathers", action="store_true", help="no walk gathers packed points")
     parser.add_argument("--no-fused-walks", action="store_true",
                         help="per-step Heun walks the list apart for the dissipative stress")
     parser.add_argument("--block-rebuilds", action="store_true",
-                        help="system blocks rebuild an expired list themselves")
+                        help="system blocks rebuild an expired list themselves (the default)")
+    parser.add_argument("--no-block-rebuilds", action="store_true",
+                        help="system blocks stop where a list expires, for the host to rebuild it")
     parser.add_argument("--block-lanes", type=int, default=None, choices=(1, 2, 4),
                         help="threads per bubble in system blocks (default: the engine's auto)")
     parser.add_argument("--block-registers", type=int, default=None,
@@ -318,7 +323,9 @@ def main(argv=None):
                                  ("list_build", "list_build", None), ("list_layout", "list_layout", None),
                                  ("packed_gathers", "packed_gathers", True), ("block_lanes", "block_lanes", None),
                                  ("no_fused_walks", "fused_walks", False),
-                                 ("block_rebuilds", "block_rebuilds", True)):
+                                 ("block_rebuilds", "block_rebuilds", True),
+                                 ("no_block_sums", "block_sums", False), ("no_block_rebuilds", "block_rebuilds", False),
+                                 ("no_packed_gathers", "packed_gathers", False)):
         given = getattr(args, flag)
         if fixed is None and given is not None:
             VARIANT[setting] = given

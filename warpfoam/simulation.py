@@ -104,16 +104,17 @@ class EngineConfig:
             the all-pairs build with one thread a bubble: the same list) and
             goes on, instead of stopping for the host to rebuild every list;
             a block then stops only where a list outgrows its capacity. True
-            or False (the default until measured on a GPU; meant for small
-            systems on a GPU, whose lists are built all-pairs anyway).
+            or False; True by default (on an H100, with block_sums, 256 x 1
+            went from 27.6 to 22.9 us a step; docs/PERFORMANCE.md).
         block_sums: add the per-system sums (stress, energy) over each warp
             with float64 shuffles before the atomics, one atomic per warp and
             entry: in system blocks (blocks of at least a warp) and in the
             per-step kernels with one lane a bubble on a GPU, for systems of
-            at least 32 bubbles (forces.py). True or False (the default
-            until measured on a GPU: the earlier form, block reductions
-            through shared memory, was 16 % slower at N = 702464 on an
-            H100). One-thread CPU blocks always add each bubble's own.
+            at least 32 bubbles (forces.py). True (the default) or False.
+            On an H100 N = 702464 went from 850 to 790 us a step with them
+            (the earlier form, block reductions through shared memory, was
+            16 % slower there). One-thread CPU blocks always add each
+            bubble's own.
         partner_lanes: threads that share one bubble's neighbour loop
             (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
             from 1 to 64.
@@ -141,10 +142,13 @@ class EngineConfig:
         packed_gathers: the neighbour walks gather (x, y, z, R) of each
             partner from one 16-byte point kept beside the positions (packed
             before each evaluation of the per-step kernels; system blocks
-            write them where they write positions), one load per partner
-            instead of four (True or False, the default). Same results. On an
-            H100 it was slower everywhere (system blocks 1.03-1.07x, N =
-            702464 1.11x; docs/PERFORMANCE.md), as on the CPU.
+            write them where they write positions), in one 128-bit load on a
+            GPU in float32 instead of four. True, False, or "auto" (the
+            default: system blocks on a GPU only). Same results. On an H100
+            system blocks ran 1.05x (256 x 1) and 1.03x (256 x 512) faster
+            with them, the per-step kernels at N = 702464 1.05x slower (the
+            two pack launches a step; docs/PERFORMANCE.md); on the CPU they
+            were slower.
         fused_walks: per-step Heun with the stress wanted takes the
             dissipative stress at t in the same walk of the list as the
             contacts at the predicted point (True, the default; system blocks
@@ -172,12 +176,12 @@ class EngineConfig:
     partner_lanes: int | str = "auto"
     system_blocks: bool | str = "auto"
     block_lanes: int | str = "auto"
-    block_rebuilds: bool = False
-    block_sums: bool = False
+    block_rebuilds: bool = True
+    block_sums: bool = True
     sort_interval: int | str = "auto"
     list_build: str = "auto"
     list_layout: str = "auto"
-    packed_gathers: bool = False
+    packed_gathers: bool | str = "auto"
     fused_walks: bool = True
     fast_math: bool | str = "auto"
 
@@ -193,11 +197,11 @@ class EngineConfig:
             raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
         resolve_precision(self.precision)
         # isinstance, not `in (True, False)`: 1 == True would pass for a boolean
-        for name in ("graph", "system_blocks", "fast_math"):
+        for name in ("graph", "system_blocks", "fast_math", "packed_gathers"):
             value = getattr(self, name)
             if not (isinstance(value, bool) or value == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {value!r}")
-        for name in ("block_sums", "packed_gathers", "fused_walks", "block_rebuilds"):
+        for name in ("block_sums", "fused_walks", "block_rebuilds"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
@@ -269,6 +273,12 @@ class Simulation:
         self.fast_math = fast_math_for(self.config.fast_math, self.device, self.dtype)
         self.block_lanes = system_block_lanes(self.device, self.config.block_lanes)
         self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system) if self.config.block_sums else 0
+        # packed gathers: "auto" gives them to system blocks on a GPU, which
+        # keep the points themselves; the per-step kernels would pack them
+        # before every evaluation, and at N = 702464 that lost
+        packed = self.config.packed_gathers
+        self.packed_steps = packed is True
+        self.packed_blocks = packed is True or (packed == "auto" and not self.device.is_cpu)
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
             raise ValueError(f"box_length must be finite and > 0, got {box_length}")
@@ -327,7 +337,7 @@ class Simulation:
         # (x, y, z, R) of every bubble, for packed gathers (allocated here, not
         # where a graph may be being captured)
         self._points = self._points_predicted = None
-        if self.config.packed_gathers:
+        if self.packed_steps or self.packed_blocks:
             self._points = wp.zeros(n, dtype=wp.types.vector(4, self.dtype), device=d)
             self._points_predicted = wp.zeros_like(self._points)
             # the float32 gathers load a point in one 128-bit load (forces._LOAD_POINT)
@@ -434,7 +444,7 @@ class Simulation:
         (``dissipative_start``) in the same walk of the list as its contacts,
         or apart, with the old list, where the list is rebuilt here."""
         nl, dt = self.neighbour_list, self.dtype
-        packed = self.config.packed_gathers
+        packed = self.packed_steps
         expired = None
         if dissipative_start and not self._capturing:
             expired = nl.skin == 0.0 or bool(nl.rebuild.numpy()[0])
@@ -655,7 +665,7 @@ class Simulation:
         nl, dt = self.neighbour_list, self.dtype
         if self._positions_predicted is None:
             self._positions_predicted = wp.zeros_like(self.positions)
-        packed = self.config.packed_gathers
+        packed = self.packed_blocks
         points, points_predicted = self.positions, self._positions_predicted
         if packed:
             points = self._pack_points()
