@@ -46,7 +46,7 @@ def main():
         packed = sim.packed_blocks
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,
-                                                                sim.block_lanes, sim.config.block_rebuilds,
+                                                                sim.block_lanes, sim.block_rebuilds,
                                                                 sim.config.block_sums),
                                               block_threads(sim.n_per_system, sim.device, sim.block_lanes))}
         if sim.neighbour_list.method == "all-pairs":

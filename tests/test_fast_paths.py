@@ -336,10 +336,10 @@ for law in ("approximate", "harmonic"):
     for engine, (b, ob) in zip(engines[1:], runs[1:]):
         assert b.launch_counts["heun_system_blocks"] > 0
         assert b.block_lanes == engine.get("block_lanes", 1), b.block_lanes
-        if b.config.block_rebuilds:  # the lists expired and were rebuilt inside one launch
+        if b.block_rebuilds:  # the lists expired and were rebuilt inside one launch
             assert b.launch_counts["heun_system_blocks"] == 1 and b.timed_builds > 2, (
                 b.launch_counts, b.timed_builds)
-        out[f"blocks {{law}} lanes {{b.block_lanes}} rebuilds {{b.config.block_rebuilds}} warp sums {{b.config.block_sums}}"] = dict(
+        out[f"blocks {{law}} lanes {{b.block_lanes}} rebuilds {{b.block_rebuilds}} warp sums {{b.config.block_sums}}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0,
             mean_contacts=0.0, **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300)))
@@ -364,7 +364,7 @@ for law in ("approximate", "harmonic"):
     assert np.abs(a.forces()).max() < 50, np.abs(a.forces()).max()
     for b, ob in runs[1:]:
         assert b.every_partner_steps.numpy()[0] > 5, b.every_partner_steps.numpy()
-        out[f"uncovered steps {{law}} lanes {{b.block_lanes}} rebuilds {{b.config.block_rebuilds}}"] = dict(
+        out[f"uncovered steps {{law}} lanes {{b.block_lanes}} rebuilds {{b.block_rebuilds}}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
             strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()),
@@ -616,10 +616,14 @@ def test_fast_math_is_single_precision_on_gpus_only(device):
     assert np.abs(r_fast - r64).max() < 1e-3 and np.abs(r_ieee - r64).max() < 1e-3
 
 
-def test_packed_gathers_auto_packs_for_system_blocks_on_gpus_only(device):
+def test_auto_packs_points_and_rebuilds_in_blocks_on_gpus_only(device):
     spec = wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=3)
     auto = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device))
     assert (auto.packed_blocks, auto.packed_steps) == (device != "cpu", False)
+    assert auto.block_rebuilds == (device != "cpu")
+    for setting in (True, False):
+        assert wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, block_rebuilds=setting)).block_rebuilds \
+            is setting
     on = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, packed_gathers=True))
     off = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, packed_gathers=False))
     assert (on.packed_blocks, on.packed_steps, off.packed_blocks, off.packed_steps) == (True, True, False, False)

@@ -65,7 +65,7 @@ def test_other_bad_config():
         wf.EngineConfig(packed_gathers="yes")
     with pytest.raises(ValueError, match="block_sums must be True or False, got 1"):
         wf.EngineConfig(block_sums=1)
-    with pytest.raises(ValueError, match="block_rebuilds must be True or False, got 1"):
+    with pytest.raises(ValueError, match="block_rebuilds must be 'auto', True or False, got 1"):
         wf.EngineConfig(block_rebuilds=1)
     with pytest.raises(ValueError, match="partner_lanes must be 'auto' or a power of two"):
         wf.EngineConfig(partner_lanes=4.0)

@@ -162,7 +162,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "block_lanes": sim.block_lanes,
         "packed_gathers": sim.config.packed_gathers, "packed_blocks": sim.packed_blocks,
         "packed_steps": sim.packed_steps, "fused_walks": sim.config.fused_walks,
-        "block_rebuilds": sim.config.block_rebuilds, "block_sums": sim.config.block_sums,
+        "block_rebuilds": sim.block_rebuilds, "block_sums": sim.config.block_sums,
         "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,

@@ -104,8 +104,11 @@ class EngineConfig:
             the all-pairs build with one thread a bubble: the same list) and
             goes on, instead of stopping for the host to rebuild every list;
             a block then stops only where a list outgrows its capacity. True
-            or False; True by default (on an H100, with block_sums, 256 x 1
-            went from 27.6 to 22.9 us a step; docs/PERFORMANCE.md).
+            or False, or "auto" (the default: on a GPU, where with
+            block_sums one system of 256 went from 27.6 to 22.9 us a step
+            on an H100; off on the CPU, whose one thread would test every
+            pair of a system of up to 2048 bubbles where the host's grid
+            build is cheaper; docs/PERFORMANCE.md).
         block_sums: add the per-system sums (stress, energy) over each warp
             with float64 shuffles before the atomics, one atomic per warp and
             entry: in system blocks (blocks of at least a warp) and in the
@@ -176,7 +179,7 @@ class EngineConfig:
     partner_lanes: int | str = "auto"
     system_blocks: bool | str = "auto"
     block_lanes: int | str = "auto"
-    block_rebuilds: bool = True
+    block_rebuilds: bool | str = "auto"
     block_sums: bool = True
     sort_interval: int | str = "auto"
     list_build: str = "auto"
@@ -197,11 +200,11 @@ class EngineConfig:
             raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
         resolve_precision(self.precision)
         # isinstance, not `in (True, False)`: 1 == True would pass for a boolean
-        for name in ("graph", "system_blocks", "fast_math", "packed_gathers"):
+        for name in ("graph", "system_blocks", "fast_math", "packed_gathers", "block_rebuilds"):
             value = getattr(self, name)
             if not (isinstance(value, bool) or value == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {value!r}")
-        for name in ("block_sums", "fused_walks", "block_rebuilds"):
+        for name in ("block_sums", "fused_walks"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
@@ -279,6 +282,8 @@ class Simulation:
         packed = self.config.packed_gathers
         self.packed_steps = packed is True
         self.packed_blocks = packed is True or (packed == "auto" and not self.device.is_cpu)
+        rebuilds = self.config.block_rebuilds
+        self.block_rebuilds = rebuilds is True or (rebuilds == "auto" and not self.device.is_cpu)
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
             raise ValueError(f"box_length must be finite and > 0, got {box_length}")
@@ -674,7 +679,7 @@ class Simulation:
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed,
-                                   self.block_lanes, self.config.block_rebuilds, self.config.block_sums)
+                                   self.block_lanes, self.block_rebuilds, self.config.block_sums)
         wp.launch_tiled(
             kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device, self.block_lanes),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
