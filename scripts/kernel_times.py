@@ -41,10 +41,11 @@ def main():
     parser.add_argument("--sizes", nargs="+", type=int, default=[256, 87808])
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--steps", type=int, default=50)
-    parser.add_argument("--block-sums", action="store_true", help="warp sums before the atomics (block_sums)")
+    parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
     args = parser.parse_args()
     benchmark.VARIANT["graph"] = False
-    benchmark.VARIANT["block_sums"] = args.block_sums
+    if args.no_block_sums:
+        benchmark.VARIANT["block_sums"] = False
     for n in args.sizes:
         sim, wanted = benchmark._prepared(n, args.batch, args.device, relax_steps=3000)
         builds = sim.neighbour_list.builds

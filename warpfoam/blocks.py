@@ -16,12 +16,15 @@ the same trajectory bit for bit on the CPU (where a block is one thread that
 loops over its system's bubbles) and to round-off on a GPU. A batch of B
 systems is B blocks of one launch.
 
-The Verlet list is never rebuilt inside a launch. Each system runs its own
-count of steps (``steps_left``) and stops by itself where its list expires,
-in the state of its last sound step, and writes back how many steps it has
-left: systems of a batch progress independently, and nothing is ever undone.
-The caller rebuilds the list and launches again until no system has steps
-left (simulation.py).
+Each system runs its own count of steps (``steps_left``). With
+``rebuilds`` (``EngineConfig.block_rebuilds``, on GPUs by default) a block
+rebuilds its system's list where it expires, all-pairs (the same list as the
+host's), and goes on; it stops only where a list outgrows its capacity.
+Without, a system stops by itself where its list expires, in the state of
+its last sound step. Either way it writes back how many steps it has left:
+systems of a batch progress independently, and nothing is ever undone. The
+caller rebuilds (or grows) the list and launches again until no system has
+steps left (simulation.py).
 
 A list expires at the end of a step (the next step needs a new one) or at a
 step's predicted point. The latter stops a system before that step, except

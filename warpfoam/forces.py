@@ -210,6 +210,7 @@ def partner_funcs(every_partner=False):
 # __ldg: system blocks write the points they read within one launch.
 _LOAD_POINT = """
 #if defined(__CUDA_ARCH__)
+    assert(j >= 0 && j < points.shape[0] && points.strides[0] == 16);
     const float4 q = reinterpret_cast<const float4*>(points.data)[j];
     return wp::vec4f(q.x, q.y, q.z, q.w);
 #else

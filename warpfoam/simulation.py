@@ -106,9 +106,10 @@ class EngineConfig:
             a block then stops only where a list outgrows its capacity. True
             or False, or "auto" (the default: on a GPU, where with
             block_sums one system of 256 went from 27.6 to 22.9 us a step
-            on an H100; off on the CPU, whose one thread would test every
-            pair of a system of up to 2048 bubbles where the host's grid
-            build is cheaper; docs/PERFORMANCE.md).
+            on an H100, docs/PERFORMANCE.md; off on the CPU, where a
+            block's one thread would test every pair of a system of up to
+            2048 bubbles, O(N^2) against the host's O(N) grid build; not
+            measured there).
         block_sums: add the per-system sums (stress, energy) over each warp
             with float64 shuffles before the atomics, one atomic per warp and
             entry: in system blocks (blocks of at least a warp) and in the
@@ -148,7 +149,7 @@ class EngineConfig:
             write them where they write positions), in one 128-bit load on a
             GPU in float32 instead of four. True, False, or "auto" (the
             default: system blocks on a GPU only). Same results. On an H100
-            system blocks ran 1.05x (256 x 1) and 1.03x (256 x 512) faster
+            system blocks ran 1.05x (256 x 1) and 1.02-1.03x (256 x 512) faster
             with them, the per-step kernels at N = 702464 1.05x slower (the
             two pack launches a step; docs/PERFORMANCE.md); on the CPU they
             were slower.
@@ -281,7 +282,7 @@ class Simulation:
         # before every evaluation, and at N = 702464 that lost
         packed = self.config.packed_gathers
         self.packed_steps = packed is True
-        self.packed_blocks = packed is True or (packed == "auto" and not self.device.is_cpu)
+        self.packed_blocks = packed is True or (packed == "auto" and not self.device.is_cpu and self._blocks_may_run())
         rebuilds = self.config.block_rebuilds
         self.block_rebuilds = rebuilds is True or (rebuilds == "auto" and not self.device.is_cpu)
         box_length = self._per_system("box_length", box_length)
