@@ -24,7 +24,7 @@ bench() {  # name, limit, extra flags
   tar czf "$OUT/round.tgz" -C "$WORK" .  # what is done so far survives a timeout
 }
 # RUNS: "name:flags;name:flags", each timed at SIZES and BATCHES
-RUNS=${RUNS:-"default:;no_sums:--no-block-sums;no_rebuilds:--no-block-rebuilds;no_packed:--no-packed-gathers;packed_steps:--packed-gathers"}
+RUNS=${RUNS:-"default:;graph:--graph;no_sums:--no-block-sums;no_rebuilds:--no-block-rebuilds;no_packed:--no-packed-gathers;packed_steps:--packed-gathers"}
 IFS=';' read -ra runs <<< "$RUNS"
 for run in "${runs[@]}"; do
   bench "${run%%:*}" ${RUN_LIMIT:-120} --sizes $SIZES --batches $BATCHES ${run#*:}

@@ -286,6 +286,8 @@ def main(argv=None):
     parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy/SciPy reference")
     parser.add_argument("--skin", type=float, default=None, help="Verlet skin (0: rebuild every evaluation)")
     parser.add_argument("--no-graph", action="store_true", help="launch every kernel from Python")
+    parser.add_argument("--graph", action="store_true",
+                        help="replay steps from graphs in chunks at every size (default: up to 20 000 bubbles)")
     parser.add_argument("--lanes", type=int, default=None, help="threads per bubble in the neighbour loops")
     parser.add_argument("--no-blocks", action="store_true", help="no system blocks (one launch per kernel per step)")
     parser.add_argument("--blocks", action="store_true", help="system blocks wherever they apply (also on GPUs)")
@@ -316,7 +318,7 @@ def main(argv=None):
                         help="store the bubbles in a random order at the start (a well-mixed run)")
     args = parser.parse_args(argv)
     # flag -> engine setting: the flag's value, or a fixed one for a switch
-    for flag, setting, fixed in (("skin", "skin", None), ("no_graph", "graph", False),
+    for flag, setting, fixed in (("skin", "skin", None), ("no_graph", "graph", False), ("graph", "graph", True),
                                  ("lanes", "partner_lanes", None), ("no_blocks", "system_blocks", False),
                                  ("blocks", "system_blocks", True), ("block_sums", "block_sums", True),
                                  ("sort", "sort_interval", None), ("no_fast_math", "fast_math", False),
