@@ -180,6 +180,35 @@ def test_newton_third_law_polydisperse(law):
     assert out["stress_dissipative"].shape == (3, 3)
 
 
+@pytest.mark.parametrize("law", LAWS)
+@pytest.mark.parametrize("seed", [11, 12])
+def test_dissipative_stress_is_a_sum_of_per_bubble_terms(law, seed):
+    # sum_pairs d_ij (x) (v_j' - v_i) = -sum_k D_k (x) w_k - (rate/2) sum_k T_k (x) x_hat,
+    # with D_k = sum_{j in c(k)} d_kj and T_k = sum_{j in c(k)} d_kj (d_kj)_y: what a
+    # bubble's own force walk can sum, without its partners' velocities
+    rng = np.random.default_rng(seed)
+    r, R, L = fcc_config(3, 0.9, 0.2, seed=seed, jitter=0.1)
+    rate = 0.5
+    out = ref.evaluate(r, R, L, rng.uniform(0.0, L), rate, law)
+    pairs, d = out["pairs"], out["d"]
+    assert pairs.shape[0] > 100
+    i, j = pairs[:, 0], pairs[:, 1]
+    D = np.zeros((len(R), 3))
+    np.add.at(D, i, d)
+    np.add.at(D, j, -d)  # d_ji = -d_ij
+    T = np.zeros((len(R), 3))
+    np.add.at(T, i, d * d[:, 1:2])
+    np.add.at(T, j, d * d[:, 1:2])
+    w = out["velocity"].copy()
+    w[:, 0] -= rate * r[:, 1]  # the non-affine part
+    per_bubble = -np.einsum("ka,kb->ab", D, w)
+    per_bubble[:, 0] -= 0.5 * rate * T.sum(axis=0)
+    per_bubble *= ref.B_DRAG / L**3
+    scale = np.abs(out["stress_dissipative"]).max()
+    assert scale > 0
+    np.testing.assert_allclose(per_bubble, out["stress_dissipative"], rtol=0, atol=1e-12 * scale)
+
+
 def test_representation_invariance_under_LE_lattice_shifts():
     """Moving bubbles by LE lattice vectors (unwrapped representation) leaves
     n, F, both stresses and energy unchanged; v changes by +shear*L*ky x_hat.
