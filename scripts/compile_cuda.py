@@ -18,7 +18,7 @@ from warpfoam.dynamics import dynamics_kernels
 from warpfoam.forces import PARTNER_LANES, SUM_BLOCK, count_kernel, force_kernel
 from warpfoam.laws import contact_law
 from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, neighbour_kernels
-from warpfoam.observables import dissipative_kernel, observable_kernels
+from warpfoam.observables import bubble_sums_kernel, dissipative_kernel
 from warpfoam.ordering import _kernels as ordering_kernels
 
 #: module -> block sizes it is launched with (256 is Warp's default)
@@ -40,7 +40,7 @@ def build_all_variants():
             for lanes, sum_block in ((1, 0), (1, SUM_BLOCK), (PARTNER_LANES, 0)):
                 force_kernel(dtype, law, lanes, sum_block)
                 count_kernel(dtype, law, lanes)
-                observable_kernels(dtype, lanes, sum_block)
+                dissipative_kernel(dtype, lanes, sum_block)
                 dissipative_kernel(dtype, lanes, sum_block, False, False, True)  # with the contacts
                 for packed in (False, True):
                     force_kernel(dtype, law, lanes, sum_block, False, packed)
@@ -55,6 +55,7 @@ def build_all_variants():
         all_pairs_kernel(dtype, ALL_PAIRS_LANES)
         all_pairs_kernel(dtype, 1)
         _advance_kernel(dtype)
+        bubble_sums_kernel(dtype)
         pack_kernel(dtype)
         ordering_kernels(dtype)
 
@@ -70,7 +71,7 @@ def fast_variants():
             (count_kernel(wp.float32, law, 1, True, True), (256,)),
             (dissipative_kernel(wp.float32, 1, 0, True, True, True), (256,)),
             (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),
-            (observable_kernels(wp.float32, PARTNER_LANES, 0, True)[0], (PARTNER_LANES,)),
+            (dissipative_kernel(wp.float32, PARTNER_LANES, 0, True), (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True), (256,)),
             (block_step_kernel(wp.float32, law, True, None, False, 1, True), (256,)),
             (block_step_kernel(wp.float32, law, True, None, True), (256,)),

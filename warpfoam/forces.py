@@ -202,29 +202,6 @@ def partner_funcs(every_partner=False):
     return partner_count, partner, four_partners
 
 
-# One (x, y, z, R) point of a contiguous float32 array in one 128-bit load
-# (ld.global.v4.f32) on CUDA. Indexing a vec4 array compiles to four 32-bit
-# loads (Warp's vec4 is aligned to 4 bytes), four L1 requests per partner;
-# the allocations are 256-byte aligned and the point arrays contiguous
-# (checked where they are allocated), so the cast is sound. A plain load, not
-# __ldg: system blocks write the points they read within one launch.
-_LOAD_POINT = """
-#if defined(__CUDA_ARCH__)
-    assert(j >= 0 && j < points.shape[0] && points.strides[0] == 16);
-    const float4 q = reinterpret_cast<const float4*>(points.data)[j];
-    return wp::vec4f(q.x, q.y, q.z, q.w);
-#else
-    return wp::index(points, j);
-#endif
-"""
-
-
-@wp.func_native(_LOAD_POINT)
-def load_point_f32(points: wp.array(dtype=wp.vec4f), j: int) -> wp.vec4f:
-    """points[j] in one 128-bit load on CUDA (see _LOAD_POINT)."""
-    ...
-
-
 @functools.cache
 def gather_funcs(dtype, packed=False):
     """(point, gather, gather_four): ``gather(points, radii, j)`` gives (r_j, R_j)
@@ -236,7 +213,7 @@ def gather_funcs(dtype, packed=False):
     point = wp.types.vector(4, dtype) if packed else vec3
 
     # loads without Warp's index arithmetic (loads.py); a float32 point in one 128-bit load
-    load_point = load_point_f32 if packed and dtype == wp.float32 else load_func(point)
+    load_point = load_func(point)
     load_radius = load_func(dtype)
 
     if packed:

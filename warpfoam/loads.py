@@ -7,7 +7,8 @@ instructions before each gather can issue, on the critical path from the
 list entry to the partner's data. The walks' indices are never negative, so
 ``load_func(dtype)(a, i)`` reads ``a[i]`` with one widening multiply-add
 (``load_func(dtype, 2)(a, i, j)`` reads ``a[i, j]``, for any strides, so a
-list stored by rows or by columns alike). The value is the same, so results
+list stored by rows or by columns alike; a float32 (x, y, z, R) point comes
+in one 128-bit load). The value is the same, so results
 are the same to the last bit. On the CPU they are Warp's own indexing. Bounds are still asserted in Warp's debug
 mode (``wp.config.mode = "debug"``), where ``assert`` is compiled in.
 """
@@ -44,60 +45,49 @@ _LOAD_2D = """
 #endif
 """
 
-
-# (the decorator is written out each time: Warp recognises a native
-# function's return type only under a literal ``@wp.func_native(...)``)
-@wp.func_native(_LOAD_1D.replace("TYPE", "float"))
-def load_f32(a: wp.array(dtype=wp.float32), i: int) -> wp.float32:
-    """a[i], i >= 0."""
-    ...
-
-
-@wp.func_native(_LOAD_1D.replace("TYPE", "double"))
-def load_f64(a: wp.array(dtype=wp.float64), i: int) -> wp.float64:
-    """a[i], i >= 0."""
-    ...
-
-
-@wp.func_native(_LOAD_1D.replace("TYPE", "wp::int32"))
-def load_i32(a: wp.array(dtype=wp.int32), i: int) -> wp.int32:
-    """a[i], i >= 0."""
-    ...
+# A float32 (x, y, z, R) point in one 128-bit load (ld.global.v4.f32).
+# Warp's vec4f is aligned to 4 bytes, so reading it as such compiles to four
+# 32-bit loads, four L1 requests per partner. The point arrays are
+# contiguous and 256-byte aligned (asserted where simulation.py allocates
+# them), so every point is 16-byte aligned. A plain load, not __ldg: system
+# blocks write the points they read within one launch.
+_LOAD_VEC4F = """
+#if defined(__CUDA_ARCH__)
+    assert(i >= 0 && i < a.shape[0] && a.strides[0] == 16);
+    const float4 q = reinterpret_cast<const float4*>(a.data)[i];
+    return wp::vec4f(q.x, q.y, q.z, q.w);
+#else
+    return wp::index(a, i);
+#endif
+"""
 
 
-@wp.func_native(_LOAD_1D.replace("TYPE", "wp::vec3f"))
-def load_vec3f(a: wp.array(dtype=wp.vec3f), i: int) -> wp.vec3f:
-    """a[i], i >= 0."""
-    ...
+def _native_load(dtype, ndim, snippet):
+    # one overload of `load` per element type (Warp picks it by the array's
+    # type); the decorator stays literal: Warp reads a native function's
+    # return type only under ``@wp.func_native(...)`` written out
+    if ndim == 1:
+        @wp.func_native(snippet)
+        def load(a: wp.array(dtype=dtype), i: int) -> dtype:
+            ...
+    else:
+        @wp.func_native(snippet)
+        def load(a: wp.array2d(dtype=dtype), i: int, j: int) -> dtype:
+            ...
+    return load
 
 
-@wp.func_native(_LOAD_1D.replace("TYPE", "wp::vec3d"))
-def load_vec3d(a: wp.array(dtype=wp.vec3d), i: int) -> wp.vec3d:
-    """a[i], i >= 0."""
-    ...
-
-
-@wp.func_native(_LOAD_1D.replace("TYPE", "wp::vec4f"))
-def load_vec4f(a: wp.array(dtype=wp.vec4f), i: int) -> wp.vec4f:
-    """a[i], i >= 0."""
-    ...
-
-
-@wp.func_native(_LOAD_1D.replace("TYPE", "wp::vec4d"))
-def load_vec4d(a: wp.array(dtype=wp.vec4d), i: int) -> wp.vec4d:
-    """a[i], i >= 0."""
-    ...
-
-
-@wp.func_native(_LOAD_2D.replace("TYPE", "wp::int32"))
-def load_i32_2d(a: wp.array2d(dtype=wp.int32), i: int, j: int) -> wp.int32:
-    """a[i, j], i, j >= 0, for any strides."""
-    ...
-
-
-_LOADS = {(wp.float32, 1): load_f32, (wp.float64, 1): load_f64, (wp.int32, 1): load_i32,
-          (wp.vec3f, 1): load_vec3f, (wp.vec3d, 1): load_vec3d, (wp.vec4f, 1): load_vec4f,
-          (wp.vec4d, 1): load_vec4d, (wp.int32, 2): load_i32_2d}
+#: (element type, dimensions) -> load, for the types the walks gather
+_LOADS = {(dtype, ndim): _native_load(dtype, ndim, snippet) for dtype, ndim, snippet in (
+    (wp.float32, 1, _LOAD_1D.replace("TYPE", "float")),
+    (wp.float64, 1, _LOAD_1D.replace("TYPE", "double")),
+    (wp.int32, 1, _LOAD_1D.replace("TYPE", "wp::int32")),
+    (wp.vec3f, 1, _LOAD_1D.replace("TYPE", "wp::vec3f")),
+    (wp.vec3d, 1, _LOAD_1D.replace("TYPE", "wp::vec3d")),
+    (wp.vec4f, 1, _LOAD_VEC4F),
+    (wp.vec4d, 1, _LOAD_1D.replace("TYPE", "wp::vec4d")),
+    (wp.int32, 2, _LOAD_2D.replace("TYPE", "wp::int32")),
+)}
 
 
 def load_func(dtype, ndim=1):

@@ -244,11 +244,10 @@ def dissipative_kernel(dtype, lanes=1, sum_block=0, fast=False, packed=False, wi
 
 
 @functools.cache
-def observable_kernels(dtype, lanes=1, sum_block=0, fast=False, packed=False):
-    """(dissipative_stress, bubble_sums): ``dissipative_kernel`` without the
-    contacts, and the per-bubble sums."""
+def bubble_sums_kernel(dtype):
+    """``bubble_sums``: the per-bubble observables (contacts, their
+    histogram, max |F|, dissipation rate) into the per-system slot sums."""
     vec3 = vec3_type(dtype)
-    dissipative_stress = dissipative_kernel(dtype, lanes, sum_block, fast, packed)
 
     @wp.kernel
     def bubble_sums(
@@ -282,7 +281,7 @@ def observable_kernels(dtype, lanes=1, sum_block=0, fast=False, packed=False):
             w = nonaffine[i]
             wp.atomic_add(sums, b, slot, 3, wp.float64(drag * dtype(n) * wp.dot(w, w)))
 
-    return dissipative_stress, bubble_sums
+    return bubble_sums
 
 
 def combine_slots(pair_sums, diss_sums, sums, histogram) -> dict:

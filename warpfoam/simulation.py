@@ -26,8 +26,8 @@ from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, 
 from .laws import ApproximateLaw, contact_law
 from .neighbours import LIST_BUILDS, LIST_LAYOUTS, NeighbourList
 from .ordering import BubbleOrder, to_storage, to_user
-from .observables import (HISTOGRAM_BINS, SUMS, ObservableSet, combine_slots, derive, dissipative_kernel,
-                          observable_kernels)
+from .observables import (HISTOGRAM_BINS, SUMS, ObservableSet, bubble_sums_kernel, combine_slots, derive,
+                          dissipative_kernel)
 
 INTEGRATORS = ("heun", "euler")
 #: least partial sums per system for the observables (see forces.py)
@@ -104,12 +104,12 @@ class EngineConfig:
             the all-pairs build with one thread a bubble: the same list) and
             goes on, instead of stopping for the host to rebuild every list;
             a block then stops only where a list outgrows its capacity. True
-            or False, or "auto" (the default: on a GPU, where with
-            block_sums one system of 256 went from 27.6 to 22.9 us a step
-            on an H100, docs/PERFORMANCE.md; off on the CPU, where a
-            block's one thread would test every pair of a system of up to
-            2048 bubbles, O(N^2) against the host's O(N) grid build; not
-            measured there).
+            or False, or "auto" (the default: where the host builds the
+            list all-pairs too, i.e. small systems on a GPU, list_build
+            "all-pairs"; there, with block_sums, one system of 256 went from
+            27.6 to 22.9 us a step on an H100, docs/PERFORMANCE.md; where the
+            host builds a grid, as on the CPU, a block's one thread testing
+            every pair of its system would be O(N^2) against O(N)).
         block_sums: add the per-system sums (stress, energy) over each warp
             with float64 shuffles before the atomics, one atomic per warp and
             entry: in system blocks (blocks of at least a warp) and in the
@@ -283,8 +283,6 @@ class Simulation:
         packed = self.config.packed_gathers
         self.packed_steps = packed is True
         self.packed_blocks = packed is True or (packed == "auto" and not self.device.is_cpu and self._blocks_may_run())
-        rebuilds = self.config.block_rebuilds
-        self.block_rebuilds = rebuilds is True or (rebuilds == "auto" and not self.device.is_cpu)
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
             raise ValueError(f"box_length must be finite and > 0, got {box_length}")
@@ -346,7 +344,7 @@ class Simulation:
         if self.packed_steps or self.packed_blocks:
             self._points = wp.zeros(n, dtype=wp.types.vector(4, self.dtype), device=d)
             self._points_predicted = wp.zeros_like(self._points)
-            # the float32 gathers load a point in one 128-bit load (forces._LOAD_POINT)
+            # the float32 gathers load a point in one 128-bit load (loads._LOAD_VEC4F)
             assert all(a.ptr % 16 == 0 and a.is_contiguous for a in (self._points, self._points_predicted))
         self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
         self.neighbour_list = NeighbourList(
@@ -354,6 +352,11 @@ class Simulation:
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
             method=self.config.list_build, layout=self._list_layout(),
         )
+        # "auto": system blocks rebuild an expired list themselves where the
+        # host builds it without a grid too (every other bubble of the system
+        # tested: small systems on a GPU)
+        rebuilds = self.config.block_rebuilds
+        self.block_rebuilds = (self.neighbour_list.method == "all-pairs") if rebuilds == "auto" else rebuilds
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
                                         device=d)
@@ -485,7 +488,7 @@ class Simulation:
                                   self.sum_block)
         if wanted is None:
             return rebuilt
-        bubble_sums = observable_kernels(dt, self.lanes, self.sum_block, self.fast_math, packed)[1]
+        bubble_sums = bubble_sums_kernel(dt)
         with self._phase("observables"):
             if wanted.stress and not defer_dissipative:
                 self._dissipative(points, self.offset, self.nonaffine, packed)
