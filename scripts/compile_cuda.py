@@ -44,7 +44,9 @@ def build_all_variants():
                 dissipative_kernel(dtype, lanes, sum_block, False, False, True)  # with the contacts
                 for packed in (False, True):
                     force_kernel(dtype, law, lanes, sum_block, False, packed)
+                    force_kernel(dtype, law, lanes, sum_block, False, packed, True)  # with the dissipative stress
             block_step_kernel(dtype, law)
+            block_step_kernel(dtype, law, False, None, False, 1, False, True, True)  # dissipative from the forces
             block_step_kernel(dtype, law, False, None, True)  # packed gathers
             for lanes in (2, 4):
                 block_step_kernel(dtype, law, False, None, False, lanes)
@@ -68,6 +70,10 @@ def fast_variants():
     return [(force_kernel(wp.float32, law, PARTNER_LANES, 0, True), (PARTNER_LANES,)),
             (force_kernel(wp.float32, law, 1, 0, True), (256,)),
             (force_kernel(wp.float32, law, 1, 0, True, True), (256,)),
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True), (256,)),
+            (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),
+            (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True), (256,)),
+            (block_step_kernel(wp.float32, law, True, None, True, 2, True, True, True), (512,)),
             (count_kernel(wp.float32, law, 1, True, True), (256,)),
             (dissipative_kernel(wp.float32, 1, 0, True, True, True), (256,)),
             (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),

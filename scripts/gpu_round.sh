@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One GPU round in one call: the benchmark for the default engine and for the
-# variants in RUNS (by default each of warp sums, list rebuilds inside system blocks and packed gathers switched off, and packed gathers in the per-step kernels too); the skin at the largest size (SKINS); an earlier engine
+# variants in RUNS (by default graph chunks at every size, and the dissipative stress
+# from a walk of its own, fused with the predicted point's contacts, with and without them); the skin at the largest size (SKINS); an earlier engine
 # in tmp_old/base beside them (default and system blocks); the registers and
 # occupancy of the kernels; then the engine tests that exercise the GPU's own
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
@@ -24,7 +25,7 @@ bench() {  # name, limit, extra flags
   tar czf "$OUT/round.tgz" -C "$WORK" .  # what is done so far survives a timeout
 }
 # RUNS: "name:flags;name:flags", each timed at SIZES and BATCHES
-RUNS=${RUNS:-"default:;graph:--graph;no_sums:--no-block-sums;no_rebuilds:--no-block-rebuilds;no_packed:--no-packed-gathers;packed_steps:--packed-gathers"}
+RUNS=${RUNS:-"default:;graph:--graph;diss_fused:--dissipative-stress fused;diss_fused_graph:--dissipative-stress fused --graph"}
 IFS=';' read -ra runs <<< "$RUNS"
 for run in "${runs[@]}"; do
   bench "${run%%:*}" ${RUN_LIMIT:-120} --sizes $SIZES --batches $BATCHES ${run#*:}

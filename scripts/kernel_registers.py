@@ -28,6 +28,7 @@ def main():
     for name in ("packed-gathers", "block-sums", "block-rebuilds"):
         parser.add_argument(f"--{name}", action="store_true")
         parser.add_argument(f"--no-{name}", action="store_true")
+    parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None)
     args = parser.parse_args()
     for name in ("block_sums", "block_rebuilds", "packed_gathers"):
         if getattr(args, name):
@@ -35,19 +36,25 @@ def main():
         elif getattr(args, "no_" + name):
             benchmark.VARIANT[name] = False
     benchmark.VARIANT["block_lanes"] = args.block_lanes
+    if args.dissipative_stress:
+        benchmark.VARIANT["dissipative_stress"] = args.dissipative_stress
     cuda = ctypes.CDLL("libcuda.so.1")
     for blocks in (True, False):
         benchmark.VARIANT["system_blocks"] = blocks
         sim, wanted = benchmark._prepared(args.n, args.batch, args.device, relax_steps=50, warmup=20)
         packed = sim.packed_steps
+        in_forces = sim.config.dissipative_stress == "forces"
         kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed),
                                    sim.lanes),
+                   # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
+                   "pair_forces_dissipative": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
+                                                            sim.fast_math, packed, in_forces), sim.lanes),
                    "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), sim.lanes)}
         packed = sim.packed_blocks
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,
                                                                 sim.block_lanes, sim.block_rebuilds,
-                                                                sim.config.block_sums),
+                                                                sim.config.block_sums, in_forces),
                                               block_threads(sim.n_per_system, sim.device, sim.block_lanes))}
         if sim.neighbour_list.method == "all-pairs":
             kernels["build_list_all_pairs"] = (all_pairs_kernel(sim.dtype, ALL_PAIRS_LANES), ALL_PAIRS_LANES)

@@ -42,8 +42,12 @@ def main():
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
+    parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None,
+                        help="how the dissipative stress is reduced (default: the engine's)")
     args = parser.parse_args()
     benchmark.VARIANT["graph"] = False
+    if args.dissipative_stress:
+        benchmark.VARIANT["dissipative_stress"] = args.dissipative_stress
     if args.no_block_sums:
         benchmark.VARIANT["block_sums"] = False
     for n in args.sizes:

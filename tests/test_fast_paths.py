@@ -227,18 +227,26 @@ def test_reduce_every_step_matches_observe(device, path):
         np.testing.assert_allclose(got[key], ref[key], rtol=1e-12, atol=1e-15, err_msg=key)
 
 
-@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
-@pytest.mark.parametrize("graph", [False, True], ids=["eager", "graph"])
-def test_fused_walk_gives_the_separate_walks_sums(device, graph, packed):
-    # Heun with the stress reduced at every step: the dissipative stress at t
-    # taken in the walk of the contacts at the predicted point, against a
-    # walk of its own; a thin skin under fast shear makes lists expire at
-    # predicted points, where the stress at t is taken apart from the old list
-    wanted = wf.ObservableSet(stress=True, energy=True, contacts=True, max_force=False)
+_WALK_RUNS = {}
 
-    def run(fused):
-        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.1, graph=graph,
-                              system_blocks=False, fused_walks=fused, packed_gathers=packed)
+
+@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
+@pytest.mark.parametrize("path", ["eager", "graph", "system-blocks"])
+@pytest.mark.parametrize("mode", ["forces", "fused"])
+@pytest.mark.parametrize("law", ["approximate", "harmonic"])
+def test_dissipative_stress_without_its_own_walk_gives_the_walks_sums(device, law, mode, path, packed):
+    # Heun with the stress reduced at every step: the dissipative stress at t
+    # from the force walk's moments ("forces") or taken in the walk of the
+    # contacts at the predicted point ("fused"), against a walk of its own in
+    # eager per-step kernels; a thin skin under fast shear makes lists expire
+    # at predicted points (where "fused" takes the stress at t apart, from the
+    # old list, and system blocks evaluate over every partner)
+    wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+
+    def run(mode, path, packed):
+        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.1, law=law,
+                              graph=path == "graph", system_blocks=path == "system-blocks", dissipative_stress=mode,
+                              packed_gathers=packed)
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=s) for s in (3, 4)],
                                        cfg)
         sim.relax(100, time_step=0.05, max_displacement=0.02)
@@ -249,18 +257,29 @@ def test_fused_walk_gives_the_separate_walks_sums(device, graph, packed):
             out.append(sim.reduced(wanted))
         return sim, out
 
-    (fused, got), (apart, ref) = run(True), run(False)
-    assert fused.launch_counts["dissipative_and_contacts"] > 0
-    assert apart.launch_counts["dissipative_and_contacts"] == 0
-    if not graph:  # eager steps see the expiries at predicted points
-        assert 0 < fused.launch_counts["dissipative_stress"] < fused.launch_counts["dissipative_and_contacts"]
+    key = (device, law)
+    if key not in _WALK_RUNS:  # the reference, shared by the variants
+        _WALK_RUNS[key] = run("walk", "eager", False)
+    (sim, got), (walk, ref) = run(mode, path, packed), _WALK_RUNS[key]
+    counts = sim.launch_counts
+    if path == "system-blocks":
+        assert counts["heun_system_blocks"] > 0
+    elif mode == "forces":  # no walk of its own, anywhere
+        assert counts["dissipative_stress"] == counts["dissipative_and_contacts"] == 0, counts
+    elif law == "approximate":  # "fused" needs a count walk to fuse with
+        assert counts["dissipative_and_contacts"] > 0
+        if path == "eager":  # eager steps see the expiries at predicted points
+            assert 0 < counts["dissipative_stress"] < counts["dissipative_and_contacts"], counts
+    assert walk.launch_counts["dissipative_and_contacts"] == 0 and walk.launch_counts["dissipative_stress"] > 0
+    # the same trajectory; the stress's sums in another order ("forces": the
+    # pairs' w_j moved into bubble j's own term): equal to float64 round-off
+    exact = device == "cpu" and mode == "fused"
     tol = 0.0 if device == "cpu" else 1e-9
-    np.testing.assert_allclose(fused.positions_host(), apart.positions_host(), rtol=0, atol=tol)
+    np.testing.assert_allclose(sim.positions_host(), walk.positions_host(), rtol=0, atol=tol)
     for a, b in zip(got, ref):
-        for key in ("stress_dissipative", "stress_contact", "energy_per_bubble", "mean_contacts"):
-            atol = 0.0 if device == "cpu" else 1e-11 * float(np.abs(b[key]).max())
-            np.testing.assert_allclose(a[key], b[key], rtol=0 if device == "cpu" else 1e-12, atol=atol,
-                                       err_msg=key)
+        for key in ("stress_dissipative", "stress_contact", "energy_per_bubble"):
+            atol = 0.0 if exact else 1e-12 * float(np.abs(b[key]).max())
+            np.testing.assert_allclose(a[key], b[key], rtol=0, atol=atol, err_msg=key)
 
 
 @pytest.mark.skipif(not __import__("warp").is_cuda_available(), reason="compares the CPU with a CUDA device")
@@ -321,7 +340,9 @@ for law in ("approximate", "harmonic"):
                dict(system_blocks=True, block_lanes=2), dict(system_blocks=True, block_lanes=4,
                                                              list_layout="columns", packed_gathers=True),
                dict(system_blocks=True, block_rebuilds=True, block_sums=True),
-               dict(system_blocks=True, block_rebuilds=True, block_lanes=2, block_sums=True)]
+               dict(system_blocks=True, block_rebuilds=True, block_lanes=2, block_sums=True),
+               # the dissipative stress from a walk of its own, with the contacts at r*
+               dict(system_blocks=True, block_lanes=2, dissipative_stress="fused")]
     runs = []
     for engine in engines:
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
@@ -468,12 +489,13 @@ for law in ("approximate", "harmonic"):
 # per-system sums added over warps (warps straddle systems of 500 and of 108;
 # blocks of 256 threads hold up to four systems of 108) against each bubble
 # adding its own: at one state, and in Heun steps that reduce the stress
-# (the walk of the dissipative stress with the contacts at the predicted point)
-for n in (500, 108):
+# (the dissipative stress from the force walk, or from its walk with the
+# contacts at the predicted point)
+for n, dissipative in ((500, "forces"), (108, "forces"), (108, "fused")):
     sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
                                    wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
                                                    graph=False, system_blocks=False, partner_lanes=1,
-                                                   block_sums=True))
+                                                   block_sums=True, dissipative_stress=dissipative))
     sim.relax(30, time_step=0.05, max_displacement=0.02)
     sim.set_shear_rate([0.3, 0.1, 1.0])
     sim.step(5)
@@ -488,8 +510,8 @@ for n in (500, 108):
     single = twin.observe(wanted)
     twin.step(3, reduce=wanted)
     single_step = twin.reduced(wanted)
-    assert sim.launch_counts["dissipative_and_contacts"] > 0
-    out[f"block sums {{n}}"] = dict(
+    assert (sim.launch_counts["dissipative_and_contacts"] > 0) == (dissipative == "fused"), sim.launch_counts
+    out[f"block sums {{n}} {{dissipative}}"] = dict(
         capacity=0, positions=float(np.abs(sim.positions_host() - twin.positions_host()).max()), contacts=0,
         max_force=0.0, mean_contacts=0.0,
         **{{k: max(float(np.max(np.abs(blocked[k] - single[k])) / np.abs(single[k]).max()),

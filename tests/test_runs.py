@@ -201,7 +201,9 @@ def test_scene_computes_only_what_it_asks(tmp_path):
     counts = runner.sim.launch_counts
     assert counts["count_contacts"] == 0  # the harmonic law counts inside the force loop
     assert counts["bubble_sums"] == 0  # no contact statistics, no max force asked for
-    assert counts["dissipative_stress"] > 0
+    # the dissipative stress from the force walk: no walk of its own
+    assert counts["dissipative_stress"] == counts["dissipative_and_contacts"] == 0
+    assert counts["pair_forces_dissipative"] > 0
     with h5py.File(runner.path, "r") as f:
         assert set(f["observables"]) == {"stress", "stress_contact", "stress_dissipative", "stress_symmetric",
                                          "shear_stress", "n1", "n2", "pressure", "viscosity", "strain",

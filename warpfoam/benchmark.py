@@ -161,7 +161,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
         "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "block_lanes": sim.block_lanes,
         "packed_gathers": sim.config.packed_gathers, "packed_blocks": sim.packed_blocks,
-        "packed_steps": sim.packed_steps, "fused_walks": sim.config.fused_walks,
+        "packed_steps": sim.packed_steps, "dissipative_stress": sim.config.dissipative_stress,
         "block_rebuilds": sim.block_rebuilds, "block_sums": sim.config.block_sums,
         "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
@@ -302,8 +302,9 @@ def main(argv=None):
     parser.add_argument("--packed-gathers", action="store_true",
                         help="every walk gathers (x, y, z, R) in one load per partner (default: system blocks on GPUs)")
     parser.add_argument("--no-packed-gathers", action="store_true", help="no walk gathers packed points")
-    parser.add_argument("--no-fused-walks", action="store_true",
-                        help="per-step Heun walks the list apart for the dissipative stress")
+    parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None,
+                        help="the dissipative stress from the force walk's sums (the default), or a walk of its "
+                             "own fused with the predicted point's contacts, or apart")
     parser.add_argument("--block-rebuilds", action="store_true",
                         help="system blocks rebuild an expired list themselves (the default)")
     parser.add_argument("--no-block-rebuilds", action="store_true",
@@ -324,7 +325,7 @@ def main(argv=None):
                                  ("sort", "sort_interval", None), ("no_fast_math", "fast_math", False),
                                  ("list_build", "list_build", None), ("list_layout", "list_layout", None),
                                  ("packed_gathers", "packed_gathers", True), ("block_lanes", "block_lanes", None),
-                                 ("no_fused_walks", "fused_walks", False),
+                                 ("dissipative_stress", "dissipative_stress", None),
                                  ("block_rebuilds", "block_rebuilds", True),
                                  ("no_block_sums", "block_sums", False), ("no_block_rebuilds", "block_rebuilds", False),
                                  ("no_packed_gathers", "packed_gathers", False)):

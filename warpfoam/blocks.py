@@ -165,7 +165,7 @@ def pack_kernel(dtype):
 
 @functools.cache
 def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, lanes=1, rebuilds=False,
-                      warp_sums=False):
+                      warp_sums=False, dissipative_in_forces=False):
     """The system-block kernel for ``law`` in ``dtype``; ``fast``: fast math
     (device.engine_kernel); ``max_registers``: a register cap; ``packed``: the
     neighbour walks gather (x, y, z, R) points (``points``,
@@ -179,7 +179,11 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     neighbours.all_pairs_func) and goes on, instead of stopping for the
     host to rebuild; it stops only where the list overflows its capacity.
     ``warp_sums``: the per-system sums are added over each warp before the
-    atomics (``warp_sum_funcs``; in blocks of at least a warp)."""
+    atomics (``warp_sum_funcs``; in blocks of at least a warp).
+    ``dissipative_in_forces``: the dissipative stress at r from the moments
+    of the force walk at r (forces.py, ``dissipative_term``); the walk after
+    the predicted point then counts contacts only (and is skipped for a law
+    that counts them in its force walk)."""
     if lanes not in BLOCK_LANES:
         raise ValueError(f"lanes must be one of {BLOCK_LANES}, got {lanes!r}")
     vec3 = vec3_type(dtype)
@@ -189,7 +193,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     loops = neighbour_funcs(dtype, law, packed=packed)
     every = neighbour_funcs(dtype, law, every_partner=True, packed=packed)
     bubble_contacts, bubble_forces, drag_velocity = loops.bubble_contacts, loops.bubble_forces, loops.drag_velocity
-    settled_contacts = loops.settled_contacts
+    settled_contacts, dissipative_term = loops.settled_contacts, loops.dissipative_term
     count_here = loops.count_here
     sums = sum_funcs(dtype)
     add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
@@ -326,22 +330,32 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
             # needs only this bubble's v0), and whether the list covers it
             for k in range(rounds):
                 i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
-                f, n, energy, stress = bubble_forces(i, lane, lanes, neighbours, neighbour_count, capacity, points,
-                                                     radii, L, off, contact_number, want_stress, want_energy)
+                f, n, energy, stress, sum_d, sum_dd = bubble_forces(i, lane, lanes, neighbours, neighbour_count,
+                                                                    capacity, points, radii, L, off, contact_number,
+                                                                    want_stress, want_energy)
                 if wp.static(split):
                     f = group_sum.vec3(f, t, lanes)
                     if wp.static(count_here):
                         n = group_sum.int(n, t, lanes)
                     if want_stress != 0:
                         stress = group_sum.mat33(stress, t, lanes)
+                        if wp.static(dissipative_in_forces):
+                            sum_d = group_sum.vec3(sum_d, t, lanes)
+                            sum_dd = group_sum.vec3(sum_dd, t, lanes)
                     if want_energy != 0:
                         energy = group_sum.real(energy, t, lanes)
+                diss = mat33()
                 if keep:
                     n = settled_contacts(i, n, contact_number)
                     w0 = drag_velocity(f, n, drag)
                     nonaffine_start[i] = w0
                     v0 = w0 + box.streaming_velocity(positions[i][1], rate)
                     velocity_start[i] = v0
+                    if wp.static(dissipative_in_forces):
+                        if want_stress != 0:
+                            diss = dissipative_term(sum_d, sum_dd, w0, rate, drag)
+                            if not by_warp:
+                                add_stress_sums(diss_sums, b, (i - first) % slots, diss)
                     if not by_warp:
                         add_pair_sums(pair_sums, b, (i - first) % slots, want_stress, want_energy, stress, energy)
                     predicted = box.le_wrap(positions[i] + v0 * dt, L, off_new)
@@ -358,6 +372,9 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                         stress, energy = mat33(), dtype(0.0)
                     by_warps.add_pair_sums(pair_sums, b, (t // WARP + k * warps) % slots, want_stress, want_energy,
                                             stress, energy, t)
+                    if wp.static(dissipative_in_forces):
+                        if want_stress != 0:
+                            by_warps.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, diss, t)
             block_sync()
             uncovered = system_expired[b] == 2 * (done + 1)
             if uncovered and not fresh_now:
@@ -372,57 +389,74 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 every_partner_steps[b] = every_partner_steps[b] + 1
             # dissipative stress at r (needs every w0) and contacts at r* (over
             # every partner where the list does not reach): one walk of the
-            # list where both are wanted from it
-            for k in range(rounds):
-                i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
-                stress, n = mat33(), int(0)
-                fused = False
+            # list where both are wanted from it; only the contacts where the
+            # force walk at r gave the stress
+            if wp.static(dissipative_in_forces):
                 if wp.static(not count_here):
-                    fused = want_stress != 0 and not uncovered
-                if fused:
-                    stress, n = dissipative_and_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
-                                                         points, points_predicted, radii, L, off, off_new, rate,
-                                                         nonaffine_start, drag)
-                else:
-                    if want_stress != 0:
-                        stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, points,
-                                                    radii, L, off, rate, nonaffine_start, drag)
-                    if wp.static(not count_here):
+                    for k in range(rounds):
+                        i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
+                        n = int(0)
                         if uncovered:
                             n = every.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, n_per_system,
                                                       points_predicted, radii, L, off_new)
                         else:
                             n = bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
                                                 points_predicted, radii, L, off_new)
-                if wp.static(split):
-                    if want_stress != 0:
-                        stress = group_sum.mat33(stress, t, lanes)
+                        if wp.static(split):
+                            n = group_sum.int(n, t, lanes)
+                        if keep:
+                            contact_number[i] = n
+            else:
+                for k in range(rounds):
+                    i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
+                    stress, n = mat33(), int(0)
+                    fused = False
                     if wp.static(not count_here):
-                        n = group_sum.int(n, t, lanes)
-                if keep:
-                    if want_stress != 0 and not by_warp:
-                        add_stress_sums(diss_sums, b, (i - first) % slots, stress)
-                    if wp.static(not count_here):
-                        contact_number[i] = n
-                if want_stress != 0 and by_warp:
-                    if not keep:
-                        stress = mat33()
-                    by_warps.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, stress, t)
+                        fused = want_stress != 0 and not uncovered
+                    if fused:
+                        stress, n = dissipative_and_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
+                                                             points, points_predicted, radii, L, off, off_new, rate,
+                                                             nonaffine_start, drag)
+                    else:
+                        if want_stress != 0:
+                            stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, points,
+                                                        radii, L, off, rate, nonaffine_start, drag)
+                        if wp.static(not count_here):
+                            if uncovered:
+                                n = every.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, n_per_system,
+                                                          points_predicted, radii, L, off_new)
+                            else:
+                                n = bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
+                                                    points_predicted, radii, L, off_new)
+                    if wp.static(split):
+                        if want_stress != 0:
+                            stress = group_sum.mat33(stress, t, lanes)
+                        if wp.static(not count_here):
+                            n = group_sum.int(n, t, lanes)
+                    if keep:
+                        if want_stress != 0 and not by_warp:
+                            add_stress_sums(diss_sums, b, (i - first) % slots, stress)
+                        if wp.static(not count_here):
+                            contact_number[i] = n
+                    if want_stress != 0 and by_warp:
+                        if not keep:
+                            stress = mat33()
+                        by_warps.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, stress, t)
             # for every law: the flag read above must be read by all threads
             # before any thread can raise it again at the end of this step
             block_sync()
             # forces at r*, and the corrector (it reads r of its own bubble only)
             for k in range(rounds):
                 i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
-                f, n, energy, stress = vec3(), int(0), dtype(0.0), mat33()
+                f, n, energy, stress, sum_d, sum_dd = vec3(), int(0), dtype(0.0), mat33(), vec3(), vec3()
                 if uncovered:
-                    f, n, energy, stress = every.bubble_forces(i, lane, lanes, neighbours, neighbour_count,
+                    f, n, energy, stress, sum_d, sum_dd = every.bubble_forces(i, lane, lanes, neighbours, neighbour_count,
                                                                n_per_system, points_predicted, radii, L, off_new,
                                                                contact_number, 0, 0)
                 else:
-                    f, n, energy, stress = bubble_forces(i, lane, lanes, neighbours, neighbour_count, capacity,
-                                                         points_predicted, radii, L, off_new, contact_number,
-                                                         0, 0)
+                    f, n, energy, stress, sum_d, sum_dd = bubble_forces(i, lane, lanes, neighbours, neighbour_count,
+                                                                        capacity, points_predicted, radii, L,
+                                                                        off_new, contact_number, 0, 0)
                 if wp.static(split):
                     f = group_sum.vec3(f, t, lanes)
                     if wp.static(count_here):

@@ -323,9 +323,11 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
 
     @wp.func
     def add_pair(p: vec3, radius_i: dtype, terms_i: vec2, q: vec3, radius_j: dtype, n_j: int, L: dtype, off: dtype,
-                 want_stress: int, want_energy: int, f_i: vec3, n: int, energy: dtype, stress: mat33):
+                 want_stress: int, want_energy: int, f_i: vec3, n: int, energy: dtype, stress: mat33,
+                 sum_d: vec3, sum_dd: vec3):
         """The running sums of bubble_forces with partner j added."""
         f_out, n_out, energy_out, stress_out = f_i, n, energy, stress
+        sum_d_out, sum_dd_out = sum_d, sum_dd
         d = box.le_min_image(p - q, L, off)
         s = radius_i + radius_j
         dist2 = wp.dot(d, d)
@@ -340,9 +342,13 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
                 f_out += f_ij
                 if want_stress != 0:
                     stress_out += wp.outer(d, f_ij)
+            if want_stress != 0:
+                # the moments of the dissipative stress (dissipative_term)
+                sum_d_out += d
+                sum_dd_out += d * d[1]
             if want_energy != 0:
                 energy_out += fe[1]
-        return f_out, n_out, energy_out, stress_out
+        return f_out, n_out, energy_out, stress_out, sum_d_out, sum_dd_out
 
     @wp.func
     def partner_contacts(j: int, contact_number: wp.array(dtype=wp.int32)):
@@ -357,14 +363,19 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
         positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
         contact_number: wp.array(dtype=wp.int32), want_stress: int, want_energy: int,
     ):
-        """(F_i, contacts found, pair energy Σ_j E_ij, Σ_j r_ij ⊗ F_ij) of
-        this lane's partners; contacts are counted only for a law that needs
-        no contact numbers (0 otherwise)."""
+        """(F_i, contacts found, pair energy Σ_j E_ij, Σ_j r_ij ⊗ F_ij, D_i,
+        T_i) of this lane's partners; contacts are counted only for a law
+        that needs no contact numbers (0 otherwise). With ``want_stress``
+        also the two moments of the dissipative stress over the contacts,
+        D_i = Σ_j r_ij and T_i = Σ_j r_ij (r_ij)_y (``dissipative_term``);
+        a caller that does not use them pays nothing for them once compiled."""
         p, radius_i = gather(positions, radii, i)
         terms_i = bubble(partner_contacts(i, contact_number))
         f_i = vec3(zero, zero, zero)
         energy = zero
         stress = mat33()
+        sum_d = vec3(zero, zero, zero)
+        sum_dd = vec3(zero, zero, zero)
         n = int(0)
         count = partner_count(i, lane, lanes, neighbour_count, capacity)
         m = int(0)
@@ -373,24 +384,25 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
             q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
             c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
             c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
-            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress, want_energy,
-                                              f_i, n, energy, stress)
-            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off, want_stress, want_energy,
-                                              f_i, n, energy, stress)
-            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off, want_stress, want_energy,
-                                              f_i, n, energy, stress)
-            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off, want_stress, want_energy,
-                                              f_i, n, energy, stress)
+            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress,
+                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
+            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off, want_stress,
+                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
+            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off, want_stress,
+                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
+            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off, want_stress,
+                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
             m += 4
         while m < count:
             j = partner(i, lane, lanes, m, neighbours, capacity)
             q, radius_j = gather(positions, radii, j)
-            f_i, n, energy, stress = add_pair(p, radius_i, terms_i, q, radius_j, partner_contacts(j, contact_number),
-                                              L, off, want_stress, want_energy, f_i, n, energy, stress)
+            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q, radius_j,
+                                                             partner_contacts(j, contact_number), L, off, want_stress,
+                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
             m += 1
         if wp.static(not count_here):
             n = 0
-        return f_i, n, energy, stress
+        return f_i, n, energy, stress, sum_d, sum_dd
 
     @wp.func
     def settled_contacts(i: int, found: int, contact_number: wp.array(dtype=wp.int32)):
@@ -409,8 +421,21 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
             w = f / (drag * dtype(n))
         return w
 
+    @wp.func
+    def dissipative_term(sum_d: vec3, sum_dd: vec3, w: vec3, rate: dtype, drag: dtype):
+        """Bubble i's term of the dissipative stress Σ_pairs r_ij ⊗ b(v_j − v_i),
+        counted as its contact stress is (each bubble adds half):
+        b(−2 D_i ⊗ w_i − γ̇ T_i ⊗ x̂), from the moments of its force walk.
+
+        With v_j(image) − v_i = w_j − w_i − γ̇ (r_ij)_y x̂ (box.py) and
+        r_ji = −r_ij, the w_j of every pair moves to bubble j's own term:
+        Σ_i Σ_j r_ij ⊗ w_j = −Σ_j D_j ⊗ w_j. The system sum is that of the
+        walk over pairs (observables.dissipative_funcs) to round-off; the
+        per-bubble split is not (no observable reports it)."""
+        return wp.outer(sum_d, w * (dtype(-2.0) * drag)) - wp.outer(sum_dd, vec3(rate * drag, zero, zero))
+
     return SimpleNamespace(bubble_contacts=bubble_contacts, bubble_forces=bubble_forces,
-                           settled_contacts=settled_contacts,
+                           settled_contacts=settled_contacts, dissipative_term=dissipative_term,
                            drag_velocity=drag_velocity, count_here=count_here)
 
 
@@ -452,25 +477,33 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False):
 
 
 @functools.cache
-def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False):
+def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
     ``fast``: fast math (``device.engine_kernel``); ``packed``:
-    ``positions`` are (x, y, z, R) points (``gather_funcs``)."""
+    ``positions`` are (x, y, z, R) points (``gather_funcs``);
+    ``dissipative``: with ``want_stress`` the walk also gives the
+    dissipative stress at these positions, each bubble's term
+    (``dissipative_term``) into ``diss_sums`` (else not touched), so that it
+    needs no walk of its own."""
     vec3 = vec3_type(dtype)
+    mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
     box = box_funcs(dtype)
     loops = neighbour_funcs(dtype, law, packed=packed)
     count_here = loops.count_here
-    add_pair_sums = sum_funcs(dtype).add_pair_sums
+    sums = sum_funcs(dtype)
+    add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
     # tile functions only where they are used: a module without tiles stays lean on the CPU
     lanes_of = (lane_funcs(dtype) if lanes > 1 or sum_block > 0 else
                 SimpleNamespace(block_sum_vec3=None, block_sum_mat33=None, add_block_sums=None))
     block_sum_vec3, block_sum_mat33, add_block_sums = (
         lanes_of.block_sum_vec3, lanes_of.block_sum_mat33, lanes_of.add_block_sums)
+    zero = dtype(0.0)
 
-    @engine_kernel(fast)
+    # a key of its own: a Heun step's graph holds both variants
+    @engine_kernel(fast, name="pair_forces_dissipative" if dissipative else None)
     def pair_forces(
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
@@ -490,6 +523,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False):
         nonaffine: wp.array(dtype=vec3),
         velocity: wp.array(dtype=vec3),
         pair_sums: wp.array3d(dtype=wp.float64),
+        diss_sums: wp.array3d(dtype=wp.float64),
     ):
         i, lane = int(0), int(0)
         if wp.static(lanes > 1):
@@ -501,7 +535,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False):
         if wp.static(sum_block > 0):
             i, valid = padded_bubble(thread, n_total)
         b = i // n_per_system
-        f_i, n, energy, stress = loops.bubble_forces(
+        f_i, n, energy, stress, sum_d, sum_dd = loops.bubble_forces(
             i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii, box_length[b], offset[b],
             contact_number, want_stress, want_energy)
         # the lanes of a block share one bubble's partners: sum their parts
@@ -511,8 +545,12 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False):
                 n = wp.tile_sum(wp.tile(n))[0]
             if want_stress != 0:
                 stress = block_sum_mat33(stress)
+                if wp.static(dissipative):
+                    sum_d = block_sum_vec3(sum_d)
+                    sum_dd = block_sum_vec3(sum_dd)
             if want_energy != 0:
                 energy = wp.tile_sum(wp.tile(energy))[0]
+        diss = mat33()
         if lane == 0 and valid:
             force[i] = f_i
             n = loops.settled_contacts(i, n, contact_number)
@@ -520,12 +558,21 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False):
             w = loops.drag_velocity(f_i, n, drag)
             nonaffine[i] = w
             velocity[i] = w + box.streaming_velocity(positions[i][1], shear_rate[b])
+            if wp.static(dissipative):
+                if want_stress != 0:
+                    diss = loops.dissipative_term(sum_d, sum_dd, w, shear_rate[b], drag)
             if wp.static(sum_block == 0):
-                add_pair_sums(pair_sums, b, (i - b * n_per_system) % slots, want_stress, want_energy, stress,
-                              energy)
+                slot = (i - b * n_per_system) % slots
+                add_pair_sums(pair_sums, b, slot, want_stress, want_energy, stress, energy)
+                if wp.static(dissipative):
+                    if want_stress != 0:
+                        add_stress_sums(diss_sums, b, slot, diss)
         if wp.static(sum_block > 0):
             add_block_sums(pair_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, want_energy,
                            stress, energy, 9)
+            if wp.static(dissipative):
+                add_block_sums(diss_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, 0, diss,
+                               zero, 0)
 
     return pair_forces
 

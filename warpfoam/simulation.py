@@ -30,6 +30,8 @@ from .observables import (HISTOGRAM_BINS, SUMS, ObservableSet, bubble_sums_kerne
                           dissipative_kernel)
 
 INTEGRATORS = ("heun", "euler")
+#: how the dissipative stress is reduced (EngineConfig.dissipative_stress)
+DISSIPATIVE_STRESS = ("forces", "fused", "walk")
 #: least partial sums per system for the observables (see forces.py)
 REDUCTION_SLOTS = 64
 #: "auto" replays graphs up to this many bubbles in all
@@ -153,11 +155,17 @@ class EngineConfig:
             with them, the per-step kernels at N = 702464 1.05x slower (the
             two pack launches a step; docs/PERFORMANCE.md); on the CPU they
             were slower.
-        fused_walks: per-step Heun with the stress wanted takes the
-            dissipative stress at t in the same walk of the list as the
-            contacts at the predicted point (True, the default; system blocks
-            always do), instead of a walk of its own (False). The same sums,
-            partner by partner.
+        dissipative_stress: how the dissipative stress b Σ r_ij ⊗ (v_j − v_i)
+            is reduced where it is wanted. "forces" (the default): from two
+            running sums of the force walk, D_i = Σ_j r_ij and
+            T_i = Σ_j r_ij (r_ij)_y, with which each bubble adds
+            b(−2 D_i ⊗ w_i − γ̇ T_i ⊗ x̂) at the end of its walk
+            (forces.py, ``dissipative_term``): no walk of its own, in the
+            per-step kernels and in system blocks. "fused": a walk of its
+            own, which per-step Heun takes together with the contacts at the
+            predicted point (system blocks always do). "walk": a walk of its
+            own everywhere in the per-step kernels. The same system sums to
+            round-off.
         fast_math: compile the neighbour loops for float32 on a GPU with
             CUDA's fast single-precision math (approximate division, square
             root and powers; denormals flushed to zero), and in system blocks
@@ -186,7 +194,7 @@ class EngineConfig:
     list_build: str = "auto"
     list_layout: str = "auto"
     packed_gathers: bool | str = "auto"
-    fused_walks: bool = True
+    dissipative_stress: str = "forces"
     fast_math: bool | str = "auto"
 
     def __post_init__(self):
@@ -205,7 +213,10 @@ class EngineConfig:
             value = getattr(self, name)
             if not (isinstance(value, bool) or value == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {value!r}")
-        for name in ("block_sums", "fused_walks"):
+        if self.dissipative_stress not in DISSIPATIVE_STRESS:
+            raise ValueError(f"dissipative_stress must be one of {DISSIPATIVE_STRESS}, "
+                             f"got {self.dissipative_stress!r}")
+        for name in ("block_sums",):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
@@ -478,19 +489,23 @@ class Simulation:
                                           [self.contact_number])
         want_stress = wanted is not None and wanted.stress
         want_energy = wanted is not None and wanted.energy
+        # the dissipative stress from the force walk's own sums (forces.py)
+        in_forces = want_stress and self.config.dissipative_stress == "forces"
         with self._phase("forces"):
             if want_stress or want_energy:
                 self._pair_sums.zero_()
-            self._launch_partners(force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed),
-                         common + [self.shear_rate, dt(self.config.drag), int(want_stress), int(want_energy),
-                                   self.slots],
-                         [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums],
-                                  self.sum_block)
+            if in_forces:
+                self._diss_sums.zero_()
+            kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces)
+            self._launch_partners(kernel, common + [self.shear_rate, dt(self.config.drag), int(want_stress),
+                                                    int(want_energy), self.slots],
+                                  [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums,
+                                   self._diss_sums], self.sum_block)
         if wanted is None:
             return rebuilt
         bubble_sums = bubble_sums_kernel(dt)
         with self._phase("observables"):
-            if wanted.stress and not defer_dissipative:
+            if wanted.stress and not defer_dissipative and not in_forces:
                 self._dissipative(points, self.offset, self.nonaffine, packed)
             if wanted.needs_bubble_pass:
                 self._sums.zero_()
@@ -540,8 +555,8 @@ class Simulation:
         flags = [nl.rebuild, self._expired_at]
         # Heun's stress at t from the walk that finds the contacts at the
         # predicted point (one walk of the list fewer)
-        defer = (integrator != "euler" and wanted is not None and wanted.stress and self.config.fused_walks
-                 and self.law.needs_contact_numbers and nl.skin > 0.0)
+        defer = (integrator != "euler" and wanted is not None and wanted.stress
+                 and self.config.dissipative_stress == "fused" and self.law.needs_contact_numbers and nl.skin > 0.0)
         self._evaluate(wanted, defer_dissipative=defer)
         with self._phase("integrate"):
             self._advance_box(time_step)
@@ -683,7 +698,8 @@ class Simulation:
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed,
-                                   self.block_lanes, self.block_rebuilds, self.config.block_sums)
+                                   self.block_lanes, self.block_rebuilds, self.config.block_sums,
+                                   self.config.dissipative_stress == "forces")
         wp.launch_tiled(
             kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device, self.block_lanes),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
