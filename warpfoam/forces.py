@@ -7,7 +7,9 @@ the very same arithmetic):
 * ``bubble_contacts``: n_i = #{j : |r_ij| < R_i + R_j}, needed first when
   the law depends on contact numbers (law (9));
 * ``bubble_forces``: F_i = Σ_j |F_ij| r̂_ij and, when asked for, the pair
-  energy and the contact stress Σ_j r_ij ⊗ F_ij of bubble i. For a law that
+  energy, the contact stress Σ_j r_ij ⊗ F_ij of bubble i and the two sums
+  D_i, T_i from which its term of the dissipative stress follows once w_i
+  is known (``dissipative_term``: no walk of its own). For a law that
   needs no contact numbers the same loop also counts them, so contacts are
   found once per evaluation.
 
