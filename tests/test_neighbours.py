@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import warpfoam as wf
+from warpfoam import neighbours
 from warpfoam.box import np_le_min_image
 
 import reference
@@ -40,10 +41,14 @@ def boundary_configuration(rng, box_length):
     return np.concatenate([points, extra])
 
 
-@pytest.mark.parametrize("build,layout", [("grid", "rows"), ("all-pairs", "rows"), ("grid", "columns"),
-                                          ("all-pairs", "columns")])
+@pytest.mark.parametrize("build,layout,subdivision", [
+    ("grid", "rows", 1), ("all-pairs", "rows", 1), ("grid", "columns", 1), ("all-pairs", "columns", 1),
+    # cells of a half and a third of a reach: a query spans up to 5 and 7 cells an axis
+    ("grid", "rows", 2), ("grid", "columns", 3)])
 @pytest.mark.parametrize("offset_fraction", [0.0, 1.0 / 3.0, 0.5, "below"])
-def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction, build, layout):
+def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction, build, layout, subdivision,
+                                           monkeypatch):
+    monkeypatch.setattr(neighbours, "GRID_SUBDIVISION", subdivision)
     box_length = 9.0
     positions = boundary_configuration(rng, box_length)
     radii = rng.uniform(0.4, 1.3, size=len(positions))
@@ -76,6 +81,31 @@ def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fracti
         n[i] += 1
     if precision == "float64":
         np.testing.assert_array_equal(sim.contact_numbers()[0], n)
+
+
+@pytest.mark.parametrize("subdivision", [2, 3])
+def test_grid_subdivision_gives_the_same_list(device, subdivision, monkeypatch):
+    # a system of 2048 sheared bubbles (4 cells a reach wide an axis): finer
+    # cells find the very same partners, stored in the same order
+    def listed():
+        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, list_build="grid",
+                              system_blocks=False, graph=False)
+        sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=2048, gas_fraction=0.9, seed=5), cfg)
+        sim.relax(20, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate(0.5)
+        sim.step(30)
+        sim.neighbour_list.build(sim.positions, sim.radii, sim.box_length, sim.offset, sim.strain)
+        return sim.neighbour_list
+
+    coarse = listed()
+    monkeypatch.setattr(neighbours, "GRID_SUBDIVISION", subdivision)
+    fine = listed()
+    assert coarse.dims >= 4 and fine.grid_dims == subdivision * coarse.dims == subdivision * fine.dims
+    (a, na), (b, nb) = coarse.partners_host(), fine.partners_host()
+    np.testing.assert_array_equal(na, nb)
+    assert na.min() > 0
+    for i in range(len(na)):
+        assert np.array_equal(a[i, :na[i]], b[i, :nb[i]]), i
 
 
 @pytest.mark.parametrize("build,layout", [("grid", "rows"), ("all-pairs", "columns")])

@@ -165,6 +165,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "block_rebuilds": sim.block_rebuilds, "block_sums": sim.config.block_sums,
         "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
+        "grid_dims": sim.neighbour_list.grid_dims,
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
         "steps": steps,
         "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles * n_systems / per_step,
@@ -313,6 +314,8 @@ def main(argv=None):
                         help="threads per bubble in system blocks (default: the engine's auto)")
     parser.add_argument("--block-registers", type=int, default=None,
                         help="cap on a thread's registers in system blocks on GPUs (an experiment)")
+    parser.add_argument("--grid-subdivision", type=int, default=None,
+                        help="hash-grid cells per reach along each axis (default: neighbours.GRID_SUBDIVISION)")
     parser.add_argument("--no-fast-math", action="store_true",
                         help="IEEE single-precision math on GPUs (default: fast math for float32 there)")
     parser.add_argument("--shuffled", action="store_true",
@@ -340,6 +343,12 @@ def main(argv=None):
         if args.block_registers < 1:
             parser.error(f"--block-registers must be an integer >= 1, got {args.block_registers}")
         blocks.BLOCK_MAX_REGISTERS = args.block_registers
+    if args.grid_subdivision is not None:
+        from . import neighbours
+
+        if args.grid_subdivision < 1:
+            parser.error(f"--grid-subdivision must be an integer >= 1, got {args.grid_subdivision}")
+        neighbours.GRID_SUBDIVISION = args.grid_subdivision
     START["shuffled"] = args.shuffled
     import warp as wp
 

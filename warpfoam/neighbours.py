@@ -274,6 +274,14 @@ def grid_dimension(box_lengths, reach_max: float) -> int:
     return max(1, int(math.floor(float(np.min(box_lengths)) / (reach_max * (1.0 + 2 * QUERY_PADDING[0])))))
 
 
+#: grid cells per reach along each axis: 1 gives cells one reach wide (a
+#: query visits 2-3 cells an axis); n > 1 cells 1/n as wide, so that a query
+#: box, ±reach around the bubble, covers less volume beyond the sphere it
+#: needs (at N = 702464, ~275 candidates a bubble with 1, ~95 with 2, in
+#: ~4x the cells). Which is faster is the hardware's to say (bench.py
+#: --grid-subdivision).
+GRID_SUBDIVISION = 1
+
 #: a list is declared expired when the worst-case closing of a left-out pair
 #: reaches this fraction of the skin (margin for the Heun predictor's point)
 SKIN_TRIGGER = 0.9
@@ -312,8 +320,10 @@ class NeighbourList:
         self.method = list_build_method(device, self.dims, method)
         # one lane per bubble where a block is one thread (the CPU, unless wp.config.enable_cpu_blocks)
         self.lanes = 1 if device.is_cpu and not wp.config.enable_cpu_blocks else ALL_PAIRS_LANES
+        # the grid's cells per axis: whole fractions of a reach (GRID_SUBDIVISION)
+        self.grid_dims = self.dims * GRID_SUBDIVISION
         if self.method == "grid":
-            self.grid = wp.HashGrid(self.dims, self.dims, self.dims, device=device, dtype=dtype)
+            self.grid = wp.HashGrid(self.grid_dims, self.grid_dims, self.grid_dims, device=device, dtype=dtype)
             self.grid.reserve(self.n_total, with_groups=True)
             self.scaled = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
             groups = np.repeat(np.arange(n_systems, dtype=np.int32), n_per_system)
@@ -347,7 +357,7 @@ class NeighbourList:
         else:
             wp.launch(scale, dim=self.n_total, inputs=[positions, box_length, self.n_per_system],
                       outputs=[self.scaled], device=self.device)
-            self.grid.build(self.scaled, 1.0 / self.dims, groups=self.groups)
+            self.grid.build(self.scaled, 1.0 / self.grid_dims, groups=self.groups)
             wp.launch(build, dim=self.n_total,
                       inputs=[self.grid.id, positions, radii, box_length, offset, self.n_per_system,
                               self.dtype(self.radius_max), self.dtype(self.skin), self.capacity],
