@@ -25,7 +25,7 @@ bench() {  # name, limit, extra flags
   tar czf "$OUT/round.tgz" -C "$WORK" .  # what is done so far survives a timeout
 }
 # RUNS: "name:flags;name:flags", each timed at SIZES and BATCHES
-RUNS=${RUNS:-"default:;graph:--graph;diss_fused:--dissipative-stress fused;diss_fused_graph:--dissipative-stress fused --graph"}
+RUNS=${RUNS:-"default:;graph:--graph;diss_fused:--dissipative-stress fused;grid2:--grid-subdivision 2;grid2_graph:--grid-subdivision 2 --graph"}
 IFS=';' read -ra runs <<< "$RUNS"
 for run in "${runs[@]}"; do
   bench "${run%%:*}" ${RUN_LIMIT:-120} --sizes $SIZES --batches $BATCHES ${run#*:}
