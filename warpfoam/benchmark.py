@@ -284,6 +284,8 @@ def main(argv=None):
     parser.add_argument("--json", default=None, help="write the results here")
     parser.add_argument("--smoke", action="store_true", help="a few steps of the smallest cases (for CI)")
     parser.add_argument("--no-ensemble", action="store_true", help="skip the multi-process CPU ensemble")
+    parser.add_argument("--cpu-max", type=int, default=87808,
+                        help="largest system (bubbles in all) timed on the CPU (default 87808)")
     parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy/SciPy reference")
     parser.add_argument("--skin", type=float, default=None, help="Verlet skin (0: rebuild every evaluation)")
     parser.add_argument("--no-graph", action="store_true", help="launch every kernel from Python")
@@ -360,7 +362,8 @@ def main(argv=None):
     if args.smoke:
         sizes, batches = [256], [2]
     numpy_sizes = () if args.no_numpy else ((256,) if args.smoke else (256, 1372))
-    rows = run(devices, sizes, batches, smoke=args.smoke, numpy_sizes=numpy_sizes, ensemble=not args.no_ensemble)
+    rows = run(devices, sizes, batches, smoke=args.smoke, numpy_sizes=numpy_sizes, ensemble=not args.no_ensemble,
+               cpu_max=args.cpu_max)
     text = summary(rows)
     print(text)
     if args.json:
