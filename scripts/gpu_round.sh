@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One GPU round in one call: the benchmark for the default engine and for the
-# variants in RUNS (by default graph chunks at every size, and the dissipative stress
-# from a walk of its own, fused with the predicted point's contacts, with and without them); the skin at the largest size (SKINS); an earlier engine
+# variants in RUNS (by default graph chunks at every size, the dissipative stress
+# from a walk of its own fused with the predicted point's contacts, and hash-grid
+# cells of half a reach, eager and with graph chunks); the skin at the largest size (SKINS); an earlier engine
 # in tmp_old/base beside them (default and system blocks); the registers and
 # occupancy of the kernels; then the engine tests that exercise the GPU's own
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,

@@ -46,10 +46,10 @@ def main():
         in_forces = sim.config.dissipative_stress == "forces"
         kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed),
                                    sim.lanes),
-                   # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
-                   "pair_forces_dissipative": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
-                                                            sim.fast_math, packed, in_forces), sim.lanes),
                    "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), sim.lanes)}
+        if in_forces:  # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
+            kernels["pair_forces_dissipative"] = (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
+                                                               sim.fast_math, packed, True), sim.lanes)
         packed = sim.packed_blocks
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,

@@ -241,7 +241,8 @@ def test_dissipative_stress_without_its_own_walk_gives_the_walks_sums(device, la
     # eager per-step kernels; a thin skin under fast shear makes lists expire
     # at predicted points (where "fused" takes the stress at t apart, from the
     # old list, and system blocks evaluate over every partner)
-    wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+    # the per-bubble sums too where they do not keep the steps off system blocks
+    wanted = wf.ObservableSet(stress=True, energy=True, contacts=path != "system-blocks", max_force=False)
 
     def run(mode, path, packed):
         cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.1, law=law,
@@ -257,7 +258,7 @@ def test_dissipative_stress_without_its_own_walk_gives_the_walks_sums(device, la
             out.append(sim.reduced(wanted))
         return sim, out
 
-    key = (device, law)
+    key = (device, law, wanted)
     if key not in _WALK_RUNS:  # the reference, shared by the variants
         _WALK_RUNS[key] = run("walk", "eager", False)
     (sim, got), (walk, ref) = run(mode, path, packed), _WALK_RUNS[key]
@@ -273,11 +274,14 @@ def test_dissipative_stress_without_its_own_walk_gives_the_walks_sums(device, la
     assert walk.launch_counts["dissipative_and_contacts"] == 0 and walk.launch_counts["dissipative_stress"] > 0
     # the same trajectory; the stress's sums in another order ("forces": the
     # pairs' w_j moved into bubble j's own term): equal to float64 round-off
-    exact = device == "cpu" and mode == "fused"
     tol = 0.0 if device == "cpu" else 1e-9
     np.testing.assert_allclose(sim.positions_host(), walk.positions_host(), rtol=0, atol=tol)
+    keys = ("stress_dissipative", "stress_contact", "energy_per_bubble") + (("mean_contacts",) if wanted.contacts
+                                                                           else ())
     for a, b in zip(got, ref):
-        for key in ("stress_dissipative", "stress_contact", "energy_per_bubble"):
+        for key in keys:
+            # only the dissipative stress is summed in another order ("forces"); on a GPU every sum may be
+            exact = device == "cpu" and (mode == "fused" or key != "stress_dissipative")
             atol = 0.0 if exact else 1e-12 * float(np.abs(b[key]).max())
             np.testing.assert_allclose(a[key], b[key], rtol=0, atol=atol, err_msg=key)
 
@@ -354,6 +358,14 @@ for law in ("approximate", "harmonic"):
         sim.step(80, reduce=wanted)
         sim.timed_builds = sim.neighbour_list.builds - builds
         runs.append((sim, sim.reduced(wanted)))
+    # the dissipative stress of a walk of its own, per-step, as the reference of every engine's
+    walk = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
+                                    wf.EngineConfig(graph=False, system_blocks=False, dissipative_stress="walk",
+                                                    **cfg))
+    walk.relax(30, time_step=0.05, max_displacement=0.02)
+    walk.set_shear_rate([1.0, 0.2])
+    walk.step(80, reduce=wanted)
+    ow = walk.reduced(wanted)["stress_dissipative"]
     a, oa = runs[0]
     for engine, (b, ob) in zip(engines[1:], runs[1:]):
         assert b.launch_counts["heun_system_blocks"] > 0
@@ -365,7 +377,8 @@ for law in ("approximate", "harmonic"):
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0,
             mean_contacts=0.0, **{{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300)))
-                                  for k in ("stress", "energy_per_bubble")}})
+                                  for k in ("stress", "energy_per_bubble")}},
+            dissipative_vs_walk=float(np.abs(ob["stress_dissipative"] - ow).max() / np.abs(ow).max()))
 # violent motion: predicted points the list does not cover, evaluated over every
 # partner by many threads, and systems that progress each at its own pace
 for law in ("approximate", "harmonic"):
@@ -543,7 +556,7 @@ def test_thread_blocks_give_the_one_thread_result(device, tmp_path):
     for name, r in results.items():
         assert r["positions"] < 1e-9, (name, r)
         assert r["contacts"] == 0, (name, r)
-        for key in ("stress", "energy_per_bubble", "mean_contacts", "max_force", "strain"):
+        for key in ("stress", "energy_per_bubble", "mean_contacts", "max_force", "strain", "dissipative_vs_walk"):
             assert r.get(key, 0.0) < 1e-9, (name, key, r)
 
 

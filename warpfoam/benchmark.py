@@ -193,11 +193,23 @@ def time_numpy(n_bubbles, *, steps, repeats=3):
             "us_per_step_best": min(blocks) * 1e6, "spread": (max(blocks) - min(blocks)) / per_step}
 
 
+def _module_settings():
+    """The module-level settings a benchmark flag may change (a spawned
+    worker starts from the modules' defaults)."""
+    from . import blocks, neighbours
+
+    return {"block_registers": blocks.BLOCK_MAX_REGISTERS, "grid_subdivision": neighbours.GRID_SUBDIVISION}
+
+
 def _ensemble_worker(args):
-    n_bubbles, n_systems, steps, variant, start = args
+    n_bubbles, n_systems, steps, variant, start, settings = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from . import blocks, neighbours
+
     VARIANT.update(variant)  # a spawned process starts from the module's defaults
     START.update(start)
+    blocks.BLOCK_MAX_REGISTERS = settings["block_registers"]
+    neighbours.GRID_SUBDIVISION = settings["grid_subdivision"]
     result = time_engine(n_bubbles, n_systems, "cpu", steps=steps, repeats=1, relax_steps=500)
     return result["bubble_steps_per_s"]
 
@@ -212,11 +224,12 @@ def time_cpu_ensemble(n_bubbles, n_systems, *, steps, workers=None):
     share = [n_systems // workers + (1 if k < n_systems % workers else 0) for k in range(workers)]
     share = [s for s in share if s]
     with concurrent.futures.ProcessPoolExecutor(len(share), mp_context=multiprocessing.get_context("spawn")) as pool:
-        rates = list(pool.map(_ensemble_worker, [(n_bubbles, s, steps, dict(VARIANT), dict(START)) for s in share]))
+        rates = list(pool.map(_ensemble_worker, [(n_bubbles, s, steps, dict(VARIANT), dict(START), _module_settings())
+                                                for s in share]))
     total = sum(rates)
     return {"device": f"cpu x{len(share)} processes", "n_bubbles": n_bubbles, "n_systems": n_systems,
             "steps": steps, "us_per_step": n_bubbles * n_systems / total * 1e6, "bubble_steps_per_s": total,
-            "spread": 0.0}
+            "spread": 0.0, "variant": dict(VARIANT), **_module_settings()}
 
 
 def steps_for(n_total, device):

@@ -17,7 +17,9 @@ Scheme (argued here once):
   found twice (L > 2 × reach makes the image of a pair unique).
 * A query returns every point of the overlapped cells, unfiltered: the
   distance test is ours. Warp caps traversal at one pass over each axis, so
-  small grids (dims < 3) visit no cell twice.
+  a grid with fewer cells an axis than a query spans (fewer than 3 cells a
+  reach wide, or 2n + 1 of a reach / n, ``GRID_SUBDIVISION``) visits no
+  cell twice.
 * The list is a full list (i sees j and j sees i), each bubble's partners
   sorted by index: per-bubble sums then need no atomics and come out in one
   fixed order, so a run is reproducible bit for bit on the CPU, and a system
