@@ -504,7 +504,8 @@ for law in ("approximate", "harmonic"):
 # adding its own: at one state, and in Heun steps that reduce the stress
 # (the dissipative stress from the force walk, or from its walk with the
 # contacts at the predicted point)
-for n, dissipative in ((500, "forces"), (108, "forces"), (108, "fused")):
+# (systems of 256: whole warps, none reaches a second system, and the second sums are skipped)
+for n, dissipative in ((500, "forces"), (108, "forces"), (108, "fused"), (256, "forces")):
     sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
                                    wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
                                                    graph=False, system_blocks=False, partner_lanes=1,

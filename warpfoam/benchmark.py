@@ -165,7 +165,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "block_rebuilds": sim.block_rebuilds, "block_sums": sim.config.block_sums,
         "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
-        "grid_dims": sim.neighbour_list.grid_dims,
+        "grid_dims": sim.neighbour_list.grid_dims, **_module_settings(),
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
         "steps": steps,
         "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles * n_systems / per_step,
@@ -196,20 +196,22 @@ def time_numpy(n_bubbles, *, steps, repeats=3):
 def _module_settings():
     """The module-level settings a benchmark flag may change (a spawned
     worker starts from the modules' defaults)."""
-    from . import blocks, neighbours
+    from . import blocks, forces, neighbours
 
-    return {"block_registers": blocks.BLOCK_MAX_REGISTERS, "grid_subdivision": neighbours.GRID_SUBDIVISION}
+    return {"block_registers": blocks.BLOCK_MAX_REGISTERS, "grid_subdivision": neighbours.GRID_SUBDIVISION,
+            "force_blocks_per_sm": forces.FORCE_BLOCKS_PER_SM}
 
 
 def _ensemble_worker(args):
     n_bubbles, n_systems, steps, variant, start, settings = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from . import blocks, neighbours
+    from . import blocks, forces, neighbours
 
     VARIANT.update(variant)  # a spawned process starts from the module's defaults
     START.update(start)
     blocks.BLOCK_MAX_REGISTERS = settings["block_registers"]
     neighbours.GRID_SUBDIVISION = settings["grid_subdivision"]
+    forces.FORCE_BLOCKS_PER_SM = settings["force_blocks_per_sm"]
     result = time_engine(n_bubbles, n_systems, "cpu", steps=steps, repeats=1, relax_steps=500)
     return result["bubble_steps_per_s"]
 
@@ -329,6 +331,9 @@ def main(argv=None):
                         help="threads per bubble in system blocks (default: the engine's auto)")
     parser.add_argument("--block-registers", type=int, default=None,
                         help="cap on a thread's registers in system blocks on GPUs (an experiment)")
+    parser.add_argument("--force-blocks-per-sm", type=int, default=None,
+                        help="blocks an SM must hold in the one-lane force walk on GPUs (0: the compiler's "
+                             "choice; default: forces.FORCE_BLOCKS_PER_SM)")
     parser.add_argument("--grid-subdivision", type=int, default=None,
                         help="hash-grid cells per reach along each axis (default: neighbours.GRID_SUBDIVISION)")
     parser.add_argument("--no-fast-math", action="store_true",
@@ -358,6 +363,12 @@ def main(argv=None):
         if args.block_registers < 1:
             parser.error(f"--block-registers must be an integer >= 1, got {args.block_registers}")
         blocks.BLOCK_MAX_REGISTERS = args.block_registers
+    if args.force_blocks_per_sm is not None:
+        from . import forces
+
+        if args.force_blocks_per_sm < 0:
+            parser.error(f"--force-blocks-per-sm must be an integer >= 0, got {args.force_blocks_per_sm}")
+        forces.FORCE_BLOCKS_PER_SM = args.force_blocks_per_sm
     if args.grid_subdivision is not None:
         from . import neighbours
 

@@ -129,14 +129,19 @@ def lane_funcs(dtype):
 
     @wp.func
     def warp_add(sums: wp.array3d(dtype=wp.float64), b0: int, slot: int, entry: int, value: wp.float64,
-                 first: bool, second: bool, straddles: bool, padding: bool, thread: int):
+                 first: bool, second: bool, straddles: bool, may_straddle: bool, padding: bool, thread: int):
         """The warp's totals of ``value`` for its first system and (where it
         reaches one) the next, added by the warp's first thread. Every
         thread of the block makes the same two sums (a CPU block's sums
         are barriers of the whole block); a warp of padding adds nothing."""
         in_block = thread % wp.block_dim()
         s0 = lane_sum_f64(wp.where(first, value, zero64), in_block, WARP)
-        s1 = lane_sum_f64(wp.where(second, value, zero64), in_block, WARP)
+        # the second sum only where some warp of the launch can reach a
+        # second system (a condition of the whole launch: a CPU block's sums
+        # are barriers of the whole block)
+        s1 = zero64
+        if may_straddle:
+            s1 = lane_sum_f64(wp.where(second, value, zero64), in_block, WARP)
         if thread % WARP == 0 and not padding:
             wp.atomic_add(sums, b0, slot, entry, s0)
             if straddles:
@@ -154,6 +159,8 @@ def lane_funcs(dtype):
         sum does."""
         start = thread - thread % WARP
         padding = start >= n_total  # a warp wholly past the last bubble
+        # systems of whole warps, or one system: no warp reaches two
+        may_straddle = n_per_system % WARP != 0 and n_total > n_per_system
         b0 = wp.min(start, n_total - 1) // n_per_system
         straddles = (wp.min(start + WARP, n_total) - 1) // n_per_system != b0
         first = valid and b == b0
@@ -163,10 +170,10 @@ def lane_funcs(dtype):
             for a in range(3):
                 for c in range(3):
                     warp_add(sums, b0, slot, 3 * a + c, wp.float64(half * stress[a, c]), first, second, straddles,
-                             padding, thread)
+                             may_straddle, padding, thread)
         if want_energy != 0:
-            warp_add(sums, b0, slot, energy_index, wp.float64(half * energy), first, second, straddles, padding,
-                     thread)
+            warp_add(sums, b0, slot, energy_index, wp.float64(half * energy), first, second, straddles,
+                     may_straddle, padding, thread)
 
     return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33,
                            add_block_sums=add_block_sums)
@@ -504,8 +511,14 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         lanes_of.block_sum_vec3, lanes_of.block_sum_mat33, lanes_of.add_block_sums)
     zero = dtype(0.0)
 
-    # a key of its own: a Heun step's graph holds both variants
-    @engine_kernel(fast, name="pair_forces_dissipative" if dissipative else None)
+    # a key of its own: a Heun step's graph holds both variants. One lane a
+    # bubble (large systems): three blocks of 256 an SM, so that registers do
+    # not halve the warps that hide the gathers' latency (H200, N = 702464:
+    # 90 registers, two blocks, 222 us against 108 us for the walk without
+    # the stress; docs/PERFORMANCE.md)
+    bounds = (sum_block, FORCE_BLOCKS_PER_SM) if sum_block > 0 and FORCE_BLOCKS_PER_SM else None
+
+    @engine_kernel(fast, launch_bounds=bounds, name="pair_forces_dissipative" if dissipative else None)
     def pair_forces(
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
@@ -625,6 +638,9 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
 
 #: threads per block of the launches whose per-system sums are added over warps
 SUM_BLOCK = 256
+#: blocks of SUM_BLOCK threads an SM must hold at once in the force walk of one
+#: lane a bubble (CUDA ``__launch_bounds__``; 0: the compiler's choice)
+FORCE_BLOCKS_PER_SM = 3
 
 
 def sum_block_size(device, lanes, n_per_system) -> int:
