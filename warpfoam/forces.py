@@ -512,10 +512,9 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     zero = dtype(0.0)
 
     # a key of its own: a Heun step's graph holds both variants. One lane a
-    # bubble (large systems): three blocks of 256 an SM, so that registers do
-    # not halve the warps that hide the gathers' latency (H200, N = 702464:
-    # 90 registers, two blocks, 222 us against 108 us for the walk without
-    # the stress; docs/PERFORMANCE.md)
+    # bubble (large systems): optionally FORCE_BLOCKS_PER_SM blocks an SM
+    # (launch bounds), so that registers do not cut the warps that hide the
+    # gathers' latency
     bounds = (sum_block, FORCE_BLOCKS_PER_SM) if sum_block > 0 and FORCE_BLOCKS_PER_SM else None
 
     @engine_kernel(fast, launch_bounds=bounds, name="pair_forces_dissipative" if dissipative else None)
@@ -639,8 +638,12 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
 #: threads per block of the launches whose per-system sums are added over warps
 SUM_BLOCK = 256
 #: blocks of SUM_BLOCK threads an SM must hold at once in the force walk of one
-#: lane a bubble (CUDA ``__launch_bounds__``; 0: the compiler's choice)
-FORCE_BLOCKS_PER_SM = 3
+#: lane a bubble (CUDA ``__launch_bounds__``; 0: the compiler's choice). At
+#: N = 702464 on an H200 the walk that gives the stress took 90 registers (two
+#: blocks an SM, against three for the plain walk's 76) and 222 us against
+#: 108 us; 3 would cap it at 85 registers. Not yet timed: 0 until it is
+#: (bench.py --force-blocks-per-sm 3; docs/PERFORMANCE.md)
+FORCE_BLOCKS_PER_SM = 0
 
 
 def sum_block_size(device, lanes, n_per_system) -> int:
