@@ -44,12 +44,14 @@ def main():
         sim, wanted = benchmark._prepared(args.n, args.batch, args.device, relax_steps=50, warmup=20)
         packed = sim.packed_steps
         in_forces = sim.config.dissipative_stress == "forces"
+        # threads a block: the lanes of one bubble, or whole blocks of one lane a bubble (warp sums)
+        threads = sim.lanes if sim.lanes > 1 else (sim.sum_block or 256)
         kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed),
-                                   sim.lanes),
-                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), sim.lanes)}
+                                   threads),
+                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), threads)}
         if in_forces:  # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
             kernels["pair_forces_dissipative"] = (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
-                                                               sim.fast_math, packed, True), sim.lanes)
+                                                               sim.fast_math, packed, True), threads)
         packed = sim.packed_blocks
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,
