@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # One GPU round in one call: the benchmark for the default engine and for the
-# variants in RUNS (by default graph chunks at every size, the dissipative stress
-# from a walk of its own fused with the predicted point's contacts, and hash-grid
-# cells of half a reach, eager and with graph chunks); the skin at the largest size (SKINS); an earlier engine
+# variants in RUNS (by default the one-lane force walk at three blocks an SM, the
+# dissipative stress from a walk of its own fused with the predicted point's
+# contacts, and the per-system sums without warp sums); the skin at the largest size (SKINS); an earlier engine
 # in tmp_old/base beside them (default and system blocks); the registers and
 # occupancy of the kernels; then the engine tests that exercise the GPU's own
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
@@ -26,7 +26,7 @@ bench() {  # name, limit, extra flags
   tar czf "$OUT/round.tgz" -C "$WORK" .  # what is done so far survives a timeout
 }
 # RUNS: "name:flags;name:flags", each timed at SIZES and BATCHES
-RUNS=${RUNS:-"default:;graph:--graph;diss_fused:--dissipative-stress fused;grid2:--grid-subdivision 2;grid2_graph:--grid-subdivision 2 --graph"}
+RUNS=${RUNS:-"default:;blocks3:--force-blocks-per-sm 3;diss_fused:--dissipative-stress fused;no_sums:--no-block-sums"}
 IFS=';' read -ra runs <<< "$RUNS"
 for run in "${runs[@]}"; do
   bench "${run%%:*}" ${RUN_LIMIT:-120} --sizes $SIZES --batches $BATCHES ${run#*:}
