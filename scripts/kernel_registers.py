@@ -10,7 +10,7 @@ import ctypes
 
 import warp as wp
 
-from warpfoam import benchmark
+from warpfoam import benchmark, forces
 from warpfoam.blocks import block_step_kernel, block_threads
 from warpfoam.forces import count_kernel, force_kernel
 from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel
@@ -29,7 +29,11 @@ def main():
         parser.add_argument(f"--{name}", action="store_true")
         parser.add_argument(f"--no-{name}", action="store_true")
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None)
+    parser.add_argument("--force-blocks-per-sm", type=int, default=None,
+                        help="launch bounds of the one-lane force walk (forces.FORCE_BLOCKS_PER_SM)")
     args = parser.parse_args()
+    if args.force_blocks_per_sm is not None:
+        forces.FORCE_BLOCKS_PER_SM = args.force_blocks_per_sm
     for name in ("block_sums", "block_rebuilds", "packed_gathers"):
         if getattr(args, name):
             benchmark.VARIANT[name] = True
@@ -46,12 +50,13 @@ def main():
         in_forces = sim.config.dissipative_stress == "forces"
         # threads a block: the lanes of one bubble, or whole blocks of one lane a bubble (warp sums)
         threads = sim.lanes if sim.lanes > 1 else (sim.sum_block or 256)
-        kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed),
-                                   threads),
+        kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed,
+                                                False, forces.FORCE_BLOCKS_PER_SM), threads),
                    "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), threads)}
         if in_forces:  # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
             kernels["pair_forces_dissipative"] = (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
-                                                               sim.fast_math, packed, True), threads)
+                                                               sim.fast_math, packed, True,
+                                                               forces.FORCE_BLOCKS_PER_SM), threads)
         packed = sim.packed_blocks
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,

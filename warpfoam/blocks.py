@@ -206,6 +206,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     all_pairs_list = all_pairs_func(dtype)
     zero3 = vec3(dtype(0.0), dtype(0.0), dtype(0.0))
     split = lanes > 1
+    # the dissipative stress from a walk of its own (after every w0 is known)
+    walk_dissipative = not dissipative_in_forces
     bound = lanes * BLOCK_THREADS_MAX if split else None
 
     @engine_kernel(fast, max_registers, bound)
@@ -387,40 +389,25 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 break
             if uncovered and t == 0:
                 every_partner_steps[b] = every_partner_steps[b] + 1
-            # dissipative stress at r (needs every w0) and contacts at r* (over
-            # every partner where the list does not reach): one walk of the
-            # list where both are wanted from it; only the contacts where the
-            # force walk at r gave the stress
-            if wp.static(dissipative_in_forces):
-                if wp.static(not count_here):
-                    for k in range(rounds):
-                        i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
-                        n = int(0)
-                        if uncovered:
-                            n = every.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, n_per_system,
-                                                      points_predicted, radii, L, off_new)
-                        else:
-                            n = bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
-                                                points_predicted, radii, L, off_new)
-                        if wp.static(split):
-                            n = group_sum.int(n, t, lanes)
-                        if keep:
-                            contact_number[i] = n
-            else:
+            # dissipative stress at r (needs every w0; unless the force walk at r
+            # gave it) and contacts at r* (over every partner where the list does
+            # not reach): one walk of the list where both are wanted from it
+            if wp.static(walk_dissipative or not count_here):
                 for k in range(rounds):
                     i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
                     stress, n = mat33(), int(0)
                     fused = False
-                    if wp.static(not count_here):
+                    if wp.static(walk_dissipative and not count_here):
                         fused = want_stress != 0 and not uncovered
                     if fused:
                         stress, n = dissipative_and_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
                                                              points, points_predicted, radii, L, off, off_new, rate,
                                                              nonaffine_start, drag)
                     else:
-                        if want_stress != 0:
-                            stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, points,
-                                                        radii, L, off, rate, nonaffine_start, drag)
+                        if wp.static(walk_dissipative):
+                            if want_stress != 0:
+                                stress = bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity,
+                                                            points, radii, L, off, rate, nonaffine_start, drag)
                         if wp.static(not count_here):
                             if uncovered:
                                 n = every.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, n_per_system,
@@ -429,19 +416,22 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                                 n = bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
                                                     points_predicted, radii, L, off_new)
                     if wp.static(split):
-                        if want_stress != 0:
-                            stress = group_sum.mat33(stress, t, lanes)
+                        if wp.static(walk_dissipative):
+                            if want_stress != 0:
+                                stress = group_sum.mat33(stress, t, lanes)
                         if wp.static(not count_here):
                             n = group_sum.int(n, t, lanes)
                     if keep:
-                        if want_stress != 0 and not by_warp:
-                            add_stress_sums(diss_sums, b, (i - first) % slots, stress)
+                        if wp.static(walk_dissipative):
+                            if want_stress != 0 and not by_warp:
+                                add_stress_sums(diss_sums, b, (i - first) % slots, stress)
                         if wp.static(not count_here):
                             contact_number[i] = n
-                    if want_stress != 0 and by_warp:
-                        if not keep:
-                            stress = mat33()
-                        by_warps.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, stress, t)
+                    if wp.static(walk_dissipative):
+                        if want_stress != 0 and by_warp:
+                            if not keep:
+                                stress = mat33()
+                            by_warps.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, stress, t)
             # for every law: the flag read above must be read by all threads
             # before any thread can raise it again at the end of this step
             block_sync()
@@ -450,9 +440,9 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
                 f, n, energy, stress, sum_d, sum_dd = vec3(), int(0), dtype(0.0), mat33(), vec3(), vec3()
                 if uncovered:
-                    f, n, energy, stress, sum_d, sum_dd = every.bubble_forces(i, lane, lanes, neighbours, neighbour_count,
-                                                               n_per_system, points_predicted, radii, L, off_new,
-                                                               contact_number, 0, 0)
+                    f, n, energy, stress, sum_d, sum_dd = every.bubble_forces(
+                        i, lane, lanes, neighbours, neighbour_count, n_per_system, points_predicted, radii, L,
+                        off_new, contact_number, 0, 0)
                 else:
                     f, n, energy, stress, sum_d, sum_dd = bubble_forces(i, lane, lanes, neighbours, neighbour_count,
                                                                         capacity, points_predicted, radii, L,

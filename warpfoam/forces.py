@@ -486,7 +486,7 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False):
 
 
 @functools.cache
-def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False):
+def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, blocks_per_sm=0):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
@@ -495,7 +495,9 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     ``dissipative``: with ``want_stress`` the walk also gives the
     dissipative stress at these positions, each bubble's term
     (``dissipative_term``) into ``diss_sums`` (else not touched), so that it
-    needs no walk of its own."""
+    needs no walk of its own; ``blocks_per_sm`` > 0 (with ``sum_block``):
+    CUDA launch bounds asking for that many blocks an SM at once
+    (``FORCE_BLOCKS_PER_SM``)."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
@@ -512,10 +514,10 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     zero = dtype(0.0)
 
     # a key of its own: a Heun step's graph holds both variants. One lane a
-    # bubble (large systems): optionally FORCE_BLOCKS_PER_SM blocks an SM
-    # (launch bounds), so that registers do not cut the warps that hide the
-    # gathers' latency
-    bounds = (sum_block, FORCE_BLOCKS_PER_SM) if sum_block > 0 and FORCE_BLOCKS_PER_SM else None
+    # bubble (large systems): optionally blocks_per_sm blocks an SM (launch
+    # bounds), so that registers do not cut the warps that hide the gathers'
+    # latency
+    bounds = (sum_block, blocks_per_sm) if sum_block > 0 and blocks_per_sm > 0 else None
 
     @engine_kernel(fast, launch_bounds=bounds, name="pair_forces_dissipative" if dissipative else None)
     def pair_forces(

@@ -18,6 +18,7 @@ import warp as wp
 
 from . import blocks as _blocks
 from . import box as _box
+from . import forces as _forces
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
 from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
@@ -216,9 +217,8 @@ class EngineConfig:
         if self.dissipative_stress not in DISSIPATIVE_STRESS:
             raise ValueError(f"dissipative_stress must be one of {DISSIPATIVE_STRESS}, "
                              f"got {self.dissipative_stress!r}")
-        for name in ("block_sums",):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if not isinstance(self.block_sums, bool):
+            raise ValueError(f"block_sums must be True or False, got {self.block_sums!r}")
         if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
                                              or not isinstance(self.sort_interval, (int, np.integer))
                                              or self.sort_interval < 0):
@@ -496,7 +496,8 @@ class Simulation:
                 self._pair_sums.zero_()
             if in_forces:
                 self._diss_sums.zero_()
-            kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces)
+            kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
+                                  _forces.FORCE_BLOCKS_PER_SM)
             self._launch_partners(kernel, common + [self.shear_rate, dt(self.config.drag), int(want_stress),
                                                     int(want_energy), self.slots],
                                   [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums,
@@ -553,8 +554,8 @@ class Simulation:
         tracking = [self.strain, nl.strain_at_build]
         limits = [self.dtype(nl.reach), self.dtype(nl.trigger), self.n_per_system, self._chunk_step]
         flags = [nl.rebuild, self._expired_at]
-        # Heun's stress at t from the walk that finds the contacts at the
-        # predicted point (one walk of the list fewer)
+        # with "fused", Heun's stress at t from the walk that finds the
+        # contacts at the predicted point (one walk of the list fewer)
         defer = (integrator != "euler" and wanted is not None and wanted.stress
                  and self.config.dissipative_stress == "fused" and self.law.needs_contact_numbers and nl.skin > 0.0)
         self._evaluate(wanted, defer_dissipative=defer)
