@@ -14,7 +14,7 @@ import time
 
 import warp as wp
 
-from warpfoam import benchmark
+from warpfoam import benchmark, forces
 
 
 def timed_steps(sim, steps, reduce):
@@ -44,7 +44,11 @@ def main():
     parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None,
                         help="how the dissipative stress is reduced (default: the engine's)")
+    parser.add_argument("--force-blocks-per-sm", type=int, default=None,
+                        help="launch bounds of the one-lane force walk (forces.FORCE_BLOCKS_PER_SM)")
     args = parser.parse_args()
+    if args.force_blocks_per_sm is not None:
+        forces.FORCE_BLOCKS_PER_SM = args.force_blocks_per_sm
     benchmark.VARIANT["graph"] = False
     if args.dissipative_stress:
         benchmark.VARIANT["dissipative_stress"] = args.dissipative_stress
