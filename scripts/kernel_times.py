@@ -44,6 +44,8 @@ def main():
     parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None,
                         help="how the dissipative stress is reduced (default: the engine's)")
+    parser.add_argument("--list-rebuilds", choices=("auto", "host", "device"), default=None,
+                        help="who decides the list's rebuilds (default: the engine's)")
     parser.add_argument("--force-blocks-per-sm", type=int, default=None,
                         help="launch bounds of the one-lane force walk (forces.FORCE_BLOCKS_PER_SM)")
     args = parser.parse_args()
@@ -52,6 +54,8 @@ def main():
     benchmark.VARIANT["graph"] = False
     if args.dissipative_stress:
         benchmark.VARIANT["dissipative_stress"] = args.dissipative_stress
+    if args.list_rebuilds:
+        benchmark.VARIANT["list_rebuilds"] = args.list_rebuilds
     if args.no_block_sums:
         benchmark.VARIANT["block_sums"] = False
     for n in args.sizes:

@@ -37,11 +37,16 @@ def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="a
                                   dict(skin=0.3, system_blocks=True, block_rebuilds=True, list_layout="rows"),
                                   dict(skin=0.05, graph=True, system_blocks=False, packed_gathers=True),
                                   dict(skin=0.3, graph=False, system_blocks=False, packed_gathers=True,
-                                       list_layout="columns")],
+                                       list_layout="columns"),
+                                  dict(skin=0.3, graph=False, system_blocks=False, list_rebuilds="device"),
+                                  dict(skin=0.05, graph=True, system_blocks=False, list_rebuilds="device",
+                                       list_layout="columns"),
+                                  dict(skin=0.3, graph=True, system_blocks=False, list_build="cells")],
                          ids=["verlet", "verlet+graph", "thin-skin+graph", "wide-skin+graph", "system-blocks",
                               "thin-skin+system-blocks", "columns+graph", "columns+thin-skin+system-blocks",
                               "packed+thin-skin+system-blocks", "thin-skin+system-blocks+rebuilds",
-                              "rows+system-blocks+rebuilds", "packed+thin-skin+graph", "packed+columns"])
+                              "rows+system-blocks+rebuilds", "packed+thin-skin+graph", "packed+columns",
+                              "device-rebuilds", "device-rebuilds+thin-skin+graph", "cells+graph"])
 def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     # γ̇ = 1 for 300 steps of 0.02: strain 6, so the offset wraps six times and
     # the list is rebuilt many times
@@ -108,8 +113,10 @@ def test_fast_path_float32_stays_close(device):
     np.testing.assert_allclose(quick.positions_host(), plain.positions_host(), rtol=0, atol=1e-4)
 
 
-CHUNKED = [dict(graph=True, system_blocks=False), dict(system_blocks=True)]
-CHUNKED_IDS = ["graph", "system-blocks"]
+CHUNKED = [dict(graph=True, system_blocks=False), dict(system_blocks=True),
+           dict(graph=False, system_blocks=False, list_rebuilds="device"),
+           dict(graph=True, system_blocks=False, list_rebuilds="device")]
+CHUNKED_IDS = ["graph", "system-blocks", "device-rebuilds", "device-rebuilds+graph"]
 
 
 @pytest.mark.parametrize("path", CHUNKED, ids=CHUNKED_IDS)

@@ -44,7 +44,9 @@ def boundary_configuration(rng, box_length):
 @pytest.mark.parametrize("build,layout,subdivision", [
     ("grid", "rows", 1), ("all-pairs", "rows", 1), ("grid", "columns", 1), ("all-pairs", "columns", 1),
     # cells of a half and a third of a reach: a query spans up to 5 and 7 cells an axis
-    ("grid", "rows", 2), ("grid", "columns", 3)])
+    ("grid", "rows", 2), ("grid", "columns", 3),
+    # cell bins: the same queries, over the cells of fixed-capacity bins
+    ("cells", "rows", 1), ("cells", "columns", 1), ("cells", "rows", 2), ("cells", "columns", 3)])
 @pytest.mark.parametrize("offset_fraction", [0.0, 1.0 / 3.0, 0.5, "below"])
 def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction, build, layout, subdivision,
                                            monkeypatch):
@@ -83,12 +85,12 @@ def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fracti
         np.testing.assert_array_equal(sim.contact_numbers()[0], n)
 
 
-@pytest.mark.parametrize("subdivision", [2, 3])
-def test_grid_subdivision_gives_the_same_list(device, subdivision, monkeypatch):
+@pytest.mark.parametrize("build,subdivision", [("grid", 2), ("grid", 3), ("cells", 1), ("cells", 2), ("cells", 3)])
+def test_grid_subdivision_gives_the_same_list(device, build, subdivision, monkeypatch):
     # a system of 2048 sheared bubbles (4 cells a reach wide an axis): finer
-    # cells find the very same partners, stored in the same order
-    def listed():
-        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, list_build="grid",
+    # cells, and the cell bins, find the hash grid's partners, stored in the same order
+    def listed(build="grid"):
+        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, list_build=build,
                               system_blocks=False, graph=False)
         sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=2048, gas_fraction=0.9, seed=5), cfg)
         sim.relax(20, time_step=0.05, max_displacement=0.02)
@@ -99,7 +101,8 @@ def test_grid_subdivision_gives_the_same_list(device, subdivision, monkeypatch):
 
     coarse = listed()
     monkeypatch.setattr(neighbours, "GRID_SUBDIVISION", subdivision)
-    fine = listed()
+    fine = listed(build)
+    assert fine.method == build
     assert coarse.dims >= 4 and fine.grid_dims == subdivision * coarse.dims == subdivision * fine.dims
     (a, na), (b, nb) = coarse.partners_host(), fine.partners_host()
     np.testing.assert_array_equal(na, nb)
@@ -108,7 +111,7 @@ def test_grid_subdivision_gives_the_same_list(device, subdivision, monkeypatch):
         assert np.array_equal(a[i, :na[i]], b[i, :nb[i]]), i
 
 
-@pytest.mark.parametrize("build,layout", [("grid", "rows"), ("all-pairs", "columns")])
+@pytest.mark.parametrize("build,layout", [("grid", "rows"), ("all-pairs", "columns"), ("cells", "columns")])
 def test_list_grows_when_it_overflows(device, build, layout):
     # a dense cluster of tiny bubbles around big ones: more partners than the initial capacity
     rng = np.random.default_rng(5)
@@ -116,8 +119,15 @@ def test_list_grows_when_it_overflows(device, build, layout):
     radii = np.full(200, 0.5)
     sim = wf.Simulation(positions, radii, 14.0, wf.EngineConfig(device=device, precision="float64", law="harmonic",
                                                                 skin=0.0, list_build=build, list_layout=layout))
+    nl = sim.neighbour_list
+    if build == "cells":
+        # bins of 2: ~7 bubbles a cell in the cluster outgrow them too
+        import warp as wp
+        nl.cell_bubbles = wp.zeros((nl.n_cells, 2), dtype=wp.int32, device=nl.device)
     sim.observe()
-    assert sim.neighbour_list.capacity > 32
+    assert nl.capacity > 32
+    if build == "cells":
+        assert nl.cell_bubbles.shape[1] == nl.cell_capacity > 2
     expected = brute_force_pairs(sim.positions_host()[0], radii, 14.0, 0.0, 0.0)
     assert engine_pairs(sim) == expected
 
@@ -138,7 +148,8 @@ for trial, n in enumerate((61, 300, 333)):
     pos[0, : n // 4, 1] = rng.uniform(0, 0.5, n // 4)  # crowd the y face of the first box
     radii = rng.uniform(0.5, 1.4, (3, n))
     lists = []
-    for build, layout in (("grid", "rows"), ("all-pairs", "rows"), ("all-pairs", "columns"), ("grid", "columns")):
+    for build, layout in (("grid", "rows"), ("all-pairs", "rows"), ("all-pairs", "columns"), ("grid", "columns"),
+                          ("cells", "rows"), ("cells", "columns")):
         sim = wf.Simulation(pos, radii, L, wf.EngineConfig(device="{device}", precision="float64", skin=0.5,
                                                           list_build=build, list_layout=layout),
                             strain=[0.0, 0.37, 0.9999])
@@ -148,7 +159,7 @@ for trial, n in enumerate((61, 300, 333)):
         rows, counts = nl.partners_host()
         lists.append([list(rows[i, : c]) for i, c in enumerate(counts)])
         lanes = nl.lanes
-    assert lists[0] == lists[1] == lists[2] == lists[3], trial
+    assert all(other == lists[0] for other in lists[1:]), trial
     print(trial, lanes, sum(map(len, lists[0])))
 print("same")
 """
@@ -181,7 +192,9 @@ def test_list_build_auto_and_bad_values():
     cpu, gpu = SimpleNamespace(is_cuda=False), SimpleNamespace(is_cuda=True)
     assert list_build_method(gpu, ALL_PAIRS_AUTO_MAX_CELLS) == "all-pairs"
     assert list_build_method(gpu, ALL_PAIRS_AUTO_MAX_CELLS + 1) == "grid"
+    assert list_build_method(gpu, ALL_PAIRS_AUTO_MAX_CELLS + 1, device_decides=True) == "cells"
     assert list_build_method(cpu, 3) == "grid"
+    assert list_build_method(cpu, 3, device_decides=True) == "cells"
     assert list_build_method(cpu, 3, "all-pairs") == "all-pairs"
     # the benchmark's N = 256 gets 3 cells an axis (all-pairs on a GPU), 1372 more
     for n, cells in ((256, 3), (1372, 5)):
@@ -189,7 +202,7 @@ def test_list_build_auto_and_bad_values():
                                        wf.EngineConfig(device="cpu"))
         assert sim.neighbour_list.dims == cells, (n, sim.neighbour_list.dims)
     with pytest.raises(ValueError, match="list_build must be one of"):
-        wf.EngineConfig(list_build="cells")
+        wf.EngineConfig(list_build="bins")
     with pytest.raises(ValueError, match="list_build must be one of"):
         list_build_method(cpu, 3, "brute")
     with pytest.raises(ValueError, match="list_layout must be 'auto' or one of"):

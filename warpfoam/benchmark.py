@@ -162,6 +162,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "block_lanes": sim.block_lanes,
         "packed_gathers": sim.config.packed_gathers, "packed_blocks": sim.packed_blocks,
         "packed_steps": sim.packed_steps, "dissipative_stress": sim.config.dissipative_stress,
+        "device_rebuilds": sim.device_rebuilds,
         "block_rebuilds": sim.block_rebuilds, "block_sums": sim.config.block_sums,
         "fast_math": sim.fast_math,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
@@ -313,8 +314,10 @@ def main(argv=None):
     parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
     parser.add_argument("--sort", type=int, default=None,
                         help="steps between sorts of the bubbles by cell (0: never; default: the engine's auto)")
-    parser.add_argument("--list-build", choices=("auto", "grid", "all-pairs"), default=None,
+    parser.add_argument("--list-build", choices=("auto", "grid", "cells", "all-pairs"), default=None,
                         help="how the Verlet list is built (default: the engine's auto)")
+    parser.add_argument("--list-rebuilds", choices=("auto", "host", "device"), default=None,
+                        help="who decides the list's rebuilds at each evaluation (default: the engine's auto)")
     parser.add_argument("--list-layout", choices=("rows", "columns"), default=None,
                         help="how the Verlet list is stored (default: the engine's)")
     parser.add_argument("--packed-gathers", action="store_true",
@@ -347,6 +350,7 @@ def main(argv=None):
                                  ("blocks", "system_blocks", True), ("block_sums", "block_sums", True),
                                  ("sort", "sort_interval", None), ("no_fast_math", "fast_math", False),
                                  ("list_build", "list_build", None), ("list_layout", "list_layout", None),
+                                 ("list_rebuilds", "list_rebuilds", None),
                                  ("packed_gathers", "packed_gathers", True), ("block_lanes", "block_lanes", None),
                                  ("dissipative_stress", "dissipative_stress", None),
                                  ("block_rebuilds", "block_rebuilds", True),

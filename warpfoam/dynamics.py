@@ -187,6 +187,7 @@ def dynamics_kernels(dtype):
 
     @wp.kernel
     def restart_tracking_at_prediction(
+        guard: wp.array(dtype=wp.int32),
         nonaffine_start: wp.array(dtype=vec3),
         velocity_start: wp.array(dtype=vec3),
         shear_rate: wp.array(dtype=dtype),
@@ -197,7 +198,10 @@ def dynamics_kernels(dtype):
         # A list built at the predicted point r* = r0 + v0Δt: the corrector adds
         # ½(w0 + w*)Δt, so start from −w0Δt + ½γ̇ v0_y Δt² x̂ and the total is the
         # move r' − r* = ½(w* − w0)Δt + ½γ̇ v0_y Δt² x̂ since that build.
+        # A no-op unless guard[0] (where the device decided whether it built).
         i = wp.tid()
+        if guard[0] == 0:
+            return
         rate = shear_rate[i // n_per_system]
         v0 = velocity_start[i]
         displacement[i] = vec3(half * rate * v0[1] * dt * dt, zero, zero) - nonaffine_start[i] * dt

@@ -58,6 +58,26 @@ wp.set_module_options({"enable_backward": False})
 QUERY_PADDING = (1e-4, 1e-6)
 
 
+@wp.func
+def finish_list(i: int, count: int, capacity: int, neighbours: wp.array2d(dtype=wp.int32),
+                neighbour_count: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
+    """Bubble i's ``count`` partners found (the first ``capacity`` stored):
+    sorted, counted, and an overflow reported."""
+    stored = wp.min(count, capacity)
+    # canonical order (ascending j): sums over partners then come out the
+    # same whatever the grid's layout, the batch or the device's threads
+    for a in range(1, stored):
+        key = neighbours[i, a]
+        c = a - 1
+        while c >= 0 and neighbours[i, c] > key:
+            neighbours[i, c + 1] = neighbours[i, c]
+            c -= 1
+        neighbours[i, c + 1] = key
+    neighbour_count[i] = stored
+    if count > capacity:
+        wp.atomic_max(overflow, 0, count)
+
+
 @functools.cache
 def neighbour_kernels(dtype):
     vec3 = vec3_type(dtype)
@@ -118,38 +138,160 @@ def neighbour_kernels(dtype):
                             if count < capacity:
                                 neighbours[i, count] = j
                             count += 1
-        stored = wp.min(count, capacity)
-        # canonical order (ascending j): sums over partners then come out the
-        # same whatever the grid's layout, the batch or the device's threads
-        for a in range(1, stored):
-            key = neighbours[i, a]
-            c = a - 1
-            while c >= 0 and neighbours[i, c] > key:
-                neighbours[i, c + 1] = neighbours[i, c]
-                c -= 1
-            neighbours[i, c + 1] = key
-        neighbour_count[i] = stored
-        if count > capacity:
-            wp.atomic_max(overflow, 0, count)
+        finish_list(i, count, capacity, neighbours, neighbour_count, overflow)
 
     @wp.kernel
     def reset_tracking(
+        guard: wp.array(dtype=wp.int32),
         strain: wp.array(dtype=wp.float64),
         n_systems: int,
         displacement: wp.array(dtype=vec3),
         strain_at_build: wp.array(dtype=wp.float64),
         rebuild: wp.array(dtype=wp.int32),
         build_count: wp.array(dtype=wp.int32),
+        cell_count: wp.array(dtype=wp.int32),
     ):
+        # launched over max(bubbles, cells); a no-op unless guard[0] (a build was made)
         i = wp.tid()
-        displacement[i] = vec3(zero, zero, zero)
+        if guard[0] == 0:
+            return
+        if i < displacement.shape[0]:
+            displacement[i] = vec3(zero, zero, zero)
         if i < n_systems:
             strain_at_build[i] = strain[i]
+        # the bins empty for the next build (cell lists)
+        if i < cell_count.shape[0]:
+            cell_count[i] = 0
         if i == 0:
             rebuild[0] = 0
             build_count[0] = build_count[0] + 1  # counted on the device: graphs replay builds too
 
     return scale_positions, build_list, reset_tracking
+
+
+@wp.kernel
+def decide_build(rebuild: wp.array(dtype=wp.int32), building: wp.array(dtype=wp.int32)):
+    """One thread: this evaluation builds the list if it has expired. The
+    build's kernels read ``building``, which nothing else writes while they
+    run (``rebuild`` is cleared here, before them)."""
+    building[0] = rebuild[0]
+    rebuild[0] = 0
+
+
+@wp.func
+def wrapped_cell(c: int, dims: int):
+    return ((c % dims) + dims) % dims
+
+
+@functools.cache
+def cell_kernels(dtype):
+    """(bin_bubbles, build_list_cells): the list from fixed-capacity cell
+    bins, written in plain kernels that do nothing unless ``guard[0]``, so
+    that the device itself can decide at every evaluation whether to build
+    (no host read, and a graph may hold the build)."""
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+    pad_rel, pad_abs = dtype(1.0 + QUERY_PADDING[0]), dtype(QUERY_PADDING[1])
+    zero = dtype(0.0)
+
+    @wp.func
+    def cell_index(s: dtype, dims: int):
+        # s = x / L in [0, 1); rounding at the top stays in the last cell
+        return wp.clamp(int(wp.floor(s * dtype(dims))), 0, dims - 1)
+
+    @wp.kernel
+    def bin_bubbles(
+        guard: wp.array(dtype=wp.int32),
+        positions: wp.array(dtype=vec3),
+        box_length: wp.array(dtype=dtype),
+        n_per_system: int,
+        dims: int,
+        cell_count: wp.array(dtype=wp.int32),
+        cell_bubbles: wp.array2d(dtype=wp.int32),
+        bin_overflow: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        if guard[0] == 0:
+            return
+        b = i // n_per_system
+        s = positions[i] / box_length[b]
+        cell = ((b * dims + cell_index(s[2], dims)) * dims + cell_index(s[1], dims)) * dims + cell_index(s[0], dims)
+        slot = wp.atomic_add(cell_count, cell, 1)
+        if slot < cell_bubbles.shape[1]:
+            cell_bubbles[cell, slot] = i
+        else:
+            wp.atomic_max(bin_overflow, 0, slot + 1)
+
+    @wp.kernel
+    def build_list_cells(
+        guard: wp.array(dtype=wp.int32),
+        positions: wp.array(dtype=vec3),
+        radii: wp.array(dtype=dtype),
+        box_length: wp.array(dtype=dtype),
+        offset: wp.array(dtype=dtype),
+        n_per_system: int,
+        dims: int,
+        radius_max: dtype,
+        skin: dtype,
+        capacity: int,
+        cell_count: wp.array(dtype=wp.int32),
+        cell_bubbles: wp.array2d(dtype=wp.int32),
+        neighbours: wp.array2d(dtype=wp.int32),
+        neighbour_count: wp.array(dtype=wp.int32),
+        overflow: wp.array(dtype=wp.int32),
+    ):
+        # the same queries as build_list (an image query near a y face, x and
+        # z wrapped, y not), over the cells the padded reach overlaps: x and z
+        # wrapped (every cell once where the reach spans the box), y clipped
+        i = wp.tid()
+        if guard[0] == 0:
+            return
+        b = i // n_per_system
+        L = box_length[b]
+        off = offset[b]
+        p = positions[i]
+        radius_i = radii[i]
+        reach = radius_i + radius_max + skin
+        rs = (reach / L) * pad_rel + pad_abs  # scaled, padded
+        fd = dtype(dims)
+        slots = cell_bubbles.shape[1]
+        count = int(0)
+        for image in range(-1, 2):
+            level = dtype(image)
+            wanted = image == 0
+            if image == 1 and p[1] < reach:
+                wanted = True
+            if image == -1 and p[1] > L - reach:
+                wanted = True
+            if wanted:
+                q = p + vec3(level * off, level * L, zero)
+                s = q / L
+                x_lo, x_hi = int(wp.floor((s[0] - rs) * fd)), int(wp.floor((s[0] + rs) * fd))
+                z_lo, z_hi = int(wp.floor((s[2] - rs) * fd)), int(wp.floor((s[2] + rs) * fd))
+                if x_hi - x_lo + 1 >= dims:
+                    x_lo, x_hi = 0, dims - 1
+                if z_hi - z_lo + 1 >= dims:
+                    z_lo, z_hi = 0, dims - 1
+                y_lo = wp.max(int(wp.floor((s[1] - rs) * fd)), 0)
+                y_hi = wp.min(int(wp.floor((s[1] + rs) * fd)), dims - 1)
+                for cz in range(z_lo, z_hi + 1):
+                    for cy in range(y_lo, y_hi + 1):
+                        row = ((b * dims + wrapped_cell(cz, dims)) * dims + cy) * dims
+                        for cx in range(x_lo, x_hi + 1):
+                            cell = row + wrapped_cell(cx, dims)
+                            filled = wp.min(cell_count[cell], slots)
+                            for k in range(filled):
+                                j = cell_bubbles[cell, k]
+                                if j != i:
+                                    d = box.periodic_xz(q - positions[j], L)
+                                    cut = radius_i + radii[j] + skin
+                                    if wp.dot(d, d) < cut * cut:
+                                        if count < capacity:
+                                            neighbours[i, count] = j
+                                        count += 1
+        finish_list(i, count, capacity, neighbours, neighbour_count, overflow)
+
+    return bin_bubbles, build_list_cells
 
 
 @functools.cache
@@ -204,6 +346,7 @@ def all_pairs_kernel(dtype, lanes):
 
     @wp.kernel
     def build_list_all_pairs(
+        guard: wp.array(dtype=wp.int32),
         positions: wp.array(dtype=vec3),
         radii: wp.array(dtype=dtype),
         box_length: wp.array(dtype=dtype),
@@ -220,6 +363,9 @@ def all_pairs_kernel(dtype, lanes):
             i, lane = wp.tid()
         else:
             i = wp.tid()
+        # a no-op unless guard[0]; every thread of a block returns together
+        if guard[0] == 0:
+            return
         b = i // n_per_system
         first = b * n_per_system
         last = first + n_per_system
@@ -254,19 +400,25 @@ def all_pairs_kernel(dtype, lanes):
 #: "auto" builds without the grid (at 3 a query visits the whole system)
 ALL_PAIRS_LANES = 32
 ALL_PAIRS_AUTO_MAX_CELLS = 3
-LIST_BUILDS = ("auto", "grid", "all-pairs")
+LIST_BUILDS = ("auto", "grid", "cells", "all-pairs")
+#: who decides at each evaluation whether the list is rebuilt
+LIST_REBUILDS = ("auto", "host", "device")
 LIST_LAYOUTS = ("rows", "columns")
 
 
-def list_build_method(device, grid_cells, method="auto") -> str:
-    """"grid" or "all-pairs": "auto" gives all-pairs on a GPU when the grid
-    would have at most 3 cells an axis (``grid_cells``), where every grid
-    query walks the whole system one candidate at a time; the grid elsewhere.
-    (Measured: N = 256, 3 cells an axis, ~480 µs a grid build on an H200.)"""
+def list_build_method(device, grid_cells, method="auto", device_decides=False) -> str:
+    """"grid", "cells" or "all-pairs": "auto" gives all-pairs on a GPU when
+    the grid would have at most 3 cells an axis (``grid_cells``), where every
+    grid query walks the whole system one candidate at a time; elsewhere the
+    cell bins where the device decides the rebuilds (``device_decides``: a
+    build it can skip), else the hash grid. (Measured: N = 256, 3 cells an
+    axis, ~480 µs a grid build on an H200.)"""
     if method not in LIST_BUILDS:
         raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {method!r}")
     if method == "auto":
-        return "all-pairs" if device.is_cuda and grid_cells <= ALL_PAIRS_AUTO_MAX_CELLS else "grid"
+        if device.is_cuda and grid_cells <= ALL_PAIRS_AUTO_MAX_CELLS:
+            return "all-pairs"
+        return "cells" if device_decides else "grid"
     return method
 
 
@@ -298,6 +450,13 @@ class NeighbourList:
     ``dynamics.list_expired``); the list is then rebuilt before the next
     evaluation. With skin = 0 it is rebuilt at every evaluation.
 
+    Who decides: the host, reading ``rebuild`` before each evaluation
+    (``build``), or the device (``launch_decided_build``: the build's kernels
+    launched at every evaluation, doing nothing unless ``rebuild`` is up;
+    methods "cells" and "all-pairs" only, whose builds are plain kernels).
+    The device's way never waits for the host; an overflow of the list or
+    of the cell bins is then found later, by the caller (``overflowed``).
+
     Attributes:
         neighbours: int32 (B·N, capacity), partners of bubble i at
             ``[i, :neighbour_count[i]]``; stored by rows, or by columns
@@ -306,10 +465,11 @@ class NeighbourList:
         neighbour_count: int32 (B·N,).
         capacity: partners stored per bubble; grows (with a rebuild) when a
             build overflows it.
+        cell_capacity: bubbles a cell bin holds (method "cells"); grows likewise.
     """
 
     def __init__(self, *, n_systems, n_per_system, dtype, device, box_lengths, radius_max, skin, capacity=32,
-                 method="auto", layout="rows"):
+                 method="auto", layout="rows", device_decides=False):
         self.n_systems = n_systems
         self.n_per_system = n_per_system
         self.n_total = n_systems * n_per_system
@@ -319,7 +479,7 @@ class NeighbourList:
         self.skin = float(skin)
         self.capacity = int(capacity)
         self.dims = grid_dimension(box_lengths, 2.0 * self.radius_max + self.skin)
-        self.method = list_build_method(device, self.dims, method)
+        self.method = list_build_method(device, self.dims, method, device_decides)
         # one lane per bubble where a block is one thread (the CPU, unless wp.config.enable_cpu_blocks)
         self.lanes = 1 if device.is_cpu and not wp.config.enable_cpu_blocks else ALL_PAIRS_LANES
         # the grid's cells per axis: whole fractions of a reach (GRID_SUBDIVISION)
@@ -330,6 +490,13 @@ class NeighbourList:
             self.scaled = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
             groups = np.repeat(np.arange(n_systems, dtype=np.int32), n_per_system)
             self.groups = wp.array(groups, dtype=wp.int32, device=device)
+        self.n_cells = n_systems * self.grid_dims**3 if self.method == "cells" else 0
+        # bins of twice the mean fill and some: a bin overflows only in dense spots (then it grows)
+        self.cell_capacity = int(math.ceil((2.0 * n_per_system / max(1, self.grid_dims**3) + 16) / 8.0) * 8)
+        self.cell_count = wp.zeros(max(1, self.n_cells), dtype=wp.int32, device=device)
+        self.cell_bubbles = wp.zeros((max(1, self.n_cells), self.cell_capacity if self.n_cells else 1),
+                                     dtype=wp.int32, device=device)
+        self.bin_overflow = wp.zeros(1, dtype=wp.int32, device=device)
         self.neighbour_count = wp.zeros(self.n_total, dtype=wp.int32, device=device)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
         if layout not in LIST_LAYOUTS:
@@ -340,22 +507,47 @@ class NeighbourList:
         self.displacement = wp.zeros(self.n_total, dtype=vec3_type(dtype), device=device)
         self.strain_at_build = wp.zeros(n_systems, dtype=wp.float64, device=device)
         self.rebuild = wp.ones(1, dtype=wp.int32, device=device)
+        # the guard of a build the host asked for, and of one the device decides
+        self._always = wp.ones(1, dtype=wp.int32, device=device)
+        self.building = wp.zeros(1, dtype=wp.int32, device=device)
         # reach of a pair that can touch, and the closing that expires the list
         self.reach = 2.0 * self.radius_max + self.skin
         self.trigger = SKIN_TRIGGER * self.skin
 
-    def launch_build(self, positions, radii, box_length, offset, strain):
-        """Launch a rebuild (no host synchronisation; safe inside a graph)."""
+    @property
+    def device_may_decide(self) -> bool:
+        """Whether the build is made of kernels the device can skip."""
+        return self.method in ("cells", "all-pairs")
+
+    def launch_build(self, positions, radii, box_length, offset, strain, guard=None):
+        """Launch a rebuild (no host synchronisation; safe inside a graph).
+        ``guard``: a device flag; the build's kernels do nothing unless it is
+        up (methods "cells" and "all-pairs"; default: always build)."""
         scale, build, reset = neighbour_kernels(self.dtype)
+        if guard is None:
+            guard = self._always
+        elif not self.device_may_decide:
+            raise ValueError(f"the device cannot skip a {self.method!r} build; use 'cells' or 'all-pairs'")
         if self.method == "all-pairs":
             kernel = all_pairs_kernel(self.dtype, self.lanes)
-            inputs = [positions, radii, box_length, offset, self.n_per_system, self.dtype(self.skin), self.capacity]
+            inputs = [guard, positions, radii, box_length, offset, self.n_per_system, self.dtype(self.skin),
+                      self.capacity]
             outputs = [self.neighbours, self.neighbour_count, self.overflow]
             if self.lanes > 1:
                 wp.launch_tiled(kernel, dim=[self.n_total], inputs=inputs, outputs=outputs, block_dim=self.lanes,
                                 device=self.device)
             else:
                 wp.launch(kernel, dim=self.n_total, inputs=inputs, outputs=outputs, device=self.device)
+        elif self.method == "cells":
+            bin_bubbles, build_cells = cell_kernels(self.dtype)
+            wp.launch(bin_bubbles, dim=self.n_total,
+                      inputs=[guard, positions, box_length, self.n_per_system, self.grid_dims],
+                      outputs=[self.cell_count, self.cell_bubbles, self.bin_overflow], device=self.device)
+            wp.launch(build_cells, dim=self.n_total,
+                      inputs=[guard, positions, radii, box_length, offset, self.n_per_system, self.grid_dims,
+                              self.dtype(self.radius_max), self.dtype(self.skin), self.capacity, self.cell_count,
+                              self.cell_bubbles],
+                      outputs=[self.neighbours, self.neighbour_count, self.overflow], device=self.device)
         else:
             wp.launch(scale, dim=self.n_total, inputs=[positions, box_length, self.n_per_system],
                       outputs=[self.scaled], device=self.device)
@@ -364,9 +556,22 @@ class NeighbourList:
                       inputs=[self.grid.id, positions, radii, box_length, offset, self.n_per_system,
                               self.dtype(self.radius_max), self.dtype(self.skin), self.capacity],
                       outputs=[self.neighbours, self.neighbour_count, self.overflow], device=self.device)
-        wp.launch(reset, dim=self.n_total, inputs=[strain, self.n_systems],
-                  outputs=[self.displacement, self.strain_at_build, self.rebuild, self.build_count],
-                  device=self.device)
+        wp.launch(reset, dim=max(self.n_total, self.n_cells), inputs=[guard, strain, self.n_systems],
+                  outputs=[self.displacement, self.strain_at_build, self.rebuild, self.build_count,
+                           self.cell_count], device=self.device)
+
+    def launch_decided_build(self, positions, radii, box_length, offset, strain):
+        """Launch a build that the device makes only if the list has expired
+        (``rebuild`` up): no host read, safe inside a graph. ``building``
+        then says whether it was made. Check ``overflowed`` before trusting
+        the steps since."""
+        wp.launch(decide_build, dim=1, inputs=[self.rebuild], outputs=[self.building], device=self.device)
+        self.launch_build(positions, radii, box_length, offset, strain, guard=self.building)
+
+    def overflowed(self) -> bool:
+        """Whether a build since the last ``grow`` outgrew the list or a bin
+        (host read); ``grow`` then makes room."""
+        return int(self.overflow.numpy()[0]) > self.capacity or int(self.bin_overflow.numpy()[0]) > 0
 
     @property
     def builds(self) -> int:
@@ -377,10 +582,9 @@ class NeighbourList:
         """Rebuild, growing the capacity and building again if it overflowed."""
         while True:
             self.launch_build(positions, radii, box_length, offset, strain)
-            needed = int(self.overflow.numpy()[0])
-            if needed <= self.capacity:
+            if not self.overflowed():
                 return
-            self.grow(needed)
+            self.grow()
 
     def _allocate(self, capacity):
         """The (B·N, capacity) list: its rows contiguous ("rows"), or a
@@ -399,7 +603,18 @@ class NeighbourList:
             lists = self.neighbours.transpose().numpy().T
         return np.ascontiguousarray(lists), self.neighbour_count.numpy()
 
-    def grow(self, needed: int):
-        self.capacity = int(math.ceil(needed * 1.25 / 8.0) * 8)
-        self.neighbours = self._allocate(self.capacity)
+    def grow(self):
+        """Room for what the last builds found (list and bins), 25 % more;
+        the list must then be rebuilt (its arrays are new)."""
+        needed = int(self.overflow.numpy()[0])
+        if needed > self.capacity:
+            self.capacity = int(math.ceil(needed * 1.25 / 8.0) * 8)
+            self.neighbours = self._allocate(self.capacity)
         self.overflow.zero_()
+        needed = int(self.bin_overflow.numpy()[0])
+        if needed > 0:
+            self.cell_capacity = int(math.ceil(needed * 1.25 / 8.0) * 8)
+            self.cell_bubbles = wp.zeros((self.n_cells, self.cell_capacity), dtype=wp.int32, device=self.device)
+            self.cell_count.zero_()  # a failed binning leaves its counts
+            self.bin_overflow.zero_()
+        self.rebuild.fill_(1)

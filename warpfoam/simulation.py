@@ -25,7 +25,7 @@ from .dynamics import dynamics_kernels
 from .blocks import BLOCK_LANES, BLOCK_THREADS_MAX, block_step_kernel, block_threads, pack_kernel
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
 from .laws import ApproximateLaw, contact_law
-from .neighbours import LIST_BUILDS, LIST_LAYOUTS, NeighbourList
+from .neighbours import LIST_BUILDS, LIST_LAYOUTS, LIST_REBUILDS, NeighbourList
 from .ordering import BubbleOrder, to_storage, to_user
 from .observables import (HISTOGRAM_BINS, SUMS, ObservableSet, bubble_sums_kernel, combine_slots, derive,
                           dissipative_kernel)
@@ -132,11 +132,26 @@ class EngineConfig:
             systems of at least 8192 bubbles, else never). Results come back
             in the given order whatever the storage order.
         list_build: how the Verlet list is built (neighbours.py): "grid"
-            (a hash grid), "all-pairs" (32 lanes per bubble test every bubble
-            of its system) or "auto" (all-pairs on a GPU where the grid would
-            have at most 3 cells an axis, as for N = 256; else the grid). Both
-            give the same list (up to pairs within rounding of the listing
-            cut, a skin away from contact).
+            (a hash grid), "cells" (fixed-capacity cell bins in plain
+            kernels, which the device can skip), "all-pairs" (32 lanes per
+            bubble test every bubble of its system) or "auto" (all-pairs on
+            a GPU where the grid would have at most 3 cells an axis, as for
+            N = 256; else cells where the device decides the rebuilds, the
+            hash grid where the host does). All give the same list (up to
+            pairs within rounding of the listing cut, a skin away from
+            contact).
+        list_rebuilds: who decides, at each evaluation, whether the list has
+            expired and is rebuilt: "host" (reads the device's flag: a wait
+            for the queue to drain, twice a Heun step), "device" (the build's
+            kernels are launched at every evaluation and do nothing unless
+            the flag is up; no wait, and a graph can hold the step at any
+            size; an overflow of the list is found after each chunk of up to
+            256 steps, which is then made again with more room: the same
+            results), or "auto" (the device on a GPU where steps are
+            launched one by one, above 20 000 bubbles in all, with a skin
+            and a build it can skip; else the host). The device's way needs
+            skin > 0, list_build "cells", "all-pairs" or "auto", and
+            dissipative_stress other than "fused".
         list_layout: how the list is stored (neighbours.py): "rows" (each
             bubble's partners contiguous), "columns" (the m-th partners of
             consecutive bubbles contiguous, so that a warp's threads, one
@@ -194,6 +209,7 @@ class EngineConfig:
     sort_interval: int | str = "auto"
     list_build: str = "auto"
     list_layout: str = "auto"
+    list_rebuilds: str = "auto"
     packed_gathers: bool | str = "auto"
     dissipative_stress: str = "forces"
     fast_math: bool | str = "auto"
@@ -228,6 +244,17 @@ class EngineConfig:
             raise ValueError(f"list_layout must be 'auto' or one of {LIST_LAYOUTS}, got {self.list_layout!r}")
         if self.list_build not in LIST_BUILDS:
             raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {self.list_build!r}")
+        if self.list_rebuilds not in LIST_REBUILDS:
+            raise ValueError(f"list_rebuilds must be one of {LIST_REBUILDS}, got {self.list_rebuilds!r}")
+        if self.list_rebuilds == "device":
+            if self.skin == 0:
+                raise ValueError("list_rebuilds='device' needs skin > 0 (skin = 0 rebuilds at every evaluation)")
+            if self.list_build == "grid":
+                raise ValueError("list_rebuilds='device' needs list_build 'cells', 'all-pairs' or 'auto' "
+                                 "(the device cannot skip a hash-grid build)")
+            if self.dissipative_stress == "fused":
+                raise ValueError("list_rebuilds='device' needs dissipative_stress 'forces' or 'walk' "
+                                 "(the fused walk is placed by the host, on the host's rebuild decision)")
         if self.block_lanes != "auto" and (not isinstance(self.block_lanes, (int, np.integer))
                                            or isinstance(self.block_lanes, bool) or self.block_lanes not in BLOCK_LANES):
             raise ValueError(f"block_lanes must be 'auto' or one of {BLOCK_LANES}, got {self.block_lanes!r}")
@@ -358,11 +385,14 @@ class Simulation:
             # the float32 gathers load a point in one 128-bit load (loads._LOAD_VEC4F)
             assert all(a.ptr % 16 == 0 and a.is_contiguous for a in (self._points, self._points_predicted))
         self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
+        self.device_rebuilds = self._device_decides()
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
-            method=self.config.list_build, layout=self._list_layout(),
+            method=self.config.list_build, layout=self._list_layout(), device_decides=self.device_rebuilds,
         )
+        if self.device_rebuilds and not self.neighbour_list.device_may_decide:
+            self.device_rebuilds = False  # "auto" on a hash grid: the host decides
         # "auto": system blocks rebuild an expired list themselves where the
         # host builds it without a grid too (every other bubble of the system
         # tested: small systems on a GPU)
@@ -382,6 +412,14 @@ class Simulation:
         self._diss_sums = wp.zeros(shape + (9,), dtype=wp.float64, device=d)
         self._sums = wp.zeros(shape + (len(SUMS),), dtype=wp.float64, device=d)
         self._histogram = wp.zeros(shape + (HISTOGRAM_BINS,), dtype=wp.int32, device=d)
+
+    def _device_decides(self) -> bool:
+        """Whether the device decides the list's rebuilds (``list_rebuilds``)."""
+        config = self.config
+        if config.list_rebuilds != "auto":
+            return config.list_rebuilds == "device"
+        return (self.device.is_cuda and config.skin > 0.0 and config.dissipative_stress != "fused"
+                and config.list_build != "grid" and not (config.graph is True or self.n_total <= GRAPH_AUTO_MAX))
 
     # --- construction ---------------------------------------------------
 
@@ -474,7 +512,12 @@ class Simulation:
                     self._dissipative(self._points if packed else self.positions_start, self._offset_start,
                                       self.nonaffine_start, packed)
                 dissipative_start = False
-        rebuilt = self._refresh_list(expired)
+        if self.device_rebuilds:
+            with self._phase("neighbours"):
+                nl.launch_decided_build(self.positions, self.radii, self.box_length, self.offset, self.strain)
+            rebuilt = None  # known on the device only (nl.building)
+        else:
+            rebuilt = self._refresh_list(expired)
         # the start's points stay where the fused walk reads them
         points = self._pack_points(dissipative_start) if packed else self.positions
         common = [nl.neighbours, nl.neighbour_count, nl.capacity, points, self.radii,
@@ -571,10 +614,13 @@ class Simulation:
                              [self.positions, self.positions_start, self.velocity_start, self.nonaffine_start]
                              + flags)
         if integrator != "euler":
-            if self._evaluate(None, dissipative_start=defer):
-                # rebuilt at the predicted point: track the move from there
-                self._launch(restart_tracking, [self.nonaffine_start, self.velocity_start, self.shear_rate, dt,
-                                                self.n_per_system], [nl.displacement])
+            rebuilt = self._evaluate(None, dissipative_start=defer)
+            if rebuilt or rebuilt is None:
+                # rebuilt at the predicted point: track the move from there (where
+                # the device decided, the kernel asks it whether it did)
+                guard = nl.building if rebuilt is None else nl._always
+                self._launch(restart_tracking, [guard, self.nonaffine_start, self.velocity_start, self.shear_rate,
+                                                dt, self.n_per_system], [nl.displacement])
             with self._phase("integrate"):
                 self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,
                                             self.nonaffine, self.shear_rate, dt, self.box_length, self.offset]
@@ -621,6 +667,17 @@ class Simulation:
     def _run_steps(self, n, key):
         if self._use_blocks(key):
             self._block_run(n, key)
+        elif self.device_rebuilds:
+            if self._use_graph() and self.profiler is None:
+                def replay(k):
+                    graph = self._graph(key)
+                    for _ in range(k):
+                        wp.capture_launch(graph)
+            else:
+                def replay(k):
+                    for _ in range(k):
+                        self._step_launches(*key)
+            self._decided_steps(n, replay)
         elif self._use_graph() and self.profiler is None:
             def replay(k):
                 graph = self._graph(key)  # looked up each time: a grown list clears the graphs
@@ -759,6 +816,31 @@ class Simulation:
                 self._step_launches(*key)
                 remaining -= 1
                 expired = None  # that step may have rebuilt the list, or expired it again
+
+    def _decided_steps(self, n, replay):
+        """n steps whose list builds the device decides (``list_rebuilds``):
+        no host read within a chunk of up to MAX_CHUNK steps, one after it.
+
+        Each chunk starts from a backup of the state. A chunk in which a build
+        outgrew the list or a cell bin is undone, the room grown, and made
+        again from a fresh list: a valid list's extent changes no result (the
+        same contacts, summed in the same order), so the run is the one that
+        would have had the room from the start."""
+        nl = self.neighbour_list
+        remaining = n
+        while remaining > 0:
+            chunk = int(min(remaining, MAX_CHUNK))
+            for dst, src in zip(self._backup, self._state_arrays()):
+                wp.copy(dst, src)
+            replay(chunk)
+            if nl.overflowed():
+                for dst, src in zip(self._state_arrays(), self._backup):
+                    wp.copy(dst, src)
+                nl.grow()  # raises the rebuild flag: the chunk starts from a fresh list
+                self._graphs.clear()  # the graphs hold the old arrays
+                self.launch_counts["chunks_redone"] += 1
+                continue
+            remaining -= chunk
 
     def _graph(self, key):
         graph = self._graphs.get(key)
