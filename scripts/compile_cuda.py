@@ -17,7 +17,7 @@ from warpfoam.box import _advance_kernel
 from warpfoam.dynamics import dynamics_kernels
 from warpfoam.forces import PARTNER_LANES, SUM_BLOCK, count_kernel, force_kernel
 from warpfoam.laws import contact_law
-from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, neighbour_kernels
+from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, cell_kernels, neighbour_kernels
 from warpfoam.observables import bubble_sums_kernel, dissipative_kernel
 from warpfoam.ordering import _kernels as ordering_kernels
 
@@ -54,6 +54,7 @@ def build_all_variants():
     for dtype in (wp.float32, wp.float64):
         dynamics_kernels(dtype)
         neighbour_kernels(dtype)
+        cell_kernels(dtype)
         all_pairs_kernel(dtype, ALL_PAIRS_LANES)
         all_pairs_kernel(dtype, 1)
         _advance_kernel(dtype)
