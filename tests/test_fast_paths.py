@@ -342,6 +342,29 @@ for law in ("approximate", "harmonic"):
                 contacts=int(np.abs(many.contact_numbers() - one.contact_numbers()).max()),
                 **{{k: float(np.max(np.abs(obs_many[k] - obs_one[k]) / (np.abs(obs_one[k]) + 1e-300)))
                    for k in ("stress", "energy_per_bubble", "mean_contacts", "max_force")}})
+# the per-step kernels' per-system sums over warps against each bubble's own
+# atomics: transposed warp totals where no warp reaches a second system (one
+# system; systems of whole warps), a butterfly per entry where warps straddle
+for sizes in ((500,), (256, 256), (500, 500)):
+    res = []
+    for sums in (False, True):
+        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=k)
+                                        for k, n in enumerate(sizes)],
+                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
+                                                       graph=False, system_blocks=False, partner_lanes=1,
+                                                       block_sums=sums))
+        sim.relax(30, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate(0.5)
+        wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+        sim.step(10, reduce=wanted)
+        res.append((sim, sim.reduced(wanted)))
+    (a, oa), (b, ob) = res
+    assert b.sum_block > 0 and a.sum_block == 0, (a.sum_block, b.sum_block)
+    out[f"warp sums {{sizes}}"] = dict(
+        capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+        contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
+        **{{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
+           for k in ("stress_contact", "stress_dissipative", "energy_per_bubble")}})
 # system blocks with real multi-thread blocks (barriers between phases), one
 # lane per bubble and groups of 2 and 4 lanes (group sums; with 4 lanes the
 # 500 bubbles take two rounds of 256 groups)
@@ -564,7 +587,8 @@ def test_thread_blocks_give_the_one_thread_result(device, tmp_path):
     for name, r in results.items():
         assert r["positions"] < 1e-9, (name, r)
         assert r["contacts"] == 0, (name, r)
-        for key in ("stress", "energy_per_bubble", "mean_contacts", "max_force", "strain", "dissipative_vs_walk"):
+        for key in ("stress", "energy_per_bubble", "mean_contacts", "max_force", "strain", "dissipative_vs_walk",
+                    "stress_contact", "stress_dissipative"):
             assert r.get(key, 0.0) < 1e-9, (name, key, r)
 
 

@@ -104,6 +104,58 @@ def lane_sum_i32(x: int, thread: int, lanes: int) -> int:
     ...
 
 
+# The warp's totals of 32 float64 entries at once, entry e's total returned to
+# lane e: a transposed butterfly (reduce-scatter). Each round a lane keeps
+# half of its live entries, sends the other half to its partner (lane ^ o)
+# and adds what it receives: 16 + 8 + 4 + 2 + 1 = 31 shuffles for all 32
+# entries, against 5 a single entry's butterfly (95 for 19 entries), and the
+# totals end in 32 lanes, which add them to memory in one atomic instruction
+# instead of one each. A CPU block does the same rounds through a buffer with
+# barriers (every thread of the block must call), in the same order.
+_WARP_TOTALS = """
+    double v[32];
+    for (int e = 0; e < 32; ++e) v[e] = x.c[e];
+#if defined(__CUDA_ARCH__)
+    const unsigned lane = threadIdx.x & 31u;
+    #pragma unroll
+    for (int o = 16; o >= 1; o >>= 1) {
+        const bool upper = (lane & o) != 0;
+        #pragma unroll
+        for (int t = 0; t < o; ++t) {
+            const double send = upper ? v[t] : v[t + o];
+            const double keep = upper ? v[t + o] : v[t];
+            v[t] = keep + __shfl_xor_sync(0xffffffffu, send, o);
+        }
+    }
+#else
+    static double buffer[1024][16];
+    for (int o = 16; o >= 1; o >>= 1) {
+        const bool upper = (thread & o) != 0;
+        double keep[16];
+        for (int t = 0; t < o; ++t) {
+            buffer[thread][t] = upper ? v[t] : v[t + o];
+            keep[t] = upper ? v[t + o] : v[t];
+        }
+        WP_TILE_SYNC();
+        for (int t = 0; t < o; ++t)
+            v[t] = keep[t] + buffer[thread ^ o][t];
+        WP_TILE_SYNC();
+    }
+#endif
+    return v[0];
+"""
+
+#: 32 float64 entries, one per lane of a warp
+vec32d = wp.types.vector(32, wp.float64)
+
+
+@wp.func_native(_WARP_TOTALS)
+def warp_totals(x: vec32d, thread: int) -> wp.float64:
+    """The warp's total of entry (lane) of ``x`` (see _WARP_TOTALS);
+    ``thread`` is the thread's index in its block."""
+    ...
+
+
 @functools.cache
 def lane_funcs(dtype):
     """Block sums over the lanes that share a bubble's partners."""
@@ -175,8 +227,44 @@ def lane_funcs(dtype):
             warp_add(sums, b0, slot, energy_index, wp.float64(half * energy), first, second, straddles,
                      may_straddle, padding, thread)
 
+    @wp.func
+    def add_warp_totals(pair_sums: wp.array3d(dtype=wp.float64), diss_sums: wp.array3d(dtype=wp.float64),
+                        thread: int, n_total: int, n_per_system: int, slots: int, valid: bool, want_stress: int,
+                        want_energy: int, want_diss: int, stress: mat33, energy: dtype, diss: mat33):
+        """add_block_sums of the contact stress and energy (into pair_sums)
+        and of the dissipative stress (diss_sums, with ``want_diss``) at once,
+        for launches in which no warp reaches a second system: the 19
+        entries' warp totals in one transposed butterfly (``warp_totals``),
+        each added by its own lane. Every thread of the block must call."""
+        start = thread - thread % WARP
+        padding = start >= n_total
+        b0 = wp.min(start, n_total - 1) // n_per_system
+        slot = (start // WARP) % slots
+        x = vec32d()
+        if valid:
+            if want_stress != 0:
+                for a in range(3):
+                    for c in range(3):
+                        x[3 * a + c] = wp.float64(half * stress[a, c])
+                        if want_diss != 0:
+                            x[16 + 3 * a + c] = wp.float64(half * diss[a, c])
+            if want_energy != 0:
+                x[9] = wp.float64(half * energy)
+        total = warp_totals(x, thread % wp.block_dim())
+        lane = thread % WARP
+        if not padding:
+            if lane < 9:
+                if want_stress != 0:
+                    wp.atomic_add(pair_sums, b0, slot, lane, total)
+            elif lane == 9:
+                if want_energy != 0:
+                    wp.atomic_add(pair_sums, b0, slot, 9, total)
+            elif lane >= 16 and lane < 25:
+                if want_diss != 0:
+                    wp.atomic_add(diss_sums, b0, slot, lane - 16, total)
+
     return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33,
-                           add_block_sums=add_block_sums)
+                           add_block_sums=add_block_sums, add_warp_totals=add_warp_totals)
 
 
 @functools.cache
@@ -508,9 +596,10 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
     # tile functions only where they are used: a module without tiles stays lean on the CPU
     lanes_of = (lane_funcs(dtype) if lanes > 1 or sum_block > 0 else
-                SimpleNamespace(block_sum_vec3=None, block_sum_mat33=None, add_block_sums=None))
-    block_sum_vec3, block_sum_mat33, add_block_sums = (
-        lanes_of.block_sum_vec3, lanes_of.block_sum_mat33, lanes_of.add_block_sums)
+                SimpleNamespace(block_sum_vec3=None, block_sum_mat33=None, add_block_sums=None,
+                                add_warp_totals=None))
+    block_sum_vec3, block_sum_mat33, add_block_sums, add_warp_totals = (
+        lanes_of.block_sum_vec3, lanes_of.block_sum_mat33, lanes_of.add_block_sums, lanes_of.add_warp_totals)
     zero = dtype(0.0)
 
     # a key of its own: a Heun step's graph holds both variants. One lane a
@@ -518,6 +607,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     # bounds), so that registers do not cut the warps that hide the gathers'
     # latency
     bounds = (sum_block, blocks_per_sm) if sum_block > 0 and blocks_per_sm > 0 else None
+    diss_flag = 1 if dissipative else 0
 
     @engine_kernel(fast, launch_bounds=bounds, name="pair_forces_dissipative" if dissipative else None)
     def pair_forces(
@@ -584,11 +674,17 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
                     if want_stress != 0:
                         add_stress_sums(diss_sums, b, slot, diss)
         if wp.static(sum_block > 0):
-            add_block_sums(pair_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, want_energy,
-                           stress, energy, 9)
-            if wp.static(dissipative):
-                add_block_sums(diss_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, 0, diss,
-                               zero, 0)
+            # systems of whole warps, or one system: no warp reaches two (a
+            # condition of the whole launch), and the transposed sums apply
+            if n_per_system % WARP == 0 or n_total <= n_per_system:
+                add_warp_totals(pair_sums, diss_sums, thread, n_total, n_per_system, slots, valid, want_stress,
+                                want_energy, wp.static(diss_flag) * want_stress, stress, energy, diss)
+            else:
+                add_block_sums(pair_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, want_energy,
+                               stress, energy, 9)
+                if wp.static(dissipative):
+                    add_block_sums(diss_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, 0, diss,
+                                   zero, 0)
 
     return pair_forces
 
