@@ -11,6 +11,7 @@ import ctypes
 import warp as wp
 
 from warpfoam import benchmark, forces
+from warpfoam import blocks as system_blocks_module
 from warpfoam.blocks import block_step_kernel, block_threads
 from warpfoam.forces import count_kernel, force_kernel
 from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel
@@ -31,7 +32,11 @@ def main():
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None)
     parser.add_argument("--force-blocks-per-sm", type=int, default=None,
                         help="launch bounds of the one-lane force walk (forces.FORCE_BLOCKS_PER_SM)")
+    parser.add_argument("--block-warp-totals", action="store_true",
+                        help="system blocks sum their entries in one transposed butterfly (blocks.BLOCK_WARP_TOTALS)")
     args = parser.parse_args()
+    if args.block_warp_totals:
+        system_blocks_module.BLOCK_WARP_TOTALS = True
     if args.force_blocks_per_sm is not None:
         forces.FORCE_BLOCKS_PER_SM = args.force_blocks_per_sm
     for name in ("block_sums", "block_rebuilds", "packed_gathers"):
@@ -61,7 +66,8 @@ def main():
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,
                                                                 sim.block_lanes, sim.block_rebuilds,
-                                                                sim.config.block_sums, in_forces),
+                                                                sim.config.block_sums, in_forces,
+                                                                system_blocks_module.BLOCK_WARP_TOTALS),
                                               block_threads(sim.n_per_system, sim.device, sim.block_lanes))}
         if sim.neighbour_list.method == "all-pairs":
             kernels["build_list_all_pairs"] = (all_pairs_kernel(sim.dtype, ALL_PAIRS_LANES), ALL_PAIRS_LANES)

@@ -365,6 +365,28 @@ for sizes in ((500,), (256, 256), (500, 500)):
         contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
         **{{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
            for k in ("stress_contact", "stress_dissipative", "energy_per_bubble")}})
+# system blocks' sums of the force walk in one transposed butterfly against a
+# butterfly per entry (blocks.BLOCK_WARP_TOTALS)
+from warpfoam import blocks as system_blocks
+res = []
+for totals in (False, True):
+    system_blocks.BLOCK_WARP_TOTALS = totals
+    sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=k) for k in (1, 2)],
+                                   wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
+                                                   system_blocks=True, block_sums=True))
+    sim.relax(30, time_step=0.05, max_displacement=0.02)
+    sim.set_shear_rate(0.5)
+    wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
+    sim.step(20, reduce=wanted)
+    assert sim.launch_counts["heun_system_blocks"] > 0
+    res.append((sim, sim.reduced(wanted)))
+system_blocks.BLOCK_WARP_TOTALS = False
+(a, oa), (b, ob) = res
+out["block warp totals"] = dict(
+    capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+    contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
+    **{{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
+       for k in ("stress_contact", "stress_dissipative", "energy_per_bubble")}})
 # system blocks with real multi-thread blocks (barriers between phases), one
 # lane per bubble and groups of 2 and 4 lanes (group sums; with 4 lanes the
 # 500 bubbles take two rounds of 256 groups)

@@ -48,7 +48,8 @@ from .box import box_funcs, strain_offset
 from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
 from .neighbours import all_pairs_func
-from .forces import WARP, gather_funcs, lane_sum_f32, lane_sum_f64, lane_sum_i32, neighbour_funcs, sum_funcs
+from .forces import (WARP, gather_funcs, lane_sum_f32, lane_sum_f64, lane_sum_i32, neighbour_funcs, sum_funcs, vec32d,
+                     warp_totals)
 from .observables import dissipative_funcs
 
 # no adjoints are needed: skipping them halves compile time
@@ -60,6 +61,11 @@ BLOCK_THREADS_MAX = 256
 #: 110 in float32 with fast math on an H100, two blocks of 256 threads an SM;
 #: caps of 80 and 64 gained nothing there)
 BLOCK_MAX_REGISTERS = None
+#: the force walk's 19 per-system entries summed over each warp in one
+#: transposed butterfly (forces.warp_totals) instead of a butterfly each. Off
+#: until timed on a GPU (bench.py --block-warp-totals; docs/PERFORMANCE.md):
+#: the per-step kernels use it
+BLOCK_WARP_TOTALS = False
 
 
 @wp.func_native("WP_TILE_SYNC();")
@@ -127,7 +133,36 @@ def warp_sum_funcs(dtype):
             for c in range(3):
                 warp_add(sums, b, slot, 3 * a + c, stress[a, c], thread)
 
-    return SimpleNamespace(add_pair_sums=add_pair_sums_warp, add_stress_sums=add_stress_sums_warp)
+    @wp.func
+    def add_totals_warp(pair_sums: wp.array3d(dtype=wp.float64), diss_sums: wp.array3d(dtype=wp.float64), b: int,
+                        slot: int, want_stress: int, want_energy: int, want_diss: int, stress: mat33, energy: dtype,
+                        diss: mat33, thread: int):
+        """add_pair_sums_warp and add_stress_sums_warp (of the dissipative
+        stress, with ``want_diss``) at once: the 19 entries' warp totals in
+        one transposed butterfly, each added by its own lane."""
+        x = vec32d()
+        if want_stress != 0:
+            for a in range(3):
+                for c in range(3):
+                    x[3 * a + c] = wp.float64(half * stress[a, c])
+                    if want_diss != 0:
+                        x[16 + 3 * a + c] = wp.float64(half * diss[a, c])
+        if want_energy != 0:
+            x[9] = wp.float64(half * energy)
+        total = warp_totals(x, thread)
+        lane = thread % WARP
+        if lane < 9:
+            if want_stress != 0:
+                wp.atomic_add(pair_sums, b, slot, lane, total)
+        elif lane == 9:
+            if want_energy != 0:
+                wp.atomic_add(pair_sums, b, slot, 9, total)
+        elif lane >= 16 and lane < 25:
+            if want_diss != 0:
+                wp.atomic_add(diss_sums, b, slot, lane - 16, total)
+
+    return SimpleNamespace(add_pair_sums=add_pair_sums_warp, add_stress_sums=add_stress_sums_warp,
+                           add_totals=add_totals_warp)
 
 
 @wp.func
@@ -165,7 +200,7 @@ def pack_kernel(dtype):
 
 @functools.cache
 def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, lanes=1, rebuilds=False,
-                      warp_sums=False, dissipative_in_forces=False):
+                      warp_sums=False, dissipative_in_forces=False, totals=False):
     """The system-block kernel for ``law`` in ``dtype``; ``fast``: fast math
     (device.engine_kernel); ``max_registers``: a register cap; ``packed``: the
     neighbour walks gather (x, y, z, R) points (``points``,
@@ -183,7 +218,9 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     ``dissipative_in_forces``: the dissipative stress at r from the moments
     of the force walk at r (forces.py, ``dissipative_term``); the walk after
     the predicted point then counts contacts only (and is skipped for a law
-    that counts them in its force walk)."""
+    that counts them in its force walk). ``totals`` (with ``warp_sums``):
+    the force walk's entries in one transposed butterfly
+    (``BLOCK_WARP_TOTALS``)."""
     if lanes not in BLOCK_LANES:
         raise ValueError(f"lanes must be one of {BLOCK_LANES}, got {lanes!r}")
     vec3 = vec3_type(dtype)
@@ -208,6 +245,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     split = lanes > 1
     # the dissipative stress from a walk of its own (after every w0 is known)
     walk_dissipative = not dissipative_in_forces
+    diss_flag = 1 if dissipative_in_forces else 0
     bound = lanes * BLOCK_THREADS_MAX if split else None
 
     @engine_kernel(fast, max_registers, bound)
@@ -372,11 +410,15 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 if by_warp:
                     if not keep:
                         stress, energy = mat33(), dtype(0.0)
-                    by_warps.add_pair_sums(pair_sums, b, (t // WARP + k * warps) % slots, want_stress, want_energy,
-                                            stress, energy, t)
-                    if wp.static(dissipative_in_forces):
-                        if want_stress != 0:
-                            by_warps.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, diss, t)
+                    if wp.static(totals):
+                        by_warps.add_totals(pair_sums, diss_sums, b, (t // WARP + k * warps) % slots, want_stress,
+                                            want_energy, wp.static(diss_flag) * want_stress, stress, energy, diss, t)
+                    else:
+                        by_warps.add_pair_sums(pair_sums, b, (t // WARP + k * warps) % slots, want_stress,
+                                                want_energy, stress, energy, t)
+                        if wp.static(dissipative_in_forces):
+                            if want_stress != 0:
+                                by_warps.add_stress_sums(diss_sums, b, (t // WARP + k * warps) % slots, diss, t)
             block_sync()
             uncovered = system_expired[b] == 2 * (done + 1)
             if uncovered and not fresh_now:

@@ -757,7 +757,7 @@ class Simulation:
         want_energy = int(wanted is not None and wanted.energy)
         kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed,
                                    self.block_lanes, self.block_rebuilds, self.config.block_sums,
-                                   self.config.dissipative_stress == "forces")
+                                   self.config.dissipative_stress == "forces", _blocks.BLOCK_WARP_TOTALS)
         wp.launch_tiled(
             kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device, self.block_lanes),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
