@@ -8,7 +8,7 @@
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
 # $OUT/round.tgz (one file to copy back), and the summary
 # lines on stdout. RUNS, SIZES, BATCHES, SKINS, TESTS, TEST_LIMIT, BASE_SIZES,
-# BASE_BATCHES, BASE_RUNS, RUN_LIMIT, BASE_LIMIT, REGISTERS, WARP_SITE (where warp-lang is
+# BASE_BATCHES, BASE_RUNS, RUN_LIMIT, BASE_LIMIT, REGISTERS, TEST_K (the tests' -k), WARP_SITE (where warp-lang is
 # installed, if not on the path) override; NO_BASE=1 skips the earlier engine, NO_TESTS=1 the tests.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
@@ -52,6 +52,6 @@ tar czf "$OUT/round.tgz" -C "$WORK" .
 # the tests last: the timings are archived even if the machine's time runs out during them
 [ -n "${NO_TESTS:-}" ] && exit 0
 timeout ${TEST_LIMIT:-200} python3 -m pytest -q -p no:cacheprovider \
-  ${TESTS:-tests/test_fast_paths.py tests/test_ordering.py tests/test_neighbours.py -k cuda} 2>&1 | tail -30 > "$WORK/pytest_gpu.log"
+  ${TESTS:-tests/test_fast_paths.py tests/test_ordering.py tests/test_neighbours.py} -k "${TEST_K:-cuda}" 2>&1 | tail -30 > "$WORK/pytest_gpu.log"
 tail -30 "$WORK/pytest_gpu.log" | grep -E "FAILED|Error|passed|failed" | head -20
 tar czf "$OUT/round.tgz" -C "$WORK" .
