@@ -73,6 +73,8 @@ def fast_variants():
             (force_kernel(wp.float32, law, 1, 0, True, True), (256,)),
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True), (256,)),
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 3), (256,)),  # launch bounds
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True), (256,)),  # warp totals
+            (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True, True), (256,)),  # the same
             (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True), (256,)),
             (block_step_kernel(wp.float32, law, True, None, True, 2, True, True, True), (512,)),

@@ -32,11 +32,15 @@ def main():
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None)
     parser.add_argument("--force-blocks-per-sm", type=int, default=None,
                         help="launch bounds of the one-lane force walk (forces.FORCE_BLOCKS_PER_SM)")
+    parser.add_argument("--warp-totals", action="store_true",
+                        help="the one-lane force walk sums its entries in one transposed butterfly (forces.WARP_TOTALS)")
     parser.add_argument("--block-warp-totals", action="store_true",
                         help="system blocks sum their entries in one transposed butterfly (blocks.BLOCK_WARP_TOTALS)")
     args = parser.parse_args()
     if args.block_warp_totals:
         system_blocks_module.BLOCK_WARP_TOTALS = True
+    if args.warp_totals:
+        forces.WARP_TOTALS = True
     if args.force_blocks_per_sm is not None:
         forces.FORCE_BLOCKS_PER_SM = args.force_blocks_per_sm
     for name in ("block_sums", "block_rebuilds", "packed_gathers"):
@@ -61,7 +65,8 @@ def main():
         if in_forces:  # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
             kernels["pair_forces_dissipative"] = (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
                                                                sim.fast_math, packed, True,
-                                                               forces.FORCE_BLOCKS_PER_SM), threads)
+                                                               forces.FORCE_BLOCKS_PER_SM, forces.WARP_TOTALS),
+                                                  threads)
         packed = sim.packed_blocks
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,

@@ -44,6 +44,7 @@ def main():
     parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None,
                         help="how the dissipative stress is reduced (default: the engine's)")
+    parser.add_argument("--warp-totals", action="store_true", help="forces.WARP_TOTALS")
     parser.add_argument("--list-rebuilds", choices=("auto", "host", "device"), default=None,
                         help="who decides the list's rebuilds (default: the engine's)")
     parser.add_argument("--force-blocks-per-sm", type=int, default=None,
@@ -54,6 +55,8 @@ def main():
     benchmark.VARIANT["graph"] = False
     if args.dissipative_stress:
         benchmark.VARIANT["dissipative_stress"] = args.dissipative_stress
+    if args.warp_totals:
+        forces.WARP_TOTALS = True
     if args.list_rebuilds:
         benchmark.VARIANT["list_rebuilds"] = args.list_rebuilds
     if args.no_block_sums:

@@ -343,11 +343,14 @@ for law in ("approximate", "harmonic"):
                 **{{k: float(np.max(np.abs(obs_many[k] - obs_one[k]) / (np.abs(obs_one[k]) + 1e-300)))
                    for k in ("stress", "energy_per_bubble", "mean_contacts", "max_force")}})
 # the per-step kernels' per-system sums over warps against each bubble's own
-# atomics: transposed warp totals where no warp reaches a second system (one
-# system; systems of whole warps), a butterfly per entry where warps straddle
+# atomics: a butterfly per entry, and transposed warp totals where no warp
+# reaches a second system (one system; systems of whole warps; where warps
+# straddle two, the butterflies stay)
+from warpfoam import forces
 for sizes in ((500,), (256, 256), (500, 500)):
     res = []
-    for sums in (False, True):
+    for sums, totals in ((False, False), (True, False), (True, True)):
+        forces.WARP_TOTALS = totals
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=k)
                                         for k, n in enumerate(sizes)],
                                        wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
@@ -358,13 +361,15 @@ for sizes in ((500,), (256, 256), (500, 500)):
         wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
         sim.step(10, reduce=wanted)
         res.append((sim, sim.reduced(wanted)))
-    (a, oa), (b, ob) = res
-    assert b.sum_block > 0 and a.sum_block == 0, (a.sum_block, b.sum_block)
-    out[f"warp sums {{sizes}}"] = dict(
-        capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
-        contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
-        **{{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
-           for k in ("stress_contact", "stress_dissipative", "energy_per_bubble")}})
+    forces.WARP_TOTALS = False
+    a, oa = res[0]
+    for name, (b, ob) in zip(("butterflies", "totals"), res[1:]):
+        assert b.sum_block > 0 and a.sum_block == 0, (a.sum_block, b.sum_block)
+        out[f"warp sums {{name}} {{sizes}}"] = dict(
+            capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+            contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
+            **{{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
+               for k in ("stress_contact", "stress_dissipative", "energy_per_bubble")}})
 # system blocks' sums of the force walk in one transposed butterfly against a
 # butterfly per entry (blocks.BLOCK_WARP_TOTALS)
 from warpfoam import blocks as system_blocks

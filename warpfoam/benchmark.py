@@ -200,6 +200,7 @@ def _module_settings():
     from . import blocks, forces, neighbours
 
     return {"block_registers": blocks.BLOCK_MAX_REGISTERS, "block_warp_totals": blocks.BLOCK_WARP_TOTALS,
+            "warp_totals": forces.WARP_TOTALS,
             "grid_subdivision": neighbours.GRID_SUBDIVISION,
             "force_blocks_per_sm": forces.FORCE_BLOCKS_PER_SM}
 
@@ -213,6 +214,7 @@ def _ensemble_worker(args):
     START.update(start)
     blocks.BLOCK_MAX_REGISTERS = settings["block_registers"]
     blocks.BLOCK_WARP_TOTALS = settings["block_warp_totals"]
+    forces.WARP_TOTALS = settings["warp_totals"]
     neighbours.GRID_SUBDIVISION = settings["grid_subdivision"]
     forces.FORCE_BLOCKS_PER_SM = settings["force_blocks_per_sm"]
     result = time_engine(n_bubbles, n_systems, "cpu", steps=steps, repeats=1, relax_steps=500)
@@ -336,6 +338,9 @@ def main(argv=None):
                         help="threads per bubble in system blocks (default: the engine's auto)")
     parser.add_argument("--block-registers", type=int, default=None,
                         help="cap on a thread's registers in system blocks on GPUs (an experiment)")
+    parser.add_argument("--warp-totals", action="store_true",
+                        help="the one-lane force walk sums its entries in one transposed butterfly "
+                             "(forces.WARP_TOTALS)")
     parser.add_argument("--block-warp-totals", action="store_true",
                         help="system blocks sum the force walk's entries in one transposed butterfly "
                              "(blocks.BLOCK_WARP_TOTALS)")
@@ -372,6 +377,10 @@ def main(argv=None):
         if args.block_registers < 1:
             parser.error(f"--block-registers must be an integer >= 1, got {args.block_registers}")
         blocks.BLOCK_MAX_REGISTERS = args.block_registers
+    if args.warp_totals:
+        from . import forces
+
+        forces.WARP_TOTALS = True
     if args.block_warp_totals:
         from . import blocks
 

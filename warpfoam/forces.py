@@ -574,7 +574,8 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False):
 
 
 @functools.cache
-def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, blocks_per_sm=0):
+def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, blocks_per_sm=0,
+                 totals=False):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
@@ -585,7 +586,9 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     (``dissipative_term``) into ``diss_sums`` (else not touched), so that it
     needs no walk of its own; ``blocks_per_sm`` > 0 (with ``sum_block``):
     CUDA launch bounds asking for that many blocks an SM at once
-    (``FORCE_BLOCKS_PER_SM``)."""
+    (``FORCE_BLOCKS_PER_SM``); ``totals`` (with ``sum_block``): the sums as
+    transposed warp totals where no warp reaches a second system
+    (``WARP_TOTALS``)."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
@@ -676,7 +679,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         if wp.static(sum_block > 0):
             # systems of whole warps, or one system: no warp reaches two (a
             # condition of the whole launch), and the transposed sums apply
-            if n_per_system % WARP == 0 or n_total <= n_per_system:
+            if wp.static(totals) and (n_per_system % WARP == 0 or n_total <= n_per_system):
                 add_warp_totals(pair_sums, diss_sums, thread, n_total, n_per_system, slots, valid, want_stress,
                                 want_energy, wp.static(diss_flag) * want_stress, stress, energy, diss)
             else:
@@ -742,6 +745,11 @@ SUM_BLOCK = 256
 #: 108 us; 3 would cap it at 85 registers. Not yet timed: 0 until it is
 #: (bench.py --force-blocks-per-sm 3; docs/PERFORMANCE.md)
 FORCE_BLOCKS_PER_SM = 0
+#: the one-lane force walk sums its 19 per-system entries over each warp in
+#: one transposed butterfly (``warp_totals``) where no warp reaches a second
+#: system, instead of a butterfly each. Off until timed on a GPU
+#: (bench.py --warp-totals; docs/PERFORMANCE.md)
+WARP_TOTALS = False
 
 
 def sum_block_size(device, lanes, n_per_system) -> int:

@@ -41,6 +41,10 @@ GRAPH_AUTO_MAX = 20_000
 SYSTEM_BLOCKS_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
+#: whether list_rebuilds "auto" may give the device the decisions (on a GPU,
+#: eager steps above GRAPH_AUTO_MAX bubbles). Off until timed on a GPU
+#: (bench.py --list-rebuilds device; docs/PERFORMANCE.md)
+DEVICE_REBUILDS_AUTO = False
 #: most steps of one launch of system blocks (each system stops where its list expires)
 MAX_BLOCK_STEPS = 4096
 #: "auto" sorts bubbles by cell in systems of at least this many bubbles
@@ -147,9 +151,9 @@ class EngineConfig:
             the flag is up; no wait, and a graph can hold the step at any
             size; an overflow of the list is found after each chunk of up to
             256 steps, which is then made again with more room: the same
-            results), or "auto" (the device on a GPU where steps are
-            launched one by one, above 20 000 bubbles in all, with a skin
-            and a build it can skip; else the host). The device's way needs
+            results), or "auto" (the host until the device's way is timed on
+            a GPU; then the device where steps are launched one by one, above
+            20 000 bubbles in all, ``DEVICE_REBUILDS_AUTO``). The device's way needs
             skin > 0, list_build "cells", "all-pairs" or "auto", and
             dissipative_stress other than "fused".
         list_layout: how the list is stored (neighbours.py): "rows" (each
@@ -418,6 +422,8 @@ class Simulation:
         config = self.config
         if config.list_rebuilds != "auto":
             return config.list_rebuilds == "device"
+        if not DEVICE_REBUILDS_AUTO:
+            return False
         return (self.device.is_cuda and config.skin > 0.0 and config.dissipative_stress != "fused"
                 and config.list_build != "grid" and not (config.graph is True or self.n_total <= GRAPH_AUTO_MAX))
 
@@ -540,7 +546,7 @@ class Simulation:
             if in_forces:
                 self._diss_sums.zero_()
             kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
-                                  _forces.FORCE_BLOCKS_PER_SM)
+                                  _forces.FORCE_BLOCKS_PER_SM, _forces.WARP_TOTALS)
             self._launch_partners(kernel, common + [self.shear_rate, dt(self.config.drag), int(want_stress),
                                                     int(want_energy), self.slots],
                                   [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums,
