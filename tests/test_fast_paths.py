@@ -347,6 +347,7 @@ for law in ("approximate", "harmonic"):
 # reaches a second system (one system; systems of whole warps; where warps
 # straddle two, the butterflies stay)
 from warpfoam import forces
+totals_default = forces.WARP_TOTALS
 for sizes in ((500,), (256, 256), (500, 500)):
     res = []
     for sums, totals in ((False, False), (True, False), (True, True)):
@@ -361,7 +362,7 @@ for sizes in ((500,), (256, 256), (500, 500)):
         wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
         sim.step(10, reduce=wanted)
         res.append((sim, sim.reduced(wanted)))
-    forces.WARP_TOTALS = False
+    forces.WARP_TOTALS = totals_default
     a, oa = res[0]
     for name, (b, ob) in zip(("butterflies", "totals"), res[1:]):
         assert b.sum_block > 0 and a.sum_block == 0, (a.sum_block, b.sum_block)
@@ -373,6 +374,7 @@ for sizes in ((500,), (256, 256), (500, 500)):
 # system blocks' sums of the force walk in one transposed butterfly against a
 # butterfly per entry (blocks.BLOCK_WARP_TOTALS)
 from warpfoam import blocks as system_blocks
+block_totals_default = system_blocks.BLOCK_WARP_TOTALS
 res = []
 for totals in (False, True):
     system_blocks.BLOCK_WARP_TOTALS = totals
@@ -385,7 +387,7 @@ for totals in (False, True):
     sim.step(20, reduce=wanted)
     assert sim.launch_counts["heun_system_blocks"] > 0
     res.append((sim, sim.reduced(wanted)))
-system_blocks.BLOCK_WARP_TOTALS = False
+system_blocks.BLOCK_WARP_TOTALS = block_totals_default
 (a, oa), (b, ob) = res
 out["block warp totals"] = dict(
     capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),

@@ -62,10 +62,10 @@ BLOCK_THREADS_MAX = 256
 #: caps of 80 and 64 gained nothing there)
 BLOCK_MAX_REGISTERS = None
 #: the force walk's 19 per-system entries summed over each warp in one
-#: transposed butterfly (forces.warp_totals) instead of a butterfly each. Off
-#: until timed on a GPU (bench.py --block-warp-totals; docs/PERFORMANCE.md):
-#: the per-step kernels use it
-BLOCK_WARP_TOTALS = False
+#: transposed butterfly (forces.warp_totals) instead of a butterfly each: one
+#: system of 256 on an H100 went from 20.3 to 19.1 us a step with it, 512 of
+#: them from 57.9 to 57.7 (docs/PERFORMANCE.md, v9)
+BLOCK_WARP_TOTALS = True
 
 
 @wp.func_native("WP_TILE_SYNC();")

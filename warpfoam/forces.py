@@ -747,9 +747,9 @@ SUM_BLOCK = 256
 FORCE_BLOCKS_PER_SM = 0
 #: the one-lane force walk sums its 19 per-system entries over each warp in
 #: one transposed butterfly (``warp_totals``) where no warp reaches a second
-#: system, instead of a butterfly each. Off until timed on a GPU
-#: (bench.py --warp-totals; docs/PERFORMANCE.md)
-WARP_TOTALS = False
+#: system, instead of a butterfly each: N = 702464 on an H100 went from 718
+#: to 624 us a step with it (docs/PERFORMANCE.md, v9)
+WARP_TOTALS = True
 
 
 def sum_block_size(device, lanes, n_per_system) -> int:

@@ -41,10 +41,10 @@ GRAPH_AUTO_MAX = 20_000
 SYSTEM_BLOCKS_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
-#: whether list_rebuilds "auto" may give the device the decisions (on a GPU,
-#: eager steps above GRAPH_AUTO_MAX bubbles). Off until timed on a GPU
-#: (bench.py --list-rebuilds device; docs/PERFORMANCE.md)
-DEVICE_REBUILDS_AUTO = False
+#: whether list_rebuilds "auto" gives the device the decisions (on a GPU,
+#: eager steps above GRAPH_AUTO_MAX bubbles): N = 702464 on an H100 went
+#: from 914 to 718 us a step with it (docs/PERFORMANCE.md, v9)
+DEVICE_REBUILDS_AUTO = True
 #: most steps of one launch of system blocks (each system stops where its list expires)
 MAX_BLOCK_STEPS = 4096
 #: "auto" sorts bubbles by cell in systems of at least this many bubbles
@@ -151,9 +151,10 @@ class EngineConfig:
             the flag is up; no wait, and a graph can hold the step at any
             size; an overflow of the list is found after each chunk of up to
             256 steps, which is then made again with more room: the same
-            results), or "auto" (the host until the device's way is timed on
-            a GPU; then the device where steps are launched one by one, above
-            20 000 bubbles in all, ``DEVICE_REBUILDS_AUTO``). The device's way needs
+            results), or "auto" (the device on a GPU where steps are launched
+            one by one, above 20 000 bubbles in all, with a skin and a build
+            it can skip; else the host; N = 702464 on an H100 went from 914
+            to 718 us a step). The device's way needs
             skin > 0, list_build "cells", "all-pairs" or "auto", and
             dissipative_stress other than "fused".
         list_layout: how the list is stored (neighbours.py): "rows" (each
