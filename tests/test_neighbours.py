@@ -209,6 +209,42 @@ def test_list_build_auto_and_bad_values():
         wf.EngineConfig(list_layout="transposed")
 
 
+def test_list_rebuilds_auto_and_bad_values():
+    from types import SimpleNamespace
+
+    from warpfoam.simulation import GRAPH_AUTO_MAX, Simulation
+
+    def decides(n_total, cuda=True, **engine):
+        fake = SimpleNamespace(config=wf.EngineConfig(**engine), device=SimpleNamespace(is_cuda=cuda),
+                               n_total=n_total)
+        return Simulation._device_decides(fake)
+
+    # "auto": the device on a GPU where steps are launched one by one (above the graphs' range)
+    assert decides(GRAPH_AUTO_MAX + 1)
+    assert not decides(GRAPH_AUTO_MAX)
+    assert not decides(GRAPH_AUTO_MAX + 1, cuda=False)
+    assert not decides(GRAPH_AUTO_MAX + 1, graph=True)
+    assert not decides(GRAPH_AUTO_MAX + 1, skin=0.0)
+    assert not decides(GRAPH_AUTO_MAX + 1, list_build="grid")
+    assert not decides(GRAPH_AUTO_MAX + 1, dissipative_stress="fused")
+    assert decides(10, cuda=False, list_rebuilds="device")
+    assert not decides(GRAPH_AUTO_MAX + 1, list_rebuilds="host")
+    with pytest.raises(ValueError, match="list_rebuilds must be one of"):
+        wf.EngineConfig(list_rebuilds="gpu")
+    with pytest.raises(ValueError, match="needs skin > 0"):
+        wf.EngineConfig(list_rebuilds="device", skin=0.0)
+    with pytest.raises(ValueError, match="cannot skip a hash-grid build"):
+        wf.EngineConfig(list_rebuilds="device", list_build="grid")
+    with pytest.raises(ValueError, match="dissipative_stress 'forces' or 'walk'"):
+        wf.EngineConfig(list_rebuilds="device", dissipative_stress="fused")
+    # a build the device cannot skip is refused where it is asked for
+    sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=256, seed=1), wf.EngineConfig(device="cpu",
+                                                                                           list_build="grid"))
+    nl = sim.neighbour_list
+    with pytest.raises(ValueError, match="cannot skip a 'grid' build"):
+        nl.launch_build(sim.positions, sim.radii, sim.box_length, sim.offset, sim.strain, guard=nl.building)
+
+
 def test_list_layout_auto_is_columns_where_one_thread_walks_a_bubble(device):
     def layout(**engine):
         sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=1),
