@@ -221,6 +221,29 @@ def test_overflow_inside_a_chunk_is_undone_and_redone(device, path):
                                atol=0.0 if device == "cpu" else 1e-9)
 
 
+def test_observe_with_device_rebuilds_grows_an_overflowing_list(device):
+    # an observation outside the stepping's chunks, with a list that must be
+    # rebuilt and outgrows its capacity: grown, and the observation exact
+    def observed(**engine):
+        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, graph=False,
+                              system_blocks=False, **engine)
+        sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=3), cfg)
+        sim.relax(50, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate(0.2)
+        sim.step(20)
+        sim.neighbour_list.capacity = 4
+        sim.neighbour_list.rebuild.fill_(1)
+        return sim, sim.observe()
+
+    (host, a), (dev, b) = observed(list_rebuilds="host"), observed(list_rebuilds="device")
+    assert dev.device_rebuilds and not host.device_rebuilds
+    assert dev.neighbour_list.capacity > 4 and host.neighbour_list.capacity > 4
+    np.testing.assert_allclose(dev.positions_host(), host.positions_host(), rtol=0,
+                               atol=0.0 if device == "cpu" else 1e-9)
+    for key in ("stress", "energy_per_bubble", "mean_contacts"):
+        np.testing.assert_allclose(b[key], a[key], rtol=1e-12, atol=1e-14 if device == "cpu" else 1e-11)
+
+
 @pytest.mark.parametrize("path", CHUNKED + [dict(graph=False, system_blocks=False)], ids=CHUNKED_IDS + ["eager"])
 def test_reduce_every_step_matches_observe(device, path):
     # stress reduced inside the stepping equals an observation of the same state

@@ -889,6 +889,10 @@ class Simulation:
     def observe(self, wanted: ObservableSet | None = None) -> dict:
         """Observables of the current state (B, …) as float64 NumPy arrays."""
         wanted = wanted or self.config.observables
+        if self.device_rebuilds:
+            # one evaluation outside a chunk: the host builds (and grows the
+            # list where it overflows) here, so that no overflow goes unseen
+            self._refresh_list()
         self._evaluate(wanted)
         return self.reduced(wanted)
 
