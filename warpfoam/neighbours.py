@@ -1,4 +1,4 @@
-"""Neighbour lists from ``wp.HashGrid``, periodic and Lees–Edwards aware.
+"""Neighbour lists from ``wp.HashGrid`` or cell bins, periodic and Lees–Edwards aware.
 
 Scheme (argued here once):
 
@@ -35,6 +35,15 @@ image finds exactly the pairs the image queries do, so both builds give the
 same list (up to pairs within rounding of the listing cut R_i + R_j + skin,
 which the two compute in a different order across a y face; such a pair is a
 skin away from contact).
+
+Cell bins ("cells"): the same queries over fixed-capacity bins of the same
+cells, filled with one atomic per bubble and read back by plain kernels. A
+build made of plain kernels can be launched at every evaluation and do
+nothing unless the list has expired (``launch_decided_build``), so that the
+device decides the rebuilds without a host read; a hash-grid build (a radix
+sort) cannot. x and z cell indices wrap; y is clipped to the box (the image
+query covers the y faces), and a query that spans the box visits every cell
+of an axis once.
 
 Coordinates handed to ``build`` must lie in [0, L)³ (the integrators keep
 them there).
