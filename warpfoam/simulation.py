@@ -490,11 +490,11 @@ class Simulation:
             if expired is None:
                 expired = nl.skin == 0.0 or bool(nl.rebuild.numpy()[0])
             if expired:
-                capacity = nl.capacity
+                room = (nl.capacity, nl.cell_capacity)
                 nl.build(self.positions, self.radii, self.box_length, self.offset, self.strain)
                 self.launch_counts["build_list"] += 1
-                if nl.capacity != capacity:
-                    self._graphs.clear()  # the graphs hold the old list's arrays
+                if (nl.capacity, nl.cell_capacity) != room:
+                    self._graphs.clear()  # the graphs hold the old list's (or bins') arrays
                 return True
         return False
 
@@ -830,9 +830,12 @@ class Simulation:
 
         Each chunk starts from a backup of the state. A chunk in which a build
         outgrew the list or a cell bin is undone, the room grown, and made
-        again from a fresh list: a valid list's extent changes no result (the
-        same contacts, summed in the same order), so the run is the one that
-        would have had the room from the start."""
+        again from a fresh list: with one thread a bubble a valid list's
+        extent changes no result (the same contacts, summed in the same
+        order), so the run is the one that would have had the room from the
+        start, to the last bit; with several lanes a bubble (small systems on
+        a GPU, where "auto" keeps the host's decisions) the lanes' shares of
+        the partners move with the list, and the redo agrees to round-off."""
         nl = self.neighbour_list
         remaining = n
         while remaining > 0:
@@ -863,7 +866,9 @@ class Simulation:
 
     def _state_arrays(self):
         nl = self.neighbour_list
-        return [self.positions, self.strain, self.offset64, self.offset, nl.displacement, nl.strain_at_build]
+        # the build count too: builds of an undone chunk are not counted
+        return [self.positions, self.strain, self.offset64, self.offset, nl.displacement, nl.strain_at_build,
+                nl.build_count]
 
     def step(self, n: int = 1, *, reduce: ObservableSet | None = None):
         """Advance every system by ``n`` steps of Δt with the configured integrator.
