@@ -52,6 +52,7 @@ them there).
 
 import functools
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import warp as wp
@@ -88,9 +89,50 @@ def finish_list(i: int, count: int, capacity: int, neighbours: wp.array2d(dtype=
 
 
 @functools.cache
-def neighbour_kernels(dtype):
+def query_funcs(dtype):
+    """The pieces both grid builds share (the hash grid's and the cell
+    bins'): a bubble's image query near a y face, and the filter of a
+    candidate with x and z wrapped and y as it is."""
     vec3 = vec3_type(dtype)
     box = box_funcs(dtype)
+    zero = dtype(0.0)
+
+    @wp.func
+    def image_query(p: vec3, reach: dtype, L: dtype, off: dtype, image: int):
+        """(whether bubble p is queried at Lees–Edwards image ``image`` in
+        -1, 0, 1, the query point): image 0 always, ±1 within reach of the
+        y face it crosses."""
+        level = dtype(image)
+        wanted = image == 0
+        if image == 1 and p[1] < reach:
+            wanted = True
+        if image == -1 and p[1] > L - reach:
+            wanted = True
+        return wanted, p + vec3(level * off, level * L, zero)
+
+    @wp.func
+    def add_candidate(i: int, j: int, q: vec3, radius_i: dtype, positions: wp.array(dtype=vec3),
+                      radii: wp.array(dtype=dtype), L: dtype, skin: dtype, capacity: int,
+                      neighbours: wp.array2d(dtype=wp.int32), count: int):
+        """``count`` with j added where it is a partner of i queried at q
+        (the first ``capacity`` stored)."""
+        found = count
+        if j != i:
+            d = box.periodic_xz(q - positions[j], L)
+            cut = radius_i + radii[j] + skin
+            if wp.dot(d, d) < cut * cut:
+                if found < capacity:
+                    neighbours[i, found] = j
+                found += 1
+        return found
+
+    return SimpleNamespace(image_query=image_query, add_candidate=add_candidate)
+
+
+@functools.cache
+def neighbour_kernels(dtype):
+    vec3 = vec3_type(dtype)
+    queries = query_funcs(dtype)
     pad_rel, pad_abs = dtype(1.0 + QUERY_PADDING[0]), dtype(QUERY_PADDING[1])
     zero = dtype(0.0)
 
@@ -129,24 +171,13 @@ def neighbour_kernels(dtype):
         query_radius = (reach / L) * pad_rel + pad_abs
         count = int(0)
         for image in range(-1, 2):
-            level = dtype(image)
-            wanted = image == 0
-            if image == 1 and p[1] < reach:
-                wanted = True
-            if image == -1 and p[1] > L - reach:
-                wanted = True
+            wanted, q = queries.image_query(p, reach, L, off, image)
             if wanted:
-                q = p + vec3(level * off, level * L, zero)
                 query = wp.hash_grid_query(grid, q / L, query_radius, b)
                 j = int(0)
                 while wp.hash_grid_query_next(query, j):
-                    if j != i:
-                        d = box.periodic_xz(q - positions[j], L)
-                        cut = radius_i + radii[j] + skin
-                        if wp.dot(d, d) < cut * cut:
-                            if count < capacity:
-                                neighbours[i, count] = j
-                            count += 1
+                    count = queries.add_candidate(i, j, q, radius_i, positions, radii, L, skin, capacity, neighbours,
+                                                  count)
         finish_list(i, count, capacity, neighbours, neighbour_count, overflow)
 
     @wp.kernel
@@ -199,9 +230,17 @@ def cell_kernels(dtype):
     that the device itself can decide at every evaluation whether to build
     (no host read, and a graph may hold the build)."""
     vec3 = vec3_type(dtype)
-    box = box_funcs(dtype)
+    queries = query_funcs(dtype)
     pad_rel, pad_abs = dtype(1.0 + QUERY_PADDING[0]), dtype(QUERY_PADDING[1])
-    zero = dtype(0.0)
+
+    @wp.func
+    def periodic_cells(s: dtype, rs: dtype, fd: dtype, dims: int):
+        """(first, last) cell of a wrapped axis that [s - rs, s + rs] overlaps
+        (unwrapped; every cell once where it spans the axis)."""
+        lo, hi = int(wp.floor((s - rs) * fd)), int(wp.floor((s + rs) * fd))
+        if hi - lo + 1 >= dims:
+            lo, hi = 0, dims - 1
+        return lo, hi
 
     @wp.func
     def cell_index(s: dtype, dims: int):
@@ -266,21 +305,11 @@ def cell_kernels(dtype):
         slots = cell_bubbles.shape[1]
         count = int(0)
         for image in range(-1, 2):
-            level = dtype(image)
-            wanted = image == 0
-            if image == 1 and p[1] < reach:
-                wanted = True
-            if image == -1 and p[1] > L - reach:
-                wanted = True
+            wanted, q = queries.image_query(p, reach, L, off, image)
             if wanted:
-                q = p + vec3(level * off, level * L, zero)
                 s = q / L
-                x_lo, x_hi = int(wp.floor((s[0] - rs) * fd)), int(wp.floor((s[0] + rs) * fd))
-                z_lo, z_hi = int(wp.floor((s[2] - rs) * fd)), int(wp.floor((s[2] + rs) * fd))
-                if x_hi - x_lo + 1 >= dims:
-                    x_lo, x_hi = 0, dims - 1
-                if z_hi - z_lo + 1 >= dims:
-                    z_lo, z_hi = 0, dims - 1
+                x_lo, x_hi = periodic_cells(s[0], rs, fd, dims)
+                z_lo, z_hi = periodic_cells(s[2], rs, fd, dims)
                 y_lo = wp.max(int(wp.floor((s[1] - rs) * fd)), 0)
                 y_hi = wp.min(int(wp.floor((s[1] + rs) * fd)), dims - 1)
                 for cz in range(z_lo, z_hi + 1):
@@ -290,14 +319,8 @@ def cell_kernels(dtype):
                             cell = row + wrapped_cell(cx, dims)
                             filled = wp.min(cell_count[cell], slots)
                             for k in range(filled):
-                                j = cell_bubbles[cell, k]
-                                if j != i:
-                                    d = box.periodic_xz(q - positions[j], L)
-                                    cut = radius_i + radii[j] + skin
-                                    if wp.dot(d, d) < cut * cut:
-                                        if count < capacity:
-                                            neighbours[i, count] = j
-                                        count += 1
+                                count = queries.add_candidate(i, cell_bubbles[cell, k], q, radius_i, positions,
+                                                              radii, L, skin, capacity, neighbours, count)
         finish_list(i, count, capacity, neighbours, neighbour_count, overflow)
 
     return bin_bubbles, build_list_cells
@@ -474,7 +497,8 @@ class NeighbourList:
         neighbour_count: int32 (B·N,).
         capacity: partners stored per bubble; grows (with a rebuild) when a
             build overflows it.
-        cell_capacity: bubbles a cell bin holds (method "cells"); grows likewise.
+        cell_capacity: bubbles a cell bin holds (method "cells"; the bins'
+            second axis); grows likewise.
     """
 
     def __init__(self, *, n_systems, n_per_system, dtype, device, box_lengths, radius_max, skin, capacity=32,
@@ -501,9 +525,9 @@ class NeighbourList:
             self.groups = wp.array(groups, dtype=wp.int32, device=device)
         self.n_cells = n_systems * self.grid_dims**3 if self.method == "cells" else 0
         # bins of twice the mean fill and some: a bin overflows only in dense spots (then it grows)
-        self.cell_capacity = int(math.ceil((2.0 * n_per_system / max(1, self.grid_dims**3) + 16) / 8.0) * 8)
+        bin_capacity = int(math.ceil((2.0 * n_per_system / max(1, self.grid_dims**3) + 16) / 8.0) * 8)
         self.cell_count = wp.zeros(max(1, self.n_cells), dtype=wp.int32, device=device)
-        self.cell_bubbles = wp.zeros((max(1, self.n_cells), self.cell_capacity if self.n_cells else 1),
+        self.cell_bubbles = wp.zeros((max(1, self.n_cells), bin_capacity if self.n_cells else 1),
                                      dtype=wp.int32, device=device)
         self.bin_overflow = wp.zeros(1, dtype=wp.int32, device=device)
         self.neighbour_count = wp.zeros(self.n_total, dtype=wp.int32, device=device)
@@ -522,6 +546,11 @@ class NeighbourList:
         # reach of a pair that can touch, and the closing that expires the list
         self.reach = 2.0 * self.radius_max + self.skin
         self.trigger = SKIN_TRIGGER * self.skin
+
+    @property
+    def cell_capacity(self) -> int:
+        """Bubbles a cell bin holds (method "cells")."""
+        return self.cell_bubbles.shape[1]
 
     @property
     def device_may_decide(self) -> bool:
@@ -622,8 +651,8 @@ class NeighbourList:
         self.overflow.zero_()
         needed = int(self.bin_overflow.numpy()[0])
         if needed > 0:
-            self.cell_capacity = int(math.ceil(needed * 1.25 / 8.0) * 8)
-            self.cell_bubbles = wp.zeros((self.n_cells, self.cell_capacity), dtype=wp.int32, device=self.device)
+            bin_capacity = int(math.ceil(needed * 1.25 / 8.0) * 8)
+            self.cell_bubbles = wp.zeros((self.n_cells, bin_capacity), dtype=wp.int32, device=self.device)
             self.cell_count.zero_()  # a failed binning leaves its counts
             self.bin_overflow.zero_()
         self.rebuild.fill_(1)
