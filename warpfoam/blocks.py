@@ -48,8 +48,8 @@ from .box import box_funcs, strain_offset
 from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
 from .neighbours import all_pairs_func
-from .forces import (WARP, gather_funcs, lane_sum_f32, lane_sum_f64, lane_sum_i32, neighbour_funcs, sum_funcs, vec32d,
-                     warp_totals)
+from .forces import (WARP, gather_funcs, lane_sum_f32, lane_sum_f64, lane_sum_i32, neighbour_funcs, sum_funcs,
+                     totals_funcs)
 from .observables import dissipative_funcs
 
 # no adjoints are needed: skipping them halves compile time
@@ -133,36 +133,8 @@ def warp_sum_funcs(dtype):
             for c in range(3):
                 warp_add(sums, b, slot, 3 * a + c, stress[a, c], thread)
 
-    @wp.func
-    def add_totals_warp(pair_sums: wp.array3d(dtype=wp.float64), diss_sums: wp.array3d(dtype=wp.float64), b: int,
-                        slot: int, want_stress: int, want_energy: int, want_diss: int, stress: mat33, energy: dtype,
-                        diss: mat33, thread: int):
-        """add_pair_sums_warp and add_stress_sums_warp (of the dissipative
-        stress, with ``want_diss``) at once: the 19 entries' warp totals in
-        one transposed butterfly, each added by its own lane."""
-        x = vec32d()
-        if want_stress != 0:
-            for a in range(3):
-                for c in range(3):
-                    x[3 * a + c] = wp.float64(half * stress[a, c])
-                    if want_diss != 0:
-                        x[16 + 3 * a + c] = wp.float64(half * diss[a, c])
-        if want_energy != 0:
-            x[9] = wp.float64(half * energy)
-        total = warp_totals(x, thread)
-        lane = thread % WARP
-        if lane < 9:
-            if want_stress != 0:
-                wp.atomic_add(pair_sums, b, slot, lane, total)
-        elif lane == 9:
-            if want_energy != 0:
-                wp.atomic_add(pair_sums, b, slot, 9, total)
-        elif lane >= 16 and lane < 25:
-            if want_diss != 0:
-                wp.atomic_add(diss_sums, b, slot, lane - 16, total)
-
     return SimpleNamespace(add_pair_sums=add_pair_sums_warp, add_stress_sums=add_stress_sums_warp,
-                           add_totals=add_totals_warp)
+                           add_totals=totals_funcs(dtype).add_totals)
 
 
 @wp.func
@@ -411,8 +383,9 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                     if not keep:
                         stress, energy = mat33(), dtype(0.0)
                     if wp.static(totals):
-                        by_warps.add_totals(pair_sums, diss_sums, b, (t // WARP + k * warps) % slots, want_stress,
-                                            want_energy, wp.static(diss_flag) * want_stress, stress, energy, diss, t)
+                        by_warps.add_totals(pair_sums, diss_sums, b, (t // WARP + k * warps) % slots, keep, True,
+                                            want_stress, want_energy, wp.static(diss_flag) * want_stress, stress,
+                                            energy, diss, t)
                     else:
                         by_warps.add_pair_sums(pair_sums, b, (t // WARP + k * warps) % slots, want_stress,
                                                 want_energy, stress, energy, t)

@@ -157,6 +157,49 @@ def warp_totals(x: vec32d, thread: int) -> wp.float64:
 
 
 @functools.cache
+def totals_funcs(dtype):
+    """``add_totals``: the contact stress and energy (into pair_sums) and
+    the dissipative stress (diss_sums) of every thread of a warp, their
+    halves summed in one transposed butterfly (``warp_totals``) and each
+    entry's total added by its own lane: 0-8 the contact stress, 9 the
+    energy, 16-24 the dissipative stress. ``keep``: this thread's values
+    count; ``add``: the warp adds its totals. Every thread of the block must
+    call (a CPU block's rounds are barriers); ``thread`` is its index in
+    the block. Per-step kernels and system blocks both use it."""
+    mat33 = mat33_type(dtype)
+    half = dtype(0.5)
+
+    @wp.func
+    def add_totals(pair_sums: wp.array3d(dtype=wp.float64), diss_sums: wp.array3d(dtype=wp.float64), b: int,
+                   slot: int, keep: bool, add: bool, want_stress: int, want_energy: int, want_diss: int,
+                   stress: mat33, energy: dtype, diss: mat33, thread: int):
+        x = vec32d()
+        if keep:
+            if want_stress != 0:
+                for a in range(3):
+                    for c in range(3):
+                        x[3 * a + c] = wp.float64(half * stress[a, c])
+                        if want_diss != 0:
+                            x[16 + 3 * a + c] = wp.float64(half * diss[a, c])
+            if want_energy != 0:
+                x[9] = wp.float64(half * energy)
+        total = warp_totals(x, thread)
+        lane = thread % WARP
+        if add:
+            if lane < 9:
+                if want_stress != 0:
+                    wp.atomic_add(pair_sums, b, slot, lane, total)
+            elif lane == 9:
+                if want_energy != 0:
+                    wp.atomic_add(pair_sums, b, slot, 9, total)
+            elif lane >= 16 and lane < 25:
+                if want_diss != 0:
+                    wp.atomic_add(diss_sums, b, slot, lane - 16, total)
+
+    return SimpleNamespace(add_totals=add_totals)
+
+
+@functools.cache
 def lane_funcs(dtype):
     """Block sums over the lanes that share a bubble's partners."""
     vec3 = vec3_type(dtype)
@@ -178,6 +221,7 @@ def lane_funcs(dtype):
 
     half = dtype(0.5)
     zero64 = wp.float64(0.0)
+    add_totals = totals_funcs(dtype).add_totals
 
     @wp.func
     def warp_add(sums: wp.array3d(dtype=wp.float64), b0: int, slot: int, entry: int, value: wp.float64,
@@ -237,31 +281,10 @@ def lane_funcs(dtype):
         entries' warp totals in one transposed butterfly (``warp_totals``),
         each added by its own lane. Every thread of the block must call."""
         start = thread - thread % WARP
-        padding = start >= n_total
+        padding = start >= n_total  # a warp wholly past the last bubble adds nothing
         b0 = wp.min(start, n_total - 1) // n_per_system
-        slot = (start // WARP) % slots
-        x = vec32d()
-        if valid:
-            if want_stress != 0:
-                for a in range(3):
-                    for c in range(3):
-                        x[3 * a + c] = wp.float64(half * stress[a, c])
-                        if want_diss != 0:
-                            x[16 + 3 * a + c] = wp.float64(half * diss[a, c])
-            if want_energy != 0:
-                x[9] = wp.float64(half * energy)
-        total = warp_totals(x, thread % wp.block_dim())
-        lane = thread % WARP
-        if not padding:
-            if lane < 9:
-                if want_stress != 0:
-                    wp.atomic_add(pair_sums, b0, slot, lane, total)
-            elif lane == 9:
-                if want_energy != 0:
-                    wp.atomic_add(pair_sums, b0, slot, 9, total)
-            elif lane >= 16 and lane < 25:
-                if want_diss != 0:
-                    wp.atomic_add(diss_sums, b0, slot, lane - 16, total)
+        add_totals(pair_sums, diss_sums, b0, (start // WARP) % slots, valid, not padding, want_stress, want_energy,
+                   want_diss, stress, energy, diss, thread % wp.block_dim())
 
     return SimpleNamespace(block_sum_vec3=block_sum_vec3, block_sum_mat33=block_sum_mat33,
                            add_block_sums=add_block_sums, add_warp_totals=add_warp_totals)
