@@ -6,10 +6,15 @@ from CUDA events (``wp.timing_begin``), next to the wall time per step.
 Kernels are launched one by one (no graphs) so that each is timed on its own;
 the sum of their device times against the wall time says how much of a step
 is launch latency and host work.
+
+``--profile-steps K`` then runs K more steps between ``cuProfilerStart`` and
+``cuProfilerStop``, so that a profiler started with ``--profile-from-start
+off`` (Nsight Compute: ``scripts/gpu_profile.sh``) sees those steps alone.
 """
 
 import argparse
 import collections
+import ctypes
 import time
 
 import warp as wp
@@ -35,12 +40,26 @@ def timed_steps(sim, steps, reduce):
     return wall, per
 
 
+def profiled_steps(sim, steps, reduce):
+    """``steps`` steps inside the CUDA profiler's range (driver API)."""
+    cuda = ctypes.CDLL("libcuda.so.1")
+    wp.synchronize_device(sim.device)
+    with wp.ScopedDevice(sim.device):
+        if cuda.cuProfilerStart() != 0:
+            raise RuntimeError("cuProfilerStart failed")
+        sim.step(steps, reduce=reduce)
+        wp.synchronize_device(sim.device)
+        cuda.cuProfilerStop()
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--sizes", nargs="+", type=int, default=[256, 87808])
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--profile-steps", type=int, default=0,
+                        help="then this many steps inside cuProfilerStart/Stop")
     parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None,
                         help="how the dissipative stress is reduced (default: the engine's)")
@@ -70,6 +89,8 @@ def main():
               f"{sim.neighbour_list.builds - builds} list builds in {2 * args.steps} steps")
         for name, (ms, count) in sorted(per.items(), key=lambda kv: -kv[1][0]):
             print(f"  {name:<40} {ms * 1e3 / args.steps:9.2f} us/step  {count / args.steps:5.2f} calls/step")
+        if args.profile_steps:
+            profiled_steps(sim, args.profile_steps, wanted)
 
 
 if __name__ == "__main__":
