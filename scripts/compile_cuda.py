@@ -40,11 +40,13 @@ def build_all_variants():
             for lanes, sum_block in ((1, 0), (1, SUM_BLOCK), (PARTNER_LANES, 0)):
                 force_kernel(dtype, law, lanes, sum_block)
                 count_kernel(dtype, law, lanes)
+                count_kernel(dtype, law, lanes, False, False, 8)
                 dissipative_kernel(dtype, lanes, sum_block)
                 dissipative_kernel(dtype, lanes, sum_block, False, False, True)  # with the contacts
                 for packed in (False, True):
                     force_kernel(dtype, law, lanes, sum_block, False, packed)
                     force_kernel(dtype, law, lanes, sum_block, False, packed, True)  # with the dissipative stress
+                    force_kernel(dtype, law, lanes, sum_block, False, packed, with_sums=False)  # no sums
             block_step_kernel(dtype, law)
             block_step_kernel(dtype, law, False, None, False, 1, False, True, True)  # dissipative from the forces
             block_step_kernel(dtype, law, False, None, True)  # packed gathers
@@ -74,11 +76,13 @@ def fast_variants():
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True), (256,)),
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 3), (256,)),  # launch bounds
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True), (256,)),  # warp totals
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False), (256,)),  # no sums
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True, True), (256,)),  # the same
             (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True), (256,)),
             (block_step_kernel(wp.float32, law, True, None, True, 2, True, True, True), (512,)),
             (count_kernel(wp.float32, law, 1, True, True), (256,)),
+            (count_kernel(wp.float32, law, 1, True, False, 8), (256,)),
             (dissipative_kernel(wp.float32, 1, 0, True, True, True), (256,)),
             (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),
             (dissipative_kernel(wp.float32, PARTNER_LANES, 0, True), (PARTNER_LANES,)),

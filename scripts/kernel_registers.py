@@ -30,19 +30,9 @@ def main():
         parser.add_argument(f"--{name}", action="store_true")
         parser.add_argument(f"--no-{name}", action="store_true")
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None)
-    parser.add_argument("--force-blocks-per-sm", type=int, default=None,
-                        help="launch bounds of the one-lane force walk (forces.FORCE_BLOCKS_PER_SM)")
-    parser.add_argument("--warp-totals", action="store_true",
-                        help="the one-lane force walk sums its entries in one transposed butterfly (forces.WARP_TOTALS)")
-    parser.add_argument("--block-warp-totals", action="store_true",
-                        help="system blocks sum their entries in one transposed butterfly (blocks.BLOCK_WARP_TOTALS)")
+    benchmark.add_module_flags(parser)
     args = parser.parse_args()
-    if args.block_warp_totals:
-        system_blocks_module.BLOCK_WARP_TOTALS = True
-    if args.warp_totals:
-        forces.WARP_TOTALS = True
-    if args.force_blocks_per_sm is not None:
-        forces.FORCE_BLOCKS_PER_SM = args.force_blocks_per_sm
+    benchmark.apply_module_flags(args, parser)
     for name in ("block_sums", "block_rebuilds", "packed_gathers"):
         if getattr(args, name):
             benchmark.VARIANT[name] = True
@@ -61,7 +51,11 @@ def main():
         threads = sim.lanes if sim.lanes > 1 else (sim.sum_block or 256)
         kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed,
                                                 False, forces.FORCE_BLOCKS_PER_SM), threads),
-                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), threads)}
+                   "pair_forces_bare": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math,
+                                                     packed, False, forces.FORCE_BLOCKS_PER_SM, forces.WARP_TOTALS,
+                                                     False), threads),
+                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed,
+                                                  forces.COUNT_WIDTH if sim.lanes == 1 else 4), threads)}
         if in_forces:  # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
             kernels["pair_forces_dissipative"] = (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
                                                                sim.fast_math, packed, True,

@@ -19,7 +19,7 @@ import time
 
 import warp as wp
 
-from warpfoam import benchmark, forces
+from warpfoam import benchmark
 
 
 def timed_steps(sim, steps, reduce):
@@ -63,23 +63,21 @@ def main():
     parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None,
                         help="how the dissipative stress is reduced (default: the engine's)")
-    parser.add_argument("--warp-totals", action="store_true", help="forces.WARP_TOTALS")
     parser.add_argument("--list-rebuilds", choices=("auto", "host", "device"), default=None,
                         help="who decides the list's rebuilds (default: the engine's)")
-    parser.add_argument("--force-blocks-per-sm", type=int, default=None,
-                        help="launch bounds of the one-lane force walk (forces.FORCE_BLOCKS_PER_SM)")
+    parser.add_argument("--packed-gathers", action="store_true", help="every walk gathers (x, y, z, R) points")
+    benchmark.add_module_flags(parser)
     args = parser.parse_args()
-    if args.force_blocks_per_sm is not None:
-        forces.FORCE_BLOCKS_PER_SM = args.force_blocks_per_sm
+    benchmark.apply_module_flags(args, parser)
     benchmark.VARIANT["graph"] = False
     if args.dissipative_stress:
         benchmark.VARIANT["dissipative_stress"] = args.dissipative_stress
-    if args.warp_totals:
-        forces.WARP_TOTALS = True
     if args.list_rebuilds:
         benchmark.VARIANT["list_rebuilds"] = args.list_rebuilds
     if args.no_block_sums:
         benchmark.VARIANT["block_sums"] = False
+    if args.packed_gathers:
+        benchmark.VARIANT["packed_gathers"] = True
     for n in args.sizes:
         sim, wanted = benchmark._prepared(n, args.batch, args.device, relax_steps=3000)
         builds = sim.neighbour_list.builds

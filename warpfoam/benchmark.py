@@ -194,29 +194,71 @@ def time_numpy(n_bubbles, *, steps, repeats=3):
             "us_per_step_best": min(blocks) * 1e6, "spread": (max(blocks) - min(blocks)) / per_step}
 
 
+#: module-level engine settings that benchmark flags may change: (flag,
+#: module, attribute, kind) with kind "switch" (``--flag`` on, ``--no-flag``
+#: off), or the least integer allowed, or a tuple of the values allowed
+MODULE_SETTINGS = (
+    ("block-registers", "blocks", "BLOCK_MAX_REGISTERS", 1,
+     "cap on a thread's registers in system blocks on GPUs (an experiment)"),
+    ("warp-totals", "forces", "WARP_TOTALS", "switch",
+     "the one-lane force walk sums its entries in one transposed butterfly"),
+    ("block-warp-totals", "blocks", "BLOCK_WARP_TOTALS", "switch",
+     "system blocks sum the force walk's entries in one transposed butterfly"),
+    ("force-blocks-per-sm", "forces", "FORCE_BLOCKS_PER_SM", 0,
+     "blocks an SM must hold in the one-lane force walk on GPUs (0: the compiler's choice)"),
+    ("grid-subdivision", "neighbours", "GRID_SUBDIVISION", 1, "hash-grid cells per reach along each axis"),
+    ("count-width", "forces", "COUNT_WIDTH", (4, 8), "partners a round of the one-lane contact count"),
+    ("bare-walks", "forces", "BARE_WALKS", "switch",
+     "a force walk whose sums nobody wants is compiled without them"),
+    ("conditional-builds", "simulation", "CONDITIONAL_BUILDS", "switch",
+     "builds the device decides sit in conditional nodes of captured CUDA graphs"),
+)
+
+
+def _module(name):
+    import importlib
+
+    return importlib.import_module(f"{__package__}.{name}")
+
+
+def add_module_flags(parser):
+    """The flags of MODULE_SETTINGS (default: the module's own value)."""
+    for flag, module, attribute, kind, text in MODULE_SETTINGS:
+        where = f" (default: {module}.{attribute})"
+        if kind == "switch":
+            parser.add_argument(f"--{flag}", dest=flag, action="store_const", const=True, default=None,
+                                help=text + where)
+            parser.add_argument(f"--no-{flag}", dest=flag, action="store_const", const=False, help="the opposite")
+        elif isinstance(kind, tuple):
+            parser.add_argument(f"--{flag}", dest=flag, type=int, choices=kind, default=None, help=text + where)
+        else:
+            parser.add_argument(f"--{flag}", dest=flag, type=int, default=None, help=text + where)
+
+
+def apply_module_flags(args, parser):
+    """Set the module settings that ``args`` (from add_module_flags) name."""
+    for flag, module, attribute, kind, _ in MODULE_SETTINGS:
+        given = getattr(args, flag)
+        if given is None:
+            continue
+        if isinstance(kind, int) and not isinstance(kind, bool) and given < kind:
+            parser.error(f"--{flag} must be an integer >= {kind}, got {given}")
+        setattr(_module(module), attribute, given)
+
+
 def _module_settings():
     """The module-level settings a benchmark flag may change (a spawned
     worker starts from the modules' defaults)."""
-    from . import blocks, forces, neighbours
-
-    return {"block_registers": blocks.BLOCK_MAX_REGISTERS, "block_warp_totals": blocks.BLOCK_WARP_TOTALS,
-            "warp_totals": forces.WARP_TOTALS,
-            "grid_subdivision": neighbours.GRID_SUBDIVISION,
-            "force_blocks_per_sm": forces.FORCE_BLOCKS_PER_SM}
+    return {attribute.lower(): getattr(_module(module), attribute) for _, module, attribute, _, _ in MODULE_SETTINGS}
 
 
 def _ensemble_worker(args):
     n_bubbles, n_systems, steps, variant, start, settings = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from . import blocks, forces, neighbours
-
     VARIANT.update(variant)  # a spawned process starts from the module's defaults
     START.update(start)
-    blocks.BLOCK_MAX_REGISTERS = settings["block_registers"]
-    blocks.BLOCK_WARP_TOTALS = settings["block_warp_totals"]
-    forces.WARP_TOTALS = settings["warp_totals"]
-    neighbours.GRID_SUBDIVISION = settings["grid_subdivision"]
-    forces.FORCE_BLOCKS_PER_SM = settings["force_blocks_per_sm"]
+    for _, module, attribute, _, _ in MODULE_SETTINGS:
+        setattr(_module(module), attribute, settings[attribute.lower()])
     result = time_engine(n_bubbles, n_systems, "cpu", steps=steps, repeats=1, relax_steps=500)
     return result["bubble_steps_per_s"]
 
@@ -336,19 +378,7 @@ def main(argv=None):
                         help="system blocks stop where a list expires, for the host to rebuild it")
     parser.add_argument("--block-lanes", type=int, default=None, choices=(1, 2, 4),
                         help="threads per bubble in system blocks (default: the engine's auto)")
-    parser.add_argument("--block-registers", type=int, default=None,
-                        help="cap on a thread's registers in system blocks on GPUs (an experiment)")
-    parser.add_argument("--warp-totals", action="store_true",
-                        help="the one-lane force walk sums its entries in one transposed butterfly "
-                             "(forces.WARP_TOTALS)")
-    parser.add_argument("--block-warp-totals", action="store_true",
-                        help="system blocks sum the force walk's entries in one transposed butterfly "
-                             "(blocks.BLOCK_WARP_TOTALS)")
-    parser.add_argument("--force-blocks-per-sm", type=int, default=None,
-                        help="blocks an SM must hold in the one-lane force walk on GPUs (0: the compiler's "
-                             "choice; default: forces.FORCE_BLOCKS_PER_SM)")
-    parser.add_argument("--grid-subdivision", type=int, default=None,
-                        help="hash-grid cells per reach along each axis (default: neighbours.GRID_SUBDIVISION)")
+    add_module_flags(parser)
     parser.add_argument("--no-fast-math", action="store_true",
                         help="IEEE single-precision math on GPUs (default: fast math for float32 there)")
     parser.add_argument("--shuffled", action="store_true",
@@ -371,32 +401,7 @@ def main(argv=None):
             VARIANT[setting] = given
         elif fixed is not None and given:
             VARIANT[setting] = fixed
-    if args.block_registers is not None:
-        from . import blocks
-
-        if args.block_registers < 1:
-            parser.error(f"--block-registers must be an integer >= 1, got {args.block_registers}")
-        blocks.BLOCK_MAX_REGISTERS = args.block_registers
-    if args.warp_totals:
-        from . import forces
-
-        forces.WARP_TOTALS = True
-    if args.block_warp_totals:
-        from . import blocks
-
-        blocks.BLOCK_WARP_TOTALS = True
-    if args.force_blocks_per_sm is not None:
-        from . import forces
-
-        if args.force_blocks_per_sm < 0:
-            parser.error(f"--force-blocks-per-sm must be an integer >= 0, got {args.force_blocks_per_sm}")
-        forces.FORCE_BLOCKS_PER_SM = args.force_blocks_per_sm
-    if args.grid_subdivision is not None:
-        from . import neighbours
-
-        if args.grid_subdivision < 1:
-            parser.error(f"--grid-subdivision must be an integer >= 1, got {args.grid_subdivision}")
-        neighbours.GRID_SUBDIVISION = args.grid_subdivision
+    apply_module_flags(args, parser)
     START["shuffled"] = args.shuffled
     import warp as wp
 

@@ -199,8 +199,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     point = gather_funcs(dtype, packed).point
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
-    loops = neighbour_funcs(dtype, law, packed=packed)
-    every = neighbour_funcs(dtype, law, every_partner=True, packed=packed)
+    loops = neighbour_funcs(dtype, law, packed=packed, full_rounds=False)
+    every = neighbour_funcs(dtype, law, every_partner=True, packed=packed, full_rounds=False)
     bubble_contacts, bubble_forces, drag_velocity = loops.bubble_contacts, loops.bubble_forces, loops.drag_velocity
     settled_contacts, dissipative_term = loops.settled_contacts, loops.dissipative_term
     count_here = loops.count_here

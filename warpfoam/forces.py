@@ -104,56 +104,94 @@ def lane_sum_i32(x: int, thread: int, lanes: int) -> int:
     ...
 
 
-# The warp's totals of 32 float64 entries at once, entry e's total returned to
-# lane e: a transposed butterfly (reduce-scatter). Each round a lane keeps
-# half of its live entries, sends the other half to its partner (lane ^ o)
-# and adds what it receives: 16 + 8 + 4 + 2 + 1 = 31 shuffles for all 32
-# entries, against 5 a single entry's butterfly (95 for 19 entries), and the
-# totals end in 32 lanes, which add them to memory in one atomic instruction
-# instead of one each. A CPU block does the same rounds through a buffer with
-# barriers (every thread of the block must call), in the same order.
+# The warp's totals of the 19 per-system entries of every thread (0-8 the
+# contact stress, 9 the energy, 16-24 the dissipative stress; the other slots
+# of 32 are zero), entry e's total returned to lane e: a transposed butterfly
+# (reduce-scatter). Each round a lane keeps half of its live entries, sends the
+# other half to its partner (lane ^ o) and adds what it receives: 10 + 8 + 4 +
+# 2 + 1 = 25 shuffles (the first round skips the six pairs of slots that are
+# zero in every lane), against 5 a single entry's butterfly (95 for 19
+# entries), and the totals end in 32 lanes, which add them to memory in one
+# atomic instruction instead of one each. The entries are built from the
+# thread's scalars in registers with constant indices: a vector argument
+# filled element by element lived in local memory (256 bytes a thread, which
+# went out to DRAM: 172 MB a walk at 702464 bubbles). A thread that does not
+# ``keep`` (or an entry not wanted) gives zeros. A CPU block does the same
+# rounds through a buffer with barriers (every thread of the block must call),
+# in the same order.
 _WARP_TOTALS = """
     double v[32];
-    for (int e = 0; e < 32; ++e) v[e] = x.c[e];
-#if defined(__CUDA_ARCH__)
-    const unsigned lane = threadIdx.x & 31u;
+    const bool s_on = keep && want_stress != 0, e_on = keep && want_energy != 0, d_on = s_on && want_diss != 0;
+    const TYPE half = (TYPE)0.5;
     #pragma unroll
-    for (int o = 16; o >= 1; o >>= 1) {
-        const bool upper = (lane & o) != 0;
+    for (int a = 0; a < 3; ++a) {
         #pragma unroll
-        for (int t = 0; t < o; ++t) {
-            const double send = upper ? v[t] : v[t + o];
-            const double keep = upper ? v[t + o] : v[t];
-            v[t] = keep + __shfl_xor_sync(0xffffffffu, send, o);
+        for (int c = 0; c < 3; ++c) {
+            v[3 * a + c] = s_on ? (double)(half * stress.data[a][c]) : 0.0;
+            v[16 + 3 * a + c] = d_on ? (double)(half * diss.data[a][c]) : 0.0;
         }
     }
+    v[9] = e_on ? (double)(half * energy) : 0.0;
+    #pragma unroll
+    for (int e = 10; e < 16; ++e) { v[e] = 0.0; v[e + 16] = 0.0; }
+    v[25] = 0.0;
+#if defined(__CUDA_ARCH__)
+    const unsigned lane = threadIdx.x & 31u;
+    // each round written out with constant bounds, so that every index of v
+    // is a constant and v stays in registers; the first round skips slots
+    // t and t + 16 for t >= 10, zero in every lane
+#define WF_TOTALS_ROUND(O, LIVE) { \
+        const bool upper = (lane & O) != 0; \
+        _Pragma("unroll") \
+        for (int t = 0; t < LIVE; ++t) { \
+            const double send = upper ? v[t] : v[t + O]; \
+            const double kept = upper ? v[t + O] : v[t]; \
+            v[t] = kept + __shfl_xor_sync(0xffffffffu, send, O); \
+        } }
+    WF_TOTALS_ROUND(16, 10)
+    WF_TOTALS_ROUND(8, 8)
+    WF_TOTALS_ROUND(4, 4)
+    WF_TOTALS_ROUND(2, 2)
+    WF_TOTALS_ROUND(1, 1)
+#undef WF_TOTALS_ROUND
 #else
     static double buffer[1024][16];
     for (int o = 16; o >= 1; o >>= 1) {
         const bool upper = (thread & o) != 0;
-        double keep[16];
-        for (int t = 0; t < o; ++t) {
+        double keep_t[16];
+        const int live = o == 16 ? 10 : o;
+        for (int t = 0; t < live; ++t) {
             buffer[thread][t] = upper ? v[t] : v[t + o];
-            keep[t] = upper ? v[t + o] : v[t];
+            keep_t[t] = upper ? v[t + o] : v[t];
         }
         WP_TILE_SYNC();
-        for (int t = 0; t < o; ++t)
-            v[t] = keep[t] + buffer[thread ^ o][t];
+        for (int t = 0; t < live; ++t)
+            v[t] = keep_t[t] + buffer[thread ^ o][t];
         WP_TILE_SYNC();
     }
 #endif
     return v[0];
 """
 
-#: 32 float64 entries, one per lane of a warp
-vec32d = wp.types.vector(32, wp.float64)
+
+def _native_totals(dtype, ctype):
+    mat33 = mat33_type(dtype)
+
+    # the decorator stays literal (Warp reads a native function's return type
+    # only under ``@wp.func_native(...)`` written out); one overload a precision
+    @wp.func_native(_WARP_TOTALS.replace("TYPE", ctype))
+    def warp_totals(stress: mat33, energy: dtype, diss: mat33, keep: bool, want_stress: int, want_energy: int,
+                    want_diss: int, thread: int) -> wp.float64:
+        """The warp's total of entry (lane) of the 32 entries built from this
+        thread's ``stress``, ``energy`` and ``diss`` (see _WARP_TOTALS);
+        ``thread`` is the thread's index in its block."""
+        ...
+
+    return warp_totals
 
 
-@wp.func_native(_WARP_TOTALS)
-def warp_totals(x: vec32d, thread: int) -> wp.float64:
-    """The warp's total of entry (lane) of ``x`` (see _WARP_TOTALS);
-    ``thread`` is the thread's index in its block."""
-    ...
+#: precision -> warp_totals
+_TOTALS = {wp.float32: _native_totals(wp.float32, "float"), wp.float64: _native_totals(wp.float64, "double")}
 
 
 @functools.cache
@@ -167,23 +205,13 @@ def totals_funcs(dtype):
     call (a CPU block's rounds are barriers); ``thread`` is its index in
     the block. Per-step kernels and system blocks both use it."""
     mat33 = mat33_type(dtype)
-    half = dtype(0.5)
+    warp_totals = _TOTALS[dtype]
 
     @wp.func
     def add_totals(pair_sums: wp.array3d(dtype=wp.float64), diss_sums: wp.array3d(dtype=wp.float64), b: int,
                    slot: int, keep: bool, add: bool, want_stress: int, want_energy: int, want_diss: int,
                    stress: mat33, energy: dtype, diss: mat33, thread: int):
-        x = vec32d()
-        if keep:
-            if want_stress != 0:
-                for a in range(3):
-                    for c in range(3):
-                        x[3 * a + c] = wp.float64(half * stress[a, c])
-                        if want_diss != 0:
-                            x[16 + 3 * a + c] = wp.float64(half * diss[a, c])
-            if want_energy != 0:
-                x[9] = wp.float64(half * energy)
-        total = warp_totals(x, thread)
+        total = warp_totals(stress, energy, diss, keep, want_stress, want_energy, want_diss, thread)
         lane = thread % WARP
         if add:
             if lane < 9:
@@ -292,8 +320,9 @@ def lane_funcs(dtype):
 
 @functools.cache
 def partner_funcs(every_partner=False):
-    """(partner_count, partner, four_partners): how many partners of bubble i
-    a lane visits, its m-th one, and its m-th to (m + 3)-th — lane l of ``lanes`` takes list entries l, l + lanes, …
+    """(partner_count, partner, four_partners, four_partners_capped): how
+    many partners of bubble i a lane visits, its m-th one, and its m-th to
+    (m + 3)-th — lane l of ``lanes`` takes list entries l, l + lanes, …
     With ``every_partner`` the "list" is every other bubble of the system in
     ascending order (``capacity`` then passes N; the list arrays are not read)."""
     load_entry = load_func(wp.int32, 2)
@@ -319,7 +348,19 @@ def partner_funcs(every_partner=False):
         return (partner(i, lane, lanes, m, neighbours, capacity), partner(i, lane, lanes, m + 1, neighbours, capacity),
                 partner(i, lane, lanes, m + 2, neighbours, capacity), partner(i, lane, lanes, m + 3, neighbours, capacity))
 
-    return partner_count, partner, four_partners
+    @wp.func
+    def four_partners_capped(i: int, lane: int, lanes: int, m: int, last: int,
+                             neighbours: wp.array2d(dtype=wp.int32), capacity: int):
+        """Partners m … m + 3 of this lane, each index capped at ``last``
+        (its last partner): past the end the last one again, loaded but not
+        counted by the caller."""
+        return (partner(i, lane, lanes, wp.min(m, last), neighbours, capacity),
+                partner(i, lane, lanes, wp.min(m + 1, last), neighbours, capacity),
+                partner(i, lane, lanes, wp.min(m + 2, last), neighbours, capacity),
+                partner(i, lane, lanes, wp.min(m + 3, last), neighbours, capacity))
+
+    return SimpleNamespace(partner_count=partner_count, partner=partner, four_partners=four_partners,
+                           four_partners_capped=four_partners_capped)
 
 
 @functools.cache
@@ -383,7 +424,7 @@ def touching_func(dtype):
 
 
 @functools.cache
-def neighbour_funcs(dtype, law, every_partner=False, packed=False):
+def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4, full_rounds=True):
     """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
 
     Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
@@ -397,7 +438,15 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
     longer covers.
 
     ``packed``: the loops take ``positions`` as (x, y, z, R) points
-    (``gather_funcs``); the sums are the same to the last bit."""
+    (``gather_funcs``); the sums are the same to the last bit.
+
+    ``count_width``: partners a round of the contact count takes, 4 or 8
+    (``COUNT_WIDTH``). ``full_rounds`` False: the partners that do not fill
+    a last round of four are taken one at a time (fewer registers: system
+    blocks, whose 127 would otherwise pass 128 and halve their blocks an
+    SM); the sums are the same to the last bit either way."""
+    if count_width not in (4, 8):
+        raise ValueError(f"count_width must be 4 or 8, got {count_width!r}")
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     vec2 = wp.types.vector(2, dtype)
@@ -406,17 +455,23 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
     bubble = law.wp_bubble(dtype)
     count_here = not law.needs_contact_numbers
     zero = dtype(0.0)
-    partner_count, partner, four_partners = partner_funcs(every_partner)
+    partners = partner_funcs(every_partner)
+    partner_count, partner = partners.partner_count, partners.partner
+    four_partners, four_partners_capped = partners.four_partners, partners.four_partners_capped
     gathers = gather_funcs(dtype, packed)
     point, gather, gather_four = gathers.point, gathers.gather, gathers.gather_four
     touching = touching_func(dtype)
     load_count = load_func(wp.int32)
 
-    # Each loop takes its partners four at a time: the four index loads, then
-    # the four gathers of their positions and radii, are issued together, so a
-    # thread waits for one round of memory latency per four partners instead
-    # of one per partner (small systems are bound by that latency). The sums
-    # still run over partners in ascending order, as in a loop of one.
+    # Each loop takes its partners in rounds of four (the contact count, eight):
+    # the index loads, then the gathers of their positions and radii, are
+    # issued together, so a thread waits for one round of memory latency per
+    # four partners instead of one per partner (every size is bound by that
+    # latency). The last round is as wide as the others: its indices past the
+    # end repeat the last partner, which is loaded but not counted, so that a
+    # bubble of 11 partners waits for three rounds, not two and then three
+    # one-partner ones. The sums still run over partners in ascending order,
+    # as in a loop of one, to the last bit.
 
     @wp.func
     def bubble_contacts(
@@ -427,31 +482,51 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
         p, radius_i = gather(positions, radii, i)
         n = int(0)
         count = partner_count(i, lane, lanes, neighbour_count, capacity)
+        last = count - 1
         m = int(0)
-        while m + 4 <= count:
-            j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
-            q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-            n += touching(p, radius_i, q0, r0, L, off) + touching(p, radius_i, q1, r1, L, off)
-            n += touching(p, radius_i, q2, r2, L, off) + touching(p, radius_i, q3, r3, L, off)
-            m += 4
-        while m < count:
-            j = partner(i, lane, lanes, m, neighbours, capacity)
-            q, radius_j = gather(positions, radii, j)
-            n += touching(p, radius_i, q, radius_j, L, off)
-            m += 1
+        if wp.static(not full_rounds):
+            while m + 4 <= count:
+                j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
+                q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
+                n += touching(p, radius_i, q0, r0, L, off) + touching(p, radius_i, q1, r1, L, off)
+                n += touching(p, radius_i, q2, r2, L, off) + touching(p, radius_i, q3, r3, L, off)
+                m += 4
+            while m < count:
+                j = partner(i, lane, lanes, m, neighbours, capacity)
+                q, radius_j = gather(positions, radii, j)
+                n += touching(p, radius_i, q, radius_j, L, off)
+                m += 1
+        if wp.static(full_rounds):
+            while m < count:
+                j0, j1, j2, j3 = four_partners_capped(i, lane, lanes, m, last, neighbours, capacity)
+                if wp.static(count_width == 8):
+                    j4, j5, j6, j7 = four_partners_capped(i, lane, lanes, m + 4, last, neighbours, capacity)
+                q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
+                if wp.static(count_width == 8):
+                    q4, r4, q5, r5, q6, r6, q7, r7 = gather_four(positions, radii, j4, j5, j6, j7)
+                n += touching(p, radius_i, q0, r0, L, off) + touching(p, radius_i, q1, r1, L, off) * int(m + 1 < count)
+                n += (touching(p, radius_i, q2, r2, L, off) * int(m + 2 < count)
+                      + touching(p, radius_i, q3, r3, L, off) * int(m + 3 < count))
+                if wp.static(count_width == 8):
+                    n += (touching(p, radius_i, q4, r4, L, off) * int(m + 4 < count)
+                          + touching(p, radius_i, q5, r5, L, off) * int(m + 5 < count))
+                    n += (touching(p, radius_i, q6, r6, L, off) * int(m + 6 < count)
+                          + touching(p, radius_i, q7, r7, L, off) * int(m + 7 < count))
+                m += wp.static(count_width)
         return n
 
     @wp.func
     def add_pair(p: vec3, radius_i: dtype, terms_i: vec2, q: vec3, radius_j: dtype, n_j: int, L: dtype, off: dtype,
                  want_stress: int, want_energy: int, f_i: vec3, n: int, energy: dtype, stress: mat33,
-                 sum_d: vec3, sum_dd: vec3):
-        """The running sums of bubble_forces with partner j added."""
+                 sum_d: vec3, sum_dd: vec3, listed: bool):
+        """The running sums of bubble_forces with partner j added (unchanged
+        unless ``listed``: an entry past the end of a round)."""
         f_out, n_out, energy_out, stress_out = f_i, n, energy, stress
         sum_d_out, sum_dd_out = sum_d, sum_dd
         d = box.le_min_image(p - q, L, off)
         s = radius_i + radius_j
         dist2 = wp.dot(d, d)
-        if dist2 < s * s:
+        if listed and dist2 < s * s:
             n_out += 1
             dist = wp.sqrt(dist2)
             xi = (s - dist) / s
@@ -498,28 +573,54 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
         sum_dd = vec3(zero, zero, zero)
         n = int(0)
         count = partner_count(i, lane, lanes, neighbour_count, capacity)
+        last = count - 1
         m = int(0)
-        while m + 4 <= count:
-            j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
-            q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-            c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
-            c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
-            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress,
-                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
-            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off, want_stress,
-                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
-            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off, want_stress,
-                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
-            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off, want_stress,
-                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
-            m += 4
-        while m < count:
-            j = partner(i, lane, lanes, m, neighbours, capacity)
-            q, radius_j = gather(positions, radii, j)
-            f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q, radius_j,
-                                                             partner_contacts(j, contact_number), L, off, want_stress,
-                                                             want_energy, f_i, n, energy, stress, sum_d, sum_dd)
-            m += 1
+        if wp.static(not full_rounds):
+            while m + 4 <= count:
+                j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
+                q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
+                c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
+                c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
+                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off,
+                                                                 want_stress, want_energy, f_i, n, energy, stress,
+                                                                 sum_d, sum_dd, True)
+                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off,
+                                                                 want_stress, want_energy, f_i, n, energy, stress,
+                                                                 sum_d, sum_dd, True)
+                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off,
+                                                                 want_stress, want_energy, f_i, n, energy, stress,
+                                                                 sum_d, sum_dd, True)
+                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off,
+                                                                 want_stress, want_energy, f_i, n, energy, stress,
+                                                                 sum_d, sum_dd, True)
+                m += 4
+            while m < count:
+                j = partner(i, lane, lanes, m, neighbours, capacity)
+                q, radius_j = gather(positions, radii, j)
+                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q, radius_j,
+                                                                 partner_contacts(j, contact_number), L, off,
+                                                                 want_stress, want_energy, f_i, n, energy, stress,
+                                                                 sum_d, sum_dd, True)
+                m += 1
+        if wp.static(full_rounds):
+            while m < count:
+                j0, j1, j2, j3 = four_partners_capped(i, lane, lanes, m, last, neighbours, capacity)
+                q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
+                c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
+                c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
+                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress,
+                                                                 want_energy, f_i, n, energy, stress, sum_d, sum_dd,
+                                                                 True)
+                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off, want_stress,
+                                                                 want_energy, f_i, n, energy, stress, sum_d, sum_dd,
+                                                                 m + 1 < count)
+                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off, want_stress,
+                                                                 want_energy, f_i, n, energy, stress, sum_d, sum_dd,
+                                                                 m + 2 < count)
+                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off, want_stress,
+                                                                 want_energy, f_i, n, energy, stress, sum_d, sum_dd,
+                                                                 m + 3 < count)
+                m += 4
         if wp.static(not count_here):
             n = 0
         return f_i, n, energy, stress, sum_d, sum_dd
@@ -560,12 +661,13 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False):
 
 
 @functools.cache
-def count_kernel(dtype, law, lanes=1, fast=False, packed=False):
+def count_kernel(dtype, law, lanes=1, fast=False, packed=False, width=4):
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
     math, see ``device.engine_kernel``; ``packed``: ``positions`` are
-    (x, y, z, R) points, ``gather_funcs``)."""
+    (x, y, z, R) points, ``gather_funcs``; ``width``: partners a round,
+    ``COUNT_WIDTH``)."""
     point = gather_funcs(dtype, packed).point
-    loops = neighbour_funcs(dtype, law, packed=packed)
+    loops = neighbour_funcs(dtype, law, packed=packed, count_width=width)
 
     @engine_kernel(fast)
     def count_contacts(
@@ -598,7 +700,7 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False):
 
 @functools.cache
 def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, blocks_per_sm=0,
-                 totals=False):
+                 totals=False, with_sums=True):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
@@ -611,7 +713,10 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     CUDA launch bounds asking for that many blocks an SM at once
     (``FORCE_BLOCKS_PER_SM``); ``totals`` (with ``sum_block``): the sums as
     transposed warp totals where no warp reaches a second system
-    (``WARP_TOTALS``)."""
+    (``WARP_TOTALS``); ``with_sums`` False: a walk that gives no per-system sums
+    whatever ``want_stress`` and ``want_energy`` say (the second evaluation
+    of a Heun step): compiled without their accumulators, so that it holds
+    fewer registers and more warps an SM."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
@@ -634,8 +739,9 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     # latency
     bounds = (sum_block, blocks_per_sm) if sum_block > 0 and blocks_per_sm > 0 else None
     diss_flag = 1 if dissipative else 0
+    name = "pair_forces_dissipative" if dissipative else (None if with_sums else "pair_forces_bare")
 
-    @engine_kernel(fast, launch_bounds=bounds, name="pair_forces_dissipative" if dissipative else None)
+    @engine_kernel(fast, launch_bounds=bounds, name=name)
     def pair_forces(
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
@@ -667,20 +773,26 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         if wp.static(sum_block > 0):
             i, valid = padded_bubble(thread, n_total)
         b = i // n_per_system
+        # constants where the walk gives no sums: the compiler drops their accumulators
+        ws = want_stress
+        we = want_energy
+        if wp.static(not with_sums):
+            ws = 0
+            we = 0
         f_i, n, energy, stress, sum_d, sum_dd = loops.bubble_forces(
             i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii, box_length[b], offset[b],
-            contact_number, want_stress, want_energy)
+            contact_number, ws, we)
         # the lanes of a block share one bubble's partners: sum their parts
         if wp.static(lanes > 1):
             f_i = block_sum_vec3(f_i)
             if wp.static(count_here):
                 n = wp.tile_sum(wp.tile(n))[0]
-            if want_stress != 0:
+            if ws != 0:
                 stress = block_sum_mat33(stress)
                 if wp.static(dissipative):
                     sum_d = block_sum_vec3(sum_d)
                     sum_dd = block_sum_vec3(sum_dd)
-            if want_energy != 0:
+            if we != 0:
                 energy = wp.tile_sum(wp.tile(energy))[0]
         diss = mat33()
         if lane == 0 and valid:
@@ -691,26 +803,26 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
             nonaffine[i] = w
             velocity[i] = w + box.streaming_velocity(positions[i][1], shear_rate[b])
             if wp.static(dissipative):
-                if want_stress != 0:
+                if ws != 0:
                     diss = loops.dissipative_term(sum_d, sum_dd, w, shear_rate[b], drag)
-            if wp.static(sum_block == 0):
+            if wp.static(sum_block == 0 and with_sums):
                 slot = (i - b * n_per_system) % slots
-                add_pair_sums(pair_sums, b, slot, want_stress, want_energy, stress, energy)
+                add_pair_sums(pair_sums, b, slot, ws, we, stress, energy)
                 if wp.static(dissipative):
-                    if want_stress != 0:
+                    if ws != 0:
                         add_stress_sums(diss_sums, b, slot, diss)
-        if wp.static(sum_block > 0):
+        if wp.static(sum_block > 0 and with_sums):
             # systems of whole warps, or one system: no warp reaches two (a
-            # condition of the whole launch), and the transposed sums apply
+            # condition of the whole launch), and the transposed sums apply;
+            # nothing wanted, nothing summed (flags of the whole launch)
             if wp.static(totals) and (n_per_system % WARP == 0 or n_total <= n_per_system):
-                add_warp_totals(pair_sums, diss_sums, thread, n_total, n_per_system, slots, valid, want_stress,
-                                want_energy, wp.static(diss_flag) * want_stress, stress, energy, diss)
+                if ws != 0 or we != 0:
+                    add_warp_totals(pair_sums, diss_sums, thread, n_total, n_per_system, slots, valid, ws, we,
+                                    wp.static(diss_flag) * ws, stress, energy, diss)
             else:
-                add_block_sums(pair_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, want_energy,
-                               stress, energy, 9)
+                add_block_sums(pair_sums, thread, n_total, n_per_system, slots, valid, b, ws, we, stress, energy, 9)
                 if wp.static(dissipative):
-                    add_block_sums(diss_sums, thread, n_total, n_per_system, slots, valid, b, want_stress, 0, diss,
-                                   zero, 0)
+                    add_block_sums(diss_sums, thread, n_total, n_per_system, slots, valid, b, ws, 0, diss, zero, 0)
 
     return pair_forces
 
@@ -773,6 +885,18 @@ FORCE_BLOCKS_PER_SM = 0
 #: system, instead of a butterfly each: N = 702464 on an H100 went from 718
 #: to 624 us a step with it (docs/PERFORMANCE.md, v9)
 WARP_TOTALS = True
+
+
+#: partners a round of the one-lane contact count gathers at once (4 or 8):
+#: the count walk is bound by the latency of its gathers (Nsight Compute at
+#: 702464 on an H100: 17 of 23 cycles between issues waiting on them, 40
+#: registers), so two rounds of eight for a typical 9-16 partners instead
+#: of three or four of four
+COUNT_WIDTH = 8
+#: a force walk whose per-system sums nobody wants (the second evaluation of
+#: a Heun step, relaxation) is a kernel compiled without them
+#: (``force_kernel(with_sums=False)``): fewer registers, more warps an SM
+BARE_WALKS = True
 
 
 def sum_block_size(device, lanes, n_per_system) -> int:

@@ -598,13 +598,20 @@ class NeighbourList:
                   outputs=[self.displacement, self.strain_at_build, self.rebuild, self.build_count,
                            self.cell_count], device=self.device)
 
-    def launch_decided_build(self, positions, radii, box_length, offset, strain):
+    def launch_decided_build(self, positions, radii, box_length, offset, strain, conditional=False):
         """Launch a build that the device makes only if the list has expired
         (``rebuild`` up): no host read, safe inside a graph. ``building``
         then says whether it was made. Check ``overflowed`` before trusting
-        the steps since."""
+        the steps since. ``conditional`` (while a CUDA graph is captured):
+        the build's kernels go into a conditional node on ``building``, so
+        that a replay where nothing expired skips them instead of launching
+        kernels that return at once (~5 us each at 702464 bubbles)."""
         wp.launch(decide_build, dim=1, inputs=[self.rebuild], outputs=[self.building], device=self.device)
-        self.launch_build(positions, radii, box_length, offset, strain, guard=self.building)
+        if conditional:
+            wp.capture_if(self.building, on_true=lambda: self.launch_build(positions, radii, box_length, offset,
+                                                                         strain, guard=self.building))
+        else:
+            self.launch_build(positions, radii, box_length, offset, strain, guard=self.building)
 
     def overflowed(self) -> bool:
         """Whether a build since the last ``grow`` outgrew the list or a bin

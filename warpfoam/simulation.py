@@ -45,6 +45,10 @@ MAX_CHUNK = 256
 #: eager steps above GRAPH_AUTO_MAX bubbles): N = 702464 on an H100 went
 #: from 914 to 718 us a step with it (docs/PERFORMANCE.md, v9)
 DEVICE_REBUILDS_AUTO = True
+#: in a captured CUDA graph, the builds the device decides sit in conditional
+#: nodes (CUDA 12.4+), skipped where nothing expired, instead of kernels
+#: launched at every evaluation that return at once
+CONDITIONAL_BUILDS = True
 #: most steps of one launch of system blocks (each system stops where its list expires)
 MAX_BLOCK_STEPS = 4096
 #: "auto" sorts bubbles by cell in systems of at least this many bubbles
@@ -521,7 +525,8 @@ class Simulation:
                 dissipative_start = False
         if self.device_rebuilds:
             with self._phase("neighbours"):
-                nl.launch_decided_build(self.positions, self.radii, self.box_length, self.offset, self.strain)
+                nl.launch_decided_build(self.positions, self.radii, self.box_length, self.offset, self.strain,
+                                        conditional=self._conditional_nodes())
             rebuilt = None  # known on the device only (nl.building)
         else:
             rebuilt = self._refresh_list(expired)
@@ -535,8 +540,9 @@ class Simulation:
                     self._dissipative(self._points if packed else self.positions_start, self._offset_start,
                                       self.nonaffine_start, packed, contacts_at=(points, self.offset))
                 else:
-                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed), common,
-                                          [self.contact_number])
+                    width = _forces.COUNT_WIDTH if self.lanes == 1 else 4
+                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, width),
+                                          common, [self.contact_number])
         want_stress = wanted is not None and wanted.stress
         want_energy = wanted is not None and wanted.energy
         # the dissipative stress from the force walk's own sums (forces.py)
@@ -547,7 +553,8 @@ class Simulation:
             if in_forces:
                 self._diss_sums.zero_()
             kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
-                                  _forces.FORCE_BLOCKS_PER_SM, _forces.WARP_TOTALS)
+                                  _forces.FORCE_BLOCKS_PER_SM, _forces.WARP_TOTALS,
+                                  with_sums=want_stress or want_energy or not _forces.BARE_WALKS)
             self._launch_partners(kernel, common + [self.shear_rate, dt(self.config.drag), int(want_stress),
                                                     int(want_energy), self.slots],
                                   [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums,
@@ -626,12 +633,20 @@ class Simulation:
                 # rebuilt at the predicted point: track the move from there (where
                 # the device decided, the kernel asks it whether it did)
                 guard = nl.building if rebuilt is None else nl._always
-                self._launch(restart_tracking, [guard, self.nonaffine_start, self.velocity_start, self.shear_rate,
-                                                dt, self.n_per_system], [nl.displacement])
+                inputs = [guard, self.nonaffine_start, self.velocity_start, self.shear_rate, dt, self.n_per_system]
+                if rebuilt is None and self._conditional_nodes():
+                    wp.capture_if(guard, on_true=lambda: self._launch(restart_tracking, inputs, [nl.displacement]))
+                else:
+                    self._launch(restart_tracking, inputs, [nl.displacement])
             with self._phase("integrate"):
                 self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,
                                             self.nonaffine, self.shear_rate, dt, self.box_length, self.offset]
                              + tracking + limits, [self.positions, nl.displacement] + flags)
+
+    def _conditional_nodes(self) -> bool:
+        """Whether the device's build decisions go into conditional graph
+        nodes (while a CUDA graph is captured; ``CONDITIONAL_BUILDS``)."""
+        return self._capturing and self.device.is_cuda and CONDITIONAL_BUILDS
 
     def _use_graph(self) -> bool:
         # a list rebuilt at every evaluation (skin 0) is the plain path. "auto":
