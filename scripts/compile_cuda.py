@@ -41,12 +41,17 @@ def build_all_variants():
                 force_kernel(dtype, law, lanes, sum_block)
                 count_kernel(dtype, law, lanes)
                 count_kernel(dtype, law, lanes, False, False, 8)
+                count_kernel(dtype, law, lanes, False, False, 8, True)  # the list streamed
+                force_kernel(dtype, law, lanes, sum_block, streaming=True)
                 dissipative_kernel(dtype, lanes, sum_block)
                 dissipative_kernel(dtype, lanes, sum_block, False, False, True)  # with the contacts
                 for packed in (False, True):
                     force_kernel(dtype, law, lanes, sum_block, False, packed)
                     force_kernel(dtype, law, lanes, sum_block, False, packed, True)  # with the dissipative stress
                     force_kernel(dtype, law, lanes, sum_block, False, packed, with_sums=False)  # no sums
+                if lanes == 1:  # the walks that make a Heun step's halves
+                    force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1)
+                    force_kernel(dtype, law, lanes, sum_block, False, False, with_sums=False, heun=2)
             block_step_kernel(dtype, law)
             block_step_kernel(dtype, law, False, None, False, 1, False, True, True)  # dissipative from the forces
             block_step_kernel(dtype, law, False, None, True)  # packed gathers
@@ -77,6 +82,8 @@ def fast_variants():
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 3), (256,)),  # launch bounds
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True), (256,)),  # warp totals
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False), (256,)),  # no sums
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True, True, 1), (256,)),  # predict
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False, 2), (256,)),  # correct
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True, True), (256,)),  # the same
             (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True), (256,)),

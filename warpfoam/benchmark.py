@@ -212,6 +212,14 @@ MODULE_SETTINGS = (
      "a force walk whose sums nobody wants is compiled without them"),
     ("conditional-builds", "simulation", "CONDITIONAL_BUILDS", "switch",
      "builds the device decides sit in conditional nodes of captured CUDA graphs"),
+    ("device-graphs", "simulation", "DEVICE_GRAPHS_AUTO", "switch",
+     "graph 'auto' replays graphs at every size where the device decides the rebuilds"),
+    ("fold-heun", "simulation", "FOLD_HEUN", "switch",
+     "a Heun step's force walks also integrate (no integration kernels)"),
+    ("stream-list", "forces", "STREAM_LIST", "switch",
+     "the per-step walks read the Verlet list with the streaming cache hint"),
+    ("sum-block", "forces", "SUM_BLOCK", (64, 128, 256),
+     "threads a block of the one-lane force walk on GPUs"),
 )
 
 

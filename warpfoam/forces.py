@@ -41,6 +41,7 @@ import warp as wp
 
 from .box import box_funcs
 from .device import engine_kernel, mat33_type, vec3_type
+from .dynamics import dynamics_funcs
 from .loads import load_func
 
 # no adjoints are needed: skipping them halves compile time
@@ -319,13 +320,15 @@ def lane_funcs(dtype):
 
 
 @functools.cache
-def partner_funcs(every_partner=False):
+def partner_funcs(every_partner=False, streaming=False):
     """(partner_count, partner, four_partners, four_partners_capped): how
     many partners of bubble i a lane visits, its m-th one, and its m-th to
     (m + 3)-th — lane l of ``lanes`` takes list entries l, l + lanes, …
     With ``every_partner`` the "list" is every other bubble of the system in
-    ascending order (``capacity`` then passes N; the list arrays are not read)."""
-    load_entry = load_func(wp.int32, 2)
+    ascending order (``capacity`` then passes N; the list arrays are not read).
+    ``streaming``: the list is read with the cache hint of data read once
+    (``STREAM_LIST``)."""
+    load_entry = load_func(wp.int32, 2, streaming=streaming)
 
     @wp.func
     def partner_count(i: int, lane: int, lanes: int, neighbour_count: wp.array(dtype=wp.int32), capacity: int):
@@ -424,7 +427,8 @@ def touching_func(dtype):
 
 
 @functools.cache
-def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4, full_rounds=True):
+def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4, full_rounds=True,
+                    streaming=False):
     """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
 
     Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
@@ -444,7 +448,8 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4
     (``COUNT_WIDTH``). ``full_rounds`` False: the partners that do not fill
     a last round of four are taken one at a time (fewer registers: system
     blocks, whose 127 would otherwise pass 128 and halve their blocks an
-    SM); the sums are the same to the last bit either way."""
+    SM); the sums are the same to the last bit either way. ``streaming``:
+    ``partner_funcs``."""
     if count_width not in (4, 8):
         raise ValueError(f"count_width must be 4 or 8, got {count_width!r}")
     vec3 = vec3_type(dtype)
@@ -455,7 +460,7 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4
     bubble = law.wp_bubble(dtype)
     count_here = not law.needs_contact_numbers
     zero = dtype(0.0)
-    partners = partner_funcs(every_partner)
+    partners = partner_funcs(every_partner, streaming)
     partner_count, partner = partners.partner_count, partners.partner
     four_partners, four_partners_capped = partners.four_partners, partners.four_partners_capped
     gathers = gather_funcs(dtype, packed)
@@ -661,13 +666,13 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4
 
 
 @functools.cache
-def count_kernel(dtype, law, lanes=1, fast=False, packed=False, width=4):
+def count_kernel(dtype, law, lanes=1, fast=False, packed=False, width=4, streaming=False):
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
     math, see ``device.engine_kernel``; ``packed``: ``positions`` are
     (x, y, z, R) points, ``gather_funcs``; ``width``: partners a round,
     ``COUNT_WIDTH``)."""
     point = gather_funcs(dtype, packed).point
-    loops = neighbour_funcs(dtype, law, packed=packed, count_width=width)
+    loops = neighbour_funcs(dtype, law, packed=packed, count_width=width, streaming=streaming)
 
     @engine_kernel(fast)
     def count_contacts(
@@ -700,7 +705,7 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, width=4):
 
 @functools.cache
 def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, blocks_per_sm=0,
-                 totals=False, with_sums=True):
+                 totals=False, with_sums=True, heun=0, streaming=False):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
@@ -716,12 +721,24 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     (``WARP_TOTALS``); ``with_sums`` False: a walk that gives no per-system sums
     whatever ``want_stress`` and ``want_energy`` say (the second evaluation
     of a Heun step): compiled without their accumulators, so that it holds
-    fewer registers and more warps an SM."""
+    fewer registers and more warps an SM. ``heun`` (one lane a bubble, not
+    packed): the walk also makes its bubble's part of a Heun step, so that
+    the step needs no integration kernels (``FOLD_HEUN``): 1, the walk at t
+    predicts r* = r + v Δt into ``moved`` (wrapped with ``offset_new``, the
+    offset at t + Δt) and checks the list at r*; 2, the walk at r* corrects
+    r' = r + ½(v + v*)Δt into ``moved`` (which holds r: no walk gathers it),
+    from v, w of t still in ``velocity`` and ``nonaffine`` (each bubble
+    reads only its own before writing v*, w*), and checks the list at r'.
+    0: neither (``moved`` and the rest are not touched). ``streaming``:
+    the list read with the cache hint of data read once (``STREAM_LIST``)."""
+    if heun not in (0, 1, 2) or (heun and (lanes != 1 or packed)):
+        raise ValueError(f"heun must be 0, 1 or 2, and 1 or 2 only with one lane a bubble and unpacked points; "
+                         f"got heun={heun!r}, lanes={lanes}, packed={packed}")
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
     box = box_funcs(dtype)
-    loops = neighbour_funcs(dtype, law, packed=packed)
+    loops = neighbour_funcs(dtype, law, packed=packed, streaming=streaming)
     count_here = loops.count_here
     sums = sum_funcs(dtype)
     add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
@@ -740,6 +757,10 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     bounds = (sum_block, blocks_per_sm) if sum_block > 0 and blocks_per_sm > 0 else None
     diss_flag = 1 if dissipative else 0
     name = "pair_forces_dissipative" if dissipative else (None if with_sums else "pair_forces_bare")
+    if heun:
+        name = (name or "pair_forces") + ("_predict" if heun == 1 else "_correct")
+    motion = dynamics_funcs(dtype)
+    list_expired, mark_expired, heun_corrector = motion.list_expired, motion.mark_expired, motion.heun_corrector
 
     @engine_kernel(fast, launch_bounds=bounds, name=name)
     def pair_forces(
@@ -756,12 +777,23 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         want_stress: int,
         want_energy: int,
         slots: int,
+        dt: dtype,
+        offset_new: wp.array(dtype=dtype),
+        strain: wp.array(dtype=wp.float64),
+        strain_at_build: wp.array(dtype=wp.float64),
+        reach: dtype,
+        trigger: dtype,
+        chunk_step: wp.array(dtype=wp.int32),
         contact_number: wp.array(dtype=wp.int32),
         force: wp.array(dtype=vec3),
         nonaffine: wp.array(dtype=vec3),
         velocity: wp.array(dtype=vec3),
         pair_sums: wp.array3d(dtype=wp.float64),
         diss_sums: wp.array3d(dtype=wp.float64),
+        moved: wp.array(dtype=vec3),
+        displacement: wp.array(dtype=vec3),
+        rebuild: wp.array(dtype=wp.int32),
+        expired_at: wp.array(dtype=wp.int32),
     ):
         i, lane = int(0), int(0)
         if wp.static(lanes > 1):
@@ -800,8 +832,22 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
             n = loops.settled_contacts(i, n, contact_number)
             # velocity (3) with mean-field drag, in the same pass: it needs only F_i and n_i
             w = loops.drag_velocity(f_i, n, drag)
+            v = w + box.streaming_velocity(positions[i][1], shear_rate[b])
+            if wp.static(heun == 2):
+                # the corrector, from this bubble's v, w at t (read before they are overwritten)
+                p_new, d_new = heun_corrector(moved[i], velocity[i], nonaffine[i], w, shear_rate[b], dt,
+                                              box_length[b], offset_new[b], displacement[i])
+                moved[i] = p_new
+                displacement[i] = d_new
+                if list_expired(d_new, strain[b] - strain_at_build[b], reach, trigger):
+                    mark_expired(rebuild, expired_at, chunk_step, 1)
             nonaffine[i] = w
-            velocity[i] = w + box.streaming_velocity(positions[i][1], shear_rate[b])
+            velocity[i] = v
+            if wp.static(heun == 1):
+                moved[i] = box.le_wrap(positions[i] + v * dt, box_length[b], offset_new[b])
+                # the predicted point is evaluated with the same list: check it too
+                if list_expired(displacement[i] + w * dt, strain[b] - strain_at_build[b], reach, trigger):
+                    mark_expired(rebuild, expired_at, chunk_step, 0)
             if wp.static(dissipative):
                 if ws != 0:
                     diss = loops.dissipative_term(sum_d, sum_dd, w, shear_rate[b], drag)
@@ -893,6 +939,9 @@ WARP_TOTALS = True
 #: registers), so two rounds of eight for a typical 9-16 partners instead
 #: of three or four of four
 COUNT_WIDTH = 8
+#: the per-step walks read the Verlet list with the streaming cache hint (the
+#: list, read once a walk, then does not push the partners' points out of L2)
+STREAM_LIST = False
 #: a force walk whose per-system sums nobody wants (the second evaluation of
 #: a Heun step, relaxation) is a kernel compiled without them
 #: (``force_kernel(with_sums=False)``): fewer registers, more warps an SM

@@ -49,6 +49,15 @@ DEVICE_REBUILDS_AUTO = True
 #: nodes (CUDA 12.4+), skipped where nothing expired, instead of kernels
 #: launched at every evaluation that return at once
 CONDITIONAL_BUILDS = True
+#: whether graph "auto" replays graphs at every size where the device decides
+#: the rebuilds (N = 702464 on an H100: 437 us a step against 641 eager,
+#: where Python's launches had come to take longer than the kernels)
+DEVICE_GRAPHS_AUTO = True
+#: a Heun step whose force walks also integrate (the predictor in the walk at
+#: t, the corrector in the walk at r*: no integration kernels, whose streams
+#: of positions and velocities cost ~50 us a step at 702464 on an H100)
+#: where the device decides the rebuilds (``Simulation._fold_heun``)
+FOLD_HEUN = True
 #: most steps of one launch of system blocks (each system stops where its list expires)
 MAX_BLOCK_STEPS = 4096
 #: "auto" sorts bubbles by cell in systems of at least this many bubbles
@@ -96,7 +105,10 @@ class EngineConfig:
         observables: what :meth:`Simulation.observe` reduces.
         graph: replay steps from a captured graph (a CUDA graph on GPUs,
             Warp's C++ replay on the CPU): True, False (launch each kernel
-            from Python) or "auto" (graphs for up to 20 000 bubbles in all).
+            from Python) or "auto" (graphs for up to 20 000 bubbles in all,
+            and at every size where the device decides the rebuilds: its
+            builds then sit in conditional nodes, skipped where nothing
+            expired; N = 702464 on an H100 went from 641 to 437 us a step).
         system_blocks: run Heun steps of systems of up to 2048 bubbles as one
             launch per chunk of steps, a block of threads per system
             (blocks.py): True (wherever they apply), False, or "auto" (on
@@ -155,10 +167,10 @@ class EngineConfig:
             the flag is up; no wait, and a graph can hold the step at any
             size; an overflow of the list is found after each chunk of up to
             256 steps, which is then made again with more room: the same
-            results), or "auto" (the device on a GPU where steps are launched
-            one by one, above 20 000 bubbles in all, with a skin and a build
-            it can skip; else the host; N = 702464 on an H100 went from 914
-            to 718 us a step). The device's way needs
+            results), or "auto" (the device on a GPU above 20 000 bubbles in
+            all, with a skin and a build it can skip; else the host; N =
+            702464 on an H100 went from 914 to 718 us a step, eager). The
+            device's way needs
             skin > 0, list_build "cells", "all-pairs" or "auto", and
             dissipative_stress other than "fused".
         list_layout: how the list is stored (neighbours.py): "rows" (each
@@ -384,7 +396,9 @@ class Simulation:
         self._steps_left = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
         # steps of system blocks whose predicted point was evaluated over every partner
         self.every_partner_steps = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
-        self._positions_predicted = None  # allocated on the first use of system blocks
+        # r* of a Heun step whose force walks integrate (_fold_heun), or of
+        # system blocks (allocated on their first use)
+        self._positions_predicted = None
         # (x, y, z, R) of every bubble, for packed gathers (allocated here, not
         # where a graph may be being captured)
         self._points = self._points_predicted = None
@@ -402,6 +416,8 @@ class Simulation:
         )
         if self.device_rebuilds and not self.neighbour_list.device_may_decide:
             self.device_rebuilds = False  # "auto" on a hash grid: the host decides
+        if self.device_rebuilds:
+            self._positions_predicted = wp.zeros_like(self.positions)  # not where a graph is captured
         # "auto": system blocks rebuild an expired list themselves where the
         # host builds it without a grid too (every other bubble of the system
         # tested: small systems on a GPU)
@@ -430,7 +446,7 @@ class Simulation:
         if not DEVICE_REBUILDS_AUTO:
             return False
         return (self.device.is_cuda and config.skin > 0.0 and config.dissipative_stress != "fused"
-                and config.list_build != "grid" and not (config.graph is True or self.n_total <= GRAPH_AUTO_MAX))
+                and config.list_build != "grid" and self.n_total > GRAPH_AUTO_MAX)
 
     # --- construction ---------------------------------------------------
 
@@ -503,7 +519,7 @@ class Simulation:
         return False
 
     def _evaluate(self, wanted: ObservableSet | None, defer_dissipative: bool = False,
-                  dissipative_start: bool = False) -> bool:
+                  dissipative_start: bool = False, heun: int = 0, time_step: float = 0.0) -> bool:
         """Contacts, forces and velocities at the current positions and offset;
         observables too when ``wanted`` is given. True if the list was rebuilt.
 
@@ -511,9 +527,16 @@ class Simulation:
         evaluation ``defer_dissipative``, and the second, at the predicted
         point, takes the dissipative stress of the step's start
         (``dissipative_start``) in the same walk of the list as its contacts,
-        or apart, with the old list, where the list is rebuilt here."""
+        or apart, with the old list, where the list is rebuilt here.
+
+        ``heun`` (``_fold_heun``): the evaluation makes its half of a Heun
+        step of ``time_step`` in its force walk: 1, at t, the box moved to
+        t + Δt between the contacts and the force walk, which predicts r*
+        into ``_positions_predicted``; 2, at r* (those positions), the
+        corrector into ``positions``."""
         nl, dt = self.neighbour_list, self.dtype
         packed = self.packed_steps
+        at = self._positions_predicted if heun == 2 else self.positions
         expired = None
         if dissipative_start and not self._capturing:
             expired = nl.skin == 0.0 or bool(nl.rebuild.numpy()[0])
@@ -525,13 +548,13 @@ class Simulation:
                 dissipative_start = False
         if self.device_rebuilds:
             with self._phase("neighbours"):
-                nl.launch_decided_build(self.positions, self.radii, self.box_length, self.offset, self.strain,
+                nl.launch_decided_build(at, self.radii, self.box_length, self.offset, self.strain,
                                         conditional=self._conditional_nodes())
             rebuilt = None  # known on the device only (nl.building)
         else:
             rebuilt = self._refresh_list(expired)
         # the start's points stay where the fused walk reads them
-        points = self._pack_points(dissipative_start) if packed else self.positions
+        points = self._pack_points(dissipative_start) if packed else at
         common = [nl.neighbours, nl.neighbour_count, nl.capacity, points, self.radii,
                   self.box_length, self.offset, self.n_per_system]
         if self.law.needs_contact_numbers:
@@ -541,8 +564,21 @@ class Simulation:
                                       self.nonaffine_start, packed, contacts_at=(points, self.offset))
                 else:
                     width = _forces.COUNT_WIDTH if self.lanes == 1 else 4
-                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, width),
-                                          common, [self.contact_number])
+                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, width,
+                                                       _forces.STREAM_LIST), common, [self.contact_number])
+        if heun == 1:
+            # the box moves to t + Δt: the walk at t takes the offset of t from _offset_start
+            with self._phase("integrate"):
+                self._advance_box(time_step)
+            common[6] = self._offset_start
+        elif heun == 2:
+            # a list built at r*: its tracking restarts from r* (from v, w of t, still in place)
+            _, _, _, restart_tracking = dynamics_kernels(dt)
+            inputs = [nl.building, self.nonaffine, self.velocity, self.shear_rate, dt(time_step), self.n_per_system]
+            if self._conditional_nodes():
+                wp.capture_if(nl.building, on_true=lambda: self._launch(restart_tracking, inputs, [nl.displacement]))
+            else:
+                self._launch(restart_tracking, inputs, [nl.displacement])
         want_stress = wanted is not None and wanted.stress
         want_energy = wanted is not None and wanted.energy
         # the dissipative stress from the force walk's own sums (forces.py)
@@ -554,11 +590,17 @@ class Simulation:
                 self._diss_sums.zero_()
             kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
                                   _forces.FORCE_BLOCKS_PER_SM, _forces.WARP_TOTALS,
-                                  with_sums=want_stress or want_energy or not _forces.BARE_WALKS)
+                                  with_sums=want_stress or want_energy or not _forces.BARE_WALKS, heun=heun,
+                                  streaming=_forces.STREAM_LIST)
+            # the walk's part of a Heun step (heun 1, 2); untouched otherwise
+            moved = {1: self._positions_predicted, 2: self.positions}.get(heun, self.positions)
+            motion = [dt(time_step), self.offset, self.strain, nl.strain_at_build, dt(nl.reach), dt(nl.trigger),
+                      self._chunk_step]
             self._launch_partners(kernel, common + [self.shear_rate, dt(self.config.drag), int(want_stress),
-                                                    int(want_energy), self.slots],
+                                                    int(want_energy), self.slots] + motion,
                                   [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums,
-                                   self._diss_sums], self.sum_block)
+                                   self._diss_sums, moved, nl.displacement, nl.rebuild, self._expired_at],
+                                  self.sum_block)
         if wanted is None:
             return rebuilt
         bubble_sums = bubble_sums_kernel(dt)
@@ -602,9 +644,22 @@ class Simulation:
         _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset,
                          self._chunk_step, self._offset_start)
 
+    def _fold_heun(self, integrator: str, max_displacement: float, wanted: ObservableSet | None) -> bool:
+        """Whether a Heun step is made by its two force walks alone
+        (``FOLD_HEUN``; ``_evaluate``'s ``heun``): where the device decides
+        the rebuilds, one lane walks a bubble from unpacked points, and the
+        stress, if wanted, comes from the force walk."""
+        return (FOLD_HEUN and integrator == "heun" and max_displacement == 0.0 and self.device_rebuilds
+                and self.lanes == 1 and not self.packed_steps and self.config.dissipative_stress != "fused"
+                and (wanted is None or not wanted.stress or self.config.dissipative_stress == "forces"))
+
     def _step_launches(self, integrator: str, time_step: float, max_displacement: float = 0.0,
                        wanted: ObservableSet | None = None):
         """The launches of one step: evaluate at t, move the box to t+Δt, integrate."""
+        if self._fold_heun(integrator, max_displacement, wanted):
+            self._evaluate(wanted, heun=1, time_step=time_step)
+            self._evaluate(None, heun=2, time_step=time_step)
+            return
         dt = self.dtype(time_step)
         nl = self.neighbour_list
         euler_update, heun_predict, heun_correct, restart_tracking = dynamics_kernels(self.dtype)
@@ -656,7 +711,10 @@ class Simulation:
         # chunks would mostly be undone
         if not self.config.graph or self.neighbour_list.skin == 0.0:
             return False
-        return self.config.graph is True or self.n_total <= GRAPH_AUTO_MAX
+        # where the device decides, no chunk is undone but for an overflow:
+        # graphs at every size (DEVICE_GRAPHS_AUTO)
+        return (self.config.graph is True or self.n_total <= GRAPH_AUTO_MAX
+                or (self.device_rebuilds and DEVICE_GRAPHS_AUTO))
 
     def _steps(self, n: int, integrator: str, time_step: float, max_displacement: float = 0.0,
                wanted: ObservableSet | None = None):
