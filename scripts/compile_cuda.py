@@ -40,8 +40,11 @@ def build_all_variants():
             for lanes, sum_block in ((1, 0), (1, SUM_BLOCK), (PARTNER_LANES, 0)):
                 force_kernel(dtype, law, lanes, sum_block)
                 count_kernel(dtype, law, lanes)
-                count_kernel(dtype, law, lanes, False, False, 8)
-                count_kernel(dtype, law, lanes, False, False, 8, True)  # the list streamed
+                count_kernel(dtype, law, lanes, False, False, True)  # the list streamed
+                if lanes == 1 and law.needs_contact_numbers:  # contact masks
+                    count_kernel(dtype, law, lanes, masked=True)
+                    force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True)
+                    force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True)
                 force_kernel(dtype, law, lanes, sum_block, streaming=True)
                 dissipative_kernel(dtype, lanes, sum_block)
                 dissipative_kernel(dtype, lanes, sum_block, False, False, True)  # with the contacts
@@ -78,18 +81,22 @@ def fast_variants():
     return [(force_kernel(wp.float32, law, PARTNER_LANES, 0, True), (PARTNER_LANES,)),
             (force_kernel(wp.float32, law, 1, 0, True), (256,)),
             (force_kernel(wp.float32, law, 1, 0, True, True), (256,)),
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True), (256,)),
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 3), (256,)),  # launch bounds
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True), (256,)),  # warp totals
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False), (256,)),  # no sums
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True, True, 1), (256,)),  # predict
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False, 2), (256,)),  # correct
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True), (SUM_BLOCK,)),
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 3), (SUM_BLOCK,)),  # launch bounds
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True), (SUM_BLOCK,)),  # warp totals
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False), (SUM_BLOCK,)),  # no sums
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True, True, 1), (SUM_BLOCK,)),  # predict
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False, 2), (SUM_BLOCK,)),  # correct
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True, True, 1, masked=True),
+             (SUM_BLOCK,)),  # predict over the contact masks
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False, 2, masked=True),
+             (SUM_BLOCK,)),  # correct over the contact masks
+            (count_kernel(wp.float32, law, 1, True, masked=True), (256,)),
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True, True), (256,)),  # the same
             (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True), (256,)),
             (block_step_kernel(wp.float32, law, True, None, True, 2, True, True, True), (512,)),
             (count_kernel(wp.float32, law, 1, True, True), (256,)),
-            (count_kernel(wp.float32, law, 1, True, False, 8), (256,)),
             (dissipative_kernel(wp.float32, 1, 0, True, True, True), (256,)),
             (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),
             (dissipative_kernel(wp.float32, PARTNER_LANES, 0, True), (PARTNER_LANES,)),

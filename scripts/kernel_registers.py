@@ -54,8 +54,7 @@ def main():
                    "pair_forces_bare": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math,
                                                      packed, False, forces.FORCE_BLOCKS_PER_SM, forces.WARP_TOTALS,
                                                      False), threads),
-                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed,
-                                                  forces.COUNT_WIDTH if sim.lanes == 1 else 4), threads)}
+                   "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), threads)}
         if in_forces:  # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
             kernels["pair_forces_dissipative"] = (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
                                                                sim.fast_math, packed, True,

@@ -582,7 +582,7 @@ for law in ("approximate", "harmonic"):
         stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
 
 # per-system sums added over warps (warps straddle systems of 500 and of 108;
-# blocks of 256 threads hold up to four systems of 108) against each bubble
+# blocks of 128 threads hold up to two systems of 108) against each bubble
 # adding its own: at one state, and in Heun steps that reduce the stress
 # (the dissipative stress from the force walk, or from its walk with the
 # contacts at the predicted point)
@@ -595,7 +595,7 @@ for n, dissipative in ((500, "forces"), (108, "forces"), (108, "fused"), (256, "
     sim.relax(30, time_step=0.05, max_displacement=0.02)
     sim.set_shear_rate([0.3, 0.1, 1.0])
     sim.step(5)
-    assert sim.sum_block == 256, sim.sum_block
+    assert sim.sum_block == 128, sim.sum_block
     wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
     state = sim.checkpoint_state()
     blocked = sim.observe(wanted)
@@ -657,7 +657,7 @@ for n in (108, 500):
     sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
                                    wf.EngineConfig(device="cpu", precision="float64", dt=0.02, graph=False,
                                                    system_blocks=False, partner_lanes=1, block_sums=True))
-    assert sim.sum_block == 256
+    assert sim.sum_block == 128
     sim.relax(5, time_step=0.05, max_displacement=0.02)
     sim.set_shear_rate(0.5)
     sim.step(3, reduce=wanted)

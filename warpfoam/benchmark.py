@@ -207,7 +207,6 @@ MODULE_SETTINGS = (
     ("force-blocks-per-sm", "forces", "FORCE_BLOCKS_PER_SM", 0,
      "blocks an SM must hold in the one-lane force walk on GPUs (0: the compiler's choice)"),
     ("grid-subdivision", "neighbours", "GRID_SUBDIVISION", 1, "hash-grid cells per reach along each axis"),
-    ("count-width", "forces", "COUNT_WIDTH", (4, 8), "partners a round of the one-lane contact count"),
     ("bare-walks", "forces", "BARE_WALKS", "switch",
      "a force walk whose sums nobody wants is compiled without them"),
     ("conditional-builds", "simulation", "CONDITIONAL_BUILDS", "switch",
@@ -218,6 +217,8 @@ MODULE_SETTINGS = (
      "a Heun step's force walks also integrate (no integration kernels)"),
     ("stream-list", "forces", "STREAM_LIST", "switch",
      "the per-step walks read the Verlet list with the streaming cache hint"),
+    ("contact-masks", "forces", "CONTACT_MASKS", "switch",
+     "the one-lane force walk visits the contacts the count walk found"),
     ("sum-block", "forces", "SUM_BLOCK", (64, 128, 256),
      "threads a block of the one-lane force walk on GPUs"),
 )

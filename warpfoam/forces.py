@@ -58,6 +58,21 @@ def padded_bubble(thread: int, n_total: int):
 #: threads of a warp: per-system sums are added over a warp before the atomics
 WARP = 32
 
+#: list entries of a bubble that its contact mask covers (one bit each)
+MASK_BITS = 32
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffs((int)x) - 1;
+#else
+    return __builtin_ctz(x);
+#endif
+""")
+def lowest_bit(x: wp.uint32) -> int:
+    """Index of the lowest set bit of x (x != 0)."""
+    ...
+
 # The sum over a group of `lanes` adjacent threads (lanes a power of two up
 # to 32, a whole warp), returned to every thread of the group: a butterfly of warp
 # shuffles on CUDA. A CPU block (enable_cpu_blocks, fibers of one OS thread
@@ -427,8 +442,7 @@ def touching_func(dtype):
 
 
 @functools.cache
-def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4, full_rounds=True,
-                    streaming=False):
+def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=True, streaming=False):
     """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
 
     Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
@@ -444,14 +458,11 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4
     ``packed``: the loops take ``positions`` as (x, y, z, R) points
     (``gather_funcs``); the sums are the same to the last bit.
 
-    ``count_width``: partners a round of the contact count takes, 4 or 8
-    (``COUNT_WIDTH``). ``full_rounds`` False: the partners that do not fill
+    ``full_rounds`` False: the partners that do not fill
     a last round of four are taken one at a time (fewer registers: system
     blocks, whose 127 would otherwise pass 128 and halve their blocks an
     SM); the sums are the same to the last bit either way. ``streaming``:
     ``partner_funcs``."""
-    if count_width not in (4, 8):
-        raise ValueError(f"count_width must be 4 or 8, got {count_width!r}")
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     vec2 = wp.types.vector(2, dtype)
@@ -468,7 +479,7 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4
     touching = touching_func(dtype)
     load_count = load_func(wp.int32)
 
-    # Each loop takes its partners in rounds of four (the contact count, eight):
+    # Each loop takes its partners in rounds of four:
     # the index loads, then the gathers of their positions and radii, are
     # issued together, so a thread waits for one round of memory latency per
     # four partners instead of one per partner (every size is bound by that
@@ -504,21 +515,40 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4
         if wp.static(full_rounds):
             while m < count:
                 j0, j1, j2, j3 = four_partners_capped(i, lane, lanes, m, last, neighbours, capacity)
-                if wp.static(count_width == 8):
-                    j4, j5, j6, j7 = four_partners_capped(i, lane, lanes, m + 4, last, neighbours, capacity)
                 q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-                if wp.static(count_width == 8):
-                    q4, r4, q5, r5, q6, r6, q7, r7 = gather_four(positions, radii, j4, j5, j6, j7)
                 n += touching(p, radius_i, q0, r0, L, off) + touching(p, radius_i, q1, r1, L, off) * int(m + 1 < count)
                 n += (touching(p, radius_i, q2, r2, L, off) * int(m + 2 < count)
                       + touching(p, radius_i, q3, r3, L, off) * int(m + 3 < count))
-                if wp.static(count_width == 8):
-                    n += (touching(p, radius_i, q4, r4, L, off) * int(m + 4 < count)
-                          + touching(p, radius_i, q5, r5, L, off) * int(m + 5 < count))
-                    n += (touching(p, radius_i, q6, r6, L, off) * int(m + 6 < count)
-                          + touching(p, radius_i, q7, r7, L, off) * int(m + 7 < count))
-                m += wp.static(count_width)
+                m += 4
         return n
+
+    @wp.func
+    def bubble_contacts_masked(
+        i: int, neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
+    ):
+        """(n_i, the contact mask): bubble_contacts of one lane a bubble,
+        with bit m of the mask set where list entry m (m < MASK_BITS)
+        touches, so that a force walk at the same positions can visit the
+        contacts alone (``bubble_forces(masked=True)``)."""
+        p, radius_i = gather(positions, radii, i)
+        n = int(0)
+        mask = wp.uint32(0)
+        count = partner_count(i, 0, 1, neighbour_count, capacity)
+        last = count - 1
+        m = int(0)
+        while m < count:
+            j0, j1, j2, j3 = four_partners_capped(i, 0, 1, m, last, neighbours, capacity)
+            q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
+            t0 = touching(p, radius_i, q0, r0, L, off)
+            t1 = touching(p, radius_i, q1, r1, L, off) * int(m + 1 < count)
+            t2 = touching(p, radius_i, q2, r2, L, off) * int(m + 2 < count)
+            t3 = touching(p, radius_i, q3, r3, L, off) * int(m + 3 < count)
+            n += t0 + t1 + t2 + t3
+            if m < wp.static(MASK_BITS):
+                mask = mask | (wp.uint32(t0 | (t1 << 1) | (t2 << 2) | (t3 << 3)) << wp.uint32(m))
+            m += 4
+        return n, mask
 
     @wp.func
     def add_pair(p: vec3, radius_i: dtype, terms_i: vec2, q: vec3, radius_j: dtype, n_j: int, L: dtype, off: dtype,
@@ -555,6 +585,79 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4
         if wp.static(count_here):
             return int(0)
         return load_count(contact_number, j)
+
+    @wp.func
+    def add_four(p: vec3, radius_i: dtype, terms_i: vec2, j0: int, j1: int, j2: int, j3: int, ok1: bool, ok2: bool,
+                 ok3: bool, positions: wp.array(dtype=point), radii: wp.array(dtype=dtype),
+                 contact_number: wp.array(dtype=wp.int32), L: dtype, off: dtype, want_stress: int, want_energy: int,
+                 f_i: vec3, n: int, energy: dtype, stress: mat33, sum_d: vec3, sum_dd: vec3):
+        """The running sums with partners j0 … j3 added (j1 … j3 only where
+        ok): their gathers issued together, their sums in that order."""
+        q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
+        c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
+        c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
+        f, k, e, st, sd, sdd = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress, want_energy, f_i, n,
+                                        energy, stress, sum_d, sum_dd, True)
+        f, k, e, st, sd, sdd = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off, want_stress, want_energy, f, k, e,
+                                        st, sd, sdd, ok1)
+        f, k, e, st, sd, sdd = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off, want_stress, want_energy, f, k, e,
+                                        st, sd, sdd, ok2)
+        f, k, e, st, sd, sdd = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off, want_stress, want_energy, f, k, e,
+                                        st, sd, sdd, ok3)
+        return f, k, e, st, sd, sdd
+
+    @wp.func
+    def next_contact(mask: wp.uint32, fallback: int):
+        """(the lowest entry of mask, or fallback where it is empty; mask without it)."""
+        if mask == wp.uint32(0):
+            return fallback, mask
+        return lowest_bit(mask), mask & (mask - wp.uint32(1))
+
+    @wp.func
+    def bubble_forces_masked(
+        i: int, neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
+        contact_number: wp.array(dtype=wp.int32), contact_mask: wp.array(dtype=wp.uint32), want_stress: int,
+        want_energy: int,
+    ):
+        """bubble_forces of one lane a bubble over the contacts that the
+        count walk at these positions found (``bubble_contacts_masked``):
+        the entries of the mask four a round, then any entries past
+        MASK_BITS as usual. The sums are those of bubble_forces, in the same
+        order (each contact is still tested: a pair that the count walk
+        took for a contact and this walk did not would add nothing)."""
+        p, radius_i = gather(positions, radii, i)
+        terms_i = bubble(partner_contacts(i, contact_number))
+        f_i = vec3(zero, zero, zero)
+        energy = zero
+        stress = mat33()
+        sum_d = vec3(zero, zero, zero)
+        sum_dd = vec3(zero, zero, zero)
+        n = int(0)
+        mask = contact_mask[i]
+        while mask != wp.uint32(0):
+            m0, mask = next_contact(mask, 0)
+            m1, mask = next_contact(mask, m0)
+            ok1 = m1 != m0
+            m2, mask = next_contact(mask, m0)
+            ok2 = m2 != m0
+            m3, mask = next_contact(mask, m0)
+            ok3 = m3 != m0
+            f_i, n, energy, stress, sum_d, sum_dd = add_four(
+                p, radius_i, terms_i, partner(i, 0, 1, m0, neighbours, capacity),
+                partner(i, 0, 1, m1, neighbours, capacity), partner(i, 0, 1, m2, neighbours, capacity),
+                partner(i, 0, 1, m3, neighbours, capacity), ok1, ok2, ok3, positions, radii, contact_number, L, off,
+                want_stress, want_energy, f_i, n, energy, stress, sum_d, sum_dd)
+        count = partner_count(i, 0, 1, neighbour_count, capacity)
+        last = count - 1
+        m = int(wp.static(MASK_BITS))
+        while m < count:
+            j0, j1, j2, j3 = four_partners_capped(i, 0, 1, m, last, neighbours, capacity)
+            f_i, n, energy, stress, sum_d, sum_dd = add_four(
+                p, radius_i, terms_i, j0, j1, j2, j3, m + 1 < count, m + 2 < count, m + 3 < count, positions, radii,
+                contact_number, L, off, want_stress, want_energy, f_i, n, energy, stress, sum_d, sum_dd)
+            m += 4
+        return f_i, energy, stress, sum_d, sum_dd
 
     @wp.func
     def bubble_forces(
@@ -610,21 +713,9 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4
         if wp.static(full_rounds):
             while m < count:
                 j0, j1, j2, j3 = four_partners_capped(i, lane, lanes, m, last, neighbours, capacity)
-                q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-                c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
-                c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
-                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress,
-                                                                 want_energy, f_i, n, energy, stress, sum_d, sum_dd,
-                                                                 True)
-                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off, want_stress,
-                                                                 want_energy, f_i, n, energy, stress, sum_d, sum_dd,
-                                                                 m + 1 < count)
-                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off, want_stress,
-                                                                 want_energy, f_i, n, energy, stress, sum_d, sum_dd,
-                                                                 m + 2 < count)
-                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off, want_stress,
-                                                                 want_energy, f_i, n, energy, stress, sum_d, sum_dd,
-                                                                 m + 3 < count)
+                f_i, n, energy, stress, sum_d, sum_dd = add_four(
+                    p, radius_i, terms_i, j0, j1, j2, j3, m + 1 < count, m + 2 < count, m + 3 < count, positions,
+                    radii, contact_number, L, off, want_stress, want_energy, f_i, n, energy, stress, sum_d, sum_dd)
                 m += 4
         if wp.static(not count_here):
             n = 0
@@ -661,18 +752,22 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, count_width=4
         return wp.outer(sum_d, w * (dtype(-2.0) * drag)) - wp.outer(sum_dd, vec3(rate * drag, zero, zero))
 
     return SimpleNamespace(bubble_contacts=bubble_contacts, bubble_forces=bubble_forces,
+                           bubble_contacts_masked=bubble_contacts_masked, bubble_forces_masked=bubble_forces_masked,
                            settled_contacts=settled_contacts, dissipative_term=dissipative_term,
                            drag_velocity=drag_velocity, count_here=count_here)
 
 
 @functools.cache
-def count_kernel(dtype, law, lanes=1, fast=False, packed=False, width=4, streaming=False):
+def count_kernel(dtype, law, lanes=1, fast=False, packed=False, streaming=False, masked=False):
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
     math, see ``device.engine_kernel``; ``packed``: ``positions`` are
-    (x, y, z, R) points, ``gather_funcs``; ``width``: partners a round,
-    ``COUNT_WIDTH``)."""
+    (x, y, z, R) points, ``gather_funcs``; ``streaming``: the list read
+    with the streaming cache hint, ``STREAM_LIST``; ``masked``, one lane a
+    bubble: also each bubble's contact mask, ``CONTACT_MASKS``)."""
+    if masked and lanes != 1:
+        raise ValueError(f"contact masks need one lane a bubble, got lanes={lanes}")
     point = gather_funcs(dtype, packed).point
-    loops = neighbour_funcs(dtype, law, packed=packed, count_width=width, streaming=streaming)
+    loops = neighbour_funcs(dtype, law, packed=packed, streaming=streaming)
 
     @engine_kernel(fast)
     def count_contacts(
@@ -685,6 +780,7 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, width=4, streami
         offset: wp.array(dtype=dtype),
         n_per_system: int,
         contact_number: wp.array(dtype=wp.int32),
+        contact_mask: wp.array(dtype=wp.uint32),
     ):
         # bubble i, and this thread's lane of its block
         i, lane = int(0), int(0)
@@ -693,8 +789,14 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, width=4, streami
         else:
             i = wp.tid()
         b = i // n_per_system
-        n = loops.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
-                                  box_length[b], offset[b])
+        n = int(0)
+        if wp.static(masked):
+            n, mask = loops.bubble_contacts_masked(i, neighbours, neighbour_count, capacity, positions, radii,
+                                                   box_length[b], offset[b])
+            contact_mask[i] = mask
+        else:
+            n = loops.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
+                                      box_length[b], offset[b])
         if wp.static(lanes > 1):
             n = wp.tile_sum(wp.tile(n))[0]
         if lane == 0:
@@ -705,7 +807,7 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, width=4, streami
 
 @functools.cache
 def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, blocks_per_sm=0,
-                 totals=False, with_sums=True, heun=0, streaming=False):
+                 totals=False, with_sums=True, heun=0, streaming=False, masked=False):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
@@ -721,19 +823,25 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     (``WARP_TOTALS``); ``with_sums`` False: a walk that gives no per-system sums
     whatever ``want_stress`` and ``want_energy`` say (the second evaluation
     of a Heun step): compiled without their accumulators, so that it holds
-    fewer registers and more warps an SM. ``heun`` (one lane a bubble, not
-    packed): the walk also makes its bubble's part of a Heun step, so that
-    the step needs no integration kernels (``FOLD_HEUN``): 1, the walk at t
-    predicts r* = r + v Δt into ``moved`` (wrapped with ``offset_new``, the
-    offset at t + Δt) and checks the list at r*; 2, the walk at r* corrects
+    fewer registers and more warps an SM. ``heun`` (one lane a bubble): the
+    walk also makes its bubble's part of a Heun step, so that the step
+    needs no integration kernels (``FOLD_HEUN``): 1, the walk at t predicts
+    r* = r + v Δt into ``moved`` (wrapped with ``offset_new``, the offset at
+    t + Δt), with ``packed`` also as (x, y, z, R) into ``moved_points`` for
+    the walks at r*, and checks the list at r*; 2, the walk at r* corrects
     r' = r + ½(v + v*)Δt into ``moved`` (which holds r: no walk gathers it),
     from v, w of t still in ``velocity`` and ``nonaffine`` (each bubble
     reads only its own before writing v*, w*), and checks the list at r'.
     0: neither (``moved`` and the rest are not touched). ``streaming``:
-    the list read with the cache hint of data read once (``STREAM_LIST``)."""
-    if heun not in (0, 1, 2) or (heun and (lanes != 1 or packed)):
-        raise ValueError(f"heun must be 0, 1 or 2, and 1 or 2 only with one lane a bubble and unpacked points; "
-                         f"got heun={heun!r}, lanes={lanes}, packed={packed}")
+    the list read with the cache hint of data read once (``STREAM_LIST``).
+    ``masked`` (one lane a bubble, a law that needs contact numbers): the
+    walk visits the contacts of ``contact_mask`` (the count walk's at these
+    positions, ``CONTACT_MASKS``), not every list entry."""
+    if masked and (lanes != 1 or not law.needs_contact_numbers):
+        raise ValueError("contact masks need one lane a bubble and a law that needs contact numbers")
+    if heun not in (0, 1, 2) or (heun and lanes != 1):
+        raise ValueError(f"heun must be 0, 1 or 2, and 1 or 2 only with one lane a bubble; "
+                         f"got heun={heun!r}, lanes={lanes}")
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
@@ -759,6 +867,8 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     name = "pair_forces_dissipative" if dissipative else (None if with_sums else "pair_forces_bare")
     if heun:
         name = (name or "pair_forces") + ("_predict" if heun == 1 else "_correct")
+    if masked:
+        name = (name or "pair_forces") + "_masked"
     motion = dynamics_funcs(dtype)
     list_expired, mark_expired, heun_corrector = motion.list_expired, motion.mark_expired, motion.heun_corrector
 
@@ -784,6 +894,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         reach: dtype,
         trigger: dtype,
         chunk_step: wp.array(dtype=wp.int32),
+        contact_mask: wp.array(dtype=wp.uint32),
         contact_number: wp.array(dtype=wp.int32),
         force: wp.array(dtype=vec3),
         nonaffine: wp.array(dtype=vec3),
@@ -791,6 +902,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         pair_sums: wp.array3d(dtype=wp.float64),
         diss_sums: wp.array3d(dtype=wp.float64),
         moved: wp.array(dtype=vec3),
+        moved_points: wp.array(dtype=point),
         displacement: wp.array(dtype=vec3),
         rebuild: wp.array(dtype=wp.int32),
         expired_at: wp.array(dtype=wp.int32),
@@ -811,9 +923,16 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         if wp.static(not with_sums):
             ws = 0
             we = 0
-        f_i, n, energy, stress, sum_d, sum_dd = loops.bubble_forces(
-            i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii, box_length[b], offset[b],
-            contact_number, ws, we)
+        f_i, n = vec3(), int(0)
+        energy, stress, sum_d, sum_dd = zero, mat33(), vec3(), vec3()
+        if wp.static(masked):
+            f_i, energy, stress, sum_d, sum_dd = loops.bubble_forces_masked(
+                i, neighbours, neighbour_count, capacity, positions, radii, box_length[b], offset[b], contact_number,
+                contact_mask, ws, we)
+        else:
+            f_i, n, energy, stress, sum_d, sum_dd = loops.bubble_forces(
+                i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii, box_length[b], offset[b],
+                contact_number, ws, we)
         # the lanes of a block share one bubble's partners: sum their parts
         if wp.static(lanes > 1):
             f_i = block_sum_vec3(f_i)
@@ -844,7 +963,11 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
             nonaffine[i] = w
             velocity[i] = v
             if wp.static(heun == 1):
-                moved[i] = box.le_wrap(positions[i] + v * dt, box_length[b], offset_new[b])
+                q = positions[i]
+                predicted = box.le_wrap(vec3(q[0], q[1], q[2]) + v * dt, box_length[b], offset_new[b])
+                moved[i] = predicted
+                if wp.static(packed):
+                    moved_points[i] = point(predicted[0], predicted[1], predicted[2], q[3])
                 # the predicted point is evaluated with the same list: check it too
                 if list_expired(displacement[i] + w * dt, strain[b] - strain_at_build[b], reach, trigger):
                     mark_expired(rebuild, expired_at, chunk_step, 0)
@@ -917,8 +1040,11 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
     return int(lanes)
 
 
-#: threads per block of the launches whose per-system sums are added over warps
-SUM_BLOCK = 256
+#: threads per block of the launches whose per-system sums are added over warps:
+#: the force walk that gives the stress holds 91-94 registers a thread, so
+#: an SM holds 5 blocks of 128 (20 warps) against 2 of 256 (16); N = 702464
+#: on an H100 went from 407.7 to 381.0 us a step with 128 (docs/PERFORMANCE.md, v10)
+SUM_BLOCK = 128
 #: blocks of SUM_BLOCK threads an SM must hold at once in the force walk of one
 #: lane a bubble (CUDA ``__launch_bounds__``; 0: the compiler's choice). At
 #: N = 702464 on an H200 the walk that gives the stress took 90 registers (two
@@ -933,15 +1059,13 @@ FORCE_BLOCKS_PER_SM = 0
 WARP_TOTALS = True
 
 
-#: partners a round of the one-lane contact count gathers at once (4 or 8):
-#: the count walk is bound by the latency of its gathers (Nsight Compute at
-#: 702464 on an H100: 17 of 23 cycles between issues waiting on them, 40
-#: registers), so two rounds of eight for a typical 9-16 partners instead
-#: of three or four of four
-COUNT_WIDTH = 8
 #: the per-step walks read the Verlet list with the streaming cache hint (the
 #: list, read once a walk, then does not push the partners' points out of L2)
 STREAM_LIST = False
+#: the one-lane count walk writes each bubble's contact mask (a bit for each
+#: of its first 32 list entries that touches) and the force walk at the same
+#: positions visits those contacts alone, not every list entry
+CONTACT_MASKS = True
 #: a force walk whose per-system sums nobody wants (the second evaluation of
 #: a Heun step, relaxation) is a kernel compiled without them
 #: (``force_kernel(with_sums=False)``): fewer registers, more warps an SM
@@ -950,7 +1074,7 @@ BARE_WALKS = True
 
 def sum_block_size(device, lanes, n_per_system) -> int:
     """Threads per block of a launch padded to whole blocks, so that the
-    per-system sums can be added over each warp before the atomics: 256 for
+    per-system sums can be added over each warp before the atomics: 128 for
     one lane per bubble on a GPU (or with CPU blocks) in systems of at least
     32 bubbles (a warp then spans at most two systems), else 0 (each bubble
     adds its own)."""

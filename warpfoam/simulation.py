@@ -381,6 +381,7 @@ class Simulation:
 
         n = self.n_total
         self.contact_number = wp.zeros(n, dtype=wp.int32, device=d)
+        self._contact_mask = wp.zeros(n, dtype=wp.uint32, device=d)  # the count walk's contacts (CONTACT_MASKS)
         self.force = wp.zeros(n, dtype=vec3, device=d)
         self.nonaffine = wp.zeros(n, dtype=vec3, device=d)
         self.velocity = wp.zeros(n, dtype=vec3, device=d)
@@ -553,19 +554,26 @@ class Simulation:
             rebuilt = None  # known on the device only (nl.building)
         else:
             rebuilt = self._refresh_list(expired)
-        # the start's points stay where the fused walk reads them
-        points = self._pack_points(dissipative_start) if packed else at
+        # the start's points stay where the fused walk reads them; at r* of a
+        # step whose walks integrate, the walk at t has written them
+        if packed and heun == 2:
+            points = self._points_predicted
+        else:
+            points = self._pack_points(dissipative_start) if packed else at
         common = [nl.neighbours, nl.neighbour_count, nl.capacity, points, self.radii,
                   self.box_length, self.offset, self.n_per_system]
+        # the force walk visits the contacts the count walk found (one lane a bubble)
+        masked = (_forces.CONTACT_MASKS and self.lanes == 1 and self.law.needs_contact_numbers
+                  and not dissipative_start)
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
                 if dissipative_start:
                     self._dissipative(self._points if packed else self.positions_start, self._offset_start,
                                       self.nonaffine_start, packed, contacts_at=(points, self.offset))
                 else:
-                    width = _forces.COUNT_WIDTH if self.lanes == 1 else 4
-                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, width,
-                                                       _forces.STREAM_LIST), common, [self.contact_number])
+                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed,
+                                                       _forces.STREAM_LIST, masked), common,
+                                          [self.contact_number, self._contact_mask])
         if heun == 1:
             # the box moves to t + Δt: the walk at t takes the offset of t from _offset_start
             with self._phase("integrate"):
@@ -591,15 +599,17 @@ class Simulation:
             kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
                                   _forces.FORCE_BLOCKS_PER_SM, _forces.WARP_TOTALS,
                                   with_sums=want_stress or want_energy or not _forces.BARE_WALKS, heun=heun,
-                                  streaming=_forces.STREAM_LIST)
+                                  streaming=_forces.STREAM_LIST, masked=masked)
             # the walk's part of a Heun step (heun 1, 2); untouched otherwise
             moved = {1: self._positions_predicted, 2: self.positions}.get(heun, self.positions)
+            moved_points = self._points_predicted if packed else moved
             motion = [dt(time_step), self.offset, self.strain, nl.strain_at_build, dt(nl.reach), dt(nl.trigger),
-                      self._chunk_step]
+                      self._chunk_step, self._contact_mask]
             self._launch_partners(kernel, common + [self.shear_rate, dt(self.config.drag), int(want_stress),
                                                     int(want_energy), self.slots] + motion,
                                   [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums,
-                                   self._diss_sums, moved, nl.displacement, nl.rebuild, self._expired_at],
+                                   self._diss_sums, moved, moved_points, nl.displacement, nl.rebuild,
+                                   self._expired_at],
                                   self.sum_block)
         if wanted is None:
             return rebuilt
@@ -647,10 +657,10 @@ class Simulation:
     def _fold_heun(self, integrator: str, max_displacement: float, wanted: ObservableSet | None) -> bool:
         """Whether a Heun step is made by its two force walks alone
         (``FOLD_HEUN``; ``_evaluate``'s ``heun``): where the device decides
-        the rebuilds, one lane walks a bubble from unpacked points, and the
-        stress, if wanted, comes from the force walk."""
+        the rebuilds, one lane walks a bubble, and the stress, if wanted,
+        comes from the force walk."""
         return (FOLD_HEUN and integrator == "heun" and max_displacement == 0.0 and self.device_rebuilds
-                and self.lanes == 1 and not self.packed_steps and self.config.dissipative_stress != "fused"
+                and self.lanes == 1 and self.config.dissipative_stress != "fused"
                 and (wanted is None or not wanted.stress or self.config.dissipative_stress == "forces"))
 
     def _step_launches(self, integrator: str, time_step: float, max_displacement: float = 0.0,
