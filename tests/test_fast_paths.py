@@ -99,6 +99,50 @@ def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin
         assert expected.sum() > 0
 
 
+@pytest.mark.parametrize("graph", [False, True])
+@pytest.mark.parametrize("packed", [False, True])
+def test_walks_that_integrate_and_visit_the_contacts_alone_give_the_same_steps(device, graph, packed,
+                                                                               monkeypatch):
+    # Heun's predictor and corrector inside the force walks (FOLD_HEUN) and
+    # force walks over the count walk's contact masks (CONTACT_MASKS),
+    # against the separate integration kernels and walks over every list
+    # entry: the same steps and sums, bit for bit on the CPU. A wide
+    # distribution and a wide skin give bubbles of more than 32 list entries
+    # (past the mask); the device decides the rebuilds (the fold's
+    # condition), in graphs with conditional build nodes on a GPU.
+    from warpfoam import forces, simulation
+
+    wanted = wf.ObservableSet(stress=True, energy=True, contacts=True, max_force=True)
+    runs = {}
+    for new in (False, True):
+        monkeypatch.setattr(simulation, "FOLD_HEUN", new)
+        monkeypatch.setattr(forces, "CONTACT_MASKS", new)
+        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=1.2, graph=graph,
+                              system_blocks=False, partner_lanes=1, packed_gathers=packed, list_rebuilds="device")
+        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=8, distribution="wide")],
+                                       cfg)
+        sim.relax(60, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate(0.7)
+        sim.launch_counts.clear()
+        sim.step(40, reduce=wanted)
+        runs[new] = (sim, sim.reduced(wanted), sim.observe(wanted))
+    (old, old_steps, old_now), (new, new_steps, new_now) = runs[False], runs[True]
+    assert int(new.neighbour_list.neighbour_count.numpy().max()) > forces.MASK_BITS
+    counts = new.launch_counts
+    assert counts["heun_predict"] == counts["heun_correct"] == 0 and counts["pair_forces_bare_correct_masked"] > 0, (
+        counts)
+    assert old.launch_counts["heun_correct"] > 0 and old.neighbour_list.builds == new.neighbour_list.builds
+    exact = device == "cpu"
+    for a, b in ((old.positions_host(), new.positions_host()), (old.velocities(), new.velocities()),
+                 (old_steps["stress"], new_steps["stress"]), (old_now["stress"], new_now["stress"]),
+                 (old_now["energy_per_bubble"], new_now["energy_per_bubble"]),
+                 (old_now["mean_contacts"], new_now["mean_contacts"])):
+        if exact:
+            np.testing.assert_array_equal(a, b)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+
+
 def test_verlet_list_is_rebuilt_when_needed_and_not_more(device):
     plain = sheared(device, "float64", steps=200, **PLAIN)
     quick = sheared(device, "float64", steps=200, skin=0.3, graph=False, system_blocks=False)

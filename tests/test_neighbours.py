@@ -219,11 +219,13 @@ def test_list_rebuilds_auto_and_bad_values():
                                n_total=n_total)
         return Simulation._device_decides(fake)
 
-    # "auto": the device on a GPU where steps are launched one by one (above the graphs' range)
+    # "auto": the device on a GPU above the host-decided graphs' range, with
+    # graphs or without (a graph holds its builds in conditional nodes)
     assert decides(GRAPH_AUTO_MAX + 1)
     assert not decides(GRAPH_AUTO_MAX)
     assert not decides(GRAPH_AUTO_MAX + 1, cuda=False)
-    assert not decides(GRAPH_AUTO_MAX + 1, graph=True)
+    assert decides(GRAPH_AUTO_MAX + 1, graph=True)
+    assert decides(GRAPH_AUTO_MAX + 1, graph=False)
     assert not decides(GRAPH_AUTO_MAX + 1, skin=0.0)
     assert not decides(GRAPH_AUTO_MAX + 1, list_build="grid")
     assert not decides(GRAPH_AUTO_MAX + 1, dissipative_stress="fused")
