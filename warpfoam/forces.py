@@ -757,13 +757,33 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
                            drag_velocity=drag_velocity, count_here=count_here)
 
 
+@wp.func
+def zero_slots(thread: int, threads: int, zero_pairs: int, zero_diss: int, pair_sums: wp.array3d(dtype=wp.float64),
+               diss_sums: wp.array3d(dtype=wp.float64)):
+    """This thread's share of the per-system partial sums set to zero
+    (``zero_pairs``: the contact stress and energy; ``zero_diss``: the
+    dissipative stress); slots thread, thread + threads, …"""
+    slots = pair_sums.shape[1]
+    k = thread
+    while k < pair_sums.shape[0] * slots:
+        if zero_pairs != 0:
+            for e in range(pair_sums.shape[2]):
+                pair_sums[k // slots, k % slots, e] = wp.float64(0.0)
+        if zero_diss != 0:
+            for e in range(diss_sums.shape[2]):
+                diss_sums[k // slots, k % slots, e] = wp.float64(0.0)
+        k += threads
+
+
 @functools.cache
 def count_kernel(dtype, law, lanes=1, fast=False, packed=False, streaming=False, masked=False):
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
     math, see ``device.engine_kernel``; ``packed``: ``positions`` are
     (x, y, z, R) points, ``gather_funcs``; ``streaming``: the list read
     with the streaming cache hint, ``STREAM_LIST``; ``masked``, one lane a
-    bubble: also each bubble's contact mask, ``CONTACT_MASKS``)."""
+    bubble: also each bubble's contact mask, ``CONTACT_MASKS``). With
+    ``zero_pairs`` / ``zero_diss`` it also sets the per-system sums of the
+    force walk that follows to zero (no memsets of their own)."""
     if masked and lanes != 1:
         raise ValueError(f"contact masks need one lane a bubble, got lanes={lanes}")
     point = gather_funcs(dtype, packed).point
@@ -779,8 +799,12 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, streaming=False,
         box_length: wp.array(dtype=dtype),
         offset: wp.array(dtype=dtype),
         n_per_system: int,
+        zero_pairs: int,
+        zero_diss: int,
         contact_number: wp.array(dtype=wp.int32),
         contact_mask: wp.array(dtype=wp.uint32),
+        pair_sums: wp.array3d(dtype=wp.float64),
+        diss_sums: wp.array3d(dtype=wp.float64),
     ):
         # bubble i, and this thread's lane of its block
         i, lane = int(0), int(0)
@@ -789,6 +813,10 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, streaming=False,
         else:
             i = wp.tid()
         b = i // n_per_system
+        if lane == 0 and (zero_pairs != 0 or zero_diss != 0):
+            # the per-system sums that the force walk after this one adds to,
+            # zeroed here instead of by memsets of their own
+            zero_slots(i, contact_number.shape[0], zero_pairs, zero_diss, pair_sums, diss_sums)
         n = int(0)
         if wp.static(masked):
             n, mask = loops.bubble_contacts_masked(i, neighbours, neighbour_count, capacity, positions, radii,

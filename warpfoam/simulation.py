@@ -562,18 +562,26 @@ class Simulation:
             points = self._pack_points(dissipative_start) if packed else at
         common = [nl.neighbours, nl.neighbour_count, nl.capacity, points, self.radii,
                   self.box_length, self.offset, self.n_per_system]
+        want_stress = wanted is not None and wanted.stress
+        want_energy = wanted is not None and wanted.energy
+        # the dissipative stress from the force walk's own sums (forces.py)
+        in_forces = want_stress and self.config.dissipative_stress == "forces"
         # the force walk visits the contacts the count walk found (one lane a bubble)
         masked = (_forces.CONTACT_MASKS and self.lanes == 1 and self.law.needs_contact_numbers
                   and not dissipative_start)
+        counted = self.law.needs_contact_numbers and not dissipative_start
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
                 if dissipative_start:
                     self._dissipative(self._points if packed else self.positions_start, self._offset_start,
                                       self.nonaffine_start, packed, contacts_at=(points, self.offset))
                 else:
+                    # the count walk zeroes the sums the force walk adds to
                     self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed,
-                                                       _forces.STREAM_LIST, masked), common,
-                                          [self.contact_number, self._contact_mask])
+                                                       _forces.STREAM_LIST, masked),
+                                          common + [int(want_stress or want_energy), int(in_forces)],
+                                          [self.contact_number, self._contact_mask, self._pair_sums,
+                                           self._diss_sums])
         if heun == 1:
             # the box moves to t + Δt: the walk at t takes the offset of t from _offset_start
             with self._phase("integrate"):
@@ -587,15 +595,12 @@ class Simulation:
                 wp.capture_if(nl.building, on_true=lambda: self._launch(restart_tracking, inputs, [nl.displacement]))
             else:
                 self._launch(restart_tracking, inputs, [nl.displacement])
-        want_stress = wanted is not None and wanted.stress
-        want_energy = wanted is not None and wanted.energy
-        # the dissipative stress from the force walk's own sums (forces.py)
-        in_forces = want_stress and self.config.dissipative_stress == "forces"
         with self._phase("forces"):
-            if want_stress or want_energy:
-                self._pair_sums.zero_()
-            if in_forces:
-                self._diss_sums.zero_()
+            if not counted:
+                if want_stress or want_energy:
+                    self._pair_sums.zero_()
+                if in_forces:
+                    self._diss_sums.zero_()
             kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
                                   _forces.FORCE_BLOCKS_PER_SM, _forces.WARP_TOTALS,
                                   with_sums=want_stress or want_energy or not _forces.BARE_WALKS, heun=heun,
