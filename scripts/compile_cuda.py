@@ -40,12 +40,10 @@ def build_all_variants():
             for lanes, sum_block in ((1, 0), (1, SUM_BLOCK), (PARTNER_LANES, 0)):
                 force_kernel(dtype, law, lanes, sum_block)
                 count_kernel(dtype, law, lanes)
-                count_kernel(dtype, law, lanes, False, False, True)  # the list streamed
                 if lanes == 1 and law.needs_contact_numbers:  # contact masks
                     count_kernel(dtype, law, lanes, masked=True)
                     force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True)
                     force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True)
-                force_kernel(dtype, law, lanes, sum_block, streaming=True)
                 dissipative_kernel(dtype, lanes, sum_block)
                 dissipative_kernel(dtype, lanes, sum_block, False, False, True)  # with the contacts
                 for packed in (False, True):

@@ -215,8 +215,6 @@ MODULE_SETTINGS = (
      "graph 'auto' replays graphs at every size where the device decides the rebuilds"),
     ("fold-heun", "simulation", "FOLD_HEUN", "switch",
      "a Heun step's force walks also integrate (no integration kernels)"),
-    ("stream-list", "forces", "STREAM_LIST", "switch",
-     "the per-step walks read the Verlet list with the streaming cache hint"),
     ("contact-masks", "forces", "CONTACT_MASKS", "switch",
      "the one-lane force walk visits the contacts the count walk found"),
     ("sum-block", "forces", "SUM_BLOCK", (64, 128, 256),

@@ -335,15 +335,13 @@ def lane_funcs(dtype):
 
 
 @functools.cache
-def partner_funcs(every_partner=False, streaming=False):
+def partner_funcs(every_partner=False):
     """(partner_count, partner, four_partners, four_partners_capped): how
     many partners of bubble i a lane visits, its m-th one, and its m-th to
     (m + 3)-th — lane l of ``lanes`` takes list entries l, l + lanes, …
     With ``every_partner`` the "list" is every other bubble of the system in
-    ascending order (``capacity`` then passes N; the list arrays are not read).
-    ``streaming``: the list is read with the cache hint of data read once
-    (``STREAM_LIST``)."""
-    load_entry = load_func(wp.int32, 2, streaming=streaming)
+    ascending order (``capacity`` then passes N; the list arrays are not read)."""
+    load_entry = load_func(wp.int32, 2)
 
     @wp.func
     def partner_count(i: int, lane: int, lanes: int, neighbour_count: wp.array(dtype=wp.int32), capacity: int):
@@ -442,7 +440,7 @@ def touching_func(dtype):
 
 
 @functools.cache
-def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=True, streaming=False):
+def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=True):
     """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
 
     Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
@@ -461,8 +459,7 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
     ``full_rounds`` False: the partners that do not fill
     a last round of four are taken one at a time (fewer registers: system
     blocks, whose 127 would otherwise pass 128 and halve their blocks an
-    SM); the sums are the same to the last bit either way. ``streaming``:
-    ``partner_funcs``."""
+    SM); the sums are the same to the last bit either way."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     vec2 = wp.types.vector(2, dtype)
@@ -471,7 +468,7 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
     bubble = law.wp_bubble(dtype)
     count_here = not law.needs_contact_numbers
     zero = dtype(0.0)
-    partners = partner_funcs(every_partner, streaming)
+    partners = partner_funcs(every_partner)
     partner_count, partner = partners.partner_count, partners.partner
     four_partners, four_partners_capped = partners.four_partners, partners.four_partners_capped
     gathers = gather_funcs(dtype, packed)
@@ -776,18 +773,17 @@ def zero_slots(thread: int, threads: int, zero_pairs: int, zero_diss: int, pair_
 
 
 @functools.cache
-def count_kernel(dtype, law, lanes=1, fast=False, packed=False, streaming=False, masked=False):
+def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False):
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
     math, see ``device.engine_kernel``; ``packed``: ``positions`` are
-    (x, y, z, R) points, ``gather_funcs``; ``streaming``: the list read
-    with the streaming cache hint, ``STREAM_LIST``; ``masked``, one lane a
+    (x, y, z, R) points, ``gather_funcs``; ``masked``, one lane a
     bubble: also each bubble's contact mask, ``CONTACT_MASKS``). With
     ``zero_pairs`` / ``zero_diss`` it also sets the per-system sums of the
     force walk that follows to zero (no memsets of their own)."""
     if masked and lanes != 1:
         raise ValueError(f"contact masks need one lane a bubble, got lanes={lanes}")
     point = gather_funcs(dtype, packed).point
-    loops = neighbour_funcs(dtype, law, packed=packed, streaming=streaming)
+    loops = neighbour_funcs(dtype, law, packed=packed)
 
     @engine_kernel(fast)
     def count_contacts(
@@ -835,7 +831,7 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, streaming=False,
 
 @functools.cache
 def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, blocks_per_sm=0,
-                 totals=False, with_sums=True, heun=0, streaming=False, masked=False):
+                 totals=False, with_sums=True, heun=0, masked=False):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
@@ -860,8 +856,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     r' = r + ½(v + v*)Δt into ``moved`` (which holds r: no walk gathers it),
     from v, w of t still in ``velocity`` and ``nonaffine`` (each bubble
     reads only its own before writing v*, w*), and checks the list at r'.
-    0: neither (``moved`` and the rest are not touched). ``streaming``:
-    the list read with the cache hint of data read once (``STREAM_LIST``).
+    0: neither (``moved`` and the rest are not touched).
     ``masked`` (one lane a bubble, a law that needs contact numbers): the
     walk visits the contacts of ``contact_mask`` (the count walk's at these
     positions, ``CONTACT_MASKS``), not every list entry."""
@@ -874,7 +869,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
     box = box_funcs(dtype)
-    loops = neighbour_funcs(dtype, law, packed=packed, streaming=streaming)
+    loops = neighbour_funcs(dtype, law, packed=packed)
     count_here = loops.count_here
     sums = sum_funcs(dtype)
     add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
@@ -1087,9 +1082,6 @@ FORCE_BLOCKS_PER_SM = 0
 WARP_TOTALS = True
 
 
-#: the per-step walks read the Verlet list with the streaming cache hint (the
-#: list, read once a walk, then does not push the partners' points out of L2)
-STREAM_LIST = False
 #: the one-lane count walk writes each bubble's contact mask (a bit for each
 #: of its first 32 list entries that touches) and the force walk at the same
 #: positions visits those contacts alone, not every list entry

@@ -45,22 +45,6 @@ _LOAD_2D = """
 #endif
 """
 
-# The same, read with the streaming cache hint (ld.global.cs, evict first):
-# for the Verlet list, which a walk reads once from end to end, so that it
-# does not push out of L2 the partners' points that the walk gathers again
-# and again.
-_LOAD_2D_STREAM = """
-#if defined(__CUDA_ARCH__)
-    assert(i >= 0 && i < a.shape[0] && j >= 0 && j < a.shape[1]);
-    long long oi, oj;
-    asm("mul.wide.s32 %0, %1, %2;" : "=l"(oi) : "r"(i), "r"(a.strides[0]));
-    asm("mul.wide.s32 %0, %1, %2;" : "=l"(oj) : "r"(j), "r"(a.strides[1]));
-    return __ldcs(reinterpret_cast<const TYPE*>(reinterpret_cast<const char*>(a.data) + oi + oj));
-#else
-    return wp::index(a, i, j);
-#endif
-"""
-
 # A float32 (x, y, z, R) point in one 128-bit load (ld.global.v4.f32).
 # Warp's vec4f is aligned to 4 bytes, so reading it as such compiles to four
 # 32-bit loads, four L1 requests per partner. The point arrays are
@@ -106,24 +90,9 @@ _LOADS = {(dtype, ndim): _native_load(dtype, ndim, snippet) for dtype, ndim, sni
 )}
 
 
-def _native_stream_load(snippet):
-    @wp.func_native(snippet)
-    def load_streaming(a: wp.array2d(dtype=wp.int32), i: int, j: int) -> wp.int32:
-        ...
-    return load_streaming
-
-
-_STREAM_LOAD = _native_stream_load(_LOAD_2D_STREAM.replace("TYPE", "int"))
-
-
-def load_func(dtype, ndim=1, streaming=False):
+def load_func(dtype, ndim=1):
     """``load(a, i)`` (``ndim`` 1) or ``load(a, i, j)`` (``ndim`` 2): the
-    element of a ``dtype`` array at non-negative indices; ``streaming``
-    (a 2-d int32 array): with the cache hint of data read once."""
-    if streaming:
-        if ndim == 2 and wp.types.types_equal(dtype, wp.int32):
-            return _STREAM_LOAD
-        raise TypeError(f"no streaming load for a {ndim}-d array of {dtype!r}")
+    element of a ``dtype`` array at non-negative indices."""
     for (known, dims), load in _LOADS.items():
         if dims == ndim and wp.types.types_equal(dtype, known):
             return load

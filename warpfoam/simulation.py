@@ -577,8 +577,7 @@ class Simulation:
                                       self.nonaffine_start, packed, contacts_at=(points, self.offset))
                 else:
                     # the count walk zeroes the sums the force walk adds to
-                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed,
-                                                       _forces.STREAM_LIST, masked),
+                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, masked),
                                           common + [int(want_stress or want_energy), int(in_forces)],
                                           [self.contact_number, self._contact_mask, self._pair_sums,
                                            self._diss_sums])
@@ -604,7 +603,7 @@ class Simulation:
             kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
                                   _forces.FORCE_BLOCKS_PER_SM, _forces.WARP_TOTALS,
                                   with_sums=want_stress or want_energy or not _forces.BARE_WALKS, heun=heun,
-                                  streaming=_forces.STREAM_LIST, masked=masked)
+                                  masked=masked)
             # the walk's part of a Heun step (heun 1, 2); untouched otherwise
             moved = {1: self._positions_predicted, 2: self.positions}.get(heun, self.positions)
             moved_points = self._points_predicted if packed else moved
