@@ -1084,7 +1084,8 @@ WARP_TOTALS = True
 
 #: the one-lane count walk writes each bubble's contact mask (a bit for each
 #: of its first 32 list entries that touches) and the force walk at the same
-#: positions visits those contacts alone, not every list entry
+#: positions visits those contacts alone, not every list entry (N = 702464
+#: on an H100: 377.1 -> 373.4 us a step; docs/PERFORMANCE.md, v10)
 CONTACT_MASKS = True
 #: a force walk whose per-system sums nobody wants (the second evaluation of
 #: a Heun step, relaxation) is a kernel compiled without them
