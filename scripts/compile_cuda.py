@@ -89,6 +89,10 @@ def fast_variants():
              (SUM_BLOCK,)),  # predict over the contact masks
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False, 2, masked=True),
              (SUM_BLOCK,)),  # correct over the contact masks
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False, 1, masked=True),
+             (SUM_BLOCK,)),  # predict without sums (steps that reduce nothing)
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, True, True, 0, True, True, 1, masked=True),
+             (SUM_BLOCK,)),  # predict into packed points
             (count_kernel(wp.float32, law, 1, True, masked=True), (256,)),
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True, True), (256,)),  # the same
             (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),

@@ -50,7 +50,7 @@ def main():
         # threads a block: the lanes of one bubble, or whole blocks of one lane a bubble (warp sums)
         threads = sim.lanes if sim.lanes > 1 else (sim.sum_block or 256)
         kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed,
-                                                False, forces.FORCE_BLOCKS_PER_SM), threads),
+                                                False, forces.FORCE_BLOCKS_PER_SM, forces.WARP_TOTALS), threads),
                    "pair_forces_bare": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math,
                                                      packed, False, forces.FORCE_BLOCKS_PER_SM, forces.WARP_TOTALS,
                                                      False), threads),
@@ -70,6 +70,9 @@ def main():
         if sim.neighbour_list.method == "all-pairs":
             kernels["build_list_all_pairs"] = (all_pairs_kernel(sim.dtype, ALL_PAIRS_LANES), ALL_PAIRS_LANES)
         for name, (kernel, threads) in kernels.items():
+            if not kernel.module.execs:
+                print(f"{name:22s} not loaded at this size (the one-lane walks of large systems: read their "
+                      "registers from scripts/compile_cuda.py's cubins or scripts/gpu_profile.sh)", flush=True)
             for (_, block_dim), module_exec in kernel.module.execs.items():
                 try:
                     function = ctypes.c_void_p(module_exec.get_kernel_hooks(kernel).forward)

@@ -124,13 +124,15 @@ def test_walks_that_integrate_and_visit_the_contacts_alone_give_the_same_steps(d
         sim.relax(60, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate(0.7)
         sim.launch_counts.clear()
-        sim.step(40, reduce=wanted)
+        sim.step(20)  # no sums wanted: the bare walks (at t too)
+        sim.step(20, reduce=wanted)
         runs[new] = (sim, sim.reduced(wanted), sim.observe(wanted))
     (old, old_steps, old_now), (new, new_steps, new_now) = runs[False], runs[True]
     assert int(new.neighbour_list.neighbour_count.numpy().max()) > forces.MASK_BITS
     counts = new.launch_counts
-    assert counts["heun_predict"] == counts["heun_correct"] == 0 and counts["pair_forces_bare_correct_masked"] > 0, (
-        counts)
+    assert counts["heun_predict"] == counts["heun_correct"] == 0, counts
+    assert min(counts["pair_forces_bare_correct_masked"], counts["pair_forces_bare_predict_masked"],
+               counts["pair_forces_dissipative_predict_masked"]) > 0, counts
     assert old.launch_counts["heun_correct"] > 0 and old.neighbour_list.builds == new.neighbour_list.builds
     exact = device == "cpu"
     for a, b in ((old.positions_host(), new.positions_host()), (old.velocities(), new.velocities()),

@@ -1069,11 +1069,11 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
 #: on an H100 went from 407.7 to 381.0 us a step with 128 (docs/PERFORMANCE.md, v10)
 SUM_BLOCK = 128
 #: blocks of SUM_BLOCK threads an SM must hold at once in the force walk of one
-#: lane a bubble (CUDA ``__launch_bounds__``; 0: the compiler's choice). At
-#: N = 702464 on an H200 the walk that gives the stress took 90 registers (two
-#: blocks an SM, against three for the plain walk's 76) and 222 us against
-#: 108 us; 3 would cap it at 85 registers. Not yet timed: 0 until it is
-#: (bench.py --force-blocks-per-sm 3; docs/PERFORMANCE.md)
+#: lane a bubble (CUDA ``__launch_bounds__``; 0: the compiler's choice). With
+#: blocks of 128 the walk that gives the stress takes 94-96 registers (5 blocks,
+#: 20 warps an SM); 6 caps it at 80 with 56-64 bytes of spill (sm_90), not yet
+#: timed (bench.py --force-blocks-per-sm 6). With blocks of 256, 3 (85
+#: registers) spilled and lost: 656 against 624 us at 702464 (v9)
 FORCE_BLOCKS_PER_SM = 0
 #: the one-lane force walk sums its 19 per-system entries over each warp in
 #: one transposed butterfly (``warp_totals``) where no warp reaches a second

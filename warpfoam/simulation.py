@@ -35,15 +35,16 @@ INTEGRATORS = ("heun", "euler")
 DISSIPATIVE_STRESS = ("forces", "fused", "walk")
 #: least partial sums per system for the observables (see forces.py)
 REDUCTION_SLOTS = 64
-#: "auto" replays graphs up to this many bubbles in all
+#: "auto" replays graphs with the host's decisions up to this many bubbles in
+#: all (and with the device's at every size above, DEVICE_GRAPHS_AUTO)
 GRAPH_AUTO_MAX = 20_000
 #: systems of up to this many bubbles are stepped as system blocks (blocks.py)
 SYSTEM_BLOCKS_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
 #: whether list_rebuilds "auto" gives the device the decisions (on a GPU,
-#: eager steps above GRAPH_AUTO_MAX bubbles): N = 702464 on an H100 went
-#: from 914 to 718 us a step with it (docs/PERFORMANCE.md, v9)
+#: above GRAPH_AUTO_MAX bubbles): N = 702464 on an H100 went from 914 to 718
+#: us a step with it, eager (docs/PERFORMANCE.md, v9)
 DEVICE_REBUILDS_AUTO = True
 #: in a captured CUDA graph, the builds the device decides sit in conditional
 #: nodes (CUDA 12.4+), skipped where nothing expired, instead of kernels
@@ -163,8 +164,9 @@ class EngineConfig:
         list_rebuilds: who decides, at each evaluation, whether the list has
             expired and is rebuilt: "host" (reads the device's flag: a wait
             for the queue to drain, twice a Heun step), "device" (the build's
-            kernels are launched at every evaluation and do nothing unless
-            the flag is up; no wait, and a graph can hold the step at any
+            kernels do nothing unless the flag is up: launched at every
+            evaluation, or in a captured CUDA graph held in a conditional
+            node on it; no wait, and a graph can hold the step at any
             size; an overflow of the list is found after each chunk of up to
             256 steps, which is then made again with more room: the same
             results), or "auto" (the device on a GPU above 20 000 bubbles in
@@ -715,7 +717,8 @@ class Simulation:
     def _conditional_nodes(self) -> bool:
         """Whether the device's build decisions go into conditional graph
         nodes (while a CUDA graph is captured; ``CONDITIONAL_BUILDS``)."""
-        return self._capturing and self.device.is_cuda and CONDITIONAL_BUILDS
+        return (self._capturing and self.device.is_cuda and CONDITIONAL_BUILDS
+                and wp.is_conditional_graph_supported())  # CUDA 12.4+; else the guarded launches
 
     def _use_graph(self) -> bool:
         # a list rebuilt at every evaluation (skin 0) is the plain path. "auto":
