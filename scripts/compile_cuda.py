@@ -2,7 +2,7 @@
 without a GPU (Warp's NVRTC runs on any machine): catches CUDA-only compile
 errors before a GPU is at hand.
 
-    python scripts/compile_cuda.py [--arch 90] [--out /tmp/warpfoam_cubins]
+    python scripts/compile_cuda.py [--arch 90] [--out /tmp/warpfoam_cubins] [--jobs N]
 """
 
 import argparse
@@ -115,28 +115,55 @@ def compile_module(module, block_dim, arch, target):
     return glob.glob(os.path.join(target, "*.cubin"))
 
 
+def _init_worker():
+    wp.config.quiet = True
+    wp.init()
+    build_all_variants()
+
+
+def _compile_task(task, arch, out):
+    """One (kind, key, block size) of the work list, in a worker process:
+    a module of every variant, or the fast-math module of one variant."""
+    kind, key, block_dim = task
+    if kind == "module":
+        module = wp.get_module(key)
+        cubins = compile_module(module, block_dim, arch, os.path.join(out, f"{key}_{block_dim}"))
+        return (f"{key:<22} block {block_dim:4d}: {len(module.kernels)} kernels (every variant) compiled for "
+                f"sm_{arch} ({', '.join(os.path.basename(c) for c in cubins)})")
+    kernel = fast_variants()[key][0]
+    assert kernel.module.options["fast_math"], kernel.key
+    cubins = compile_module(kernel.module, block_dim, arch, os.path.join(out, f"fast{key}_{block_dim}"))
+    return (f"fast math {kernel.key.rsplit('__', 1)[-1]:<12} block {block_dim:4d}: 1 kernel compiled for "
+            f"sm_{arch} ({', '.join(os.path.basename(c) for c in cubins)})")
+
+
 def main(argv=None):
+    import concurrent.futures
+    import multiprocessing
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--arch", type=int, default=90)
     parser.add_argument("--out", default=None)
     parser.add_argument("--modules", nargs="*", default=list(BLOCK_DIMS))
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help="compiling processes (default: one a core)")
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error(f"--jobs must be an integer >= 1, got {args.jobs}")
     wp.config.quiet = True
     wp.init()
     build_all_variants()
     out = args.out or tempfile.mkdtemp(prefix="warpfoam_cubins_")
-    for name in args.modules:
-        module = wp.get_module(name)
-        for block_dim in BLOCK_DIMS[name]:
-            cubins = compile_module(module, block_dim, args.arch, os.path.join(out, f"{name}_{block_dim}"))
-            print(f"{name:<22} block {block_dim:4d}: {len(module.kernels)} kernels (every variant) compiled for sm_{args.arch} "
-                  f"({', '.join(os.path.basename(c) for c in cubins)})")
-    for number, (kernel, block_dims) in enumerate(fast_variants()):
-        assert kernel.module.options["fast_math"], kernel.key
-        for block_dim in block_dims:
-            cubins = compile_module(kernel.module, block_dim, args.arch, os.path.join(out, f"fast{number}_{block_dim}"))
-            print(f"fast math {kernel.key.rsplit('__', 1)[-1]:<12} block {block_dim:4d}: 1 kernel compiled for "
-                  f"sm_{args.arch} ({', '.join(os.path.basename(c) for c in cubins)})")
+    tasks = [("module", name, block_dim) for name in args.modules for block_dim in BLOCK_DIMS[name]]
+    tasks += [("fast", number, block_dim) for number, (_, block_dims) in enumerate(fast_variants())
+              for block_dim in block_dims]
+    # the modules are independent: one process a core, each loading the
+    # variants itself, the longest tasks (whole modules) first
+    with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn"),
+                                                initializer=_init_worker) as pool:
+        lines = list(pool.map(_compile_task, tasks, [args.arch] * len(tasks), [out] * len(tasks)))
+    for line in lines:
+        print(line)
     return 0
 
 
