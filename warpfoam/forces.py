@@ -604,6 +604,14 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
         return f, k, e, st, sd, sdd
 
     @wp.func
+    def walk_start(i: int, positions: wp.array(dtype=point), radii: wp.array(dtype=dtype),
+                   contact_number: wp.array(dtype=wp.int32)):
+        """(r_i, R_i, bubble i's law terms, and the force walk's sums at zero)."""
+        p, radius_i = gather(positions, radii, i)
+        return (p, radius_i, bubble(partner_contacts(i, contact_number)), vec3(zero, zero, zero), int(0), zero,
+                mat33(), vec3(zero, zero, zero), vec3(zero, zero, zero))
+
+    @wp.func
     def next_contact(mask: wp.uint32, fallback: int):
         """(the lowest entry of mask, or fallback where it is empty; mask without it)."""
         if mask == wp.uint32(0):
@@ -623,14 +631,7 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
         MASK_BITS as usual. The sums are those of bubble_forces, in the same
         order (each contact is still tested: a pair that the count walk
         took for a contact and this walk did not would add nothing)."""
-        p, radius_i = gather(positions, radii, i)
-        terms_i = bubble(partner_contacts(i, contact_number))
-        f_i = vec3(zero, zero, zero)
-        energy = zero
-        stress = mat33()
-        sum_d = vec3(zero, zero, zero)
-        sum_dd = vec3(zero, zero, zero)
-        n = int(0)
+        p, radius_i, terms_i, f_i, n, energy, stress, sum_d, sum_dd = walk_start(i, positions, radii, contact_number)
         mask = contact_mask[i]
         while mask != wp.uint32(0):
             m0, mask = next_contact(mask, 0)
@@ -669,35 +670,16 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
         also the two moments of the dissipative stress over the contacts,
         D_i = Σ_j r_ij and T_i = Σ_j r_ij (r_ij)_y (``dissipative_term``);
         a caller that does not use them pays nothing for them once compiled."""
-        p, radius_i = gather(positions, radii, i)
-        terms_i = bubble(partner_contacts(i, contact_number))
-        f_i = vec3(zero, zero, zero)
-        energy = zero
-        stress = mat33()
-        sum_d = vec3(zero, zero, zero)
-        sum_dd = vec3(zero, zero, zero)
-        n = int(0)
+        p, radius_i, terms_i, f_i, n, energy, stress, sum_d, sum_dd = walk_start(i, positions, radii, contact_number)
         count = partner_count(i, lane, lanes, neighbour_count, capacity)
         last = count - 1
         m = int(0)
         if wp.static(not full_rounds):
             while m + 4 <= count:
                 j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
-                q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-                c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
-                c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
-                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off,
-                                                                 want_stress, want_energy, f_i, n, energy, stress,
-                                                                 sum_d, sum_dd, True)
-                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off,
-                                                                 want_stress, want_energy, f_i, n, energy, stress,
-                                                                 sum_d, sum_dd, True)
-                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off,
-                                                                 want_stress, want_energy, f_i, n, energy, stress,
-                                                                 sum_d, sum_dd, True)
-                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off,
-                                                                 want_stress, want_energy, f_i, n, energy, stress,
-                                                                 sum_d, sum_dd, True)
+                f_i, n, energy, stress, sum_d, sum_dd = add_four(
+                    p, radius_i, terms_i, j0, j1, j2, j3, True, True, True, positions, radii, contact_number, L, off,
+                    want_stress, want_energy, f_i, n, energy, stress, sum_d, sum_dd)
                 m += 4
             while m < count:
                 j = partner(i, lane, lanes, m, neighbours, capacity)

@@ -590,12 +590,7 @@ class Simulation:
             common[6] = self._offset_start
         elif heun == 2:
             # a list built at r*: its tracking restarts from r* (from v, w of t, still in place)
-            _, _, _, restart_tracking = dynamics_kernels(dt)
-            inputs = [nl.building, self.nonaffine, self.velocity, self.shear_rate, dt(time_step), self.n_per_system]
-            if self._conditional_nodes():
-                wp.capture_if(nl.building, on_true=lambda: self._launch(restart_tracking, inputs, [nl.displacement]))
-            else:
-                self._launch(restart_tracking, inputs, [nl.displacement])
+            self._restart_tracking(nl.building, self.nonaffine, self.velocity, time_step)
         with self._phase("forces"):
             if not counted:
                 if want_stress or want_energy:
@@ -704,15 +699,22 @@ class Simulation:
                 # rebuilt at the predicted point: track the move from there (where
                 # the device decided, the kernel asks it whether it did)
                 guard = nl.building if rebuilt is None else nl._always
-                inputs = [guard, self.nonaffine_start, self.velocity_start, self.shear_rate, dt, self.n_per_system]
-                if rebuilt is None and self._conditional_nodes():
-                    wp.capture_if(guard, on_true=lambda: self._launch(restart_tracking, inputs, [nl.displacement]))
-                else:
-                    self._launch(restart_tracking, inputs, [nl.displacement])
+                self._restart_tracking(guard, self.nonaffine_start, self.velocity_start, time_step)
             with self._phase("integrate"):
                 self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,
                                             self.nonaffine, self.shear_rate, dt, self.box_length, self.offset]
                              + tracking + limits, [self.positions, nl.displacement] + flags)
+
+    def _restart_tracking(self, guard, nonaffine_start, velocity_start, time_step):
+        """The displacement tracked from the predicted point of a Heun step
+        whose list was built there (``guard[0]`` up); in a conditional node
+        on ``guard`` while a graph is captured with the device's decisions."""
+        restart = dynamics_kernels(self.dtype)[3]
+        inputs = [guard, nonaffine_start, velocity_start, self.shear_rate, self.dtype(time_step), self.n_per_system]
+        if guard is self.neighbour_list.building and self._conditional_nodes():
+            wp.capture_if(guard, on_true=lambda: self._launch(restart, inputs, [self.neighbour_list.displacement]))
+        else:
+            self._launch(restart, inputs, [self.neighbour_list.displacement])
 
     def _conditional_nodes(self) -> bool:
         """Whether the device's build decisions go into conditional graph
@@ -762,29 +764,24 @@ class Simulation:
         self.launch_counts["sort_bubbles"] += 1
 
     def _run_steps(self, n, key):
+        def replay_graph(k):
+            graph = self._graph(key)  # looked up each time: a grown list clears the graphs
+            for _ in range(k):
+                wp.capture_launch(graph)
+
+        def launch(k):
+            for _ in range(k):
+                self._step_launches(*key)
+
+        graphs = self._use_graph() and self.profiler is None
         if self._use_blocks(key):
             self._block_run(n, key)
         elif self.device_rebuilds:
-            if self._use_graph() and self.profiler is None:
-                def replay(k):
-                    graph = self._graph(key)
-                    for _ in range(k):
-                        wp.capture_launch(graph)
-            else:
-                def replay(k):
-                    for _ in range(k):
-                        self._step_launches(*key)
-            self._decided_steps(n, replay)
-        elif self._use_graph() and self.profiler is None:
-            def replay(k):
-                graph = self._graph(key)  # looked up each time: a grown list clears the graphs
-                for _ in range(k):
-                    wp.capture_launch(graph)
-
-            self._chunked_steps(n, key, replay)
+            self._decided_steps(n, replay_graph if graphs else launch)
+        elif graphs:
+            self._chunked_steps(n, key, replay_graph)
         else:
-            for _ in range(n):
-                self._step_launches(*key)
+            launch(n)
 
     def _list_layout(self) -> str:
         """The list's layout: "auto" stores it by columns wherever one thread
