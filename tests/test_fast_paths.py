@@ -103,20 +103,24 @@ def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin
 @pytest.mark.parametrize("packed", [False, True])
 def test_walks_that_integrate_and_visit_the_contacts_alone_give_the_same_steps(device, graph, packed,
                                                                                monkeypatch):
-    # Heun's predictor and corrector inside the force walks (FOLD_HEUN) and
-    # force walks over the count walk's contact masks (CONTACT_MASKS),
-    # against the separate integration kernels and walks over every list
-    # entry: the same steps and sums, bit for bit on the CPU. A wide
+    # Heun's predictor and corrector inside the force walks (FOLD_HEUN),
+    # force walks over the count walk's contact masks (CONTACT_MASKS), the
+    # dissipative stress's moments from the count walk (MOMENTS_IN_COUNT)
+    # and a walk compiled without the energy where only the stress is
+    # wanted, against the separate integration kernels and walks over every
+    # list entry: the same steps and sums, bit for bit on the CPU. A wide
     # distribution and a wide skin give bubbles of more than 32 list entries
     # (past the mask); the device decides the rebuilds (the fold's
     # condition), in graphs with conditional build nodes on a GPU.
     from warpfoam import forces, simulation
 
     wanted = wf.ObservableSet(stress=True, energy=True, contacts=True, max_force=True)
+    stress_only = wf.ObservableSet(stress=True, energy=False, contacts=False, max_force=False)
     runs = {}
     for new in (False, True):
         monkeypatch.setattr(simulation, "FOLD_HEUN", new)
         monkeypatch.setattr(forces, "CONTACT_MASKS", new)
+        monkeypatch.setattr(forces, "MOMENTS_IN_COUNT", new)
         cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=1.2, graph=graph,
                               system_blocks=False, partner_lanes=1, packed_gathers=packed, list_rebuilds="device")
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=8, distribution="wide")],
@@ -125,18 +129,26 @@ def test_walks_that_integrate_and_visit_the_contacts_alone_give_the_same_steps(d
         sim.set_shear_rate(0.7)
         sim.launch_counts.clear()
         sim.step(20)  # no sums wanted: the bare walks (at t too)
+        sim.step(10, reduce=stress_only)
+        moments = sim._moment_d.numpy().copy()
+        stress_steps = sim.reduced(stress_only)["stress"]
         sim.step(20, reduce=wanted)
-        runs[new] = (sim, sim.reduced(wanted), sim.observe(wanted))
-    (old, old_steps, old_now), (new, new_steps, new_now) = runs[False], runs[True]
+        runs[new] = (sim, sim.reduced(wanted), sim.observe(wanted), stress_steps, moments)
+    (old, old_steps, old_now, old_stress, old_moments), (new, new_steps, new_now, new_stress, new_moments) = (
+        runs[False], runs[True])
+    # the count walk gave the moments on the new path alone
+    assert not np.any(old_moments) and np.all(np.isfinite(new_moments)) and np.any(new_moments)
     assert int(new.neighbour_list.neighbour_count.numpy().max()) > forces.MASK_BITS
     counts = new.launch_counts
     assert counts["heun_predict"] == counts["heun_correct"] == 0, counts
     assert min(counts["pair_forces_bare_correct_masked"], counts["pair_forces_bare_predict_masked"],
-               counts["pair_forces_dissipative_predict_masked"]) > 0, counts
+               counts["pair_forces_dissipative_predict_masked_moments"], counts["count_contacts_moments"],
+               counts["pair_forces_dissipative_predict_masked_moments_without_energy"]) > 0, counts
     assert old.launch_counts["heun_correct"] > 0 and old.neighbour_list.builds == new.neighbour_list.builds
     exact = device == "cpu"
     for a, b in ((old.positions_host(), new.positions_host()), (old.velocities(), new.velocities()),
                  (old_steps["stress"], new_steps["stress"]), (old_now["stress"], new_now["stress"]),
+                 (old_stress, new_stress),
                  (old_now["energy_per_bubble"], new_now["energy_per_bubble"]),
                  (old_now["mean_contacts"], new_now["mean_contacts"])):
         if exact:

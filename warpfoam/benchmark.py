@@ -219,6 +219,10 @@ MODULE_SETTINGS = (
      "the one-lane force walk visits the contacts the count walk found"),
     ("sum-block", "forces", "SUM_BLOCK", (64, 128, 256),
      "threads a block of the one-lane force walk on GPUs"),
+    ("moments-in-count", "forces", "MOMENTS_IN_COUNT", "switch",
+     "the count walk adds the dissipative stress's moments for the force walk that gives the stress"),
+    ("condition-on-rebuild", "neighbours", "CONDITION_ON_REBUILD", "switch",
+     "a conditional build node reads the rebuild flag itself (no decision kernel)"),
 )
 
 

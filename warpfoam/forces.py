@@ -440,7 +440,7 @@ def touching_func(dtype):
 
 
 @functools.cache
-def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=True):
+def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=True, moments=True):
     """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
 
     Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
@@ -459,7 +459,12 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
     ``full_rounds`` False: the partners that do not fill
     a last round of four are taken one at a time (fewer registers: system
     blocks, whose 127 would otherwise pass 128 and halve their blocks an
-    SM); the sums are the same to the last bit either way."""
+    SM); the sums are the same to the last bit either way.
+
+    ``moments`` False: the force walks leave D_i, T_i (the moments of the
+    dissipative stress) at zero, for a kernel that takes them from the
+    count walk at the same positions (``bubble_contacts_masked``, which
+    adds them over the same contacts in the same order: the same bits)."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     vec2 = wp.types.vector(2, dtype)
@@ -520,32 +525,53 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
         return n
 
     @wp.func
+    def contact_moments(p: vec3, radius_i: dtype, q: vec3, radius_j: dtype, L: dtype, off: dtype, listed: bool,
+                        sum_d: vec3, sum_dd: vec3):
+        """(1 if partner j touches, else 0; D_i and T_i with r_ij added
+        where it does): the contact test of ``touching``, and the moments
+        as ``add_pair`` adds them."""
+        d = box.le_min_image(p - q, L, off)
+        s = radius_i + radius_j
+        t = int(0)
+        sum_d_out, sum_dd_out = sum_d, sum_dd
+        if listed and wp.dot(d, d) < s * s:
+            t = 1
+            sum_d_out += d
+            sum_dd_out += d * d[1]
+        return t, sum_d_out, sum_dd_out
+
+    @wp.func
     def bubble_contacts_masked(
         i: int, neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
         positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
     ):
-        """(n_i, the contact mask): bubble_contacts of one lane a bubble,
-        with bit m of the mask set where list entry m (m < MASK_BITS)
+        """(n_i, the contact mask, D_i, T_i): bubble_contacts of one lane a
+        bubble, with bit m of the mask set where list entry m (m < MASK_BITS)
         touches, so that a force walk at the same positions can visit the
-        contacts alone (``bubble_forces(masked=True)``)."""
+        contacts alone (``bubble_forces(masked=True)``), and the moments of
+        the dissipative stress over the contacts, D_i = Σ_j r_ij and
+        T_i = Σ_j r_ij (r_ij)_y, summed as the force walk sums them
+        (``add_pair``); a caller that drops them pays nothing for them once
+        compiled."""
         p, radius_i = gather(positions, radii, i)
         n = int(0)
         mask = wp.uint32(0)
+        sum_d, sum_dd = vec3(zero, zero, zero), vec3(zero, zero, zero)
         count = partner_count(i, 0, 1, neighbour_count, capacity)
         last = count - 1
         m = int(0)
         while m < count:
             j0, j1, j2, j3 = four_partners_capped(i, 0, 1, m, last, neighbours, capacity)
             q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-            t0 = touching(p, radius_i, q0, r0, L, off)
-            t1 = touching(p, radius_i, q1, r1, L, off) * int(m + 1 < count)
-            t2 = touching(p, radius_i, q2, r2, L, off) * int(m + 2 < count)
-            t3 = touching(p, radius_i, q3, r3, L, off) * int(m + 3 < count)
+            t0, sum_d, sum_dd = contact_moments(p, radius_i, q0, r0, L, off, True, sum_d, sum_dd)
+            t1, sum_d, sum_dd = contact_moments(p, radius_i, q1, r1, L, off, m + 1 < count, sum_d, sum_dd)
+            t2, sum_d, sum_dd = contact_moments(p, radius_i, q2, r2, L, off, m + 2 < count, sum_d, sum_dd)
+            t3, sum_d, sum_dd = contact_moments(p, radius_i, q3, r3, L, off, m + 3 < count, sum_d, sum_dd)
             n += t0 + t1 + t2 + t3
             if m < wp.static(MASK_BITS):
                 mask = mask | (wp.uint32(t0 | (t1 << 1) | (t2 << 2) | (t3 << 3)) << wp.uint32(m))
             m += 4
-        return n, mask
+        return n, mask, sum_d, sum_dd
 
     @wp.func
     def add_pair(p: vec3, radius_i: dtype, terms_i: vec2, q: vec3, radius_j: dtype, n_j: int, L: dtype, off: dtype,
@@ -569,10 +595,11 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
                 f_out += f_ij
                 if want_stress != 0:
                     stress_out += wp.outer(d, f_ij)
-            if want_stress != 0:
-                # the moments of the dissipative stress (dissipative_term)
-                sum_d_out += d
-                sum_dd_out += d * d[1]
+            if wp.static(moments):
+                if want_stress != 0:
+                    # the moments of the dissipative stress (dissipative_term)
+                    sum_d_out += d
+                    sum_dd_out += d * d[1]
             if want_energy != 0:
                 energy_out += fe[1]
         return f_out, n_out, energy_out, stress_out, sum_d_out, sum_dd_out
@@ -755,19 +782,25 @@ def zero_slots(thread: int, threads: int, zero_pairs: int, zero_diss: int, pair_
 
 
 @functools.cache
-def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False):
+def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False, moments=False):
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
     math, see ``device.engine_kernel``; ``packed``: ``positions`` are
     (x, y, z, R) points, ``gather_funcs``; ``masked``, one lane a
-    bubble: also each bubble's contact mask, ``CONTACT_MASKS``). With
+    bubble: also each bubble's contact mask, ``CONTACT_MASKS``; ``moments``,
+    with ``masked``: also D_i and T_i into ``moment_d`` and ``moment_dd``,
+    for a force walk compiled with ``moments``, ``MOMENTS_IN_COUNT``). With
     ``zero_pairs`` / ``zero_diss`` it also sets the per-system sums of the
     force walk that follows to zero (no memsets of their own)."""
     if masked and lanes != 1:
         raise ValueError(f"contact masks need one lane a bubble, got lanes={lanes}")
+    if moments and not masked:
+        raise ValueError("the count walk gives the moments only with the contact masks (masked=True)")
+    vec3 = vec3_type(dtype)
     point = gather_funcs(dtype, packed).point
     loops = neighbour_funcs(dtype, law, packed=packed)
 
-    @engine_kernel(fast)
+    # a key of its own: a Heun step's graph holds both variants
+    @engine_kernel(fast, name="count_contacts_moments" if moments else None)
     def count_contacts(
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
@@ -783,6 +816,8 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False):
         contact_mask: wp.array(dtype=wp.uint32),
         pair_sums: wp.array3d(dtype=wp.float64),
         diss_sums: wp.array3d(dtype=wp.float64),
+        moment_d: wp.array(dtype=vec3),
+        moment_dd: wp.array(dtype=vec3),
     ):
         # bubble i, and this thread's lane of its block
         i, lane = int(0), int(0)
@@ -797,9 +832,12 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False):
             zero_slots(i, contact_number.shape[0], zero_pairs, zero_diss, pair_sums, diss_sums)
         n = int(0)
         if wp.static(masked):
-            n, mask = loops.bubble_contacts_masked(i, neighbours, neighbour_count, capacity, positions, radii,
-                                                   box_length[b], offset[b])
+            n, mask, sum_d, sum_dd = loops.bubble_contacts_masked(i, neighbours, neighbour_count, capacity,
+                                                                  positions, radii, box_length[b], offset[b])
             contact_mask[i] = mask
+            if wp.static(moments):
+                moment_d[i] = sum_d
+                moment_dd[i] = sum_dd
         else:
             n = loops.bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
                                       box_length[b], offset[b])
@@ -813,7 +851,7 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False):
 
 @functools.cache
 def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, blocks_per_sm=0,
-                 totals=False, with_sums=True, heun=0, masked=False):
+                 totals=False, with_sums=True, heun=0, masked=False, with_energy=True, moments=False):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
@@ -841,9 +879,18 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     0: neither (``moved`` and the rest are not touched).
     ``masked`` (one lane a bubble, a law that needs contact numbers): the
     walk visits the contacts of ``contact_mask`` (the count walk's at these
-    positions, ``CONTACT_MASKS``), not every list entry."""
+    positions, ``CONTACT_MASKS``), not every list entry. ``with_energy``
+    False: a walk that gives no pair energy whatever ``want_energy`` says,
+    compiled without its accumulator. ``moments`` (with ``masked`` and
+    ``dissipative``): the walk takes D_i, T_i from ``moment_d`` and
+    ``moment_dd``, which the count walk at these positions wrote
+    (``count_kernel(moments=True)``), instead of adding them itself: six
+    accumulators fewer in the partner loop (``MOMENTS_IN_COUNT``)."""
     if masked and (lanes != 1 or not law.needs_contact_numbers):
         raise ValueError("contact masks need one lane a bubble and a law that needs contact numbers")
+    if moments and not (masked and dissipative):
+        raise ValueError("a force walk takes the moments from the count walk only with masked=True and "
+                         "dissipative=True")
     if heun not in (0, 1, 2) or (heun and lanes != 1):
         raise ValueError(f"heun must be 0, 1 or 2, and 1 or 2 only with one lane a bubble; "
                          f"got heun={heun!r}, lanes={lanes}")
@@ -851,7 +898,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
     box = box_funcs(dtype)
-    loops = neighbour_funcs(dtype, law, packed=packed)
+    loops = neighbour_funcs(dtype, law, packed=packed, moments=not moments)
     count_here = loops.count_here
     sums = sum_funcs(dtype)
     add_pair_sums, add_stress_sums = sums.add_pair_sums, sums.add_stress_sums
@@ -874,6 +921,10 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         name = (name or "pair_forces") + ("_predict" if heun == 1 else "_correct")
     if masked:
         name = (name or "pair_forces") + "_masked"
+    if moments:
+        name += "_moments"
+    if with_sums and not with_energy:
+        name = (name or "pair_forces") + "_without_energy"
     motion = dynamics_funcs(dtype)
     list_expired, mark_expired, heun_corrector = motion.list_expired, motion.mark_expired, motion.heun_corrector
 
@@ -900,6 +951,8 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         trigger: dtype,
         chunk_step: wp.array(dtype=wp.int32),
         contact_mask: wp.array(dtype=wp.uint32),
+        moment_d: wp.array(dtype=vec3),
+        moment_dd: wp.array(dtype=vec3),
         contact_number: wp.array(dtype=wp.int32),
         force: wp.array(dtype=vec3),
         nonaffine: wp.array(dtype=vec3),
@@ -927,6 +980,8 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         we = want_energy
         if wp.static(not with_sums):
             ws = 0
+            we = 0
+        if wp.static(not with_energy):
             we = 0
         f_i, n = vec3(), int(0)
         energy, stress, sum_d, sum_dd = zero, mat33(), vec3(), vec3()
@@ -978,6 +1033,9 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
                     mark_expired(rebuild, expired_at, chunk_step, 0)
             if wp.static(dissipative):
                 if ws != 0:
+                    if wp.static(moments):
+                        sum_d = moment_d[i]
+                        sum_dd = moment_dd[i]
                     diss = loops.dissipative_term(sum_d, sum_dd, w, shear_rate[b], drag)
             if wp.static(sum_block == 0 and with_sums):
                 slot = (i - b * n_per_system) % slots
@@ -1071,8 +1129,17 @@ WARP_TOTALS = True
 CONTACT_MASKS = True
 #: a force walk whose per-system sums nobody wants (the second evaluation of
 #: a Heun step, relaxation) is a kernel compiled without them
-#: (``force_kernel(with_sums=False)``): fewer registers, more warps an SM
+#: (``force_kernel(with_sums=False)``), and one that gives the stress but not
+#: the energy without the energy's accumulator (``with_energy=False``):
+#: fewer registers, more warps an SM
 BARE_WALKS = True
+#: where the stress is wanted and the force walk follows a masked count walk
+#: at the same positions, the count walk adds the moments D_i, T_i of the
+#: dissipative stress and the force walk reads them (``count_kernel`` and
+#: ``force_kernel`` ``moments``): the walk with the stress then holds 80
+#: registers instead of 96 on sm_90 (6 blocks of 128 an SM, 24 warps,
+#: instead of 5) and the count walk 48 instead of 40
+MOMENTS_IN_COUNT = True
 
 
 def sum_block_size(device, lanes, n_per_system) -> int:

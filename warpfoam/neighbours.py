@@ -209,6 +209,13 @@ def neighbour_kernels(dtype):
     return scale_positions, build_list, reset_tracking
 
 
+#: a conditional build node (``launch_decided_build``) reads ``rebuild``
+#: itself, with no decision kernel before it: two graph nodes fewer an
+#: evaluation (the decision kernel and, at r*, the node of the tracking's
+#: restart, which joins the build's)
+CONDITION_ON_REBUILD = True
+
+
 @wp.kernel
 def decide_build(rebuild: wp.array(dtype=wp.int32), building: wp.array(dtype=wp.int32)):
     """One thread: this evaluation builds the list if it has expired. The
@@ -598,20 +605,35 @@ class NeighbourList:
                   outputs=[self.displacement, self.strain_at_build, self.rebuild, self.build_count,
                            self.cell_count], device=self.device)
 
-    def launch_decided_build(self, positions, radii, box_length, offset, strain, conditional=False):
+    def launch_decided_build(self, positions, radii, box_length, offset, strain, conditional=False, then=None):
         """Launch a build that the device makes only if the list has expired
-        (``rebuild`` up): no host read, safe inside a graph. ``building``
-        then says whether it was made. Check ``overflowed`` before trusting
-        the steps since. ``conditional`` (while a CUDA graph is captured):
-        the build's kernels go into a conditional node on ``building``, so
-        that a replay where nothing expired skips them instead of launching
-        kernels that return at once (~5 us each at 702464 bubbles)."""
-        wp.launch(decide_build, dim=1, inputs=[self.rebuild], outputs=[self.building], device=self.device)
+        (``rebuild`` up): no host read, safe inside a graph. Check
+        ``overflowed`` before trusting the steps since. ``then(guard)``, if
+        given, launches what must follow a build made here, guarded by
+        ``guard`` (up where the build was made).
+
+        ``conditional`` (while a CUDA graph is captured): the build's kernels
+        and ``then``'s go into one conditional node on ``rebuild`` itself,
+        so that a replay where nothing expired skips them instead of
+        launching kernels that return at once (~5 us each at 702464
+        bubbles), with no decision kernel (the build's reset lowers
+        ``rebuild``, read once when the node starts;
+        ``CONDITION_ON_REBUILD``). Otherwise ``decide_build`` moves the flag
+        into ``building``, which guards the build's kernels and ``then``'s
+        (and is the node's condition)."""
+        guard = self._always if conditional and CONDITION_ON_REBUILD else self.building
+
+        def build():
+            self.launch_build(positions, radii, box_length, offset, strain, guard=guard)
+            if then is not None:
+                then(guard)
+
+        if guard is self.building:
+            wp.launch(decide_build, dim=1, inputs=[self.rebuild], outputs=[self.building], device=self.device)
         if conditional:
-            wp.capture_if(self.building, on_true=lambda: self.launch_build(positions, radii, box_length, offset,
-                                                                         strain, guard=self.building))
+            wp.capture_if(self.rebuild if guard is self._always else self.building, on_true=build)
         else:
-            self.launch_build(positions, radii, box_length, offset, strain, guard=self.building)
+            build()
 
     def overflowed(self) -> bool:
         """Whether a build since the last ``grow`` outgrew the list or a bin

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -384,6 +385,11 @@ class Simulation:
         n = self.n_total
         self.contact_number = wp.zeros(n, dtype=wp.int32, device=d)
         self._contact_mask = wp.zeros(n, dtype=wp.uint32, device=d)  # the count walk's contacts (CONTACT_MASKS)
+        # the count walk's moments of the dissipative stress (MOMENTS_IN_COUNT):
+        # where a masked count walk may run, else placeholders
+        moments = n if self.lanes == 1 and self.law.needs_contact_numbers else 1
+        self._moment_d = wp.zeros(moments, dtype=vec3, device=d)
+        self._moment_dd = wp.zeros(moments, dtype=vec3, device=d)
         self.force = wp.zeros(n, dtype=vec3, device=d)
         self.nonaffine = wp.zeros(n, dtype=vec3, device=d)
         self.velocity = wp.zeros(n, dtype=vec3, device=d)
@@ -522,7 +528,8 @@ class Simulation:
         return False
 
     def _evaluate(self, wanted: ObservableSet | None, defer_dissipative: bool = False,
-                  dissipative_start: bool = False, heun: int = 0, time_step: float = 0.0) -> bool:
+                  dissipative_start: bool = False, heun: int = 0, time_step: float = 0.0,
+                  on_build=None) -> bool:
         """Contacts, forces and velocities at the current positions and offset;
         observables too when ``wanted`` is given. True if the list was rebuilt.
 
@@ -536,7 +543,11 @@ class Simulation:
         step of ``time_step`` in its force walk: 1, at t, the box moved to
         t + Δt between the contacts and the force walk, which predicts r*
         into ``_positions_predicted``; 2, at r* (those positions), the
-        corrector into ``positions``."""
+        corrector into ``positions``.
+
+        ``on_build(guard)`` (where the device decides the rebuilds): launches
+        what must follow a build made at these positions, guarded by
+        ``guard`` (``NeighbourList.launch_decided_build``'s ``then``)."""
         nl, dt = self.neighbour_list, self.dtype
         packed = self.packed_steps
         at = self._positions_predicted if heun == 2 else self.positions
@@ -549,11 +560,15 @@ class Simulation:
                     self._dissipative(self._points if packed else self.positions_start, self._offset_start,
                                       self.nonaffine_start, packed)
                 dissipative_start = False
+        if heun == 2:
+            # a list built at r*: its tracking restarts from r* (from v, w of t, still in place)
+            on_build = functools.partial(self._restart_tracking, nonaffine_start=self.nonaffine,
+                                         velocity_start=self.velocity, time_step=time_step)
         if self.device_rebuilds:
             with self._phase("neighbours"):
                 nl.launch_decided_build(at, self.radii, self.box_length, self.offset, self.strain,
-                                        conditional=self._conditional_nodes())
-            rebuilt = None  # known on the device only (nl.building)
+                                        conditional=self._conditional_nodes(), then=on_build)
+            rebuilt = None  # known on the device only
         else:
             rebuilt = self._refresh_list(expired)
         # the start's points stay where the fused walk reads them; at r* of a
@@ -572,6 +587,8 @@ class Simulation:
         masked = (_forces.CONTACT_MASKS and self.lanes == 1 and self.law.needs_contact_numbers
                   and not dissipative_start)
         counted = self.law.needs_contact_numbers and not dissipative_start
+        # the count walk adds the moments of the dissipative stress for the force walk
+        moments = _forces.MOMENTS_IN_COUNT and masked and in_forces
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
                 if dissipative_start:
@@ -579,18 +596,16 @@ class Simulation:
                                       self.nonaffine_start, packed, contacts_at=(points, self.offset))
                 else:
                     # the count walk zeroes the sums the force walk adds to
-                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, masked),
+                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, masked,
+                                                       moments),
                                           common + [int(want_stress or want_energy), int(in_forces)],
                                           [self.contact_number, self._contact_mask, self._pair_sums,
-                                           self._diss_sums])
+                                           self._diss_sums, self._moment_d, self._moment_dd])
         if heun == 1:
             # the box moves to t + Δt: the walk at t takes the offset of t from _offset_start
             with self._phase("integrate"):
                 self._advance_box(time_step)
             common[6] = self._offset_start
-        elif heun == 2:
-            # a list built at r*: its tracking restarts from r* (from v, w of t, still in place)
-            self._restart_tracking(nl.building, self.nonaffine, self.velocity, time_step)
         with self._phase("forces"):
             if not counted:
                 if want_stress or want_energy:
@@ -600,12 +615,13 @@ class Simulation:
             kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
                                   _forces.FORCE_BLOCKS_PER_SM, _forces.WARP_TOTALS,
                                   with_sums=want_stress or want_energy or not _forces.BARE_WALKS, heun=heun,
-                                  masked=masked)
+                                  masked=masked, with_energy=want_energy or not _forces.BARE_WALKS,
+                                  moments=moments)
             # the walk's part of a Heun step (heun 1, 2); untouched otherwise
             moved = {1: self._positions_predicted, 2: self.positions}.get(heun, self.positions)
             moved_points = self._points_predicted if packed else moved
             motion = [dt(time_step), self.offset, self.strain, nl.strain_at_build, dt(nl.reach), dt(nl.trigger),
-                      self._chunk_step, self._contact_mask]
+                      self._chunk_step, self._contact_mask, self._moment_d, self._moment_dd]
             self._launch_partners(kernel, common + [self.shear_rate, dt(self.config.drag), int(want_stress),
                                                     int(want_energy), self.slots] + motion,
                                   [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums,
@@ -694,27 +710,23 @@ class Simulation:
                              [self.positions, self.positions_start, self.velocity_start, self.nonaffine_start]
                              + flags)
         if integrator != "euler":
-            rebuilt = self._evaluate(None, dissipative_start=defer)
-            if rebuilt or rebuilt is None:
-                # rebuilt at the predicted point: track the move from there (where
-                # the device decided, the kernel asks it whether it did)
-                guard = nl.building if rebuilt is None else nl._always
-                self._restart_tracking(guard, self.nonaffine_start, self.velocity_start, time_step)
+            # rebuilt at the predicted point: track the move from there (where
+            # the device decides, with the build it makes there)
+            restart = functools.partial(self._restart_tracking, nonaffine_start=self.nonaffine_start,
+                                        velocity_start=self.velocity_start, time_step=time_step)
+            if self._evaluate(None, dissipative_start=defer, on_build=restart):
+                restart(nl._always)
             with self._phase("integrate"):
                 self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,
                                             self.nonaffine, self.shear_rate, dt, self.box_length, self.offset]
                              + tracking + limits, [self.positions, nl.displacement] + flags)
 
-    def _restart_tracking(self, guard, nonaffine_start, velocity_start, time_step):
+    def _restart_tracking(self, guard, *, nonaffine_start, velocity_start, time_step):
         """The displacement tracked from the predicted point of a Heun step
-        whose list was built there (``guard[0]`` up); in a conditional node
-        on ``guard`` while a graph is captured with the device's decisions."""
+        whose list was built there (``guard[0]`` up)."""
         restart = dynamics_kernels(self.dtype)[3]
-        inputs = [guard, nonaffine_start, velocity_start, self.shear_rate, self.dtype(time_step), self.n_per_system]
-        if guard is self.neighbour_list.building and self._conditional_nodes():
-            wp.capture_if(guard, on_true=lambda: self._launch(restart, inputs, [self.neighbour_list.displacement]))
-        else:
-            self._launch(restart, inputs, [self.neighbour_list.displacement])
+        self._launch(restart, [guard, nonaffine_start, velocity_start, self.shear_rate, self.dtype(time_step),
+                               self.n_per_system], [self.neighbour_list.displacement])
 
     def _conditional_nodes(self) -> bool:
         """Whether the device's build decisions go into conditional graph
