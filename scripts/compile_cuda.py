@@ -42,7 +42,10 @@ def build_all_variants():
                 count_kernel(dtype, law, lanes)
                 if lanes == 1 and law.needs_contact_numbers:  # contact masks
                     count_kernel(dtype, law, lanes, masked=True)
+                    count_kernel(dtype, law, lanes, masked=True, moments=True)  # with the stress's moments
                     force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True)
+                    force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True,
+                                 with_energy=False, moments=True)  # the stress alone, the moments given
                     force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True)
                 dissipative_kernel(dtype, lanes, sum_block)
                 dissipative_kernel(dtype, lanes, sum_block, False, False, True)  # with the contacts
@@ -94,6 +97,9 @@ def fast_variants():
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, True, True, 0, True, True, 1, masked=True),
              (SUM_BLOCK,)),  # predict into packed points
             (count_kernel(wp.float32, law, 1, True, masked=True), (256,)),
+            (count_kernel(wp.float32, law, 1, True, masked=True, moments=True), (256,)),  # with the moments
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True, True, 1, masked=True,
+                          with_energy=False, moments=True), (SUM_BLOCK,)),  # the stress alone, the moments given
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True, True), (256,)),  # the same
             (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True), (256,)),

@@ -219,6 +219,8 @@ MODULE_SETTINGS = (
      "the one-lane force walk visits the contacts the count walk found"),
     ("sum-block", "forces", "SUM_BLOCK", (64, 128, 256),
      "threads a block of the one-lane force walk on GPUs"),
+    ("count-blocks-per-sm", "forces", "COUNT_BLOCKS_PER_SM", 0,
+     "blocks an SM must hold in the one-lane count walk without the moments on GPUs (0: the compiler's choice)"),
     ("moments-in-count", "forces", "MOMENTS_IN_COUNT", "switch",
      "the count walk adds the dissipative stress's moments for the force walk that gives the stress"),
     ("condition-on-rebuild", "neighbours", "CONDITION_ON_REBUILD", "switch",

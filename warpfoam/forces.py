@@ -782,13 +782,15 @@ def zero_slots(thread: int, threads: int, zero_pairs: int, zero_diss: int, pair_
 
 
 @functools.cache
-def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False, moments=False):
+def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False, moments=False, blocks_per_sm=0):
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
     math, see ``device.engine_kernel``; ``packed``: ``positions`` are
     (x, y, z, R) points, ``gather_funcs``; ``masked``, one lane a
     bubble: also each bubble's contact mask, ``CONTACT_MASKS``; ``moments``,
     with ``masked``: also D_i and T_i into ``moment_d`` and ``moment_dd``,
-    for a force walk compiled with ``moments``, ``MOMENTS_IN_COUNT``). With
+    for a force walk compiled with ``moments``, ``MOMENTS_IN_COUNT``;
+    ``blocks_per_sm`` > 0, one lane a bubble: CUDA launch bounds asking for
+    that many blocks of COUNT_BLOCK threads an SM, ``COUNT_BLOCKS_PER_SM``). With
     ``zero_pairs`` / ``zero_diss`` it also sets the per-system sums of the
     force walk that follows to zero (no memsets of their own)."""
     if masked and lanes != 1:
@@ -799,8 +801,9 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False, mo
     point = gather_funcs(dtype, packed).point
     loops = neighbour_funcs(dtype, law, packed=packed)
 
+    bounds = (COUNT_BLOCK, blocks_per_sm) if blocks_per_sm > 0 and lanes == 1 else None
     # a key of its own: a Heun step's graph holds both variants
-    @engine_kernel(fast, name="count_contacts_moments" if moments else None)
+    @engine_kernel(fast, launch_bounds=bounds, name="count_contacts_moments" if moments else None)
     def count_contacts(
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
@@ -1140,6 +1143,11 @@ BARE_WALKS = True
 #: registers instead of 96 on sm_90 (6 blocks of 128 an SM, 24 warps,
 #: instead of 5) and the count walk 48 instead of 40
 MOMENTS_IN_COUNT = True
+#: threads a block of the one-lane count walk on GPUs (Warp's default)
+COUNT_BLOCK = 256
+#: blocks of COUNT_BLOCK threads an SM must hold at once in the one-lane
+#: count walk on GPUs (CUDA ``__launch_bounds__``; 0: the compiler's choice)
+COUNT_BLOCKS_PER_SM = 0
 
 
 def sum_block_size(device, lanes, n_per_system) -> int:
