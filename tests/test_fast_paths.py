@@ -452,6 +452,34 @@ for sizes in ((500,), (256, 256), (500, 500)):
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
             **{{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
                for k in ("stress_contact", "stress_dissipative", "energy_per_bubble")}})
+# the folded Heun step (the device's decisions) over the contact masks, with
+# the dissipative stress's moments from the count walk and a walk without the
+# energy (a stress-only reduction), its sums over warps of blocks of 128,
+# against the separate kernels with each bubble's own atomics
+stress_only = wf.ObservableSet(stress=True, energy=False, contacts=False, max_force=False)
+masks_default, moments_default = forces.CONTACT_MASKS, forces.MOMENTS_IN_COUNT
+for sizes in ((500,), (256, 256)):
+    res = []
+    for fold in (False, True):
+        forces.CONTACT_MASKS = forces.MOMENTS_IN_COUNT = fold
+        sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=k)
+                                        for k, n in enumerate(sizes)],
+                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
+                                                       graph=False, system_blocks=False, partner_lanes=1,
+                                                       block_sums=fold, list_rebuilds="device" if fold else "host"))
+        sim.relax(30, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate(0.5)
+        sim.step(10, reduce=stress_only)
+        res.append((sim, sim.reduced(stress_only)))
+    forces.CONTACT_MASKS, forces.MOMENTS_IN_COUNT = masks_default, moments_default
+    (a, oa), (b, ob) = res
+    assert b.sum_block > 0 and a.sum_block == 0, (a.sum_block, b.sum_block)
+    assert b.launch_counts["count_contacts_moments"] == 10 and a.launch_counts["count_contacts_moments"] == 0
+    out[f"fold masks moments warp sums {{sizes}}"] = dict(
+        capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
+        contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
+        **{{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
+           for k in ("stress_contact", "stress_dissipative")}})
 # system blocks' sums of the force walk in one transposed butterfly against a
 # butterfly per entry (blocks.BLOCK_WARP_TOTALS)
 from warpfoam import blocks as system_blocks
