@@ -42,6 +42,12 @@ def test_defaults_are_explicit_after_resolution():
     d = scene.to_dict()
     assert d["system"]["n_bubbles"] == 256 and d["law"]["name"] == "approximate"
     assert d["protocol"][0] == {"kind": "shear", "shear_rate": 0.5, "strain": 1.0, "warmup_strain": 0.0}
+    # the skin is the engine's choice unless a number is given, and survives the round trip either way
+    assert d["dynamics"]["skin"] == "auto"
+    for skin in ('"auto"', "0.2"):
+        scene = scene_from_toml(f'[dynamics]\nskin = {skin}\n[[protocol]]\nkind = "shear"\nshear_rate = 0.5\n')
+        assert scene.dynamics.skin == (0.2 if skin == "0.2" else "auto")
+        assert scene_from_toml(scene.to_toml()) == scene
 
 
 def test_custom_distribution_table_round_trips():
@@ -62,6 +68,8 @@ BAD = [
     ('[law]\nn_max = 40\n[[protocol]]\nkind = "equilibrate"\n', "law.n_max", "[1, 26]"),
     ('[dynamics]\ndt = -0.1\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.dt", "(0.0, 10.0]"),
     ('[dynamics]\nintegrator = "rk4"\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.integrator", "'heun'"),
+    ('[dynamics]\nskin = "wide"\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.skin", "'auto' or a number"),
+    ('[dynamics]\nskin = 6.0\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.skin", "[0.0, 5.0]"),
     ('[record]\nobservables = ["stress", "vorticity"]\n[[protocol]]\nkind = "equilibrate"\n', "record.observables",
      "allowed: stress"),
     ('[record]\nevery = 0\n[[protocol]]\nkind = "equilibrate"\n', "record.every", "[1, ∞)"),

@@ -48,8 +48,10 @@ def test_other_bad_config():
         wf.EngineConfig(integrator="rk4")
     with pytest.raises(ValueError, match="precision must be one of"):
         wf.EngineConfig(precision="float16")
-    with pytest.raises(ValueError, match="skin must be"):
+    with pytest.raises(ValueError, match="skin must be 'auto' or a finite number >= 0, got -1.0"):
         wf.EngineConfig(skin=-1.0)
+    with pytest.raises(ValueError, match="skin must be 'auto' or a finite number >= 0, got 'wide'"):
+        wf.EngineConfig(skin="wide")
     with pytest.raises(ValueError, match="partner_lanes must be 'auto' or a power of two from 1 to 64, got 3"):
         wf.EngineConfig(partner_lanes=3)
     with pytest.raises(ValueError, match="system_blocks must be 'auto', True or False, got 'yes'"):
@@ -99,3 +101,21 @@ def test_bad_steps_and_shear():
         wf.shear(sim, 0.0, strain=1.0)
     with pytest.raises(ValueError, match="tolerance must be"):
         wf.equilibrate(sim, tolerance=0.0)
+
+
+def test_skin_auto_is_resolved_per_engine():
+    # "auto": SKIN_AUTO where the host decides the rebuilds, SKIN_AUTO_DEVICE
+    # where the device does (large systems on a GPU; here asked for), and a
+    # number as given; the list and the box check use the resolved skin
+    from warpfoam import simulation
+
+    spec = wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=1)
+    host = wf.Simulation.from_specs(spec, wf.EngineConfig(device="cpu", list_rebuilds="host"))
+    device = wf.Simulation.from_specs(spec, wf.EngineConfig(device="cpu", list_rebuilds="device"))
+    given = wf.Simulation.from_specs(spec, wf.EngineConfig(device="cpu", skin=0.2))
+    assert wf.EngineConfig().skin == "auto"
+    assert host.skin == host.neighbour_list.skin == simulation.SKIN_AUTO == 0.3
+    assert device.skin == device.neighbour_list.skin == simulation.SKIN_AUTO_DEVICE == 0.45
+    assert given.skin == given.neighbour_list.skin == 0.2
+    # the default on the CPU, where the host decides: 0.3
+    assert wf.Simulation.from_specs(spec, wf.EngineConfig(device="cpu")).skin == 0.3

@@ -55,7 +55,7 @@ class LawSection:
 class DynamicsSection:
     integrator: str = "heun"
     dt: float = 0.02
-    skin: float = 0.3
+    skin: float | str = "auto"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -191,6 +191,15 @@ class _Section:
             self.fail(name, f"must be in {lo}, {hi}, got {value!r}")
         return value
 
+    def number_or_auto(self, name, default, **limits):
+        """``number``, or the string "auto" (the engine's choice)."""
+        if self.table.get(name, default) == "auto":
+            self.used.add(name)
+            return "auto"
+        if isinstance(self.table.get(name), str):
+            self.fail(name, f"must be 'auto' or a number, got {self.table[name]!r}")
+        return self.number(name, default, **limits)
+
     def choice(self, name, default, allowed):
         value = self.get(name, default, str)
         if value not in allowed:
@@ -248,7 +257,7 @@ def _dynamics(source, table):
     out = DynamicsSection(
         integrator=s.choice("integrator", DynamicsSection.integrator, ("heun", "euler")),
         dt=s.number("dt", DynamicsSection.dt, low=0.0, low_open=True, high=10.0),
-        skin=s.number("skin", DynamicsSection.skin, low=0.0, high=5.0),
+        skin=s.number_or_auto("skin", DynamicsSection.skin, low=0.0, high=5.0),
     )
     s.done()
     return out

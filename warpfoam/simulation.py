@@ -66,6 +66,13 @@ MAX_BLOCK_STEPS = 4096
 SORT_AUTO_MIN = 8192
 #: "auto": steps between sorts by cell
 SORT_INTERVAL_AUTO = 1000
+#: skin "auto": SKIN_AUTO, but SKIN_AUTO_DEVICE where the device decides the
+#: list's rebuilds (large systems on a GPU), whose builds cost the most and
+#: whose force walks visit the contacts alone (a longer list costs only the
+#: count walks): N = 702464 on an H100 ran 356.9, 350.5, 345.0 and 347.3 us a
+#: step at skins 0.3, 0.4, 0.45 and 0.5 (packed gathers; docs/PERFORMANCE.md, v11)
+SKIN_AUTO = 0.3
+SKIN_AUTO_DEVICE = 0.45
 _NEVER = 2**31 - 1
 
 
@@ -102,6 +109,10 @@ class EngineConfig:
         skin: extra reach of the Verlet list beyond contact (≥ 0, in ⟨R⟩);
             the list is rebuilt only when a pair left out could have come
             into contact. 0 rebuilds it at every evaluation (the plain path).
+            "auto" (the default): 0.45 where the device decides the
+            rebuilds (``list_rebuilds``: large systems on a GPU), else 0.3;
+            ``Simulation.skin`` says which. Any skin gives the same
+            trajectory up to the order of the sums.
         precision: "float32" or "float64".
         device: "cpu", "cuda:0", … or "auto" / None.
         observables: what :meth:`Simulation.observe` reduces.
@@ -220,7 +231,7 @@ class EngineConfig:
     integrator: str = "heun"
     dt: float = 0.01
     drag: float = 1.0
-    skin: float = 0.3
+    skin: float | str = "auto"
     precision: str = "float32"
     device: str | None = None
     observables: ObservableSet = dataclasses.field(default_factory=ObservableSet)
@@ -246,8 +257,9 @@ class EngineConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-        if isinstance(self.skin, bool) or not isinstance(self.skin, (int, float)) or not (0 <= self.skin < math.inf):
-            raise ValueError(f"skin must be a finite number >= 0, got {self.skin!r}")
+        if self.skin != "auto" and (isinstance(self.skin, bool) or not isinstance(self.skin, (int, float))
+                                    or not (0 <= self.skin < math.inf)):
+            raise ValueError(f"skin must be 'auto' or a finite number >= 0, got {self.skin!r}")
         resolve_precision(self.precision)
         # isinstance, not `in (True, False)`: 1 == True would pass for a boolean
         for name in ("graph", "system_blocks", "fast_math", "packed_gathers", "block_rebuilds"):
@@ -339,17 +351,21 @@ class Simulation:
         self.fast_math = fast_math_for(self.config.fast_math, self.device, self.dtype)
         self.block_lanes = system_block_lanes(self.device, self.config.block_lanes)
         self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system) if self.config.block_sums else 0
+        self.skin = self._resolve_skin()
         # packed gathers: "auto" gives them to system blocks on a GPU, which
-        # keep the points themselves; the per-step kernels would pack them
-        # before every evaluation, and at N = 702464 that lost
+        # keep the points themselves, and to the per-step kernels where the
+        # device decides the rebuilds, whose folded Heun step packs once a
+        # step (the walk at t writes r* packed): N = 702464 on an H100 356.9
+        # against 363.1 us a step (v11). Elsewhere the per-step kernels would
+        # pack before every evaluation, and at 702464 that lost (v10)
         packed = self.config.packed_gathers
-        self.packed_steps = packed is True
+        self.packed_steps = packed is True or (packed == "auto" and FOLD_HEUN and self._device_decides())
         self.packed_blocks = packed is True or (packed == "auto" and not self.device.is_cpu and self._blocks_may_run())
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
             raise ValueError(f"box_length must be finite and > 0, got {box_length}")
         self.box_length_host = box_length
-        reach = 2.0 * radii.max(axis=1) + self.config.skin
+        reach = 2.0 * radii.max(axis=1) + self.skin
         too_small = box_length <= 2.0 * reach
         if too_small.any():
             b = int(np.argmax(too_small))
@@ -420,7 +436,7 @@ class Simulation:
         self.device_rebuilds = self._device_decides()
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
-            box_lengths=box_length, radius_max=float(radii.max()), skin=self.config.skin,
+            box_lengths=box_length, radius_max=float(radii.max()), skin=self.skin,
             method=self.config.list_build, layout=self._list_layout(), device_decides=self.device_rebuilds,
         )
         if self.device_rebuilds and not self.neighbour_list.device_may_decide:
@@ -454,8 +470,15 @@ class Simulation:
             return config.list_rebuilds == "device"
         if not DEVICE_REBUILDS_AUTO:
             return False
-        return (self.device.is_cuda and config.skin > 0.0 and config.dissipative_stress != "fused"
-                and config.list_build != "grid" and self.n_total > GRAPH_AUTO_MAX)
+        return (self.device.is_cuda and (config.skin == "auto" or config.skin > 0.0)
+                and config.dissipative_stress != "fused" and config.list_build != "grid"
+                and self.n_total > GRAPH_AUTO_MAX)
+
+    def _resolve_skin(self) -> float:
+        """The Verlet skin of ``EngineConfig.skin``, "auto" resolved."""
+        if self.config.skin != "auto":
+            return float(self.config.skin)
+        return SKIN_AUTO_DEVICE if self._device_decides() else SKIN_AUTO
 
     # --- construction ---------------------------------------------------
 
@@ -811,7 +834,7 @@ class Simulation:
         """Whether system blocks may step these systems at all (the steps they
         take are decided per call, ``_use_blocks``)."""
         config = self.config
-        if not config.system_blocks or config.skin == 0.0:
+        if not config.system_blocks or self.skin == 0.0:
             return False
         if self.n_per_system > SYSTEM_BLOCKS_MAX:
             return False  # one block per system: a large system would leave the GPU idle
