@@ -66,11 +66,12 @@ MAX_BLOCK_STEPS = 4096
 SORT_AUTO_MIN = 8192
 #: "auto": steps between sorts by cell
 SORT_INTERVAL_AUTO = 1000
-#: skin "auto": SKIN_AUTO, but SKIN_AUTO_DEVICE where the device decides the
-#: list's rebuilds (large systems on a GPU), whose builds cost the most and
+#: skin "auto": SKIN_AUTO, but SKIN_AUTO_DEVICE where the per-step kernels step
+#: with the device's decisions (large systems on a GPU), whose builds cost the most and
 #: whose force walks visit the contacts alone (a longer list costs only the
 #: count walks): N = 702464 on an H100 ran 356.9, 350.5, 345.0 and 347.3 us a
-#: step at skins 0.3, 0.4, 0.45 and 0.5 (packed gathers; docs/PERFORMANCE.md, v11)
+#: step at skins 0.3, 0.4, 0.45 and 0.5 (packed gathers); 256 x 512 in system
+#: blocks 52.1 at 0.3 against 52.9 at 0.4 (docs/PERFORMANCE.md, v11)
 SKIN_AUTO = 0.3
 SKIN_AUTO_DEVICE = 0.45
 _NEVER = 2**31 - 1
@@ -109,8 +110,9 @@ class EngineConfig:
         skin: extra reach of the Verlet list beyond contact (≥ 0, in ⟨R⟩);
             the list is rebuilt only when a pair left out could have come
             into contact. 0 rebuilds it at every evaluation (the plain path).
-            "auto" (the default): 0.45 where the device decides the
-            rebuilds (``list_rebuilds``: large systems on a GPU), else 0.3;
+            "auto" (the default): 0.45 where the per-step kernels step
+            with the device's decisions (``list_rebuilds``: large systems on
+            a GPU, not system blocks), else 0.3;
             ``Simulation.skin`` says which. Any skin gives the same
             trajectory up to the order of the sums.
         precision: "float32" or "float64".
@@ -201,11 +203,13 @@ class EngineConfig:
             before each evaluation of the per-step kernels; system blocks
             write them where they write positions), in one 128-bit load on a
             GPU in float32 instead of four. True, False, or "auto" (the
-            default: system blocks on a GPU only). Same results. On an H100
-            system blocks ran 1.05x (256 x 1) and 1.02-1.03x (256 x 512) faster
-            with them, the per-step kernels at N = 702464 1.05x slower (the
-            two pack launches a step; docs/PERFORMANCE.md); on the CPU they
-            were slower.
+            default: on a GPU, system blocks and the per-step kernels that
+            step with the device's decisions, whose folded Heun step packs
+            once a step). Same results. On an H100 system blocks ran 1.05x
+            (256 x 1) and 1.02-1.03x (256 x 512) faster with them, the
+            per-step kernels at N = 702464 1.05x slower with two pack
+            launches a step (v10) and 1.02x faster with one (v11;
+            docs/PERFORMANCE.md); on the CPU they were slower.
         dissipative_stress: how the dissipative stress b Σ r_ij ⊗ (v_j − v_i)
             is reduced where it is wanted. "forces" (the default): from two
             running sums of the force walk, D_i = Σ_j r_ij and
@@ -359,7 +363,8 @@ class Simulation:
         # against 363.1 us a step (v11). Elsewhere the per-step kernels would
         # pack before every evaluation, and at 702464 that lost (v10)
         packed = self.config.packed_gathers
-        self.packed_steps = packed is True or (packed == "auto" and FOLD_HEUN and self._device_decides())
+        self.packed_steps = packed is True or (packed == "auto" and not self.device.is_cpu and FOLD_HEUN
+                                               and self._steps_decided_on_device())
         self.packed_blocks = packed is True or (packed == "auto" and not self.device.is_cpu and self._blocks_may_run())
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
@@ -478,7 +483,15 @@ class Simulation:
         """The Verlet skin of ``EngineConfig.skin``, "auto" resolved."""
         if self.config.skin != "auto":
             return float(self.config.skin)
-        return SKIN_AUTO_DEVICE if self._device_decides() else SKIN_AUTO
+        self.skin = SKIN_AUTO  # any skin > 0 for the questions below
+        return SKIN_AUTO_DEVICE if self._steps_decided_on_device() else SKIN_AUTO
+
+    def _steps_decided_on_device(self) -> bool:
+        """Whether the per-step kernels step these systems with the device's
+        decisions (large systems on a GPU; system blocks, where they may run,
+        decide in their own way): where skin and packed gathers "auto" choose
+        otherwise."""
+        return self._device_decides() and not self._blocks_may_run()
 
     # --- construction ---------------------------------------------------
 
