@@ -727,7 +727,7 @@ class Simulation:
             return
         dt = self.dtype(time_step)
         nl = self.neighbour_list
-        euler_update, heun_predict, heun_correct, restart_tracking = dynamics_kernels(self.dtype)
+        euler_update, heun_predict, heun_correct, _ = dynamics_kernels(self.dtype)
         tracking = [self.strain, nl.strain_at_build]
         limits = [self.dtype(nl.reach), self.dtype(nl.trigger), self.n_per_system, self._chunk_step]
         flags = [nl.rebuild, self._expired_at]
