@@ -46,16 +46,18 @@ def build_all_variants():
                     force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True)
                     force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True,
                                  with_energy=False, moments=True)  # the stress alone, the moments given
-                    force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True)
+                    force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True,
+                                 with_energy=False)
                 dissipative_kernel(dtype, lanes, sum_block)
                 dissipative_kernel(dtype, lanes, sum_block, False, False, True)  # with the contacts
                 for packed in (False, True):
                     force_kernel(dtype, law, lanes, sum_block, False, packed)
                     force_kernel(dtype, law, lanes, sum_block, False, packed, True)  # with the dissipative stress
-                    force_kernel(dtype, law, lanes, sum_block, False, packed, with_sums=False)  # no sums
+                    # no sums
+                    force_kernel(dtype, law, lanes, sum_block, False, packed, with_sums=False, with_energy=False)
                 if lanes == 1:  # the walks that make a Heun step's halves
                     force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1)
-                    force_kernel(dtype, law, lanes, sum_block, False, False, with_sums=False, heun=2)
+                    force_kernel(dtype, law, lanes, sum_block, False, False, with_sums=False, heun=2, with_energy=False)
             block_step_kernel(dtype, law)
             block_step_kernel(dtype, law, False, None, False, 1, False, True, True)  # dissipative from the forces
             block_step_kernel(dtype, law, False, None, True)  # packed gathers

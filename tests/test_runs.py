@@ -279,6 +279,33 @@ def test_resume_refuses_a_finished_run_and_a_changed_scene(tmp_path):
     assert changed.returncode == 2 and "different scene" in changed.stderr
 
 
+def test_resume_goes_on_with_the_skin_the_run_started_with(tmp_path):
+    # a run whose checkpoint holds a number for the skin (what an older
+    # default resolved to) resumes under the same scene that leaves the skin
+    # to the engine ("auto"): the scene check passes and the run is found
+    # finished; another number is another scene. The output records the
+    # skin the engine used.
+    auto = small_scene(tmp_path, "auto", max_steps=100, strain=0.1, trajectory_every=0, checkpoint_every=0)
+    fixed = tmp_path / "auto_fixed.toml"
+    fixed.write_text(auto.read_text().replace("dt = 0.02", "dt = 0.02\nskin = 0.3"))
+    other = tmp_path / "auto_other.toml"
+    other.write_text(auto.read_text().replace("dt = 0.02", "dt = 0.02\nskin = 0.2"))
+    out = tmp_path / "o"
+    (out).mkdir()
+    warpfoam("run", fixed, "--out", out, "--quiet")
+    (out / "auto_fixed.h5").rename(out / "auto.h5")
+    (out / "auto_fixed.checkpoint.h5").rename(out / "auto.checkpoint.h5")
+    again = warpfoam("run", auto, "--out", out, "--resume", check=False)
+    assert again.returncode == 2 and "already finished" in again.stderr, again.stderr
+    (out / "auto.h5").rename(out / "auto_other.h5")
+    (out / "auto.checkpoint.h5").rename(out / "auto_other.checkpoint.h5")
+    changed = warpfoam("run", other, "--out", out, "--resume", check=False)
+    assert changed.returncode == 2 and "different scene" in changed.stderr, changed.stderr
+    with h5py.File(out / "auto_other.h5", "r") as f:
+        assert f["parameters/dynamics"].attrs["skin"] == 0.3
+        assert f["parameters/engine"].attrs["skin"] == 0.3  # what the engine used
+
+
 # --- bad input at the command line ----------------------------------------
 
 def snapshot(folder):

@@ -107,7 +107,7 @@ def test_skin_auto_is_resolved_per_engine():
     # "auto": SKIN_AUTO where the host decides the rebuilds or system blocks
     # may step the systems, SKIN_AUTO_DEVICE where the per-step kernels step
     # with the device's decisions (large systems on a GPU; here asked for),
-    # and a number as given; the list and the box check use the resolved skin
+    # and a number as given; the neighbour list takes the resolved skin
     from warpfoam import simulation
 
     spec = wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=1)

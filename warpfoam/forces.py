@@ -1139,9 +1139,10 @@ BARE_WALKS = True
 #: where the stress is wanted and the force walk follows a masked count walk
 #: at the same positions, the count walk adds the moments D_i, T_i of the
 #: dissipative stress and the force walk reads them (``count_kernel`` and
-#: ``force_kernel`` ``moments``): the walk with the stress then holds 80
-#: registers instead of 96 on sm_90 (6 blocks of 128 an SM, 24 warps,
-#: instead of 5) and the count walk 48 instead of 40
+#: ``force_kernel`` ``moments``): the walk with the stress (without the
+#: energy) then holds 79 registers instead of 90 on sm_90 (6 blocks of 128 an
+#: SM, 24 warps, instead of 5) and the count walk 48 instead of 40; N =
+#: 702464 on an H100 367.5 -> 363.1 us a step (docs/PERFORMANCE.md, v11)
 MOMENTS_IN_COUNT = True
 #: threads a block of the one-lane count walk on GPUs (Warp's default)
 COUNT_BLOCK = 256

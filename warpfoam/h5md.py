@@ -16,7 +16,8 @@ Layout written by :class:`H5MDWriter`::
     observables/
       <name>/                  step, time, value (T, …)     one per observable
     parameters/                the resolved scene (attributes, one group per
-                               section, protocol/<k>), scene_toml, versions
+                               section, protocol/<k>), scene_toml, versions,
+                               engine (what the engine made of "auto", e.g. skin)
 
 Every time-dependent element has resizable, chunked datasets; the writer
 appends and flushes as the run goes. ``trim`` cuts every element back to a
@@ -89,12 +90,14 @@ class H5MDWriter:
         parameters: nested dict of the resolved scene (``Scene.to_dict()``).
         scene_toml: the same as TOML text.
         versions: e.g. {"warpfoam": "0.1.0", "warp": "1.19.0"}.
+        engine: what the engine made of the scene's "auto" settings, e.g.
+            {"skin": 0.3} (``parameters/engine``; not part of the scene).
         position_dtype: float32 or float64, as the engine computes.
         contact_numbers: whether trajectory frames carry contact numbers.
     """
 
     def __init__(self, path, *, n_bubbles, radii, parameters, scene_toml, versions, position_dtype,
-                 contact_numbers=False):
+                 contact_numbers=False, engine=None):
         self.path = path
         self.n = n_bubbles
         self.contact_numbers = contact_numbers
@@ -129,6 +132,9 @@ class H5MDWriter:
             versions_group = params.create_group("versions")
             for key, value in versions.items():
                 versions_group.attrs[key] = value
+            engine_group = params.create_group("engine")
+            for key, value in (engine or {}).items():
+                engine_group.attrs[key] = value
         self._file = None
 
     @classmethod
@@ -236,7 +242,7 @@ def _read_attrs_tree(group) -> dict:
     for key, value in group.attrs.items():
         out[key] = _attr_value(value)
     for key, item in group.items():
-        if isinstance(item, h5py.Group) and key != "versions":
+        if isinstance(item, h5py.Group) and key not in ("versions", "engine"):
             out[key] = _read_attrs_tree(item)
     if "protocol" in out:
         out["protocol"] = [out["protocol"][k] for k in sorted(out["protocol"], key=int)]

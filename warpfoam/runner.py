@@ -153,6 +153,12 @@ class Runner:
         except OSError as err:
             raise RunError(f"{self.checkpoint_path}: unreadable checkpoint ({err})") from None
         saved = scene_from_toml(attrs["scene_toml"])
+        if self.scene.dynamics.skin == "auto" and saved == dataclasses.replace(
+                self.scene, dynamics=dataclasses.replace(self.scene.dynamics, skin=saved.dynamics.skin)):
+            # the skin changes only the speed: a run whose scene leaves it to
+            # the engine goes on with the skin it started with (a number where
+            # an older default resolved it so)
+            self.scene = saved
         if saved != self.scene:
             raise RunError(f"{self.checkpoint_path}: was written by a different scene; "
                            f"resume with the scene that started it")
@@ -164,10 +170,11 @@ class Runner:
         import warp as wp
 
         os.makedirs(self.out_dir, exist_ok=True)
+        if self.resume:
+            state, seg_index, k, lengths = self._read_checkpoint()  # may take the checkpoint's skin
         config = engine_config(self.scene, self.device)
         rec = self.scene.record
         if self.resume:
-            state, seg_index, k, lengths = self._read_checkpoint()
             if seg_index >= len(self.segments):
                 raise RunError(f"{self.checkpoint_path}: this run has already finished")
             try:
@@ -185,7 +192,7 @@ class Runner:
             writer = H5MDWriter(
                 self.path, n_bubbles=sim.n_per_system, radii=sim.state()["radii"][0],
                 parameters=self.scene.to_dict(), scene_toml=self.scene.to_toml(),
-                versions={"warpfoam": __version__, "warp": wp.config.version},
+                versions={"warpfoam": __version__, "warp": wp.config.version}, engine={"skin": sim.skin},
                 position_dtype=np.float32 if self.scene.run.precision == "float32" else np.float64,
                 contact_numbers=rec.contact_numbers)
         self.sim = sim

@@ -261,8 +261,8 @@ class EngineConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-        if self.skin != "auto" and (isinstance(self.skin, bool) or not isinstance(self.skin, (int, float))
-                                    or not (0 <= self.skin < math.inf)):
+        skin = self.skin
+        if skin != "auto" and (isinstance(skin, bool) or not isinstance(skin, (int, float)) or not 0 <= skin < math.inf):
             raise ValueError(f"skin must be 'auto' or a finite number >= 0, got {self.skin!r}")
         resolve_precision(self.precision)
         # isinstance, not `in (True, False)`: 1 == True would pass for a boolean
@@ -363,7 +363,9 @@ class Simulation:
         # against 363.1 us a step (v11). Elsewhere the per-step kernels would
         # pack before every evaluation, and at 702464 that lost (v10)
         packed = self.config.packed_gathers
-        self.packed_steps = packed is True or (packed == "auto" and not self.device.is_cpu and FOLD_HEUN
+        folds = (FOLD_HEUN and self.lanes == 1 and self.config.integrator == "heun"
+                 and self.config.dissipative_stress == "forces")  # the steps that _fold_heun folds (but relax's)
+        self.packed_steps = packed is True or (packed == "auto" and not self.device.is_cpu and folds
                                                and self._steps_decided_on_device())
         self.packed_blocks = packed is True or (packed == "auto" and not self.device.is_cpu and self._blocks_may_run())
         box_length = self._per_system("box_length", box_length)
