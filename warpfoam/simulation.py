@@ -485,7 +485,6 @@ class Simulation:
         """The Verlet skin of ``EngineConfig.skin``, "auto" resolved."""
         if self.config.skin != "auto":
             return float(self.config.skin)
-        self.skin = SKIN_AUTO  # any skin > 0 for the questions below
         return SKIN_AUTO_DEVICE if self._steps_decided_on_device() else SKIN_AUTO
 
     def _steps_decided_on_device(self) -> bool:
@@ -849,7 +848,7 @@ class Simulation:
         """Whether system blocks may step these systems at all (the steps they
         take are decided per call, ``_use_blocks``)."""
         config = self.config
-        if not config.system_blocks or self.skin == 0.0:
+        if not config.system_blocks or config.skin == 0.0:  # "auto" is never 0
             return False
         if self.n_per_system > SYSTEM_BLOCKS_MAX:
             return False  # one block per system: a large system would leave the GPU idle
