@@ -7,15 +7,27 @@ contacting pair once:
           contact part            dissipative part
 
 with r_ij by Lees–Edwards minimum image and v_j the velocity of the image of
-j in contact (the image above carries +γ̇L in x). Entry τ[a, b] is
-(r_ij)_a (F_ij)_b. The dissipative part is not symmetric; the full tensor is
-kept. Derived quantities and the entry each uses:
+j in contact (the image above carries +γ̇L in x).
 
-* ``shear_stress``  τ_xy = τ[0, 1] (the paper's; < 0 under positive shear),
-* ``viscosity``     η = −τ_xy / γ̇ (13a),
+Index convention, once: entry τ[a, b] = (1/V) Σ (r_ij)_a (F_ij)_b, a the
+direction of the pair's branch vector, b the direction of the force it
+carries. The dissipative part is not symmetric (the pair drag is not
+central): purely affine motion, v_j − v_i = −γ̇ (r_ij)_y x̂, adds
+−b γ̇ Σ (r_ij)_y² / V to τ[y, x] and nothing to τ[x, y]. The full tensor is
+kept. The shear stress a rheometer measures, and the paper's τ_xy in
+η = −⟨τ_xy⟩/γ̇ (13a), is the traction component: the x-force carried across
+a plane normal to the gradient direction y, τ[y, x]. Derived quantities and
+the entry each uses:
+
+* ``shear_stress``  τ[1, 0] = τ[y, x] (``SHEAR_STRESS_ENTRY``; < 0 under
+  positive shear),
+* ``viscosity``     η = −τ[y, x] / γ̇ (13a),
 * ``n1``            τ[0, 0] − τ[1, 1] (13b),  ``n2`` τ[1, 1] − τ[2, 2] (13c),
 * ``pressure``      trace / 3 (osmotic pressure),
-* ``stress_symmetric``  ½(τ + τᵀ).
+* ``stress_symmetric``  ½(τ + τᵀ), whose [0, 1] and [1, 0] are the mean of
+  the two off-diagonal entries.
+
+The contact part is symmetric, so for it τ[x, y] = τ[y, x] to round-off.
 
 Also: energy per bubble (pair energy / N), ⟨n⟩, μ2 = ⟨n²⟩ − ⟨n⟩², P(n),
 max_i |F_i| and the dissipation rate Σ_i b n_i |v_i − u(r_i)|².
@@ -42,6 +54,10 @@ HISTOGRAM_BINS = 48
 
 #: scalar per-system sums kept in one float64 array (B, len(SUMS))
 SUMS = ("energy", "contacts", "contacts_squared", "dissipation", "max_force", "rattlers")
+
+#: the entry (a, b) of the stress tensor that ``shear_stress`` and
+#: ``viscosity`` read: the traction component τ[y, x] (module docstring)
+SHEAR_STRESS_ENTRY = (1, 0)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -320,12 +336,13 @@ def derive(raw: dict, *, n_per_system: int, box_length: np.ndarray, shear_rate: 
         out["stress_dissipative"] = dissipative
         out["stress"] = total
         out["stress_symmetric"] = 0.5 * (total + np.swapaxes(total, -1, -2))
-        out["shear_stress"] = total[:, 0, 1]
+        a, b = SHEAR_STRESS_ENTRY
+        out["shear_stress"] = total[:, a, b]
         out["n1"] = total[:, 0, 0] - total[:, 1, 1]
         out["n2"] = total[:, 1, 1] - total[:, 2, 2]
         out["pressure"] = np.trace(total, axis1=-2, axis2=-1) / 3.0
         with np.errstate(divide="ignore", invalid="ignore"):
-            out["viscosity"] = np.where(shear_rate != 0.0, -total[:, 0, 1] / shear_rate, np.nan)
+            out["viscosity"] = np.where(shear_rate != 0.0, -total[:, a, b] / shear_rate, np.nan)
     sums = raw["sums"]
     if wanted.energy:
         out["energy_per_bubble"] = sums[:, 0] / n_per_system
