@@ -47,6 +47,7 @@ import warp as wp
 from .box import box_funcs, strain_offset
 from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
+from .guard import guard_funcs
 from .neighbours import all_pairs_func
 from .forces import (WARP, gather_funcs, lane_sum_f32, lane_sum_f64, lane_sum_i32, neighbour_funcs, sum_funcs,
                      totals_funcs)
@@ -213,6 +214,7 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     group_sum = lane_sum_funcs(dtype)
     by_warps = warp_sum_funcs(dtype)
     all_pairs_list = all_pairs_func(dtype)
+    check_bubble = guard_funcs(dtype).check_bubble
     zero3 = vec3(dtype(0.0), dtype(0.0), dtype(0.0))
     split = lanes > 1
     # the dissipative stress from a walk of its own (after every w0 is known)
@@ -265,6 +267,12 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
         skin: dtype,
         overflow: wp.array(dtype=wp.int32),
         build_count: wp.array(dtype=wp.int32),
+        guard_mode: int,
+        guard_speed: dtype,
+        step_count: wp.array(dtype=wp.int32),
+        run_steps: int,
+        guard: wp.array(dtype=wp.int32),
+        guard_value: wp.array(dtype=wp.float64),
     ):
         # system_expired[b] holds the code of the system's last expiry (0
         # none): 2m at the predicted point of step m (from 1), 2m + 1 at its
@@ -360,6 +368,9 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 if keep:
                     n = settled_contacts(i, n, contact_number)
                     w0 = drag_velocity(f, n, drag)
+                    # this system's steps of the run so far: run_steps - todo, then done
+                    check_bubble(i, positions[i], f, w0, guard_mode, guard_speed, step_count,
+                                 run_steps - todo + done + 1, guard, guard_value)
                     nonaffine_start[i] = w0
                     v0 = w0 + box.streaming_velocity(positions[i][1], rate)
                     velocity_start[i] = v0
@@ -469,6 +480,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 if keep:
                     n = settled_contacts(i, n, contact_number)
                     w1 = drag_velocity(f, n, drag)
+                    check_bubble(i, positions_predicted[i], f, w1, guard_mode, guard_speed, step_count,
+                                 run_steps - todo + done + 1, guard, guard_value)
                     force[i] = f
                     nonaffine[i] = w1
                     velocity[i] = w1 + box.streaming_velocity(positions_predicted[i][1], rate)

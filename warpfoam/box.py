@@ -132,6 +132,7 @@ def _advance_kernel(dtype):
         offset_compute: wp.array(dtype=dtype),
         chunk_step: wp.array(dtype=wp.int32),
         offset_before: wp.array(dtype=dtype),
+        step_count: wp.array(dtype=wp.int32),
     ):
         # Strain accumulates in float64 on the device (graph-safe); the offset is
         # derived from it, never accumulated, so it cannot drift.
@@ -144,20 +145,21 @@ def _advance_kernel(dtype):
         offset_compute[b] = dtype(off)
         if b == 0:
             chunk_step[0] = chunk_step[0] + 1  # steps since the chunk began (see Simulation)
+            step_count[0] = step_count[0] + 1  # steps made (the guard's numbering, guard.py)
 
     return advance_box_kernel
 
 
-def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute, chunk_step, offset_before):
+def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute, chunk_step, offset_before, step_count):
     """Advance strain γ = γ̇ t by ``γ̇ dt`` per system and refresh the offsets.
 
     ``strain``, ``offset`` (float64, shape (B,)) and ``offset_compute`` (the
     same offset in the compute precision) are updated in place, the step
-    counter ``chunk_step`` advanced, and the offset of time t kept in
+    counters ``chunk_step`` and ``step_count`` advanced, and the offset of time t kept in
     ``offset_before`` (compute precision) for a walk at t after the move.
     """
     wp.launch(_advance_kernel(offset_compute.dtype), dim=strain.shape[0], inputs=[shear_rate, box_length,
-              wp.float64(dt)], outputs=[strain, offset, offset_compute, chunk_step, offset_before],
+              wp.float64(dt)], outputs=[strain, offset, offset_compute, chunk_step, offset_before, step_count],
               device=strain.device)
 
 

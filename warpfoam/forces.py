@@ -42,6 +42,7 @@ import warp as wp
 from .box import box_funcs
 from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
+from .guard import guard_funcs
 from .loads import load_func
 
 # no adjoints are needed: skipping them halves compile time
@@ -930,6 +931,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         name = (name or "pair_forces") + "_without_energy"
     motion = dynamics_funcs(dtype)
     list_expired, mark_expired, heun_corrector = motion.list_expired, motion.mark_expired, motion.heun_corrector
+    check_bubble = guard_funcs(dtype).check_bubble
 
     @engine_kernel(fast, launch_bounds=bounds, name=name)
     def pair_forces(
@@ -956,6 +958,10 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         contact_mask: wp.array(dtype=wp.uint32),
         moment_d: wp.array(dtype=vec3),
         moment_dd: wp.array(dtype=vec3),
+        guard_mode: int,
+        guard_speed: dtype,
+        step_count: wp.array(dtype=wp.int32),
+        step_offset: int,
         contact_number: wp.array(dtype=wp.int32),
         force: wp.array(dtype=vec3),
         nonaffine: wp.array(dtype=vec3),
@@ -967,6 +973,8 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         displacement: wp.array(dtype=vec3),
         rebuild: wp.array(dtype=wp.int32),
         expired_at: wp.array(dtype=wp.int32),
+        guard: wp.array(dtype=wp.int32),
+        guard_value: wp.array(dtype=wp.float64),
     ):
         i, lane = int(0), int(0)
         if wp.static(lanes > 1):
@@ -1014,7 +1022,10 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
             n = loops.settled_contacts(i, n, contact_number)
             # velocity (3) with mean-field drag, in the same pass: it needs only F_i and n_i
             w = loops.drag_velocity(f_i, n, drag)
-            v = w + box.streaming_velocity(positions[i][1], shear_rate[b])
+            q_i = positions[i]
+            check_bubble(i, vec3(q_i[0], q_i[1], q_i[2]), f_i, w, guard_mode, guard_speed, step_count, step_offset,
+                         guard, guard_value)
+            v = w + box.streaming_velocity(q_i[1], shear_rate[b])
             if wp.static(heun == 2):
                 # the corrector, from this bubble's v, w at t (read before they are overwritten)
                 p_new, d_new = heun_corrector(moved[i], velocity[i], nonaffine[i], w, shear_rate[b], dt,

@@ -7,26 +7,37 @@ watches three things on the device, every step, without a host read of its
 own (the host reads one small flag where it reads already, at the end of
 each ``Simulation.step`` / ``relax`` call):
 
-* ``non-finite``: a force F_i that is not finite (NaN or ±inf);
-* ``displacement``: a non-affine move |w_i| Δt past ``max_step`` (a
-  fraction of the Verlet skin, ``GuardConfig.max_step_fraction``) at any
-  evaluation of a step; past half the skin a contact can open and close
-  within one step unseen, and the step is far beyond what the contact
-  stiffness allows (relaxation steps, whose moves are capped, are checked
-  for non-finite forces only);
+* ``non-finite``: a position r_i or force F_i that is not finite (NaN or ±inf);
+* ``displacement``: a non-affine move |w_i| Δt past ``max_step`` (the
+  Verlet skin times ``GuardConfig.max_step_fraction``, 1 by default: 0.3 ⟨R⟩
+  at the default skin) at any evaluation of a step. A stable overdamped step
+  moves a bubble by a small part of its overlaps (at most 0.075 ⟨R⟩ measured
+  over φ = 0.6–0.95, γ̇τ_d = 1e-5–10 at Δt = min(0.02, 0.05/γ̇τ_d),
+  docs/engine.md); a step that moves one by a skin's width is far past the
+  stiffness of its contacts, and the steps after it run away. Relaxation
+  steps, whose moves are capped, are checked for non-finite forces only;
 * ``overlap``: a contact whose compression ξ_ij = 1 − |r_ij|/(R_i + R_j)
-  exceeds ``GuardConfig.max_overlap`` (checked at the end of each call, at
-  the state reached).
+  exceeds ``GuardConfig.max_overlap`` (by default the law's limit), checked at the end of each call at the
+  state reached, over the Verlet list as it stands (one walk, no rebuild: a
+  pair the list does not hold was farther apart than contact plus skin at the
+  last evaluation, and cannot have closed to ξ > 0.5 in the corrector's move
+  without the displacement check tripping).
 
 The first violation is recorded (step, system, bubble, cause, value) and the
 engine raises :class:`BlowUpError` with the state rolled back to the start of
 the stretch of steps in which it happened, which the guard saw as sound.
 """
 
-from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from types import SimpleNamespace
+
+import warp as wp
+
+from .box import box_funcs
+from .device import vec3_type
 
 #: cause codes written by the device (0: nothing tripped)
 CAUSES = {1: "non-finite", 2: "displacement", 3: "overlap"}
@@ -38,22 +49,26 @@ class GuardConfig:
 
     Attributes:
         enabled: watch the run (True) or not.
-        max_overlap: largest contact compression ξ allowed, in (0, 1). A
-            lattice start at φ = 2 with the wide distribution has ξ < 0.6;
-            law (9) diverges as ξ → 1.
+        max_overlap: largest contact compression ξ allowed, in (0, 1), or
+            None (the default) for the law's own (``law.guard_overlap``:
+            0.75 for law (9), which diverges as ξ → 1; none for Durian's
+            bounded law). A lattice start at φ = 2 with the wide
+            distribution has ξ < 0.6.
         max_step_fraction: largest non-affine move |w_i| Δt of one
             evaluation, as a fraction of the Verlet skin (of 0.3 ⟨R⟩ where the
-            skin is 0), in (0, 1].
+            skin is 0), in (0, 1]; ``Simulation.guard_max_step`` gives it in ⟨R⟩.
     """
 
     enabled: bool = True
-    max_overlap: float = 0.75
-    max_step_fraction: float = 0.5
+    max_overlap: float | None = None
+    max_step_fraction: float = 1.0
 
     def __post_init__(self):
         if not isinstance(self.enabled, bool):
             raise ValueError(f"guard.enabled must be True or False, got {self.enabled!r}")
-        if isinstance(self.max_overlap, bool) or not (0.0 < float(self.max_overlap) < 1.0):
+        if self.max_overlap is not None and (isinstance(self.max_overlap, bool)
+                                             or not isinstance(self.max_overlap, (int, float))
+                                             or not 0.0 < self.max_overlap < 1.0):
             raise ValueError(f"guard.max_overlap must be in (0, 1), got {self.max_overlap!r}")
         fraction = self.max_step_fraction
         if isinstance(fraction, bool) or not (0.0 < float(fraction) <= 1.0 and math.isfinite(fraction)):
@@ -69,7 +84,7 @@ class BlowUpError(RuntimeError):
         system: the system of the batch (0-based).
         bubble: the bubble of that system (0-based, in the given order).
         cause: "non-finite", "displacement" or "overlap".
-        value: the offending value (|F_i|, |w_i| Δt or ξ).
+        value: the offending value (|F_i| for "non-finite", |w_i| Δt or ξ).
         limit: the limit it passed (nan for "non-finite").
         resumed_from: ``steps_done`` of the state the engine was rolled
             back to (the last state the guard saw as sound).
@@ -80,7 +95,7 @@ class BlowUpError(RuntimeError):
         self.step, self.system, self.bubble, self.cause = int(step), int(system), int(bubble), cause
         self.value, self.limit, self.resumed_from = float(value), float(limit), int(resumed_from)
         what = {
-            "non-finite": f"force |F| = {self.value:.3g} is not finite",
+            "non-finite": f"its position or force is not finite (|F| = {self.value:.3g})",
             "displacement": f"one evaluation moved it by |w| dt = {self.value:.3g} <R> > {self.limit:.3g} <R>",
             "overlap": f"contact compression xi = {self.value:.3g} > {self.limit:.3g}",
         }[cause]
@@ -89,3 +104,83 @@ class BlowUpError(RuntimeError):
         if hint:
             message += f" ({hint})"
         super().__init__(message)
+
+
+# --- the device side --------------------------------------------------------
+
+#: guard modes passed to the walks: off, non-finite forces only (relaxation,
+#: whose moves are capped), non-finite forces and the non-affine move
+GUARD_OFF, GUARD_FINITE, GUARD_ALL = 0, 1, 2
+
+
+@wp.func
+def trip(i: int, cause: int, value: wp.float64, step: int, guard: wp.array(dtype=wp.int32),
+         guard_value: wp.array(dtype=wp.float64)):
+    """Record a violation; the first one recorded wins (later ones only count)."""
+    if wp.atomic_add(guard, 0, 1) == 0:
+        guard[1] = step
+        guard[2] = i
+        guard[3] = cause
+        guard_value[0] = value
+
+
+@functools.cache
+def guard_funcs(dtype):
+    """``check_bubble``: the per-step test of one bubble after its force walk."""
+    vec3 = vec3_type(dtype)
+
+    @wp.func
+    def check_bubble(i: int, p: vec3, f: vec3, w: vec3, mode: int, max_speed: dtype,
+                     step_count: wp.array(dtype=wp.int32),
+                     step_offset: int, guard: wp.array(dtype=wp.int32), guard_value: wp.array(dtype=wp.float64)):
+        """Bubble i at ``p`` with force ``f`` and non-affine velocity ``w`` at
+        an evaluation of step ``step_count[0] + step_offset`` (1-based, the
+        numbering of ``Simulation.steps_done`` after it): non-finite r_i or
+        F_i (mode ≥ 1; a NaN position touches nothing, so its force is 0), or
+        |w| above ``max_speed`` = max_step / Δt (mode 2). A few compares
+        unless it trips."""
+        if mode != GUARD_OFF:
+            if not (wp.isfinite(f) and wp.isfinite(p)):
+                trip(i, 1, wp.float64(wp.length(f)), step_count[0] + step_offset, guard, guard_value)
+            elif mode == GUARD_ALL and wp.dot(w, w) > max_speed * max_speed:
+                trip(i, 2, wp.float64(wp.length(w)), step_count[0] + step_offset, guard, guard_value)
+
+    return SimpleNamespace(check_bubble=check_bubble)
+
+
+@functools.cache
+def overlap_kernel(dtype):
+    """``overlap_guard``: trips where a listed pair's compression ξ passes
+    ``max_overlap`` (one thread a bubble over its Verlet list, as built)."""
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+    one = dtype(1.0)
+
+    @wp.kernel
+    def overlap_guard(
+        neighbours: wp.array2d(dtype=wp.int32),
+        neighbour_count: wp.array(dtype=wp.int32),
+        positions: wp.array(dtype=vec3),
+        radii: wp.array(dtype=dtype),
+        box_length: wp.array(dtype=dtype),
+        offset: wp.array(dtype=dtype),
+        n_per_system: int,
+        max_overlap: dtype,
+        step: int,
+        guard: wp.array(dtype=wp.int32),
+        guard_value: wp.array(dtype=wp.float64),
+    ):
+        i = wp.tid()
+        b = i // n_per_system
+        p = positions[i]
+        radius_i = radii[i]
+        L, off = box_length[b], offset[b]
+        for m in range(neighbour_count[i]):
+            j = neighbours[i, m]
+            d = box.le_min_image(p - positions[j], L, off)
+            s = radius_i + radii[j]
+            deepest = s * (one - max_overlap)  # |r_ij| below this: ξ past the limit
+            if wp.dot(d, d) < deepest * deepest:
+                trip(i, 3, wp.float64((s - wp.length(d)) / s), step, guard, guard_value)
+
+    return overlap_guard

@@ -75,6 +75,8 @@ class ApproximateLaw:
 
     name = "approximate"
     needs_contact_numbers = True
+    #: the blow-up guard's default limit on ξ (guard.py): (1 − ξ)^−4 diverges as ξ → 1
+    guard_overlap = 0.75
 
     def __post_init__(self):
         if not (isinstance(self.n_min, int) and isinstance(self.n_max, int)):
@@ -159,6 +161,10 @@ class HarmonicLaw:
 
     name = "harmonic"
     needs_contact_numbers = False
+    #: no limit on ξ by default (guard.py): a bounded force, |F| ≤ F0, lets
+    #: bubbles pass through each other at high rates (γ̇τ_d = 10 reaches
+    #: ξ > 0.75 within a strain of 5 at φ = 0.6–0.95) without running away
+    guard_overlap = None
 
     def np_pair(self, radius_i, radius_j, n_i, n_j, xi):
         xi = np.asarray(xi, dtype=np.float64)

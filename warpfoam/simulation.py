@@ -25,6 +25,7 @@ from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
 from .blocks import BLOCK_LANES, BLOCK_THREADS_MAX, block_step_kernel, block_threads, pack_kernel
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
+from .guard import CAUSES, GUARD_ALL, GUARD_FINITE, GUARD_OFF, BlowUpError, GuardConfig, overlap_kernel
 from .laws import ApproximateLaw, contact_law
 from .neighbours import LIST_BUILDS, LIST_LAYOUTS, LIST_REBUILDS, NeighbourList
 from .ordering import BubbleOrder, to_storage, to_user
@@ -229,6 +230,11 @@ class EngineConfig:
             blocks 1.32x and N = 702464 1.24x faster (the 32-lane per-step
             kernels of small systems gained nothing), and float32 forces stay
             as far from float64 as they are without it (docs/PERFORMANCE.md).
+        guard: the blow-up guard (guard.py): a :class:`GuardConfig`, or
+            True / False for the default limits / none. Where it trips,
+            ``step`` and ``relax`` raise :class:`BlowUpError` with the state
+            rolled back to the start of the stretch of steps in which it
+            tripped.
     """
 
     law: object = dataclasses.field(default_factory=ApproximateLaw)
@@ -252,9 +258,14 @@ class EngineConfig:
     packed_gathers: bool | str = "auto"
     dissipative_stress: str = "forces"
     fast_math: bool | str = "auto"
+    guard: GuardConfig | bool = dataclasses.field(default_factory=GuardConfig)
 
     def __post_init__(self):
         object.__setattr__(self, "law", contact_law(self.law))
+        if isinstance(self.guard, bool):
+            object.__setattr__(self, "guard", GuardConfig(enabled=self.guard))
+        if not isinstance(self.guard, GuardConfig):
+            raise ValueError(f"guard must be a GuardConfig, True or False, got {self.guard!r}")
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
         for name in ("dt", "drag"):
@@ -440,6 +451,11 @@ class Simulation:
             # the float32 gathers load a point in one 128-bit load (loads._LOAD_VEC4F)
             assert all(a.ptr % 16 == 0 and a.is_contiguous for a in (self._points, self._points_predicted))
         self._chunk_step = wp.zeros(1, dtype=wp.int32, device=d)
+        # the blow-up guard (guard.py): [violations, step, bubble, cause] and the
+        # value; the steps made, counted on the device for its step numbers
+        self._guard = wp.zeros(4, dtype=wp.int32, device=d)
+        self._guard_value = wp.zeros(1, dtype=wp.float64, device=d)
+        self._step_count = wp.zeros(1, dtype=wp.int32, device=d)
         self.device_rebuilds = self._device_decides()
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
@@ -456,6 +472,12 @@ class Simulation:
         rebuilds = self.config.block_rebuilds
         self.block_rebuilds = (self.neighbour_list.method == "all-pairs") if rebuilds == "auto" else rebuilds
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
+        self._guard_backup = [wp.empty_like(a) for a in self._state_arrays()] if self.config.guard.enabled else None
+        # a non-affine move of one evaluation past this trips the guard (⟨R⟩)
+        self.guard_max_step = self.config.guard.max_step_fraction * (self.skin if self.skin > 0 else SKIN_AUTO)
+        # and a contact compression past this (None: not checked)
+        overlap = self.config.guard.max_overlap
+        self.guard_max_overlap = getattr(self.law, "guard_overlap", None) if overlap is None else overlap
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
                                         device=d)
         interval = self.config.sort_interval
@@ -566,7 +588,7 @@ class Simulation:
 
     def _evaluate(self, wanted: ObservableSet | None, defer_dissipative: bool = False,
                   dissipative_start: bool = False, heun: int = 0, time_step: float = 0.0,
-                  on_build=None) -> bool:
+                  on_build=None, guard=(GUARD_OFF, 0.0, 0)) -> bool:
         """Contacts, forces and velocities at the current positions and offset;
         observables too when ``wanted`` is given. True if the list was rebuilt.
 
@@ -584,7 +606,12 @@ class Simulation:
 
         ``on_build(guard)`` (where the device decides the rebuilds): launches
         what must follow a build made at these positions, guarded by
-        ``guard`` (``NeighbourList.launch_decided_build``'s ``then``)."""
+        ``guard`` (``NeighbourList.launch_decided_build``'s ``then``).
+
+        ``guard`` = (mode, max |w|, step offset): what the force walk checks
+        (guard.py; off outside steps) and the number of the step it belongs
+        to, the device's step count plus the offset (1 before the box moves
+        to t + Δt, 0 after)."""
         nl, dt = self.neighbour_list, self.dtype
         packed = self.packed_steps
         at = self._positions_predicted if heun == 2 else self.positions
@@ -661,11 +688,13 @@ class Simulation:
             moved_points = self._points_predicted if packed else moved
             motion = [dt(time_step), self.offset, self.strain, nl.strain_at_build, dt(nl.reach), dt(nl.trigger),
                       self._chunk_step, self._contact_mask, self._moment_d, self._moment_dd]
+            mode, max_speed, step_offset = guard if self.config.guard.enabled else (GUARD_OFF, 0.0, 0)
+            checks = [int(mode), dt(max_speed), self._step_count, int(step_offset)]
             self._launch_partners(kernel, common + [self.shear_rate, dt(self.config.drag), int(want_stress),
-                                                    int(want_energy), self.slots] + motion,
+                                                    int(want_energy), self.slots] + motion + checks,
                                   [self.contact_number, self.force, self.nonaffine, self.velocity, self._pair_sums,
                                    self._diss_sums, moved, moved_points, nl.displacement, nl.rebuild,
-                                   self._expired_at],
+                                   self._expired_at, self._guard, self._guard_value],
                                   self.sum_block)
         if wanted is None:
             return rebuilt
@@ -708,7 +737,7 @@ class Simulation:
 
     def _advance_box(self, time_step):
         _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset,
-                         self._chunk_step, self._offset_start)
+                         self._chunk_step, self._offset_start, self._step_count)
 
     def _fold_heun(self, integrator: str, max_displacement: float, wanted: ObservableSet | None) -> bool:
         """Whether a Heun step is made by its two force walks alone
@@ -722,9 +751,12 @@ class Simulation:
     def _step_launches(self, integrator: str, time_step: float, max_displacement: float = 0.0,
                        wanted: ObservableSet | None = None):
         """The launches of one step: evaluate at t, move the box to t+Δt, integrate."""
+        # relaxation caps its moves: only non-finite forces trip the guard there
+        mode = GUARD_FINITE if max_displacement > 0.0 else GUARD_ALL
+        max_speed = self.guard_max_step / time_step
         if self._fold_heun(integrator, max_displacement, wanted):
-            self._evaluate(wanted, heun=1, time_step=time_step)
-            self._evaluate(None, heun=2, time_step=time_step)
+            self._evaluate(wanted, heun=1, time_step=time_step, guard=(mode, max_speed, 0))
+            self._evaluate(None, heun=2, time_step=time_step, guard=(mode, max_speed, 0))
             return
         dt = self.dtype(time_step)
         nl = self.neighbour_list
@@ -736,7 +768,7 @@ class Simulation:
         # contacts at the predicted point (one walk of the list fewer)
         defer = (integrator != "euler" and wanted is not None and wanted.stress
                  and self.config.dissipative_stress == "fused" and self.law.needs_contact_numbers and nl.skin > 0.0)
-        self._evaluate(wanted, defer_dissipative=defer)
+        self._evaluate(wanted, defer_dissipative=defer, guard=(mode, max_speed, 1))
         with self._phase("integrate"):
             self._advance_box(time_step)
             if integrator == "euler":
@@ -753,7 +785,7 @@ class Simulation:
             # the device decides, with the build it makes there)
             restart = functools.partial(self._restart_tracking, nonaffine_start=self.nonaffine_start,
                                         velocity_start=self.velocity_start, time_step=time_step)
-            if self._evaluate(None, dissipative_start=defer, on_build=restart):
+            if self._evaluate(None, dissipative_start=defer, on_build=restart, guard=(mode, max_speed, 0)):
                 restart(nl._always)
             with self._phase("integrate"):
                 self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,
@@ -797,10 +829,51 @@ class Simulation:
                 if self.steps_done % self.sort_interval == 0:
                     self.sort_bubbles()
                 k = min(n, self.sort_interval - self.steps_done % self.sort_interval)
-            self._run_steps(k, key)
+            self._guarded_run(k, key)
             n -= k
             self.steps_done += k
             self.time += k * time_step
+
+    def _guarded_run(self, n, key):
+        """``_run_steps`` watched by the guard: the state is backed up before
+        (device copies), the contacts' compression tested after (one walk of
+        the list as it stands), and the guard's record read once (one host
+        read). Where it tripped, the state goes back to the backup and
+        :class:`BlowUpError` is raised."""
+        if not self.config.guard.enabled:
+            self._run_steps(n, key)
+            return
+        self._step_count.fill_(self.steps_done)
+        for dst, src in zip(self._guard_backup, self._state_arrays()):
+            wp.copy(dst, src)
+        self._run_steps(n, key)
+        nl = self.neighbour_list
+        with self._phase("observables"):
+            if self.guard_max_overlap is not None:
+                wp.launch(overlap_kernel(self.dtype), dim=self.n_total,
+                          inputs=[nl.neighbours, nl.neighbour_count, self.positions, self.radii, self.box_length,
+                                  self.offset, self.n_per_system, self.dtype(self.guard_max_overlap),
+                                  self.steps_done + n], outputs=[self._guard, self._guard_value], device=self.device)
+            record = self._guard.numpy().copy()  # a view of the array on the CPU
+        if record[0] == 0:
+            return
+        value = float(self._guard_value.numpy()[0])
+        for dst, src in zip(self._state_arrays(), self._guard_backup):
+            wp.copy(dst, src)
+        self._guard.zero_()
+        _, step, index, cause = (int(v) for v in record)
+        user = int(self.bubble_order.host()[index]) if not self.bubble_order.identity else index
+        cause = CAUSES[cause]
+        limit = {"non-finite": math.nan, "displacement": self.guard_max_step,
+                 "overlap": self.guard_max_overlap}[cause]
+        if cause == "displacement":
+            value *= key[1]  # |w| → |w| Δt
+        hint = {"non-finite": "the time step is too long for the contact law, or the state was already broken",
+                "displacement": "shorten the time step (dt) or lower the shear rate",
+                "overlap": "bubbles have passed through each other: shorten the time step or lower the gas "
+                           "fraction"}[cause]
+        raise BlowUpError(step=step, system=user // self.n_per_system, bubble=user % self.n_per_system,
+                          cause=cause, value=value, limit=limit, resumed_from=self.steps_done, hint=hint)
 
     def sort_bubbles(self):
         """Re-sort each system's bubbles by cell now (storage order only;
@@ -876,7 +949,7 @@ class Simulation:
         while True:
             fresh = self._refresh_list(expired)
             chunk = int(min(left, MAX_BLOCK_STEPS))
-            self._block_steps(chunk, key, fresh)
+            self._block_steps(chunk, key, fresh, n)
             left = int(self._steps_left.numpy().max())
             if left == 0:
                 return
@@ -884,10 +957,11 @@ class Simulation:
             # the chunk's end, the device's flag says whether the list expired
             expired = None if chunk == MAX_BLOCK_STEPS else True
 
-    def _block_steps(self, k, key, fresh):
+    def _block_steps(self, k, key, fresh, run_steps):
         """Up to k Heun steps of every system in one launch (blocks.py), each
         system up to its own expiry; no rebuild. ``fresh``: the list was just
-        built (every system can then make a step)."""
+        built (every system can then make a step). ``run_steps``: the steps
+        of the whole ``_block_run`` (the guard numbers steps from its start)."""
         _, time_step, _, wanted = key
         nl, dt = self.neighbour_list, self.dtype
         if self._positions_predicted is None:
@@ -913,7 +987,9 @@ class Simulation:
                      self._positions_predicted, self.contact_number, self.force, self.velocity_start,
                      self.nonaffine_start, self.nonaffine, self.velocity, self._pair_sums, self._diss_sums,
                      nl.rebuild, self._system_expired, self._steps_left,
-                     self.every_partner_steps, points, points_predicted, dt(nl.skin), nl.overflow, nl.build_count],
+                     self.every_partner_steps, points, points_predicted, dt(nl.skin), nl.overflow, nl.build_count,
+                     int(GUARD_ALL if self.config.guard.enabled else GUARD_OFF), dt(self.guard_max_step / time_step),
+                     self._step_count, int(run_steps), self._guard, self._guard_value],
             device=self.device)
         self.launch_counts["heun_system_blocks"] += 1
 
@@ -1005,8 +1081,9 @@ class Simulation:
     def _state_arrays(self):
         nl = self.neighbour_list
         # the build count too: builds of an undone chunk are not counted
+        # and the guard's: a violation in steps that are undone is undone too
         return [self.positions, self.strain, self.offset64, self.offset, nl.displacement, nl.strain_at_build,
-                nl.build_count]
+                nl.build_count, self._step_count, self._guard, self._guard_value]
 
     def step(self, n: int = 1, *, reduce: ObservableSet | None = None):
         """Advance every system by ``n`` steps of Δt with the configured integrator.

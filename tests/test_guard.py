@@ -1,0 +1,148 @@
+"""The blow-up guard: each way a run leaves the model's range stops it, with its cause.
+
+Cases of the issue that filed it: Δt = 0.1 at φ = 0.9 (law 9), φ = 1.5,
+γ̇τ_d = 10 at Δt = 0.02 ran to the end with max|F| up to 4e15 and exit 0.
+"""
+
+import numpy as np
+import pytest
+
+import warpfoam as wf
+
+
+def _batch(phi, dt, law="approximate", device="cpu", seeds=(0, 1), precision="float32", **config):
+    cfg = wf.EngineConfig(law=law, dt=dt, precision=precision, device=device, **config)
+    return wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=256, gas_fraction=phi, seed=s) for s in seeds], cfg)
+
+
+@pytest.mark.parametrize("phi, dt, rate", [(0.9, 0.1, 0.1), (1.5, 0.02, 0.1), (0.9, 0.02, 10.0)],
+                         ids=["dt0.1", "phi1.5", "rate10"])
+def test_each_blow_up_stops_with_its_cause(device, phi, dt, rate):
+    sim = _batch(phi, dt, device=device)
+    wf.equilibrate(sim, tolerance=1e-3, max_steps=2000, time_step=0.1)
+    start = sim.steps_done
+    with pytest.raises(wf.BlowUpError) as caught:
+        wf.shear(sim, rate, strain=2.0, record_every=10)
+    err = caught.value
+    assert err.cause in ("displacement", "non-finite", "overlap")
+    assert start < err.step <= start + int(np.ceil(2.0 / (rate * dt)))
+    assert 0 <= err.system < 2 and 0 <= err.bubble < 256
+    assert err.value > err.limit or err.cause == "non-finite"
+    assert f"step {err.step}, system {err.system}, bubble {err.bubble}" in str(err)
+    # the state is the last one the guard saw as sound, and it is sound
+    assert sim.steps_done == err.resumed_from < err.step
+    assert np.all(np.isfinite(sim.observe()["energy_per_bubble"]))
+
+
+def test_without_the_guard_the_same_run_blows_up_silently():
+    sim = _batch(0.9, 0.1, guard=False)
+    wf.equilibrate(sim, tolerance=1e-3, max_steps=2000, time_step=0.1)
+    series = wf.shear(sim, 0.1, strain=2.0, record_every=10)
+    assert not np.all(np.isfinite(series["max_force"])) or series["max_force"].max() > 1e3
+
+
+def test_the_reported_step_is_the_first_bad_one():
+    """One long call reports the step that calls of one step each find first."""
+    make = lambda: _batch(0.9, 0.1, seeds=(3,), precision="float64")  # noqa: E731
+    sim = make()
+    sim.set_shear_rate(0.1)
+    with pytest.raises(wf.BlowUpError) as caught:
+        sim.step(400)
+    first = caught.value
+    assert sim.steps_done == 0
+    sim = make()
+    sim.set_shear_rate(0.1)
+    for k in range(1, 401):
+        try:
+            sim.step(1)
+        except wf.BlowUpError as err:
+            assert (err.step, err.system, err.bubble, err.cause) == (k, first.system, first.bubble, first.cause)
+            assert err.value == pytest.approx(first.value, rel=1e-12)
+            assert sim.steps_done == k - 1
+            break
+    else:
+        pytest.fail("one step at a time never tripped")
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["fast", "plain"])
+def test_non_finite_force_names_system_and_bubble(device, fast):
+    """A NaN put into system 1, bubble 5 (in the given order, also after the
+    bubbles were re-sorted in storage) is reported there; the state rolls back."""
+    extra = {} if fast else dict(skin=0.0, graph=False, system_blocks=False)
+    sim = _batch(0.9, 0.02, device=device, precision="float64", sort_interval=7 if fast else 0, **extra)
+    sim.relax(300, time_step=0.1, max_displacement=0.02)  # the lattice start's overlaps would trip it
+    sim.set_shear_rate(0.1)
+    sim.step(10)
+    before = sim.state()
+    positions = sim.positions_host()
+    positions[1, 5, 0] = np.nan
+    order = sim.bubble_order.host()
+    storage = np.empty_like(order)
+    storage[order] = np.arange(order.size)  # storage index of each given-order bubble
+    flat = sim.positions.numpy()
+    flat[storage[256 + 5], 0] = np.nan
+    sim.positions.assign(flat)
+    with pytest.raises(wf.BlowUpError, match=r"step 311, system 1, bubble 5: non-finite") as caught:
+        sim.step(10)
+    assert caught.value.cause == "non-finite" and caught.value.resumed_from == 310
+    after = sim.state()
+    assert np.isnan(after["positions"][1, 5, 0])  # rolled back to the (broken) state the call began with
+    np.testing.assert_array_equal(np.delete(after["positions"].reshape(-1, 3), 256 + 5, axis=0),
+                                  np.delete(before["positions"].reshape(-1, 3), 256 + 5, axis=0))
+
+
+def test_deep_overlap_trips_overlap(device):
+    """Two bubbles at ξ = 0.8 under Durian's bounded law: nothing runs away,
+    yet the contact is past the model's range."""
+    rng = np.random.default_rng(5)
+    box_length = 12.0
+    positions = rng.uniform(0.0, box_length, size=(40, 3))
+    positions[1] = positions[0] + np.array([0.4, 0.0, 0.0])  # |r| = 0.4 = (1 − 0.8)(R0 + R1)
+    radii = np.ones(40)
+    strict = wf.GuardConfig(max_overlap=0.75)  # Durian's law has no limit of its own
+    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(law="harmonic", dt=0.001, device=device,
+                                                                      precision="float64", guard=strict))
+    with pytest.raises(wf.BlowUpError, match="overlap") as caught:
+        sim.step(3)
+    err = caught.value
+    assert err.bubble in (0, 1) and err.step == 3 and err.limit == 0.75
+    assert err.value == pytest.approx(1.0 - np.linalg.norm(positions[1] - positions[0]) / 2.0, abs=0.01)
+    assert sim.steps_done == 0
+    np.testing.assert_array_equal(sim.positions_host()[0], np.asarray(positions))
+    # a looser limit, or the law's default (none for this law), lets it relax
+    for guard in (wf.GuardConfig(max_overlap=0.9), wf.GuardConfig()):
+        loose = wf.Simulation(positions, radii, box_length, wf.EngineConfig(
+            law="harmonic", dt=0.001, device=device, precision="float64", guard=guard))
+        loose.step(3)
+        assert loose.steps_done == 3
+
+
+def test_law_9_overlap_limit_is_the_default():
+    assert _batch(0.9, 0.02).guard_max_overlap == 0.75
+    assert _batch(0.9, 0.02, law="harmonic").guard_max_overlap is None
+
+
+@pytest.mark.parametrize("law", ["approximate", "harmonic"])
+def test_never_trips_in_the_papers_range(law):
+    """φ 0.6–0.95, γ̇τ_d 1e-5–10 at Δt = min(0.02, 0.05/γ̇τ_d), both
+    distributions: no trip even at half the default displacement limit (and,
+    for law (9), its overlap limit)."""
+    guard = wf.GuardConfig(max_step_fraction=0.5)
+    for phi in (0.6, 0.95):
+        for rate in (1e-5, 1.0, 10.0):
+            dt = min(0.02, 0.05 / rate)
+            cfg = wf.EngineConfig(law=law, dt=dt, device="cpu", guard=guard)
+            sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=256, gas_fraction=phi, seed=1, distribution=d)
+                                            for d in ("wide", "narrow")], cfg)
+            wf.equilibrate(sim, tolerance=1e-3, max_steps=2000, time_step=0.1)
+            wf.shear(sim, rate, steps=int(min(5.0 / (rate * dt), 800)), record_every=200)
+
+
+def test_guard_config_errors():
+    with pytest.raises(ValueError, match=r"guard.max_overlap must be in \(0, 1\), got 1.5"):
+        wf.GuardConfig(max_overlap=1.5)
+    with pytest.raises(ValueError, match=r"guard.max_step_fraction must be in \(0, 1\], got 0"):
+        wf.GuardConfig(max_step_fraction=0)
+    with pytest.raises(ValueError, match="guard must be a GuardConfig, True or False, got 'on'"):
+        wf.EngineConfig(guard="on")
+    assert wf.EngineConfig(guard=False).guard.enabled is False
