@@ -95,14 +95,20 @@ def dynamics_kernels(dtype):
         trigger: dtype,
         n_per_system: int,
         chunk_step: wp.array(dtype=wp.int32),
+        force: wp.array(dtype=vec3),
         positions: wp.array(dtype=vec3),
         displacement: wp.array(dtype=vec3),
         rebuild: wp.array(dtype=wp.int32),
         expired_at: wp.array(dtype=wp.int32),
+        window_max_force: wp.array(dtype=wp.float64),
     ):
         i = wp.tid()
         b = i // n_per_system
         p = positions[i]
+        if max_displacement > zero:
+            # relaxation: the largest |F_i| of every step since the host last
+            # read it (equilibration judges the whole window, not a sample)
+            wp.atomic_max(window_max_force, b, wp.float64(wp.length(force[i])))
         step = velocity[i] * dt
         # a cap (> 0) only for relaxation, where the path does not matter
         if max_displacement > zero:

@@ -456,6 +456,8 @@ class Simulation:
         self._guard = wp.zeros(4, dtype=wp.int32, device=d)
         self._guard_value = wp.zeros(1, dtype=wp.float64, device=d)
         self._step_count = wp.zeros(1, dtype=wp.int32, device=d)
+        # the largest |F_i| of each system over the relaxation steps since the last read (relax_window)
+        self._window_max_force = wp.zeros(self.n_systems, dtype=wp.float64, device=d)
         self.device_rebuilds = self._device_decides()
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
@@ -773,8 +775,8 @@ class Simulation:
             self._advance_box(time_step)
             if integrator == "euler":
                 self._launch(euler_update, [self.velocity, dt, self.dtype(max_displacement), self.box_length,
-                                            self.offset, self.shear_rate] + tracking + limits,
-                             [self.positions, nl.displacement] + flags)
+                                            self.offset, self.shear_rate] + tracking + limits + [self.force],
+                             [self.positions, nl.displacement] + flags + [self._window_max_force])
             else:
                 self._launch(heun_predict, [self.velocity, self.nonaffine, dt, self.box_length, self.offset]
                              + tracking + [nl.displacement] + limits,
@@ -832,7 +834,8 @@ class Simulation:
             self._guarded_run(k, key)
             n -= k
             self.steps_done += k
-            self.time += k * time_step
+            if max_displacement == 0.0:  # relaxation is not physical time (it has no time step of the model)
+                self.time += k * time_step
 
     def _guarded_run(self, n, key):
         """``_run_steps`` watched by the guard: the state is backed up before
@@ -1096,13 +1099,23 @@ class Simulation:
 
     def relax(self, n: int, *, time_step: float, max_displacement: float):
         """``n`` forward-Euler steps with each bubble's displacement per step
-        capped at ``max_displacement`` (mean radii): for equilibration only."""
+        capped at ``max_displacement`` (mean radii): for equilibration only.
+        They count in ``steps_done`` but not in ``time``; the largest |F_i|
+        of their steps is kept for :meth:`relax_window`."""
         _check_steps(n)
         if not (time_step > 0 and math.isfinite(time_step)):
             raise ValueError(f"time_step must be a finite number > 0, got {time_step!r}")
         if not (max_displacement > 0 and math.isfinite(max_displacement)):
             raise ValueError(f"max_displacement must be a finite number > 0, got {max_displacement!r}")
         self._steps(int(n), "euler", float(time_step), float(max_displacement))
+
+    def relax_window(self) -> np.ndarray:
+        """The largest max_i |F_i| of each system, (B,), over the forces of
+        every relaxation step since the last call (reduced on the device as
+        the steps go; one host read), and a fresh window begun."""
+        window = self._window_max_force.numpy().copy()
+        self._window_max_force.zero_()
+        return window
 
     # --- reading --------------------------------------------------------
 
