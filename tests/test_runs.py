@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from warpfoam.h5md import element_lengths
+from warpfoam.h5md import element_lengths, shear_stress_entry
 from warpfoam.runner import Runner
 from warpfoam.scene import scene_from_toml
 
@@ -75,7 +75,7 @@ def finished_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("run")
     scene = small_scene(tmp, plot="true")
     proc = warpfoam("run", scene, "--out", tmp / "out", "--profile")
-    return tmp, tmp / "out" / "small.h5", proc
+    return tmp, tmp / "out" / "small.h5md", proc
 
 
 def test_h5md_layout_group_by_group(finished_run):
@@ -112,7 +112,10 @@ def test_h5md_layout_group_by_group(finished_run):
         n_records = obs["stress"]["step"].shape[0]
         for name in ("shear_stress", "n1", "n2", "pressure", "energy_per_bubble", "mean_contacts", "strain"):
             assert obs[name]["value"].shape == (n_records,)
-        np.testing.assert_allclose(obs["shear_stress"]["value"][()], obs["stress"]["value"][:, 0, 1])
+        # the file says which entry of the tensor shear_stress holds (the traction tau[y,x])
+        a, b = shear_stress_entry(f)
+        assert (a, b) == (1, 0) and obs["shear_stress"].attrs["entry"] == "stress[1, 0]"
+        np.testing.assert_allclose(obs["shear_stress"]["value"][()], obs["stress"]["value"][:, a, b])
         np.testing.assert_allclose(obs["stress"]["value"][()],
                                    obs["stress_contact"]["value"][()] + obs["stress_dissipative"]["value"][()])
         assert np.all(np.diff(obs["stress"]["step"][()]) > 0)
@@ -251,8 +254,8 @@ def test_sigkill_and_resume_equals_uninterrupted_run(tmp_path):
     with h5py.File(checkpoint, "r") as f:
         covered = __import__("json").loads(f.attrs["lengths"])
         killed_at = int(f["state/steps_done"][()])
-    partial = read_everything(killed_dir / "small.h5")
-    reference = read_everything(reference_dir / "small.h5")
+    partial = read_everything(killed_dir / "small.h5md")
+    reference = read_everything(reference_dir / "small.h5md")
     assert covered["observables/stress"] > 0
     for name, n in covered.items():
         for ds in ("step", "time", "value"):
@@ -260,7 +263,7 @@ def test_sigkill_and_resume_equals_uninterrupted_run(tmp_path):
     assert killed_at < final_state(reference_dir / "small.checkpoint.h5")["steps_done"]
 
     warpfoam("run", scene, "--out", killed_dir, "--resume", "--quiet")
-    resumed = read_everything(killed_dir / "small.h5")
+    resumed = read_everything(killed_dir / "small.h5md")
     assert resumed.keys() == reference.keys()
     for key in reference:
         np.testing.assert_array_equal(resumed[key], reference[key], err_msg=key)
@@ -293,15 +296,15 @@ def test_resume_goes_on_with_the_skin_the_run_started_with(tmp_path):
     out = tmp_path / "o"
     (out).mkdir()
     warpfoam("run", fixed, "--out", out, "--quiet")
-    (out / "auto_fixed.h5").rename(out / "auto.h5")
+    (out / "auto_fixed.h5md").rename(out / "auto.h5md")
     (out / "auto_fixed.checkpoint.h5").rename(out / "auto.checkpoint.h5")
     again = warpfoam("run", auto, "--out", out, "--resume", check=False)
     assert again.returncode == 2 and "already finished" in again.stderr, again.stderr
-    (out / "auto.h5").rename(out / "auto_other.h5")
+    (out / "auto.h5md").rename(out / "auto_other.h5md")
     (out / "auto.checkpoint.h5").rename(out / "auto_other.checkpoint.h5")
     changed = warpfoam("run", other, "--out", out, "--resume", check=False)
     assert changed.returncode == 2 and "different scene" in changed.stderr, changed.stderr
-    with h5py.File(out / "auto_other.h5", "r") as f:
+    with h5py.File(out / "auto_other.h5md", "r") as f:
         assert f["parameters/dynamics"].attrs["skin"] == 0.3
         assert f["parameters/engine"].attrs["skin"] == 0.3  # what the engine used
 
@@ -332,8 +335,8 @@ def test_bad_scenes_exit_2_with_one_line(tmp_path, case):
         scene, expect = tmp_path / "absent.toml", ["absent.toml", "no such file"]
     else:
         scene = good
-        (out / "small.h5").write_text("precious data")
-        expect = ["small.h5", "exists", "--overwrite"]
+        (out / "small.h5md").write_text("precious data")
+        expect = ["small.h5md", "exists", "--overwrite"]
     before = snapshot(out)
     proc = warpfoam("run", scene, "--out", out, check=False)
     assert proc.returncode == 2
@@ -350,9 +353,9 @@ def test_overwrite_replaces(tmp_path):
     scene = small_scene(tmp_path, max_steps=50, strain=0.05, trajectory_every=0, checkpoint_every=0)
     out = tmp_path / "o"
     out.mkdir()
-    (out / "small.h5").write_text("old")
+    (out / "small.h5md").write_text("old")
     warpfoam("run", scene, "--out", out, "--overwrite", "--quiet")
-    assert h5py.is_hdf5(out / "small.h5")
+    assert h5py.is_hdf5(out / "small.h5md")
 
 
 def test_python_dash_m_lists_the_commands():

@@ -22,6 +22,11 @@ def _h5_file(path):
     return path
 
 
+def _one_line(text) -> str:
+    lines = str(text).strip().splitlines()
+    return lines[0] if lines else ""
+
+
 def cmd_run(args) -> int:
     from .runner import RunError, Runner
     from .scene import SceneError, load_scene
@@ -29,7 +34,7 @@ def cmd_run(args) -> int:
     try:
         scene = load_scene(args.scene)
         runner = Runner(scene, args.out, device=args.device, overwrite=args.overwrite, resume=args.resume,
-                        quiet=args.quiet, profile=args.profile)
+                        quiet=args.quiet, profile=args.profile, argv=["warpfoam", *args.argv])
     except (SceneError, RunError) as err:
         return _fail(str(err))
     if args.device is not None:
@@ -42,9 +47,21 @@ def cmd_run(args) -> int:
     try:
         result = runner.run()
     except RunError as err:
-        return _fail(str(err))
+        print(f"warpfoam: error: {_one_line(err)}", file=sys.stderr)
+        return err.exit_code
     except ValueError as err:  # physical set-up the engine refuses (e.g. a box too small)
-        return _fail(f"{args.scene}: {err}")
+        return _fail(f"{args.scene}: {_one_line(err)}")
+    except MemoryError:
+        return _fail(f"{args.scene}: system.n_bubbles = {scene.system.n_bubbles}: out of memory")
+    except OSError as err:  # a write that failed outside the runner's own checks
+        print(f"warpfoam: error: {getattr(err, 'filename', None) or args.out}: "
+              f"{err.strerror or _one_line(err)}", file=sys.stderr)
+        return 4
+    except KeyboardInterrupt:
+        hint = runner._resume_hint()
+        print(f"warpfoam: error: interrupted again: stopped at once; the output is kept as of its last "
+              f"complete write{hint}", file=sys.stderr)
+        return 130
     if not args.quiet:
         print(f"wrote {result['path']}" + (f" and {result['plot']}" if "plot" in result else ""))
     if "profile" in result:
@@ -58,7 +75,10 @@ def cmd_info(args) -> int:
     try:
         print(summary(_h5_file(args.file)))
     except (OSError, ValueError, KeyError) as err:
-        return _fail(str(err))
+        journal = args.file + ".journal"
+        more = (f" (an interrupted write left {journal}; `warpfoam run ... --resume` rolls it back)"
+                if os.path.exists(journal) else "")
+        return _fail(_one_line(err) + more)
     return 0
 
 
@@ -66,28 +86,41 @@ def cmd_plot(args) -> int:
     from .plot import plot_file
 
     out = args.output or os.path.splitext(args.file)[0] + ".png"
+    if _same_file(args.file, out):
+        return _fail(f"{out}: is the input file; choose another output (-o)")
     if os.path.exists(out) and not args.overwrite:
         return _fail(f"{out}: exists; pass --overwrite to replace it")
     try:
         plot_file(_h5_file(args.file), out)
     except (OSError, ValueError, KeyError) as err:
-        return _fail(str(err))
+        return _fail(_one_line(err))
     print(f"wrote {out}")
     return 0
 
 
+def _same_file(a, b) -> bool:
+    if os.path.exists(a) and os.path.exists(b):
+        return os.path.samefile(a, b)
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
 def cmd_export(args) -> int:
-    from .export import export_gsd
+    from .export import ExportError, export_gsd
 
     if not args.gsd:
         return _fail("export: choose a format (--gsd)")
     out = args.output or os.path.splitext(args.file)[0] + ".gsd"
+    if _same_file(args.file, out):
+        return _fail(f"{out}: is the input file; choose another output (-o)")
     if os.path.exists(out) and not args.overwrite:
         return _fail(f"{out}: exists; pass --overwrite to replace it")
     try:
         n = export_gsd(_h5_file(args.file), out)
+    except ExportError as err:  # the output could not be written
+        print(f"warpfoam: error: {_one_line(err)}", file=sys.stderr)
+        return 4
     except (OSError, ValueError, KeyError) as err:
-        return _fail(str(err))
+        return _fail(_one_line(err))
     print(f"wrote {out} ({n} frames)")
     return 0
 
@@ -95,7 +128,13 @@ def cmd_export(args) -> int:
 def build_parser():
     parser = argparse.ArgumentParser(prog="warpfoam", description="3D bubble dynamics of sheared wet foams.")
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run a scene file")
+    from .runner import EXIT_CODES
+
+    epilog = "exit codes:\n" + "\n".join(f"  {code:>3}  {text}" for code, text in EXIT_CODES.items())
+    epilog += ("\n\nEvery error is one line on stderr, 'warpfoam: error: ...'. While it runs, the run holds "
+               "DIR/<name>.lock; Ctrl-C stops it at the next chunk with a checkpoint (a second Ctrl-C stops at once).")
+    run = sub.add_parser("run", help="run a scene file", epilog=epilog,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     run.add_argument("scene", help="scene file (TOML)")
     run.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto (overrides the scene)")
     run.add_argument("--out", default=".", help="output folder (default: the current one)")
@@ -130,7 +169,12 @@ def main(argv=None) -> int:
         return bench_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
-    return args.func(args)
+    args.argv = argv
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:  # before or after a run's own handling
+        print("warpfoam: error: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

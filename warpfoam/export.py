@@ -10,8 +10,15 @@ tilted cell.
 
 from __future__ import annotations
 
+import contextlib
+import os
+
 import h5py
 import numpy as np
+
+
+class ExportError(OSError):
+    """The output could not be written (its message is one line)."""
 
 
 def tilted_positions(positions, box_length, offset):
@@ -27,9 +34,42 @@ def tilted_positions(positions, box_length, offset):
 
 
 def export_gsd(h5_path, gsd_path):
-    """Write every trajectory frame of ``h5_path`` to ``gsd_path``."""
+    """Write every trajectory frame of ``h5_path`` to ``gsd_path``.
+
+    The frames go to a temporary file next to ``gsd_path``, renamed over it
+    once complete: a failure leaves ``gsd_path`` as it was, and the input is
+    never opened for writing. ``gsd_path`` naming the input is refused.
+    Returns the number of frames."""
     import gsd.hoomd
 
+    h5_path, gsd_path = os.fspath(h5_path), os.fspath(gsd_path)
+    if os.path.realpath(h5_path) == os.path.realpath(gsd_path) or (
+            os.path.exists(gsd_path) and os.path.samefile(h5_path, gsd_path)):
+        raise ValueError(f"{gsd_path}: is the input file; choose another output")
+    folder = os.path.dirname(os.path.abspath(gsd_path))
+    tmp = os.path.join(folder, "." + os.path.basename(gsd_path) + ".partial")
+    try:
+        n = _export(h5_path, tmp, gsd.hoomd)
+        try:
+            os.replace(tmp, gsd_path)
+        except OSError as err:
+            raise ExportError(f"{gsd_path}: cannot write: {err.strerror or err}") from None
+    except BaseException:  # the input unreadable (as it is) or the output unwritable (ExportError)
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+    return n
+
+
+@contextlib.contextmanager
+def _writing(path):
+    try:
+        yield
+    except OSError as err:
+        raise ExportError(f"{path}: cannot write: {err.strerror or err}") from None
+
+
+def _export(h5_path, gsd_path, hoomd):
     with h5py.File(h5_path, "r") as f:
         bubbles = f["particles/bubbles"]
         pos = bubbles["position"]
@@ -40,11 +80,13 @@ def export_gsd(h5_path, gsd_path):
         edges = bubbles["box/edges/value"]
         offsets = bubbles["box/lees_edwards_offset/value"]
         contacts = bubbles["contact_number/value"] if "contact_number" in bubbles else None
-        with gsd.hoomd.open(gsd_path, mode="w") as out:
+        with _writing(gsd_path):
+            out = hoomd.open(gsd_path, mode="w")
+        try:
             for t in range(n_frames):
                 L = float(edges[t][0, 0])
                 offset = float(offsets[t])
-                frame = gsd.hoomd.Frame()
+                frame = hoomd.Frame()
                 frame.configuration.step = int(pos["step"][t])
                 frame.configuration.dimensions = 3
                 frame.configuration.box = [L, L, L, offset / L, 0.0, 0.0]
@@ -55,5 +97,9 @@ def export_gsd(h5_path, gsd_path):
                 frame.particles.typeid = np.zeros(len(radii), dtype=np.uint32)
                 if contacts is not None:
                     frame.particles.charge = contacts[t].astype(np.float32)  # shown as a per-particle property
-                out.append(frame)
+                with _writing(gsd_path):
+                    out.append(frame)
+        finally:
+            with _writing(gsd_path):
+                out.close()
     return n_frames

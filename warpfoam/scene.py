@@ -11,6 +11,8 @@ examples.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 import os
 import sys
@@ -64,7 +66,7 @@ class RecordSection:
     observables: tuple[str, ...] = DEFAULT_OBSERVABLES
     trajectory_every: int = 0
     contact_numbers: bool = False
-    checkpoint_every: int = 0
+    checkpoint_every: int | str = "auto"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -129,10 +131,33 @@ class Scene:
         return tomli_w.dumps(self.to_dict())
 
     def output_name(self) -> str:
+        """The H5MD file's name: ``run.output``, else the scene file's stem
+        with ``.h5md`` (the extension MDAnalysis recognises)."""
         if self.run.output:
             return self.run.output
-        stem = os.path.splitext(os.path.basename(self.source))[0] if self.source != "<scene>" else "run"
-        return stem + ".h5"
+        return self.output_stem() + ".h5md"
+
+    def output_stem(self) -> str:
+        if self.run.output:
+            return os.path.splitext(self.run.output)[0]
+        return os.path.splitext(os.path.basename(self.source))[0] if self.source != "<scene>" else "run"
+
+
+#: keys that do not change a run's results, left out of :func:`results_hash`:
+#: where it runs, whether it plots, the Verlet skin (speed only) and how often
+#: it checkpoints
+NOT_IN_RESULTS = {"run": ("device", "plot"), "dynamics": ("skin",), "record": ("checkpoint_every",)}
+
+
+def results_hash(scene: Scene) -> str:
+    """sha256 of the resolved scene as canonical JSON, without the keys of
+    :data:`NOT_IN_RESULTS`: two scenes with the same hash compute the same run."""
+    data = scene.to_dict()
+    for section, keys in NOT_IN_RESULTS.items():
+        for key in keys:
+            data[section].pop(key, None)
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _plain(value):
@@ -278,10 +303,19 @@ def _record(source, table):
         observables=tuple(n for n in OBSERVABLE_NAMES if n in names),
         trajectory_every=s.number("trajectory_every", 0, low=0, kind=int),
         contact_numbers=s.get("contact_numbers", False, bool),
-        checkpoint_every=s.number("checkpoint_every", 0, low=0, kind=int),
+        checkpoint_every=_checkpoint_every(s),
     )
     s.done()
     return out
+
+
+def _checkpoint_every(s):
+    if s.table.get("checkpoint_every", "auto") == "auto":
+        s.used.add("checkpoint_every")
+        return "auto"
+    if isinstance(s.table.get("checkpoint_every"), str):
+        s.fail("checkpoint_every", f"must be 'auto' or an integer >= 0, got {s.table['checkpoint_every']!r}")
+    return s.number("checkpoint_every", 0, low=0, kind=int)
 
 
 def _run(source, table):
@@ -291,8 +325,9 @@ def _run(source, table):
         s.fail("device", f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}")
     precision = s.choice("precision", RunSection.precision, ("float32", "float64"))
     output = s.get("output", "", str)
-    if output and (os.path.isabs(output) or os.sep in output or not output.endswith(".h5")):
-        s.fail("output", f"must be a file name ending in .h5 (placed in --out DIR), got {output!r}")
+    if output and (os.path.isabs(output) or os.sep in output or not output.endswith((".h5md", ".h5"))
+                   or output in (".h5md", ".h5") or output.endswith(".checkpoint.h5")):
+        s.fail("output", f"must be a file name ending in .h5md or .h5 (placed in --out DIR), got {output!r}")
     out = RunSection(device=device, precision=precision, output=output, plot=s.get("plot", True, bool))
     s.done()
     return out
@@ -360,7 +395,8 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
         protocol=tuple(_stage(source, k, t) for k, t in enumerate(stages)),
         source=source,
     )
-    if scene.record.checkpoint_every and scene.record.checkpoint_every % scene.record.every:
+    every = scene.record.checkpoint_every
+    if every != "auto" and every and every % scene.record.every:
         raise SceneError(source, "record.checkpoint_every",
                          f"must be a multiple of record.every = {scene.record.every}, got {scene.record.checkpoint_every}")
     return scene
@@ -373,9 +409,19 @@ def load_scene(path) -> Scene:
         raise SceneError(path, "<file>", "no such file")
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            raw = f.read()
+    except OSError as err:
+        raise SceneError(path, "<file>", f"cannot be read: {err.strerror or err}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise SceneError(path, "<file>", "not a text file (a scene is TOML text in UTF-8)") from None
+    if "\x00" in text:
+        raise SceneError(path, "<file>", "not a text file (it holds NUL bytes; a scene is TOML text)")
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
-        raise SceneError(path, "<toml>", f"not valid TOML: {err}") from None
+        raise SceneError(path, "<toml>", f"not valid TOML: {str(err).splitlines()[0]}") from None
     return scene_from_dict(data, source=path)
 
 
