@@ -164,7 +164,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "packed_steps": sim.packed_steps, "dissipative_stress": sim.config.dissipative_stress,
         "device_rebuilds": sim.device_rebuilds, "skin": sim.skin,
         "block_rebuilds": sim.block_rebuilds, "block_sums": sim.config.block_sums,
-        "fast_math": sim.fast_math,
+        "fast_math": sim.fast_math, "guard": sim.config.guard.enabled,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
         "grid_dims": sim.neighbour_list.grid_dims, **_module_settings(),
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
@@ -394,6 +394,8 @@ def main(argv=None):
     add_module_flags(parser)
     parser.add_argument("--no-fast-math", action="store_true",
                         help="IEEE single-precision math on GPUs (default: fast math for float32 there)")
+    parser.add_argument("--no-guard", action="store_true",
+                        help="no blow-up guard (guard.py; on by default): to measure what it costs")
     parser.add_argument("--shuffled", action="store_true",
                         help="store the bubbles in a random order at the start (a well-mixed run)")
     args = parser.parse_args(argv)
@@ -408,7 +410,7 @@ def main(argv=None):
                                  ("dissipative_stress", "dissipative_stress", None),
                                  ("block_rebuilds", "block_rebuilds", True),
                                  ("no_block_sums", "block_sums", False), ("no_block_rebuilds", "block_rebuilds", False),
-                                 ("no_packed_gathers", "packed_gathers", False)):
+                                 ("no_packed_gathers", "packed_gathers", False), ("no_guard", "guard", False)):
         given = getattr(args, flag)
         if fixed is None and given is not None:
             VARIANT[setting] = given

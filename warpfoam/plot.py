@@ -71,11 +71,15 @@ def plot_file(path, png_path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from .h5md import shear_stress_entry
+
     with h5py.File(path, "r") as f:
+        # the entry of the tensor that is the shear stress (files say which; older ones held τ[x, y])
+        a, b = shear_stress_entry(f)
         obs = f["observables"]
         strain = _series(obs, "strain")
         rate = _series(obs, "shear_rate")
-        time = obs["strain"]["time"][()] if "strain" in obs else None
+        record_step = obs["strain"]["step"][()] if "strain" in obs else None
         stress = _series(obs, "stress")
         contact = _series(obs, "stress_contact")
         dissipative = _series(obs, "stress_dissipative")
@@ -129,8 +133,9 @@ def plot_file(path, png_path):
         ax._colour_for = lambda label, t=table: t.setdefault(label, colour_cycle[len(t) % len(colour_cycle)])
 
     if stress is not None:
-        vs_strain(axes[0, 0], [stress[:, 0, 1], contact[:, 0, 1], dissipative[:, 0, 1]],
-                  ["tau_xy", "contact part", "dissipative part"], "stress / (sigma/<R>)")
+        name = "tau_yx (traction)" if (a, b) == (1, 0) else "tau_xy (older files: tau[x,y])"
+        vs_strain(axes[0, 0], [stress[:, a, b], contact[:, a, b], dissipative[:, a, b]],
+                  [name, "contact part", "dissipative part"], "shear stress / (sigma/<R>)")
         vs_strain(axes[0, 1], [n1, n2], ["N1", "N2"], "normal stress difference / (sigma/<R>)")
     else:
         for ax in axes[0, :2]:
@@ -164,8 +169,8 @@ def plot_file(path, png_path):
         for s in np.unique(segment[np.isin(stage, flow)]):
             m = segment == s
             rates.append(abs(rate[m][0]))
-            means.append(-np.mean(stress[m, 0, 1]))
-            stds.append(np.std(stress[m, 0, 1]))
+            means.append(-np.mean(stress[m, a, b]))
+            stds.append(np.std(stress[m, a, b]))
         order = np.argsort(rates)
         ax.errorbar(np.array(rates)[order], np.array(means)[order], yerr=np.array(stds)[order], fmt="o-", capsize=3)
         ax.set_xscale("log")
@@ -175,12 +180,15 @@ def plot_file(path, png_path):
         ax.set_ylabel("-<tau_xy> / (sigma/<R>)")
         ax.set_title("flow curve", fontsize=9)
         ax.grid(alpha=0.3)
-    elif max_force is not None and time is not None:
+    elif max_force is not None and record_step is not None:
         relax = np.isin(stage, [k for k, kind in kinds.items() if kind == "equilibrate"])
         if relax.any():
-            ax.semilogy(time[relax], max_force[relax], lw=1)
-            ax.set_xlabel("time / tau_d")
-            ax.set_ylabel("max |F_i| / F0")
+            # relaxation on its own axis: its steps, not physical time (it has none)
+            for s in np.unique(segment[relax]):
+                m = segment == s
+                ax.semilogy(record_step[m] - record_step[m][0], max_force[m], lw=1, label=f"stage {stage[m][0]}")
+            ax.set_xlabel("relaxation step")
+            ax.set_ylabel("max |F_i| / F0 (sampled at records)")
             ax.set_title("equilibration", fontsize=9)
             ax.grid(alpha=0.3)
         else:
