@@ -276,24 +276,32 @@ class _Overlay(io.RawIOBase):
         os.replace(tmp, path)
 
     def commit(self, path):
-        """Bring the session's pages to the file in place, behind an undo
-        journal; a failure rolls the file back to what it was."""
+        """Bring the session's changes to the file in place, behind an undo
+        journal; a failure rolls the file back to what it was. Only bytes that
+        differ from the file's are journaled and written (HDF5 rewrites whole
+        chunks; an append changes only their new rows)."""
         old, new = self.base, self.size
-        dirty = self._dirty()
-        undo = []
-        for offset, data in dirty:
-            if offset < old:
-                length = min(len(data), old - offset)
-                undo.append((offset, os.pread(self.fd, length, offset)))
+        undo, writes = [], []
+        for offset, data in self._dirty():
+            inside = max(0, min(len(data), old - offset))
+            if inside:
+                before = os.pread(self.fd, inside, offset)
+                for start, end in _changed_runs(before, data[:inside]):
+                    undo.append((offset + start, before[start:end]))
+                    writes.append((offset + start, data[start:end]))
+            if inside < len(data):
+                writes.append((offset + inside, data[inside:]))
         if new < old:
             undo.append((new, os.pread(self.fd, old - new, new)))
+        if not writes and new == old:
+            return
         st = os.fstat(self.fd)
         journal = path + ".journal"
         _write_journal(journal, st.st_dev, st.st_ino, old, undo)
         try:
             if new > old:
                 _reserve(self.fd, old, new - old)
-            for offset, data in dirty:
+            for offset, data in writes:
                 _write_all(self.fd, data, offset)
             if new != os.fstat(self.fd).st_size:
                 os.ftruncate(self.fd, new)
@@ -303,6 +311,20 @@ class _Overlay(io.RawIOBase):
                 os.remove(journal)
             raise
         os.remove(journal)  # the commit point
+
+
+def _changed_runs(before: bytes, after: bytes, gap=256):
+    """[start, end) ranges where two equal-length byte strings differ, runs
+    closer than ``gap`` bytes merged."""
+    a = np.frombuffer(before, dtype=np.uint8)
+    b = np.frombuffer(after, dtype=np.uint8)
+    changed = np.flatnonzero(a != b)
+    if changed.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(changed) > gap)
+    starts = np.concatenate(([changed[0]], changed[breaks + 1]))
+    ends = np.concatenate((changed[breaks], [changed[-1]])) + 1
+    return list(zip(starts.tolist(), ends.tolist()))
 
 
 def _reserve(fd, offset, length):

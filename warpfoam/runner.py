@@ -386,6 +386,12 @@ class Runner:
             saved = scene_from_toml(attrs["scene_toml"])
         except Exception as err:  # unreadable, not a checkpoint, damaged
             raise RunError(f"{self.checkpoint_path}: unreadable checkpoint ({_first_line(err)})") from None
+        # how often it checkpoints changes no result (chunks end on a fixed grid
+        # of steps, and on the CPU how the steps are chunked changes no bit):
+        # the run goes on with the scene's setting (so that a run started with
+        # checkpoint_every = 0, the old default, resumes under "auto")
+        saved = dataclasses.replace(saved, record=dataclasses.replace(
+            saved.record, checkpoint_every=self.scene.record.checkpoint_every))
         if self.scene.dynamics.skin == "auto" and saved == dataclasses.replace(
                 self.scene, dynamics=dataclasses.replace(self.scene.dynamics, skin=saved.dynamics.skin)):
             # the skin changes only the speed: a run whose scene leaves it to
@@ -598,6 +604,16 @@ class Runner:
         auto_checkpoints = rec.checkpoint_every == "auto"
         chunk_cap = max(1, CHUNK_BUBBLE_STEPS // max(1, sim.n_total))
         evaluated_at = [None]  # the step at which the engine last evaluated the forces for the host
+        # the last steps the file holds: a resumed run that starts where its
+        # last records were taken (a checkpoint after a blow-up at a chunk's
+        # start) takes them once
+        written = {"records": -1, "frames": -1}
+        if self.resume:
+            with h5py.File(self.path, "r") as f:
+                for name, n in element_lengths(f).items():
+                    if n:
+                        kind = "records" if name.startswith("observables/") else "frames"
+                        written[kind] = max(written[kind], int(f[name]["step"][n - 1]))
 
         def output_phase():
             return profiler.phase("output") if profiler else contextlib.nullcontext()
@@ -613,6 +629,8 @@ class Runner:
             record["shear_rate"] = sim.shear_rate_host[0]
             record["stage"] = np.int32(seg.stage)
             record["segment"] = np.int32(segment_index)
+            if record["step"] <= written["records"]:
+                return
             if records and records[-1]["step"] == record["step"]:
                 # the same state where a stage ends early and the next begins:
                 # one record, of the segment that starts there
@@ -621,6 +639,8 @@ class Runner:
                 records.append(record)
 
         def take_frame():
+            if sim.steps_done <= written["frames"]:
+                return
             with output_phase():
                 if rec.contact_numbers and evaluated_at[0] != sim.steps_done:
                     sim.observe(only_contacts)  # n_i of this configuration, not of the step's last evaluation
@@ -645,6 +665,10 @@ class Runner:
                             writer.add_checkpoint(checkpoint_step)
                         if event is not None:
                             writer.add_event(event)
+                    if records:
+                        written["records"] = records[-1]["step"]
+                    if frames:
+                        written["frames"] = frames[-1]["step"]
                     records.clear()
                     frames.clear()
                 last_flush = time.perf_counter()
