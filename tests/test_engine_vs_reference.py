@@ -1,4 +1,9 @@
-"""One step of the Warp engine against the independent float64 NumPy oracle."""
+"""One step of the Warp engine against the independent float64 NumPy oracle.
+
+The states are deliberately violent random packings (every bubble displaced
+by up to 0.3 ⟨R⟩), whose first steps move bubbles by more than the blow-up
+guard allows: these tests compare arithmetic, with ``guard=False``; the guard
+has its own (test_guard.py)."""
 
 import numpy as np
 import pytest
@@ -16,7 +21,7 @@ from conftest import random_packing, tolerance
 def test_one_step_equals_reference(device, precision, rng, law, integrator, gas_fraction, strain):
     positions, radii, box_length = random_packing(rng, 108, gas_fraction)
     rate, dt = 0.2, 0.01
-    cfg = wf.EngineConfig(law=law, integrator=integrator, dt=dt, precision=precision, device=device)
+    cfg = wf.EngineConfig(guard=False, law=law, integrator=integrator, dt=dt, precision=precision, device=device)
     sim = wf.Simulation(positions, radii, box_length, cfg, shear_rate=rate, strain=strain)
     start = sim.positions_host()[0]
     radii_used = sim.state()["radii"][0]
@@ -54,7 +59,7 @@ def test_one_step_equals_reference(device, precision, rng, law, integrator, gas_
 
 def test_velocities_equal_reference(device, rng):
     positions, radii, box_length = random_packing(rng, 108, 0.95)
-    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(precision="float64", device=device),
+    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(guard=False, precision="float64", device=device),
                         shear_rate=0.05, strain=0.77)
     sim.observe()
     ref = reference.evaluate(sim.positions_host()[0], radii, box_length, float(sim.offset64.numpy()[0]), 0.05)
@@ -65,7 +70,7 @@ def test_velocities_equal_reference(device, rng):
 @pytest.mark.parametrize("law", ["approximate", "harmonic"])
 def test_forces_sum_to_zero(device, precision, rng, law):
     positions, radii, box_length = random_packing(rng, 256, float(rng.uniform(0.7, 1.1)))
-    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(law=law, precision=precision, device=device),
+    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(guard=False, law=law, precision=precision, device=device),
                         strain=float(rng.uniform()))
     sim.observe()
     f = sim.forces()[0]
@@ -79,7 +84,7 @@ def test_multi_step_trajectory_tracks_reference(device, rng):
     # 40 Heun steps in float64 across boundary crossings stay on the oracle's path
     positions, radii, box_length = random_packing(rng, 108, 0.9)
     rate, dt = 0.5, 0.02
-    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(precision="float64", dt=dt, device=device))
+    sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(guard=False, precision="float64", dt=dt, device=device))
     sim.relax(300, time_step=0.05, max_displacement=0.02)  # a start the dynamics can follow at this Δt
     sim.set_shear_rate(rate)
     ref_pos, ref_off = sim.positions_host()[0], float(sim.offset64.numpy()[0])

@@ -1,6 +1,11 @@
 """The optimised paths (Verlet list with skin, graph replay, batching) give the
 trajectories of the plain path (list rebuilt at every evaluation, every
-kernel launched from Python)."""
+kernel launched from Python).
+Engines here run with ``guard=False``: the states are random packings
+whose first steps move bubbles further than the blow-up guard allows, and
+what is compared is arithmetic. That the guard changes no result, on every
+path, is tested in test_guard.py.
+"""
 
 import numpy as np
 import pytest
@@ -12,7 +17,7 @@ PLAIN = dict(skin=0.0, graph=False)
 
 def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="approximate", integrator="heun",
             **engine):
-    cfg = wf.EngineConfig(device=device, precision=precision, dt=0.02, law=law, integrator=integrator, **engine)
+    cfg = wf.EngineConfig(guard=False, device=device, precision=precision, dt=0.02, law=law, integrator=integrator, **engine)
     specs = specs or [wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=3)]
     sim = wf.Simulation.from_specs(specs, cfg)
     sim.relax(150, time_step=0.05, max_displacement=0.02)
@@ -74,7 +79,7 @@ def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin
     # far per step; after every step the engine's contacts must be all of them
     from warpfoam.plot import contact_numbers_of
 
-    cfg = wf.EngineConfig(device=device, precision="float64", dt=0.05, skin=skin, graph=graph, integrator=integrator,
+    cfg = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.05, skin=skin, graph=graph, integrator=integrator,
                           system_blocks=blocks)
     sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.95, seed=8), cfg)
     sim.relax(20, time_step=0.05, max_displacement=0.05)
@@ -121,7 +126,7 @@ def test_walks_that_integrate_and_visit_the_contacts_alone_give_the_same_steps(d
         monkeypatch.setattr(simulation, "FOLD_HEUN", new)
         monkeypatch.setattr(forces, "CONTACT_MASKS", new)
         monkeypatch.setattr(forces, "MOMENTS_IN_COUNT", new)
-        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=1.2, graph=graph,
+        cfg = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, skin=1.2, graph=graph,
                               system_blocks=False, partner_lanes=1, packed_gathers=packed, list_rebuilds="device")
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=8, distribution="wide")],
                                        cfg)
@@ -181,7 +186,7 @@ CHUNKED_IDS = ["graph", "system-blocks", "device-rebuilds", "device-rebuilds+gra
 def test_batched_fast_path_equals_single_plain(device, path):
     specs = [wf.SystemSpec(n_bubbles=108, gas_fraction=phi, seed=s, distribution=d)
              for phi, s, d in ((0.85, 1, "wide"), (0.95, 2, "narrow"), (0.8, 3, "wide"))]
-    cfg_fast = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, **path)
+    cfg_fast = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, skin=0.3, **path)
     # relaxed first: sheared straight from the lattice, the loosest system
     # amplifies a rounding of 1e-14 to O(1) within 30 steps (measured on the
     # CPU and an H200, scripts/gpu_batch_check.py), which a GPU's fused
@@ -191,7 +196,7 @@ def test_batched_fast_path_equals_single_plain(device, path):
     batch.set_shear_rate([0.5, 0.05, 2.0])
     batch.step(100)
     for b, spec in enumerate(specs):
-        single = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, precision="float64", dt=0.02, **PLAIN))
+        single = wf.Simulation.from_specs(spec, wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, **PLAIN))
         single.relax(100, time_step=0.05, max_displacement=0.02)
         single.set_shear_rate([0.5, 0.05, 2.0][b])
         single.step(100)
@@ -209,7 +214,7 @@ def test_system_blocks_progress_per_system_and_cover_uncovered_steps(device, law
     rates = [0.5, 0.01, 1.0]
 
     def run(**engine):
-        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, law=law, **engine)
+        cfg = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, law=law, **engine)
         sim = wf.Simulation.from_specs(specs, cfg)
         sim.relax(150, time_step=0.05, max_displacement=0.02)
         sim.launch_counts.clear()
@@ -240,7 +245,7 @@ def test_system_blocks_grow_a_list_that_overflows_inside_a_block(device):
     # rebuilt inside system blocks with too small a capacity: the block stops
     # there, the host grows the list, and the run goes on exactly
     def run(**engine):
-        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, **engine)
+        cfg = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, **engine)
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=s) for s in (3, 4)],
                                        cfg)
         sim.relax(150, time_step=0.05, max_displacement=0.02)
@@ -267,7 +272,7 @@ def test_overflow_inside_a_chunk_is_undone_and_redone(device, path):
     # a capacity far too small: the first build overflows; the chunk must be
     # rolled back, the list grown and the result still exact
     plain = sheared(device, "float64", steps=50, rate=0.2, **PLAIN)
-    cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, **path)
+    cfg = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, skin=0.3, **path)
     sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=3), cfg)
     sim.relax(150, time_step=0.05, max_displacement=0.02)
     sim.neighbour_list.capacity = 4
@@ -283,7 +288,7 @@ def test_observe_with_device_rebuilds_grows_an_overflowing_list(device):
     # an observation outside the stepping's chunks, with a list that must be
     # rebuilt and outgrows its capacity: grown, and the observation exact
     def observed(**engine):
-        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, graph=False,
+        cfg = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, skin=0.3, graph=False,
                               system_blocks=False, **engine)
         sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=3), cfg)
         sim.relax(50, time_step=0.05, max_displacement=0.02)
@@ -333,7 +338,7 @@ def test_dissipative_stress_without_its_own_walk_gives_the_walks_sums(device, la
     wanted = wf.ObservableSet(stress=True, energy=True, contacts=path != "system-blocks", max_force=False)
 
     def run(mode, path, packed):
-        cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.1, law=law,
+        cfg = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, skin=0.1, law=law,
                               graph=path == "graph", system_blocks=path == "system-blocks", dissipative_stress=mode,
                               packed_gathers=packed)
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=s) for s in (3, 4)],
@@ -379,7 +384,7 @@ def test_long_plain_relaxation_agrees_across_devices():
     # the benchmark's relaxation, long enough for rounding to decorrelate the
     # two runs: the contact statistics must still agree (see PERFORMANCE.md)
     def run(device):
-        cfg = wf.EngineConfig(device=device, skin=0.0, graph=False, dt=0.02)
+        cfg = wf.EngineConfig(guard=False, device=device, skin=0.0, graph=False, dt=0.02)
         sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=0), cfg)
         wf.equilibrate(sim, tolerance=1e-3, max_steps=3000, check_every=250, time_step=0.05)
         return sim.observe()["mean_contacts"][0]
@@ -397,7 +402,7 @@ import warpfoam as wf
 def run(lanes, law, skin):
     # four lanes read a list stored by columns, the others one stored by rows;
     # 32 lanes gather packed points
-    cfg = wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law, skin=skin, graph=False,
+    cfg = wf.EngineConfig(guard=False, device="{device}", precision="float64", dt=0.02, law=law, skin=skin, graph=False,
                           partner_lanes=lanes, list_layout="columns" if lanes == 4 else "rows",
                           packed_gathers=lanes == 32)
     # a wide skin needs a larger box for the minimum image
@@ -435,7 +440,7 @@ for sizes in ((500,), (256, 256), (500, 500)):
         forces.WARP_TOTALS = totals
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=k)
                                         for k, n in enumerate(sizes)],
-                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
+                                       wf.EngineConfig(guard=False, device="{device}", precision="float64", dt=0.02, skin=0.3,
                                                        graph=False, system_blocks=False, partner_lanes=1,
                                                        block_sums=sums))
         sim.relax(30, time_step=0.05, max_displacement=0.02)
@@ -464,7 +469,7 @@ for sizes in ((500,), (256, 256)):
         forces.CONTACT_MASKS = forces.MOMENTS_IN_COUNT = fold
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=k)
                                         for k, n in enumerate(sizes)],
-                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
+                                       wf.EngineConfig(guard=False, device="{device}", precision="float64", dt=0.02, skin=0.3,
                                                        graph=False, system_blocks=False, partner_lanes=1,
                                                        block_sums=fold, list_rebuilds="device" if fold else "host"))
         sim.relax(30, time_step=0.05, max_displacement=0.02)
@@ -488,7 +493,7 @@ res = []
 for totals in (False, True):
     system_blocks.BLOCK_WARP_TOTALS = totals
     sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=k) for k in (1, 2)],
-                                   wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
+                                   wf.EngineConfig(guard=False, device="{device}", precision="float64", dt=0.02, skin=0.3,
                                                    system_blocks=True, block_sums=True))
     sim.relax(30, time_step=0.05, max_displacement=0.02)
     sim.set_shear_rate(0.5)
@@ -518,7 +523,7 @@ for law in ("approximate", "harmonic"):
     runs = []
     for engine in engines:
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
-                                       wf.EngineConfig(graph=False, **engine, **cfg))
+                                       wf.EngineConfig(guard=False, graph=False, **engine, **cfg))
         sim.relax(30, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate([1.0, 0.2])
         wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
@@ -528,7 +533,7 @@ for law in ("approximate", "harmonic"):
         runs.append((sim, sim.reduced(wanted)))
     # the dissipative stress of a walk of its own, per-step, as the reference of every engine's
     walk = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
-                                    wf.EngineConfig(graph=False, system_blocks=False, dissipative_stress="walk",
+                                    wf.EngineConfig(guard=False, graph=False, system_blocks=False, dissipative_stress="walk",
                                                     **cfg))
     walk.relax(30, time_step=0.05, max_displacement=0.02)
     walk.set_shear_rate([1.0, 0.2])
@@ -554,7 +559,7 @@ for law in ("approximate", "harmonic"):
     for blocks, lanes, rebuilds in ((False, 1, False), (True, 1, False), (True, 4, False), (True, 1, True)):
         # (with rebuilds inside the blocks, also the warp sums)
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (8, 9)],
-                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law,
+                                       wf.EngineConfig(guard=False, device="{device}", precision="float64", dt=0.02, law=law,
                                                        skin=0.01 if blocks else 0.0, graph=False,
                                                        system_blocks=blocks, block_lanes=lanes,
                                                        block_rebuilds=rebuilds, block_sums=rebuilds))
@@ -580,14 +585,14 @@ for law in ("approximate", "harmonic"):
     for n_systems in (1, 2):
         base = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=256, gas_fraction=0.95, seed=s)
                                          for s in range(1, n_systems + 1)],
-                                        wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law,
+                                        wf.EngineConfig(guard=False, device="{device}", precision="float64", dt=0.02, law=law,
                                                         skin=0.3, graph=False, system_blocks=False))
         base.relax(20, time_step=0.05, max_displacement=0.02)
         state = base.checkpoint_state()
         state["shear_rate"] = np.full(n_systems, 0.0)
 
         def make(blocks, rebuilds=False):
-            sim = Simulation.from_checkpoint_state(state, wf.EngineConfig(
+            sim = Simulation.from_checkpoint_state(state, wf.EngineConfig(guard=False,
                 device="{device}", precision="float64", dt=0.02, law=law, skin=0.3, graph=False,
                 system_blocks=blocks, block_rebuilds=rebuilds))
             sim.observe()  # builds the list
@@ -644,7 +649,7 @@ for law in ("approximate", "harmonic"):
     runs = []
     for blocks in (False, True):
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=s) for s in (5, 6)],
-                                       wf.EngineConfig(device="{device}", precision="float64", dt=0.02, law=law,
+                                       wf.EngineConfig(guard=False, device="{device}", precision="float64", dt=0.02, law=law,
                                                        skin=0.05 if blocks else 0.0, graph=False,
                                                        system_blocks=blocks, block_rebuilds=blocks,
                                                        block_sums=blocks))
@@ -675,7 +680,7 @@ for law in ("approximate", "harmonic"):
 # (systems of 256: whole warps, none reaches a second system, and the second sums are skipped)
 for n, dissipative in ((500, "forces"), (108, "forces"), (108, "fused"), (256, "forces")):
     sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
-                                   wf.EngineConfig(device="{device}", precision="float64", dt=0.02, skin=0.3,
+                                   wf.EngineConfig(guard=False, device="{device}", precision="float64", dt=0.02, skin=0.3,
                                                    graph=False, system_blocks=False, partner_lanes=1,
                                                    block_sums=True, dissipative_stress=dissipative))
     sim.relax(30, time_step=0.05, max_displacement=0.02)
@@ -741,7 +746,7 @@ wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=Fa
 # that straddle systems (108 and 500 are not multiples of 32)
 for n in (108, 500):
     sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
-                                   wf.EngineConfig(device="cpu", precision="float64", dt=0.02, graph=False,
+                                   wf.EngineConfig(guard=False, device="cpu", precision="float64", dt=0.02, graph=False,
                                                    system_blocks=False, partner_lanes=1, block_sums=True))
     assert sim.sum_block == 128
     sim.relax(5, time_step=0.05, max_displacement=0.02)
@@ -750,7 +755,7 @@ for n in (108, 500):
     sim.observe(wanted)
 # system blocks with warp sums and lists rebuilt inside the blocks
 sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=s) for s in (1, 2)],
-                               wf.EngineConfig(device="cpu", precision="float64", dt=0.02, skin=0.05,
+                               wf.EngineConfig(guard=False, device="cpu", precision="float64", dt=0.02, skin=0.05,
                                                system_blocks=True, block_sums=True, block_rebuilds=True))
 sim.relax(5, time_step=0.05, max_displacement=0.02)
 sim.set_shear_rate(0.5)
@@ -781,19 +786,19 @@ def test_fast_math_is_single_precision_on_gpus_only(device):
     cpu = wp.get_device("cpu")
     assert not fast_math_for("auto", cpu, wp.float32) and not fast_math_for(True, cpu, wp.float32)
     with pytest.raises(ValueError, match="fast_math must be"):
-        wf.EngineConfig(fast_math="yes")
+        wf.EngineConfig(guard=False, fast_math="yes")
     with pytest.raises(ValueError, match="fast_math must be"):
         fast_math_for(1, cpu, wp.float32)
     # one start for all three: relaxed from the lattice in float64 (each
     # precision relaxing on its own would amplify its rounding differently;
     # on an H100 fast math then ended 8 % away in force after 100 steps)
     start = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=4),
-                                     wf.EngineConfig(device=device, precision="float64"))
+                                     wf.EngineConfig(guard=False, device=device, precision="float64"))
     start.relax(300, time_step=0.05, max_displacement=0.02)
     state = start.state()
     runs = {}
     for precision, fast in (("float64", True), ("float32", False), ("float32", True)):
-        cfg = wf.EngineConfig(device=device, precision=precision, dt=0.02, fast_math=fast)
+        cfg = wf.EngineConfig(guard=False, device=device, precision=precision, dt=0.02, fast_math=fast)
         sim = wf.Simulation(state["positions"], state["radii"], state["box_length"], cfg, shear_rate=0.1)
         assert sim.fast_math == (fast and precision == "float32" and device != "cpu")
         sim.observe()
@@ -824,14 +829,14 @@ def test_fast_math_is_single_precision_on_gpus_only(device):
 
 def test_auto_packs_points_and_rebuilds_in_blocks_on_gpus_only(device):
     spec = wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=3)
-    auto = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device))
+    auto = wf.Simulation.from_specs(spec, wf.EngineConfig(guard=False, device=device))
     assert (auto.packed_blocks, auto.packed_steps) == (device != "cpu", False)
     assert auto.block_rebuilds == (device != "cpu")
     for setting in (True, False):
-        assert wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, block_rebuilds=setting)).block_rebuilds \
+        assert wf.Simulation.from_specs(spec, wf.EngineConfig(guard=False, device=device, block_rebuilds=setting)).block_rebuilds \
             is setting
-    on = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, packed_gathers=True))
-    off = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, packed_gathers=False))
+    on = wf.Simulation.from_specs(spec, wf.EngineConfig(guard=False, device=device, packed_gathers=True))
+    off = wf.Simulation.from_specs(spec, wf.EngineConfig(guard=False, device=device, packed_gathers=False))
     assert (on.packed_blocks, on.packed_steps, off.packed_blocks, off.packed_steps) == (True, True, False, False)
     assert off._points is None and on._points.shape == (108,)
     # the same trajectory whichever walks gather packed points

@@ -146,3 +146,20 @@ def test_guard_config_errors():
     with pytest.raises(ValueError, match="guard must be a GuardConfig, True or False, got 'on'"):
         wf.EngineConfig(guard="on")
     assert wf.EngineConfig(guard=False).guard.enabled is False
+
+
+@pytest.mark.parametrize("path", ["blocks", "graphs", "eager", "plain"])
+def test_guard_changes_no_result(device, path):
+    """On a sound run the guarded engine gives the unguarded one's
+    trajectory and observables to the last bit, on every step driver."""
+    paths = {"blocks": dict(system_blocks=True), "graphs": dict(system_blocks=False, graph=True),
+             "eager": dict(system_blocks=False, graph=False),
+             "plain": dict(system_blocks=False, graph=False, skin=0.0)}
+    runs = []
+    for guard in (True, False):
+        sim = _batch(0.85, 0.02, device=device, precision="float64", guard=guard, **paths[path])
+        sim.relax(300, time_step=0.1, max_displacement=0.02)
+        series = wf.shear(sim, 0.05, steps=60, record_every=20)
+        runs.append((sim.positions_host(), series["stress"], series["max_force"]))
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)
