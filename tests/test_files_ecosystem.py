@@ -10,6 +10,9 @@ h5py = pytest.importorskip("h5py")
 pytest.importorskip("tomli_w")
 gsd_hoomd = pytest.importorskip("gsd.hoomd")
 
+# MDAnalysis guessing atom types and masses for bubbles that have none
+pytestmark = pytest.mark.filterwarnings("ignore:there is no reference attributes")
+
 from test_files_robust import write_scene  # noqa: E402
 
 from warpfoam.cli import main as cli_main  # noqa: E402

@@ -25,7 +25,7 @@ from warpfoam.cli import main as cli_main  # noqa: E402
 from warpfoam.guard import BlowUpError  # noqa: E402
 from warpfoam.h5md import element_lengths, read_provenance, shear_stress_entry  # noqa: E402
 from warpfoam.runner import Interrupted, Runner  # noqa: E402
-from warpfoam.scene import load_scene, scene_from_toml  # noqa: E402
+from warpfoam.scene import load_scene  # noqa: E402
 from warpfoam.simulation import Simulation  # noqa: E402
 
 SCENE = """
@@ -528,6 +528,30 @@ def test_ctrl_c_leaves_a_resumable_file_and_says_how(tmp_path):
     assert warpfoam("run", scene, "--out", out, "--quiet", "--resume").returncode == 0
     assert_same_run(out / "s.h5md", reference_dir / "s.h5md")
     assert_same_state(out / "s.checkpoint.h5", reference_dir / "s.checkpoint.h5")
+
+
+def test_a_second_ctrl_c_stops_at_once_and_leaves_the_last_complete_write(tmp_path, monkeypatch, reference):
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    runner = Runner(load_scene(scene), out, quiet=True)
+    count = [0]
+    real = Simulation.step
+
+    def step(self, *args, **kwargs):
+        count[0] += 1
+        if count[0] == 30:
+            runner._on_signal(signal.SIGINT, None)  # the first asks for a stop at the chunk's end
+            runner._on_signal(signal.SIGINT, None)  # the second stops at once
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Simulation, "step", step)
+    with pytest.raises(KeyboardInterrupt):
+        runner.run()
+    monkeypatch.undo()
+    assert not (out / "s.lock").exists() and not list(out.glob("*.journal"))
+    elements(out / "s.h5md")
+    assert cli_main(["run", str(scene), "--out", str(out), "--quiet", "--resume"]) == 0
+    assert_same_run(out / "s.h5md", reference)
 
 
 def test_auto_checkpoints_land_on_chunk_ends_and_resume_bit_for_bit(tmp_path, monkeypatch):

@@ -91,9 +91,25 @@ def cmd_plot(args) -> int:
     if os.path.exists(out) and not args.overwrite:
         return _fail(f"{out}: exists; pass --overwrite to replace it")
     try:
-        plot_file(_h5_file(args.file), out)
+        import h5py
+
+        with h5py.File(_h5_file(args.file), "r") as f:
+            f["observables"], f["parameters/protocol"], f["particles/bubbles/position"]
     except (OSError, ValueError, KeyError) as err:
         return _fail(_one_line(err))
+    # drawn into a temporary file next to the output, renamed over it when complete
+    partial = os.path.join(os.path.dirname(os.path.abspath(out)), "." + os.path.basename(out) + ".partial.png")
+    try:
+        plot_file(args.file, partial)
+        os.replace(partial, out)
+    except (ValueError, KeyError) as err:
+        return _fail(_one_line(err))
+    except OSError as err:
+        print(f"warpfoam: error: {out}: cannot write: {err.strerror or _one_line(err)}", file=sys.stderr)
+        return 4
+    finally:
+        if os.path.exists(partial):
+            os.remove(partial)
     print(f"wrote {out}")
     return 0
 

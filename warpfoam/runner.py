@@ -33,7 +33,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
-import errno
 import json
 import math
 import os
@@ -386,6 +385,7 @@ class Runner:
             saved = scene_from_toml(attrs["scene_toml"])
         except Exception as err:  # unreadable, not a checkpoint, damaged
             raise RunError(f"{self.checkpoint_path}: unreadable checkpoint ({_first_line(err)})") from None
+        saved = dataclasses.replace(saved, source=self.scene.source)
         # how often it checkpoints changes no result (chunks end on a fixed grid
         # of steps, and on the CPU how the steps are chunked changes no bit):
         # the run goes on with the scene's setting (so that a run started with
