@@ -332,6 +332,13 @@ def test_resume_refuses_an_older_copy_of_its_file(tmp_path, monkeypatch, capsys)
     _refused(capsys, path, out, "s.h5md", "nothing was changed")
 
 
+def test_resume_refuses_changed_parameters(tmp_path, monkeypatch, capsys):
+    scene, out = interrupted_run(tmp_path, monkeypatch)
+    with h5py.File(out / "s.h5md", "r+") as f:
+        f["parameters/system"].attrs["gas_fraction"] = 0.95
+    _refused(capsys, scene, out, "parameters/ are not the scene", "nothing was changed")
+
+
 def test_resume_refuses_a_truncated_file(tmp_path, monkeypatch, capsys):
     scene, out = interrupted_run(tmp_path, monkeypatch)
     data = (out / "s.h5md").read_bytes()
@@ -728,6 +735,14 @@ def test_files_say_which_stress_entry_shear_stress_holds(tmp_path, reference, ca
     assert "shear_stress: stress[0, 1], tau[x,y]" in out and "without parameters/conventions" in out
     assert cli_main(["plot", str(old), "-o", str(tmp_path / "old.png")]) == 0
     assert cli_main(["export", str(old), "--gsd", "-o", str(tmp_path / "old.gsd")]) == 0
+
+
+def test_a_run_under_the_old_default_name_resumes_under_it(tmp_path, monkeypatch, reference):
+    scene, out = interrupted_run(tmp_path, monkeypatch)
+    (out / "s.h5md").rename(out / "s.h5")  # <name>.h5 was the default before .h5md
+    Runner(load_scene(scene), out, quiet=True, resume=True).run()
+    assert not (out / "s.h5md").exists()
+    assert_same_run(out / "s.h5", reference)
 
 
 def test_a_run_from_before_run_ids_resumes(tmp_path, monkeypatch, reference):

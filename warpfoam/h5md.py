@@ -746,7 +746,10 @@ def trim(path, lengths: dict, *, checkpoint_step=None, event=None, provenance=No
 
 
 def read_parameters(path) -> dict:
-    """The scene stored in ``parameters/`` back as plain data."""
+    """The scene stored in ``parameters/`` back as plain data (``path``: a
+    file name or an open ``h5py.File``)."""
+    if isinstance(path, (h5py.File, h5py.Group)):
+        return _read_attrs_tree(path["parameters"])
     with h5py.File(path, "r") as f:
         return _read_attrs_tree(f["parameters"])
 

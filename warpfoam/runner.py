@@ -49,12 +49,12 @@ import numpy as np
 
 from . import __version__
 from .guard import BlowUpError
-from .h5md import (H5MDWriter, JournalError, create, element_lengths, file_crc, read_provenance, recover,
-                   trim)
+from .h5md import (H5MDWriter, JournalError, create, element_lengths, file_crc, read_parameters, read_provenance,
+                   recover, trim)
 from .observables import ObservableSet
 from .profiling import Profiler
 from .progress import Progress
-from .scene import Scene, engine_config, results_hash, scene_from_toml, system_spec
+from .scene import Scene, SceneError, engine_config, results_hash, scene_from_dict, scene_from_toml, system_spec
 from .simulation import Simulation
 
 #: exit codes of ``warpfoam run``
@@ -426,6 +426,13 @@ class Runner:
                     if meta["step"] not in prov.get("checkpoint_step", []):
                         raise RunError(f"{path}: does not record the checkpoint at step {meta['step']} "
                                        f"({ckpt}): they do not belong together; nothing was changed")
+                    try:  # the scene stored in parameters/, every attribute read back
+                        stored = results_hash(scene_from_dict(read_parameters(f)))
+                    except SceneError:
+                        stored = None
+                    if stored != meta["scene_sha256"]:
+                        raise RunError(f"{path}: its parameters/ are not the scene of {ckpt} (the file was "
+                                       f"changed or damaged); nothing was changed")
                 else:  # files from before run ids: the scene texts must agree
                     text = f["parameters/scene_toml"][()]
                     text = text.decode() if isinstance(text, bytes) else str(text)
