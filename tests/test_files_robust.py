@@ -582,6 +582,22 @@ def test_auto_checkpoints_land_on_chunk_ends_and_resume_bit_for_bit(tmp_path, mo
     assert prov["checkpoint_step"] == sorted(set(prov["checkpoint_step"]))
 
 
+def test_the_loop_state_goes_through_the_checkpoint(tmp_path, monkeypatch):
+    path = write_scene(tmp_path)
+    runner = Runner(load_scene(path), tmp_path / "out", quiet=True)
+    runner.loop_state = {"window": [1.5, 2.5], "time_step": 0.05}
+    with monkeypatch.context() as m:
+        interrupt_after(m, runner, 10)
+        with pytest.raises(Interrupted):
+            runner.run()
+    again = Runner(load_scene(path), tmp_path / "out", quiet=True, resume=True)
+    with monkeypatch.context() as m:
+        interrupt_after(m, again, 1)
+        with pytest.raises(Interrupted):
+            again.run()
+    assert again.loop_state == {"window": [1.5, 2.5], "time_step": 0.05}
+
+
 def test_resume_is_suggested_only_where_it_works(tmp_path, monkeypatch, capsys):
     # finished: no --resume
     scene = write_scene(tmp_path, relax_steps=100, strain=0.1)

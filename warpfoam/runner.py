@@ -288,6 +288,9 @@ class Runner:
         self._writing = False
         self._abort_pending = False
         self._checkpoint_step = None  # step of the last checkpoint this process wrote or resumed from
+        #: host-side state of the run loop that a resume needs to go on bit for
+        #: bit (JSON-able; stored in every checkpoint, restored on resume)
+        self.loop_state = {}
 
     # --- messages -------------------------------------------------------
 
@@ -366,6 +369,7 @@ class Runner:
             f.attrs["segment"] = segment
             f.attrs["k"] = k
             f.attrs["scene_toml"] = self.scene.to_toml()
+            f.attrs["loop_state"] = json.dumps(self.loop_state)
             f.attrs["lengths"] = json.dumps(writer.lengths())
             f.attrs["crc"] = json.dumps(writer.crc)
             f.attrs["step"] = sim.steps_done
@@ -406,7 +410,8 @@ class Runner:
             raise RunError(f"{self.checkpoint_path}: damaged (its step {step} is not its state's "
                            f"{int(state['steps_done'])})")
         meta = {"run_id": attrs.get("run_id"), "scene_sha256": attrs.get("scene_sha256"), "step": step,
-                "crc": json.loads(attrs["crc"]) if "crc" in attrs else None, "scene_toml": attrs["scene_toml"]}
+                "crc": json.loads(attrs["crc"]) if "crc" in attrs else None, "scene_toml": attrs["scene_toml"],
+                "loop_state": json.loads(attrs.get("loop_state", "{}"))}
         return state, segment, k, lengths, meta
 
     def _verify_output(self, lengths, meta):
@@ -575,6 +580,7 @@ class Runner:
                      provenance={"run_id": meta["run_id"], "scene_sha256": meta["scene_sha256"]})
             writer = H5MDWriter.reopen(self.path, contact_numbers=rec.contact_numbers, crc=crc)
             self._checkpoint_step = meta["step"]
+            self.loop_state = meta["loop_state"]
         else:
             sim = self._make_sim(lambda: Simulation.from_specs(system_spec(self.scene), config))
             seg_index, k = 0, 0

@@ -405,6 +405,8 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
 def load_scene(path) -> Scene:
     """Read and validate a scene file."""
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise SceneError(path, "<file>", "is a folder, not a scene file")
     if not os.path.isfile(path):
         raise SceneError(path, "<file>", "no such file")
     try:
