@@ -4,6 +4,7 @@ that cannot be written, Ctrl-C, a blow-up; every error one line with its
 exit code, and the file as of its last complete write still readable and
 resumable bit for bit."""
 
+import contextlib
 import errno
 import json
 import os
@@ -421,6 +422,27 @@ def test_a_write_cut_short_is_rolled_back_by_the_journal(tmp_path):
 
 # --- export -------------------------------------------------------------------
 
+@contextlib.contextmanager
+def read_only(folder):
+    """``folder`` not writable: by its mode where that binds (not root), else
+    as a read-only bind mount of itself (root), else the test is skipped."""
+    os.chmod(folder, 0o500)
+    try:
+        if not os.access(folder, os.W_OK):
+            yield
+            return
+    finally:
+        os.chmod(folder, 0o700)
+    if os.geteuid() != 0 or subprocess.run(["mount", "--bind", str(folder), str(folder)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("no way to make a folder read-only here")
+    try:
+        if subprocess.run(["mount", "-o", "remount,bind,ro", str(folder)], capture_output=True).returncode != 0:
+            pytest.skip("no read-only bind mount here")
+        yield
+    finally:
+        subprocess.run(["umount", str(folder)], check=True)
+
 def test_export_refuses_to_overwrite_its_input(tmp_path, reference, capsys):
     h5 = tmp_path / "x.h5md"
     shutil.copy(reference, h5)
@@ -431,17 +453,13 @@ def test_export_refuses_to_overwrite_its_input(tmp_path, reference, capsys):
         assert code == 2 and len(lines) == 1 and "is the input file" in lines[0], err
         assert h5.read_bytes() == data
     # a write that fails leaves an existing output as it was and no partial file
-    gsd_path = tmp_path / "x.gsd"
+    gsd_path = tmp_path / "ro" / "x.gsd"
+    gsd_path.parent.mkdir()
     gsd_path.write_bytes(b"old")
-    os.chmod(tmp_path, 0o500)
-    try:
-        if os.access(tmp_path, os.W_OK):
-            pytest.skip("root writes anywhere: no unwritable folder here")
+    with read_only(gsd_path.parent):
         code, lines, err = run_cli(capsys, "export", h5, "--gsd", "-o", gsd_path, "--overwrite")
-        assert code == 4 and len(lines) == 1
-    finally:
-        os.chmod(tmp_path, 0o700)
-    assert gsd_path.read_bytes() == b"old"
+        assert code == 4 and len(lines) == 1 and "cannot write" in lines[0], err
+    assert gsd_path.read_bytes() == b"old" and os.listdir(gsd_path.parent) == ["x.gsd"]
 
 
 # --- errors that used to be tracebacks -----------------------------------------
@@ -466,14 +484,10 @@ def test_an_output_folder_that_is_not_writable(tmp_path, capsys):
     scene = write_scene(tmp_path)
     out = tmp_path / "ro"
     out.mkdir()
-    os.chmod(out, 0o500)
-    try:
-        if os.access(out, os.W_OK):
-            pytest.skip("root writes anywhere: no unwritable folder here (see the vanished-folder test)")
+    with read_only(out):
         code, lines, err = run_cli(capsys, "run", scene, "--out", out, "--quiet")
         assert code == 4 and len(lines) == 1 and "lock" in lines[0], err
-    finally:
-        os.chmod(out, 0o700)
+        assert "Traceback" not in err
 
 
 def test_an_output_folder_that_vanishes(tmp_path, monkeypatch, capsys):
