@@ -39,8 +39,10 @@ def test_morton_keys_match_numpy(device, rng):
 
 
 def shuffled_batch(device, precision, n=256, seeds=(3, 4), **engine):
-    """Systems whose bubbles are stored in a random order (no spatial order)."""
-    cfg = wf.EngineConfig(device=device, precision=precision, dt=0.02, **engine)
+    """Systems whose bubbles are stored in a random order (no spatial order).
+    Unrelaxed lattice starts: their first sheared steps move bubbles further
+    than the blow-up guard allows, and what the tests compare is arithmetic."""
+    cfg = wf.EngineConfig(device=device, precision=precision, dt=0.02, guard=False, **engine)
     base = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in seeds], cfg)
     state = base.state()
     order = np.random.default_rng(7).permutation(n)

@@ -63,6 +63,17 @@ class Equilibration:
         self.best, self.stalled = math.inf, 0
         self.window = None
 
+    def state(self) -> dict:
+        """What the rule has learnt, as plain data (a checkpoint keeps it)."""
+        return {"tolerance": self.tolerance, "time_step": self.time_step, "patience": self.patience,
+                "halvings_left": self.halvings_left, "best": self.best, "stalled": self.stalled}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "Equilibration":
+        rule = cls(state["tolerance"], state["time_step"], patience=state["patience"], halvings=state["halvings_left"])
+        rule.best, rule.stalled = float(state["best"]), int(state["stalled"])
+        return rule
+
     def update(self, window) -> str | None:
         """Take one window's (B,) max|F|; returns "converged", "limit_cycle"
         or None (go on, with ``self.time_step``)."""

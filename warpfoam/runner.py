@@ -52,6 +52,7 @@ from .guard import BlowUpError
 from .h5md import (H5MDWriter, JournalError, create, element_lengths, file_crc, read_parameters, read_provenance,
                    recover, trim)
 from .observables import ObservableSet
+from .protocols import Equilibration
 from .profiling import Profiler
 from .progress import Progress
 from .scene import Scene, SceneError, engine_config, results_hash, scene_from_dict, scene_from_toml, system_spec
@@ -702,6 +703,57 @@ class Runner:
                             unit=unit, fraction=min(1.0, done_steps / max(planned, 1)),
                             bubble_steps=done_steps * sim.n_total, force=force)
 
+        rules = {}
+
+        def relax_rule(segment_index):
+            """The convergence rule of this relaxation segment (protocols.Equilibration),
+            taken from the loop state where a resumed run left it."""
+            if segment_index not in rules:
+                seg = self.segments[segment_index]
+                saved = self.loop_state.get("equilibration")
+                if saved is not None and saved["segment"] == segment_index:
+                    rules[segment_index] = Equilibration.from_state(saved["rule"])
+                else:
+                    rules[segment_index] = Equilibration(seg.tolerance, seg.time_step)
+            return rules[segment_index]
+
+        def equilibration_check(segment_index, k_now, final=False):
+            """One window of the relaxation: the largest max|F| of its steps
+            (reduced on the device) and of the state reached. Returns the
+            rule's verdict ("converged", "limit_cycle") or None."""
+            rule = relax_rule(segment_index)
+            window = sim.relax_window()
+            if k_now == 0:
+                window[:] = 0.0  # nothing of this segment before its start
+            window = np.maximum(window, sim.observe(only_force)["max_force"])
+            status = rule.update(window)
+            self.loop_state["equilibration"] = {"segment": segment_index, "rule": rule.state(),
+                                                "status": status, "window": float(window[0])}
+            return status
+
+        def equilibration_end(segment_index, k_now):
+            """How the relaxation ended, in the file (a provenance event) and,
+            unless at rest, on the stream."""
+            seg = self.segments[segment_index]
+            rule = relax_rule(segment_index)
+            status = self.loop_state.get("equilibration", {}).get("status")
+            if status is None:  # the budget ran out between checks: judge the last window
+                status = equilibration_check(segment_index, k_now) or "max_steps"
+            window = self.loop_state["equilibration"]["window"]
+            if status == "limit_cycle":
+                self.stream.write(f"\nwarning: equilibration (stage {seg.stage}) ended in a limit cycle after "
+                                  f"{k_now} steps: max|F| = {window:.3g} over the last window >= tolerance "
+                                  f"{seg.tolerance:g} (relaxation step halved to {rule.time_step:g}); the state is "
+                                  f"not at rest (docs/engine.md, Equilibration)\n")
+            elif status == "max_steps":
+                self.stream.write(f"\nwarning: equilibration (stage {seg.stage}) stopped after {k_now} steps with "
+                                  f"max|F| = {window:.3g} over the last window >= tolerance {seg.tolerance:g}\n")
+            flush(event=self._event("equilibrated", sim, stage=int(seg.stage), status=status, steps=int(k_now),
+                                    max_force=float(window), tolerance=float(seg.tolerance),
+                                    time_step=float(rule.time_step)))
+            self.loop_state.pop("equilibration", None)
+            rules.pop(segment_index, None)
+
         def stop(segment_index, k_now, kind, **extra):
             """Checkpoint where the run stands (unless just done) and say so."""
             event = self._event(kind, sim, **extra)
@@ -722,14 +774,11 @@ class Runner:
                     if rec.trajectory_every and k % rec.trajectory_every == 0:
                         take_frame()
                     if seg.mode == "relax" and k % seg.check_every == 0:
-                        if sim.observe(only_force)["max_force"][0] < seg.tolerance:
+                        if equilibration_check(seg_index, k) is not None:
                             end_segment = True
                 if end_segment:
-                    if seg.mode == "relax" and k >= seg.steps:
-                        max_force = sim.observe(only_force)["max_force"][0]
-                        if max_force >= seg.tolerance:
-                            self.stream.write(f"\nwarning: equilibration stopped after {seg.steps} steps with "
-                                              f"max|F| = {max_force:.3g} >= tolerance {seg.tolerance:g}\n")
+                    if seg.mode == "relax":
+                        equilibration_end(seg_index, k)
                     planned -= seg.steps - k
                     report(seg_index, k, force=True)
                     seg_index, k = seg_index + 1, 0
@@ -747,7 +796,8 @@ class Runner:
                 steps_before = sim.steps_done
                 try:
                     if seg.mode == "relax":
-                        sim.relax(chunk, time_step=seg.time_step, max_displacement=seg.max_displacement)
+                        sim.relax(chunk, time_step=relax_rule(seg_index).time_step,
+                                  max_displacement=seg.max_displacement)
                     else:
                         sim.step(chunk)
                 except BlowUpError as err:

@@ -1187,6 +1187,8 @@ class Simulation:
             "time": np.float64(self.time),
             "steps_done": np.int64(self.steps_done),
             "n_systems": np.int64(self.n_systems),
+            # a relaxation window under way (its largest |F_i| so far)
+            "relax_window": self._window_max_force.numpy().copy(),
         }
 
     @classmethod
@@ -1214,6 +1216,8 @@ class Simulation:
         sim.offset.assign(np.asarray(state["offset"]))
         sim.time = float(state["time"])
         sim.steps_done = int(state["steps_done"])
+        if "relax_window" in state:
+            sim._window_max_force.assign(np.asarray(state["relax_window"], dtype=np.float64))
         return sim
 
     def contact_numbers(self) -> np.ndarray:
