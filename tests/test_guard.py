@@ -163,3 +163,86 @@ def test_guard_changes_no_result(device, path):
         runs.append((sim.positions_host(), series["stress"], series["max_force"]))
     for a, b in zip(*runs):
         np.testing.assert_array_equal(a, b)
+
+
+# --- scenes and the command ---------------------------------------------------
+
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import textwrap  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import h5py  # noqa: E402
+
+from warpfoam.scene import SceneError, scene_from_toml, stability_warnings  # noqa: E402
+
+SCENE = """
+[system]
+n_bubbles = 256
+gas_fraction = {phi}
+seed = 0
+[law]
+name = "{law}"
+[dynamics]
+dt = {dt}
+[run]
+device = "cpu"
+plot = false
+[[protocol]]
+kind = "equilibrate"
+tolerance = 1e-3
+max_steps = {relax}
+[[protocol]]
+kind = "shear"
+shear_rate = {rate}
+strain = {strain}
+"""
+
+
+def _scene(phi=0.9, dt=0.02, rate=0.1, strain=2.0, law="approximate", relax=2000):
+    return textwrap.dedent(SCENE.format(phi=phi, dt=dt, rate=rate, strain=strain, law=law, relax=relax))
+
+
+@pytest.mark.parametrize("strain, rate, key", [(1e300, 0.1, "protocol[1].strain"), (1.0, 1e-300, "protocol[1].strain"),
+                                               (1.0, 60.0, "protocol[1].shear_rate")])
+def test_absurd_stages_are_refused(strain, rate, key):
+    with pytest.raises(SceneError) as caught:
+        scene_from_toml(_scene(strain=strain, rate=rate), source="s.toml")
+    assert caught.value.key == key and "s.toml" in str(caught.value)
+    assert "\n" not in str(caught.value)
+
+
+def test_steps_past_the_measured_stable_range_warn():
+    assert stability_warnings(scene_from_toml(_scene())) == []
+    assert stability_warnings(scene_from_toml(_scene(law="harmonic", dt=0.5, rate=0.5))) == []
+    (line,) = stability_warnings(scene_from_toml(_scene(dt=0.1)))
+    assert "dynamics.dt = 0.1" in line and "0.05" in line
+    (line,) = stability_warnings(scene_from_toml(_scene(rate=10.0)))
+    assert "protocol[1]" in line and "use dt <= 0.002" in line
+
+
+def test_every_example_scene_runs_without_a_trip(tmp_path):
+    for path in sorted(Path(__file__).parent.parent.joinpath("scenes").glob("*.toml")):
+        done = subprocess.run([sys.executable, "-m", "warpfoam", "run", str(path), "--out", str(tmp_path / path.stem),
+                               "--quiet", "--device", "cpu"], capture_output=True, text=True)
+        assert done.returncode == 0, (path, done.stderr)
+        assert "blow-up" not in done.stderr and "warning" not in done.stderr, (path, done.stderr)
+
+
+def test_a_blow_up_exits_3_with_its_cause_and_keeps_the_last_sound_state(tmp_path):
+    scene = tmp_path / "boom.toml"
+    scene.write_text(_scene(dt=0.1, relax=1500))
+    done = subprocess.run([sys.executable, "-m", "warpfoam", "run", str(scene), "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True)
+    assert done.returncode == 3, done.stderr
+    errors = [line for line in done.stderr.splitlines() if line.startswith("warpfoam: error:")]
+    assert len(errors) == 1 and "Traceback" not in done.stderr
+    assert "blow-up at step" in errors[0] and ("displacement" in errors[0] or "non-finite" in errors[0])
+    assert "warpfoam: warning:" in done.stderr  # the scene's dt was past the stable range, and it said so
+    step = int(errors[0].split("the state is kept at step ")[1].split()[0])
+    with h5py.File(tmp_path / "out" / "boom.checkpoint.h5", "r") as f:
+        assert int(f["state/steps_done"][()]) == step
+        assert np.all(np.isfinite(f["state/positions"][()]))
+    with h5py.File(tmp_path / "out" / "boom.h5md", "r") as f:
+        assert int(f["observables/max_force/step"][-1]) <= step
+        assert np.all(np.isfinite(f["observables/max_force/value"][()]))

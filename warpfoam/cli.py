@@ -29,10 +29,12 @@ def _one_line(text) -> str:
 
 def cmd_run(args) -> int:
     from .runner import RunError, Runner
-    from .scene import SceneError, load_scene
+    from .scene import SceneError, load_scene, stability_warnings
 
     try:
         scene = load_scene(args.scene)
+        for line in stability_warnings(scene):
+            print(f"warpfoam: warning: {line}", file=sys.stderr)
         runner = Runner(scene, args.out, device=args.device, overwrite=args.overwrite, resume=args.resume,
                         quiet=args.quiet, profile=args.profile, argv=["warpfoam", *args.argv])
     except (SceneError, RunError) as err:

@@ -399,7 +399,79 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
     if every != "auto" and every and every % scene.record.every:
         raise SceneError(source, "record.checkpoint_every",
                          f"must be a multiple of record.every = {scene.record.every}, got {scene.record.checkpoint_every}")
+    _check_step_counts(scene)
     return scene
+
+
+#: the most steps one stage (or one rate of a flow curve) may take: 1e9 steps
+#: of N = 256 are about five hours on an H100 and months on a CPU
+MAX_STAGE_STEPS = 10**9
+
+#: the longest Δt and γ̇Δt at which each law's steps were measured stable
+#: (N = 256, φ = 0.95, 3 seeds, strain 3, the guard watching; docs/engine.md,
+#: "The blow-up guard"): law (9) tripped at Δt = 0.1 (γ̇τ_d = 0.1) and at
+#: γ̇Δt = 0.06 (γ̇τ_d = 3); Durian's law was stable to Δt = 1 and γ̇Δt = 0.5
+STABLE_STEPS = {"approximate": {"dt": 0.05, "strain_per_step": 0.02},
+                "harmonic": {"dt": 1.0, "strain_per_step": 0.5}}
+#: a strain of this much per step moves the Lees–Edwards image by a whole box
+#: in a step or two: no law's dynamics can work there
+MAX_STRAIN_PER_STEP = 1.0
+
+
+def _stage_rates(stage):
+    if stage.kind == "shear":
+        return [stage.shear_rate]
+    if stage.kind == "flow_curve":
+        return list(stage.shear_rates)
+    return []
+
+
+def _check_step_counts(scene: Scene):
+    """Refuse a stage whose steps are beyond any budget, or whose strain per
+    step cannot work; the key and the numbers in the message."""
+    dt = scene.dynamics.dt
+    for index, stage in enumerate(scene.protocol):
+        prefix = f"protocol[{index}]"
+        if stage.kind == "equilibrate":
+            if stage.max_steps > MAX_STAGE_STEPS:
+                raise SceneError(scene.source, f"{prefix}.max_steps",
+                                 f"must be <= {MAX_STAGE_STEPS:.0e}, got {stage.max_steps}")
+            continue
+        key = "shear_rate" if stage.kind == "shear" else "shear_rates"
+        for rate in _stage_rates(stage):
+            per_step = abs(rate) * dt
+            if per_step >= MAX_STRAIN_PER_STEP:
+                raise SceneError(scene.source, f"{prefix}.{key}",
+                                 f"a strain of {per_step:g} per step (|shear_rate| {abs(rate):g} x dynamics.dt "
+                                 f"{dt:g}) cannot work; it must be < {MAX_STRAIN_PER_STEP:g}")
+            for what, strain in (("strain", stage.strain), ("warmup_strain", stage.warmup_strain)):
+                steps = strain / per_step
+                if steps > MAX_STAGE_STEPS:
+                    raise SceneError(scene.source, f"{prefix}.{what}",
+                                     f"{what} {strain:g} at |shear_rate| {abs(rate):g} with dt {dt:g} is "
+                                     f"{steps:.3g} steps; at most {MAX_STAGE_STEPS:.0e} are allowed")
+
+
+def stability_warnings(scene: Scene) -> list[str]:
+    """One line for each stage whose Δt or γ̇Δt is past what was measured
+    stable for the scene's law (``STABLE_STEPS``): the run may still work,
+    and the blow-up guard stops it if it does not."""
+    limits = STABLE_STEPS.get(scene.law.name)
+    if limits is None:
+        return []
+    dt = scene.dynamics.dt
+    out = []
+    if dt > limits["dt"] and any(stage.kind != "equilibrate" for stage in scene.protocol):
+        out.append(f"{scene.source}: dynamics.dt = {dt:g} is longer than the {limits['dt']:g} measured stable for "
+                   f"law {scene.law.name!r}; the blow-up guard stops the run if it runs away")
+    for index, stage in enumerate(scene.protocol):
+        for rate in _stage_rates(stage):
+            if abs(rate) * dt > limits["strain_per_step"]:
+                out.append(f"{scene.source}: protocol[{index}]: shear_rate {rate:g} x dt {dt:g} = "
+                           f"{abs(rate) * dt:g} strain per step is more than the {limits['strain_per_step']:g} "
+                           f"measured stable for law {scene.law.name!r}: use dt <= "
+                           f"{limits['strain_per_step'] / abs(rate):.3g}")
+    return out
 
 
 def load_scene(path) -> Scene:
