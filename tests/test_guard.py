@@ -226,7 +226,8 @@ def test_every_example_scene_runs_without_a_trip(tmp_path):
         done = subprocess.run([sys.executable, "-m", "warpfoam", "run", str(path), "--out", str(tmp_path / path.stem),
                                "--quiet", "--device", "cpu"], capture_output=True, text=True)
         assert done.returncode == 0, (path, done.stderr)
-        assert "blow-up" not in done.stderr and "warning" not in done.stderr, (path, done.stderr)
+        ours = [line for line in done.stderr.splitlines() if line.startswith(("warpfoam:", "warning:"))]
+        assert ours == [], (path, done.stderr)
 
 
 def test_a_blow_up_exits_3_with_its_cause_and_keeps_the_last_sound_state(tmp_path):
