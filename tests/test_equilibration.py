@@ -76,3 +76,103 @@ def test_max_steps_status():
     sim = _sim((2,))
     result = wf.equilibrate(sim, tolerance=1e-9, max_steps=300, time_step=0.1)
     assert result.status == "max_steps" and not result.converged and result.steps == 300
+
+
+# --- in a run -------------------------------------------------------------------
+
+import signal  # noqa: E402
+import textwrap  # noqa: E402
+
+import h5py  # noqa: E402
+
+from warpfoam.h5md import read_provenance  # noqa: E402
+from warpfoam.runner import Interrupted, Runner  # noqa: E402
+from warpfoam.scene import load_scene  # noqa: E402
+from warpfoam.simulation import Simulation  # noqa: E402
+
+RUN = """
+[system]
+n_bubbles = 256
+gas_fraction = 0.9
+seed = {seed}
+[record]
+every = 50
+observables = ["energy", "contacts", "max_force"]
+checkpoint_every = 150
+[run]
+device = "cpu"
+precision = "{precision}"
+plot = false
+[[protocol]]
+kind = "equilibrate"
+tolerance = 1e-3
+max_steps = {max_steps}
+[[protocol]]
+kind = "shear"
+shear_rate = 0.1
+strain = 0.1
+"""
+
+
+def _write(tmp_path, name="eq", seed=0, precision="float32", max_steps=30000):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(textwrap.dedent(RUN.format(seed=seed, precision=precision, max_steps=max_steps)))
+    return load_scene(path)
+
+
+def _events(path):
+    with h5py.File(path, "r") as f:
+        return [e for e in read_provenance(f)["events"] if e["kind"] == "equilibrated"]
+
+
+def test_a_run_says_how_its_equilibration_ended(tmp_path):
+    import io
+
+    stream = io.StringIO()
+    Runner(_write(tmp_path, "cycle", seed=1, max_steps=40000), tmp_path / "a", quiet=True, stream=stream).run()
+    (event,) = _events(tmp_path / "a" / "cycle.h5md")
+    assert event["status"] == "limit_cycle" and event["max_force"] >= 1e-3 and event["time_step"] < 0.1
+    assert "limit cycle" in stream.getvalue() and "not at rest" in stream.getvalue()
+    stream = io.StringIO()
+    Runner(_write(tmp_path, "rest", seed=1, precision="float64"), tmp_path / "b", quiet=True, stream=stream).run()
+    (event,) = _events(tmp_path / "b" / "rest.h5md")
+    assert event["status"] == "converged" and event["max_force"] < 1e-3
+    assert "warning" not in stream.getvalue()
+    with h5py.File(tmp_path / "b" / "rest.h5md", "r") as f:
+        stage = f["observables/stage/value"][()]
+        time = f["observables/stage/time"][()]
+        assert np.all(time[stage == 0] == 0.0) and time[-1] > 0.0  # relaxation is not physical time
+
+
+def test_an_interrupted_equilibration_resumes_bit_for_bit(tmp_path, monkeypatch):
+    """Stopped between two convergence checks (a checkpoint mid-window, after
+    the damped stage has halved the step), the resumed run makes the same
+    decisions as the uninterrupted one, to the last bit."""
+    scene = _write(tmp_path)
+    Runner(scene, tmp_path / "ref", quiet=True).run()
+    (ref_event,) = _events(tmp_path / "ref" / "eq.h5md")
+    assert ref_event["time_step"] < 0.1  # the case exercises the halving
+    runner = Runner(scene, tmp_path / "out", quiet=True)
+    real, calls = Simulation.relax, [0]
+
+    def relax(self, *args, **kwargs):
+        calls[0] += 1
+        if calls[0] == 253:  # well after the halving, between checks
+            runner.stop_signal = signal.SIGINT
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Simulation, "relax", relax)
+    with pytest.raises(Interrupted):
+        runner.run()
+    monkeypatch.setattr(Simulation, "relax", real)
+    with h5py.File(tmp_path / "out" / "eq.checkpoint.h5", "r") as f:
+        assert int(f["state/steps_done"][()]) % 100 != 0  # mid-window
+    Runner(scene, tmp_path / "out", quiet=True, resume=True).run()
+    (event,) = _events(tmp_path / "out" / "eq.h5md")
+    assert {k: event[k] for k in ("status", "steps", "max_force", "time_step")} == \
+        {k: ref_event[k] for k in ("status", "steps", "max_force", "time_step")}
+    with h5py.File(tmp_path / "ref" / "eq.h5md", "r") as a, h5py.File(tmp_path / "out" / "eq.h5md", "r") as b:
+        for name in a["observables"]:
+            for ds in ("step", "time", "value"):
+                np.testing.assert_array_equal(a[f"observables/{name}/{ds}"][()], b[f"observables/{name}/{ds}"][()])
+        np.testing.assert_array_equal(a["particles/bubbles/position/value"][()], b["particles/bubbles/position/value"][()])
