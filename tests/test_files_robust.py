@@ -591,8 +591,10 @@ def test_auto_checkpoints_land_on_chunk_ends_and_resume_bit_for_bit(tmp_path, mo
     assert_same_run(out / "s.h5md", reference_dir / "s.h5md")
     with h5py.File(out / "s.h5md", "r") as f:
         prov = read_provenance(f)
-    assert [e["kind"] for e in prov["events"]] == ["start", "interrupted", "resume", "interrupted", "resume",
-                                                  "interrupted", "resume", "finished"]
+    # (how the equilibration ended is an event of its own, where it ended)
+    assert [e["kind"] for e in prov["events"] if e["kind"] != "equilibrated"] == [
+        "start", "interrupted", "resume", "interrupted", "resume", "interrupted", "resume", "finished"]
+    assert [e["kind"] for e in prov["events"]].count("equilibrated") == 1
     assert prov["checkpoint_step"] == sorted(set(prov["checkpoint_step"]))
 
 
@@ -609,7 +611,8 @@ def test_the_loop_state_goes_through_the_checkpoint(tmp_path, monkeypatch):
         interrupt_after(m, again, 1)
         with pytest.raises(Interrupted):
             again.run()
-    assert again.loop_state == {"window": [1.5, 2.5], "time_step": 0.05}
+    # (beside what the equilibration's rule keeps there itself)
+    assert {k: again.loop_state[k] for k in ("window", "time_step")} == {"window": [1.5, 2.5], "time_step": 0.05}
 
 
 def test_resume_is_suggested_only_where_it_works(tmp_path, monkeypatch, capsys):
@@ -698,9 +701,10 @@ def test_provenance_records_the_device_used_and_each_resume(tmp_path, monkeypatc
         assert f["parameters/run"].attrs["device"] == "auto"  # the scene's
         prov = read_provenance(f)
         versions = dict(f["parameters/versions"].attrs)
-    kinds = [e["kind"] for e in prov["events"]]
+    events = [e for e in prov["events"] if e["kind"] != "equilibrated"]  # how the relaxation ended: its own event
+    kinds = [e["kind"] for e in events]
     assert kinds == ["start", "interrupted", "resume", "finished"]
-    start, resume = prov["events"][0], prov["events"][2]
+    start, resume = events[0], events[2]
     assert start["device"] == resume["device"] == "cpu"  # the one used
     assert start["argv"] == ["warpfoam", "run", str(path), "--device", "cpu"] and resume["argv"] == ["warpfoam", "again"]
     assert start["time"].endswith("+00:00") and start["time"] <= resume["time"]

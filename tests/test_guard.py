@@ -247,3 +247,20 @@ def test_a_blow_up_exits_3_with_its_cause_and_keeps_the_last_sound_state(tmp_pat
     with h5py.File(tmp_path / "out" / "boom.h5md", "r") as f:
         assert int(f["observables/max_force/step"][-1]) <= step
         assert np.all(np.isfinite(f["observables/max_force/value"][()]))
+
+
+def test_the_scenes_guard_section():
+    from warpfoam.scene import engine_config, results_hash
+
+    plain = scene_from_toml(_scene())
+    assert engine_config(plain).guard == wf.GuardConfig()
+    off = scene_from_toml(_scene() + "\n[guard]\nenabled = false\n")
+    assert engine_config(off).guard.enabled is False
+    custom = scene_from_toml(_scene() + "\n[guard]\nmax_overlap = 0.6\nmax_step_fraction = 0.5\n")
+    assert engine_config(custom).guard == wf.GuardConfig(max_overlap=0.6, max_step_fraction=0.5)
+    # the guard changes no result: the same run, whatever its limits
+    assert results_hash(plain) == results_hash(off) == results_hash(custom)
+    with pytest.raises(SceneError, match=r"guard.max_step_fraction: must be in \(0.0, 1.0\], got 2.0"):
+        scene_from_toml(_scene() + "\n[guard]\nmax_step_fraction = 2.0\n")
+    with pytest.raises(SceneError, match="guard.limit: unknown key"):
+        scene_from_toml(_scene() + "\n[guard]\nlimit = 1\n")

@@ -78,6 +78,15 @@ class RunSection:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
+class GuardSection:
+    """The blow-up guard (warpfoam.guard): ``max_overlap`` 0 takes the law's own limit."""
+
+    enabled: bool = True
+    max_overlap: float = 0.0
+    max_step_fraction: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class EquilibrateStage:
     kind: str = "equilibrate"
     tolerance: float = 1e-4
@@ -113,13 +122,14 @@ class Scene:
     dynamics: DynamicsSection = DynamicsSection()
     record: RecordSection = RecordSection()
     run: RunSection = RunSection()
+    guard: GuardSection = GuardSection()
     protocol: tuple = (EquilibrateStage(), ShearStage())
     source: str = dataclasses.field(default="<scene>", compare=False)
 
     def to_dict(self) -> dict:
         """The resolved scene as plain TOML-able data (every key explicit)."""
         out = {}
-        for name in ("system", "law", "dynamics", "record", "run"):
+        for name in ("system", "law", "dynamics", "record", "run", "guard"):
             section = dataclasses.asdict(getattr(self, name))
             out[name] = {k: _plain(v) for k, v in section.items()}
         out["protocol"] = [{k: _plain(v) for k, v in dataclasses.asdict(s).items()} for s in self.protocol]
@@ -146,7 +156,8 @@ class Scene:
 #: keys that do not change a run's results, left out of :func:`results_hash`:
 #: where it runs, whether it plots, the Verlet skin (speed only) and how often
 #: it checkpoints
-NOT_IN_RESULTS = {"run": ("device", "plot"), "dynamics": ("skin",), "record": ("checkpoint_every",)}
+NOT_IN_RESULTS = {"run": ("device", "plot"), "dynamics": ("skin",), "record": ("checkpoint_every",),
+                  "guard": ("enabled", "max_overlap", "max_step_fraction")}
 
 
 def results_hash(scene: Scene) -> str:
@@ -156,6 +167,8 @@ def results_hash(scene: Scene) -> str:
     for section, keys in NOT_IN_RESULTS.items():
         for key in keys:
             data[section].pop(key, None)
+        if not data[section]:
+            del data[section]  # (scenes written before the section existed hash as before)
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -333,6 +346,17 @@ def _run(source, table):
     return out
 
 
+def _guard(source, table):
+    s = _Section(source, "guard", table)
+    out = GuardSection(
+        enabled=s.get("enabled", True, bool),
+        max_overlap=s.number("max_overlap", 0.0, low=0.0, high=0.99),
+        max_step_fraction=s.number("max_step_fraction", 1.0, low=0.0, low_open=True, high=1.0),
+    )
+    s.done()
+    return out
+
+
 def _stage(source, index, table):
     prefix = f"protocol[{index}]"
     if not isinstance(table, dict):
@@ -371,7 +395,7 @@ def _stage(source, index, table):
     return out
 
 
-SECTIONS = ("system", "law", "dynamics", "record", "run", "protocol")
+SECTIONS = ("system", "law", "dynamics", "record", "run", "guard", "protocol")
 
 
 def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
@@ -392,6 +416,7 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
         dynamics=_dynamics(source, data.get("dynamics", {})),
         record=_record(source, data.get("record", {})),
         run=_run(source, data.get("run", {})),
+        guard=_guard(source, data.get("guard", {})),
         protocol=tuple(_stage(source, k, t) for k, t in enumerate(stages)),
         source=source,
     )
@@ -505,6 +530,7 @@ def scene_from_toml(text: str, source: str = "<scene>") -> Scene:
 
 def engine_config(scene: Scene, device: str | None = None):
     """The :class:`~warpfoam.simulation.EngineConfig` a scene asks for."""
+    from .guard import GuardConfig
     from .laws import ApproximateLaw, HarmonicLaw
     from .observables import ObservableSet
     from .simulation import EngineConfig
@@ -513,9 +539,11 @@ def engine_config(scene: Scene, device: str | None = None):
            else HarmonicLaw())
     wanted = set(scene.record.observables)
     observables = ObservableSet(**{name: name in wanted for name in OBSERVABLE_NAMES})
+    g = scene.guard
+    guard = GuardConfig(enabled=g.enabled, max_overlap=g.max_overlap or None, max_step_fraction=g.max_step_fraction)
     return EngineConfig(law=law, integrator=scene.dynamics.integrator, dt=scene.dynamics.dt,
                         skin=scene.dynamics.skin, precision=scene.run.precision,
-                        device=device or scene.run.device, observables=observables)
+                        device=device or scene.run.device, observables=observables, guard=guard)
 
 
 def system_spec(scene: Scene):
