@@ -1,4 +1,4 @@
-"""The ``warpfoam`` command: run, info, plot, export."""
+"""The ``warpfoam`` command: run, info, plot, export, study, collect."""
 
 from __future__ import annotations
 
@@ -85,6 +85,8 @@ def cmd_info(args) -> int:
 
 
 def cmd_plot(args) -> int:
+    if os.path.isdir(args.file) or args.file.endswith(".toml"):
+        return cmd_plot_study(args)
     from .plot import plot_file
 
     out = args.output or os.path.splitext(args.file)[0] + ".png"
@@ -143,6 +145,127 @@ def cmd_export(args) -> int:
     return 0
 
 
+# --- studies ------------------------------------------------------------------------
+
+STUDY_EXIT_CODES = {
+    0: "every run of the study is done",
+    1: "some runs failed (the index and the summary say why) or are left pending",
+    2: "bad input: the study file, a scene it expands to, an argument",
+    4: "the study folder cannot be written",
+    5: "the study is in use by another driver",
+    130: "interrupted (Ctrl-C); the runs under way are checkpointed, run the same command again to go on",
+    143: "terminated (SIGTERM); likewise",
+}
+
+
+def cmd_study(args) -> int:
+    from .runner import RunError
+    from .study import DaskExecutor, ProcessExecutor, StudyError, expand, load_study, run_study, study_warnings
+
+    chosen = [name for name, value in (("--workers", args.workers), ("--scheduler", args.scheduler),
+                                       ("--local-cluster", args.local_cluster)) if value is not None]
+    if len(chosen) > 1:
+        return _fail(f"{' and '.join(chosen)} exclude each other")
+    for name, value in (("--workers", args.workers), ("--local-cluster", args.local_cluster)):
+        if value is not None and value < 1:
+            return _fail(f"{name}: must be at least 1, got {value}")
+    try:
+        study = load_study(args.study)
+        runs = expand(study)
+    except StudyError as err:
+        return _fail(str(err))
+    if not args.quiet or args.dry_run:
+        for line in study_warnings(study, runs):
+            print(f"warpfoam: warning: {line}", file=sys.stderr)
+    if args.scheduler is not None:
+        def factory():
+            return DaskExecutor(scheduler=args.scheduler)
+    elif args.local_cluster is not None:
+        def factory():
+            return DaskExecutor(local_workers=args.local_cluster)
+    else:
+        def factory():
+            return ProcessExecutor(args.workers)
+    try:
+        summary = run_study(study, args.out, factory, device=args.device, retry_failed=args.retry_failed,
+                            dry_run=args.dry_run, quiet=args.quiet)
+    except StudyError as err:
+        return _fail(str(err))
+    except RunError as err:
+        print(f"warpfoam: error: {_one_line(err)}", file=sys.stderr)
+        return err.exit_code
+    except OSError as err:
+        print(f"warpfoam: error: {getattr(err, 'filename', None) or args.out}: {err.strerror or _one_line(err)}",
+              file=sys.stderr)
+        return 4
+    counts = summary["counts"]
+    if args.dry_run:
+        print(f"study {study.name}: {summary['runs']} runs ({counts['done']} done, {counts['failed']} failed, "
+              f"{counts['pending']} to run), {summary['planned_bubble_steps']:.3g} planned bubble-steps; "
+              f"scenes and index in {summary['folder']}")
+        return 0
+    if not args.quiet or summary["exit_code"]:
+        print(f"study {study.name}: {summary['runs']} runs: {counts['done']} done, {counts['failed']} failed, "
+              f"{counts['pending'] + counts['running']} pending ({summary['folder']})",
+              file=sys.stdout if summary["exit_code"] == 0 else sys.stderr)
+        for run_id, label, code, reason in summary["failed"]:
+            print(f"  failed {run_id} ({label}): exit {code}: {reason}", file=sys.stderr)
+    return summary["exit_code"]
+
+
+def cmd_collect(args) -> int:
+    from .study import StudyError, collect_study, resolve_study, write_tables
+
+    try:
+        folder, study = resolve_study(args.study, args.out)
+        tables = collect_study(folder, study)
+        paths = write_tables(folder, tables)
+    except StudyError as err:
+        return _fail(str(err))
+    except OSError as err:
+        print(f"warpfoam: error: {getattr(err, 'filename', None) or args.study}: {err.strerror or _one_line(err)}",
+              file=sys.stderr)
+        return 4
+    runs = sum(1 for r in tables["rows"] if r["level"] == "run")
+    groups = sum(1 for r in tables["rows"] if r["level"] == "group")
+    print(f"collected {runs} run rows and {groups} seed groups from {tables['runs'] - len(tables['missing'])} of "
+          f"{tables['runs']} runs into {', '.join(paths)}")
+    for m in tables["missing"]:
+        print(f"  left out {m['id']} ({', '.join(f'{k}={v}' for k, v in m['axes'].items())}): {m['state']}"
+              + (f": {m['reason']}" if m["reason"] else ""), file=sys.stderr)
+    for b in tables["bingham"]:
+        print(f"  Bingham phi = {b['gas_fraction']:g} (N = {b['n_bubbles']}, {b['distribution']}): "
+              f"tau0 = {b['tau0']:.4g} +- {b['tau0_err']:.2g}, k = {b['k']:.4g} +- {b['k_err']:.2g}, "
+              f"{b['n_points']} rates, chi2_red = {b['chi2_red']:.3g}, p = {b['p_value']:.3g}: {b['quality']}")
+    return 0
+
+
+def cmd_plot_study(args) -> int:
+    from .study import StudyError, plot_study, resolve_study
+
+    try:
+        folder, study = resolve_study(args.file, getattr(args, "out", None))
+    except StudyError as err:
+        return _fail(str(err))
+    out = args.output or os.path.join(folder, "study.png")
+    if os.path.exists(out) and not args.overwrite:
+        return _fail(f"{out}: exists; pass --overwrite to replace it")
+    partial = os.path.join(os.path.dirname(os.path.abspath(out)), "." + os.path.basename(out) + ".partial.png")
+    try:
+        plot_study(folder, partial, study)
+        os.replace(partial, out)
+    except (StudyError, ValueError, KeyError) as err:
+        return _fail(_one_line(err))
+    except OSError as err:
+        print(f"warpfoam: error: {out}: cannot write: {err.strerror or _one_line(err)}", file=sys.stderr)
+        return 4
+    finally:
+        if os.path.exists(partial):
+            os.remove(partial)
+    print(f"wrote {out}")
+    return 0
+
+
 def build_parser():
     parser = argparse.ArgumentParser(prog="warpfoam", description="3D bubble dynamics of sheared wet foams.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -164,10 +287,11 @@ def build_parser():
     info = sub.add_parser("info", help="what an H5MD file holds")
     info.add_argument("file")
     info.set_defaults(func=cmd_info)
-    plot = sub.add_parser("plot", help="PNG of an H5MD file")
-    plot.add_argument("file")
+    plot = sub.add_parser("plot", help="PNG of an H5MD file, or of a study (its folder or its file)")
+    plot.add_argument("file", help="an .h5md file, a study folder or a study file (.toml)")
     plot.add_argument("-o", "--output", default=None)
     plot.add_argument("--overwrite", action="store_true")
+    plot.add_argument("--out", default=None, help="for a study file: the folder holding its study folder")
     plot.set_defaults(func=cmd_plot)
     export = sub.add_parser("export", help="convert a trajectory")
     export.add_argument("file")
@@ -175,6 +299,24 @@ def build_parser():
     export.add_argument("-o", "--output", default=None)
     export.add_argument("--overwrite", action="store_true")
     export.set_defaults(func=cmd_export)
+    study_epilog = "exit codes:\n" + "\n".join(f"  {code:>3}  {text}" for code, text in STUDY_EXIT_CODES.items())
+    study = sub.add_parser("study", help="run a study file: a grid of runs (docs/studies.md)", epilog=study_epilog,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    study.add_argument("study", help="study file (TOML)")
+    study.add_argument("--out", default=".", help="folder for the study folder <out>/<name> (default: the current one)")
+    study.add_argument("--workers", type=int, default=None, help="worker processes here (default: one per core)")
+    study.add_argument("--scheduler", default=None, help="address of a dask.distributed scheduler")
+    study.add_argument("--local-cluster", type=int, default=None, metavar="N",
+                       help="start a Dask LocalCluster of N single-threaded worker processes")
+    study.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto for every run (overrides the scenes)")
+    study.add_argument("--retry-failed", action="store_true", help="run failed runs again (a blow-up from the start)")
+    study.add_argument("--dry-run", action="store_true", help="write the scenes and the index, run nothing")
+    study.add_argument("--quiet", action="store_true", help="no progress line or summary")
+    study.set_defaults(func=cmd_study)
+    collect = sub.add_parser("collect", help="steady-state averages and Bingham fits of a study")
+    collect.add_argument("study", help="a study folder or a study file")
+    collect.add_argument("--out", default=None, help="for a study file: the folder holding its study folder")
+    collect.set_defaults(func=cmd_collect)
     sub.add_parser("bench", help="time the step (warpfoam bench --help)")
     return parser
 
