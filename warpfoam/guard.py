@@ -184,3 +184,44 @@ def overlap_kernel(dtype):
                 trip(i, 3, wp.float64((s - wp.length(d)) / s), step, guard, guard_value)
 
     return overlap_guard
+
+
+@functools.cache
+def state_copy_kernel(dtype):
+    """``copy_state``: the arrays of ``Simulation._state_arrays`` copied in one
+    launch (the guard backs the state up before every stretch of steps: one
+    launch instead of one copy an array, which on a GPU cost more than a
+    small system's step)."""
+    vec3 = vec3_type(dtype)
+
+    @wp.kernel
+    def copy_state(
+        positions: wp.array(dtype=vec3), strain: wp.array(dtype=wp.float64), offset64: wp.array(dtype=wp.float64),
+        offset: wp.array(dtype=dtype), displacement: wp.array(dtype=vec3),
+        strain_at_build: wp.array(dtype=wp.float64), build_count: wp.array(dtype=wp.int32),
+        step_count: wp.array(dtype=wp.int32), guard: wp.array(dtype=wp.int32), guard_value: wp.array(dtype=wp.float64),
+        positions_out: wp.array(dtype=vec3), strain_out: wp.array(dtype=wp.float64),
+        offset64_out: wp.array(dtype=wp.float64), offset_out: wp.array(dtype=dtype),
+        displacement_out: wp.array(dtype=vec3), strain_at_build_out: wp.array(dtype=wp.float64),
+        build_count_out: wp.array(dtype=wp.int32), step_count_out: wp.array(dtype=wp.int32),
+        guard_out: wp.array(dtype=wp.int32), guard_value_out: wp.array(dtype=wp.float64),
+    ):
+        i = wp.tid()
+        if i < positions.shape[0]:
+            positions_out[i] = positions[i]
+            displacement_out[i] = displacement[i]
+        if i < strain.shape[0]:
+            strain_out[i] = strain[i]
+            offset64_out[i] = offset64[i]
+            offset_out[i] = offset[i]
+            strain_at_build_out[i] = strain_at_build[i]
+        if i < build_count.shape[0]:
+            build_count_out[i] = build_count[i]
+        if i < step_count.shape[0]:
+            step_count_out[i] = step_count[i]
+        if i < guard.shape[0]:
+            guard_out[i] = guard[i]
+        if i < guard_value.shape[0]:
+            guard_value_out[i] = guard_value[i]
+
+    return copy_state

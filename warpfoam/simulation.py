@@ -25,7 +25,8 @@ from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
 from .blocks import BLOCK_LANES, BLOCK_THREADS_MAX, block_step_kernel, block_threads, pack_kernel
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
-from .guard import CAUSES, GUARD_ALL, GUARD_FINITE, GUARD_OFF, BlowUpError, GuardConfig, overlap_kernel
+from .guard import (CAUSES, GUARD_ALL, GUARD_FINITE, GUARD_OFF, BlowUpError, GuardConfig, overlap_kernel,
+                    state_copy_kernel)
 from .laws import ApproximateLaw, contact_law
 from .neighbours import LIST_BUILDS, LIST_LAYOUTS, LIST_REBUILDS, NeighbourList
 from .ordering import BubbleOrder, to_storage, to_user
@@ -837,6 +838,11 @@ class Simulation:
             if max_displacement == 0.0:  # relaxation is not physical time (it has no time step of the model)
                 self.time += k * time_step
 
+    def _copy_state(self, src, dst):
+        """``_state_arrays``-shaped lists of arrays: src into dst, one launch."""
+        size = max(self.n_total, self.n_systems, 4)
+        wp.launch(state_copy_kernel(self.dtype), dim=size, inputs=src, outputs=dst, device=self.device)
+
     def _guarded_run(self, n, key):
         """``_run_steps`` watched by the guard: the state is backed up before
         (device copies), the contacts' compression tested after (one walk of
@@ -847,8 +853,7 @@ class Simulation:
             self._run_steps(n, key)
             return
         self._step_count.fill_(self.steps_done)
-        for dst, src in zip(self._guard_backup, self._state_arrays()):
-            wp.copy(dst, src)
+        self._copy_state(self._state_arrays(), self._guard_backup)
         self._run_steps(n, key)
         nl = self.neighbour_list
         with self._phase("observables"):
@@ -861,8 +866,7 @@ class Simulation:
         if record[0] == 0:
             return
         value = float(self._guard_value.numpy()[0])
-        for dst, src in zip(self._state_arrays(), self._guard_backup):
-            wp.copy(dst, src)
+        self._copy_state(self._guard_backup, self._state_arrays())
         self._guard.zero_()
         _, step, index, cause = (int(v) for v in record)
         user = int(self.bubble_order.host()[index]) if not self.bubble_order.identity else index
