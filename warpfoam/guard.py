@@ -175,7 +175,7 @@ def overlap_kernel(dtype):
         p = positions[i]
         radius_i = radii[i]
         L, off = box_length[b], offset[b]
-        for m in range(neighbour_count[i]):
+        for m in range(wp.min(neighbour_count[i], neighbours.shape[1])):
             j = neighbours[i, m]
             d = box.le_min_image(p - positions[j], L, off)
             s = radius_i + radii[j]
