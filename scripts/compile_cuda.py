@@ -16,6 +16,7 @@ from warpfoam.blocks import block_step_kernel, pack_kernel
 from warpfoam.box import _advance_kernel
 from warpfoam.dynamics import dynamics_kernels
 from warpfoam.forces import PARTNER_LANES, SUM_BLOCK, count_kernel, force_kernel
+from warpfoam.guard import overlap_kernel, state_copy_kernel
 from warpfoam.laws import contact_law
 from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, cell_kernels, neighbour_kernels
 from warpfoam.observables import bubble_sums_kernel, dissipative_kernel
@@ -30,6 +31,7 @@ BLOCK_DIMS = {
     "warpfoam.neighbours": (256, ALL_PAIRS_LANES),
     "warpfoam.box": (256,),
     "warpfoam.ordering": (256,),
+    "warpfoam.guard": (256,),
 }
 
 
@@ -74,6 +76,8 @@ def build_all_variants():
         bubble_sums_kernel(dtype)
         pack_kernel(dtype)
         ordering_kernels(dtype)
+        overlap_kernel(dtype)
+        state_copy_kernel(dtype)
 
 
 def fast_variants():
