@@ -39,8 +39,8 @@ import sys
 import threading
 import time
 
-from .scene import (NOT_IN_RESULTS, STAGES, DynamicsSection, LawSection, RecordSection, RunSection, SceneError,
-                    SystemSection, load_scene, results_hash, scene_from_dict, stability_warnings)
+from .scene import (NOT_IN_RESULTS, STAGES, DynamicsSection, Scene, SceneError, load_scene, results_hash,
+                    scene_from_dict, stability_warnings)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -61,8 +61,9 @@ INDEX_FORMAT = 1
 ID_LENGTH = 12
 STATES = ("pending", "running", "done", "failed")
 
-SECTION_CLASSES = {"system": SystemSection, "law": LawSection, "dynamics": DynamicsSection,
-                   "record": RecordSection, "run": RunSection}
+#: the scene's sections other than the protocol, and their dataclasses (read from Scene itself)
+SECTION_CLASSES = {f.name: type(getattr(Scene(), f.name)) for f in dataclasses.fields(Scene)
+                   if f.name not in ("protocol", "source")}
 #: keys a study sets itself, never an axis
 RESERVED_KEYS = {"run.output": "the study names every run's files itself"}
 RATE_FIELDS = ("shear_rate", "shear_rates")
@@ -234,7 +235,7 @@ def _flatten_axes(table, prefix=""):
             yield name, value
 
 
-_AXIS_KEY = re.compile(r"^(?:(system|law|dynamics|record|run)|protocol(?:\[(\d+)\])?)\.([A-Za-z_]\w*)$")
+_AXIS_KEY = re.compile(r"^(?:(" + "|".join(SECTION_CLASSES) + r")|protocol(?:\[(\d+)\])?)\.([A-Za-z_]\w*)$")
 
 
 def _parse_axis_key(source, key, base):
@@ -243,7 +244,7 @@ def _parse_axis_key(source, key, base):
     where = f"axes.{key}"
     m = _AXIS_KEY.match(key)
     if not m:
-        raise StudyError(source, where, "unknown key: an axis is section.key (system, law, dynamics, record, run) "
+        raise StudyError(source, where, f"unknown key: an axis is section.key ({', '.join(SECTION_CLASSES)}) "
                                         "or protocol.key / protocol[i].key")
     section, index, field = m.group(1), m.group(2), m.group(3)
     if key in RESERVED_KEYS:
@@ -615,13 +616,14 @@ def _last_event(path):
     return events[-1] if events else None
 
 
-def checkpoint_step(run_dir):
-    """The step of the checkpoint on disk, or None (cheap: one attribute)."""
+def checkpoint_progress(run_dir):
+    """(step, segment, k) of the checkpoint on disk, or None (cheap: three
+    attributes; the checkpoint is replaced by a rename, never rewritten)."""
     import h5py
 
     try:
         with h5py.File(os.path.join(run_dir, CHECKPOINT_FILE), "r") as f:
-            return int(f.attrs["step"])
+            return int(f.attrs["step"]), int(f.attrs["segment"]), int(f.attrs["k"])
     except Exception:  # noqa: BLE001 - absent or being replaced
         return None
 
@@ -764,7 +766,7 @@ class Executor(abc.ABC):
 
 def _watch_parent(parent_pid, grace):
     while True:
-        time.sleep(0.5)
+        time.sleep(0.2)
         if os.getppid() != parent_pid:
             os.kill(os.getpid(), signal.SIGTERM)  # a run checkpoints at its chunk's end and exits
             time.sleep(grace)
@@ -1042,19 +1044,78 @@ def _task_failure(err) -> dict:
 
 # --- progress ------------------------------------------------------------------------
 
-def eta_seconds(elapsed: float, credited: float, remaining: list[float], slots: int) -> float | None:
-    """Seconds left: the planned work left at the rate of this session
-    (planned bubble-steps credited per second), and at least the largest
-    run's remainder at one slot's share of that rate (a study ends with its
-    longest run). None before any work is credited."""
-    if credited <= 0 or elapsed <= 0:
+@dataclasses.dataclass(frozen=True)
+class RunWork:
+    """A run's plan as the progress model sees it: the planned steps of each
+    segment (runner.plan), which are relaxations (they may end early: an
+    equilibration that converges) and N."""
+
+    segments: tuple
+    relax: tuple
+    n_bubbles: int
+
+    @classmethod
+    def of(cls, scene):
+        from .runner import plan
+
+        segs = plan(scene)
+        return cls(tuple(seg.steps for seg in segs), tuple(seg.mode == "relax" for seg in segs),
+                   scene.system.n_bubbles)
+
+    @property
+    def planned(self) -> int:
+        return sum(self.segments)
+
+    def relax_seen(self, progress):
+        """(planned, used) steps of the relaxations a checkpoint at
+        ``progress`` = (step, segment, k) has passed: steps the plan gave them,
+        and steps they took (the plan's position less the steps done)."""
+        step, segment, k = progress
+        position = sum(self.segments[:segment]) + (k if segment < len(self.segments) else 0)
+        planned = sum(n for n, r in zip(self.segments[:segment], self.relax[:segment]) if r)
+        return planned, max(0, planned - (position - step))
+
+    def left(self, progress, relax_fraction: float) -> float:
+        """Bubble-steps still to do from ``progress`` (None: not started), the
+        relaxations ahead costing ``relax_fraction`` of their planned steps."""
+        step, segment, k = progress or (0, 0, 0)
+        out = 0.0
+        for i in range(segment, len(self.segments)):
+            n = self.segments[i]
+            if self.relax[i]:
+                out += max(0.0, relax_fraction * n - (k if i == segment else 0))
+            else:
+                out += n - (k if i == segment else 0)
+        return out * self.n_bubbles
+
+
+def relax_fraction(observations) -> float:
+    """The fraction of their planned steps that relaxations took, over
+    (planned, used) pairs of :meth:`RunWork.relax_seen`; 1 before any has ended."""
+    planned = sum(p for p, _ in observations)
+    return sum(u for _, u in observations) / planned if planned > 0 else 1.0
+
+
+def eta_seconds(done: float, busy: float, remaining: list[float], slots: int, unseen=None) -> float | None:
+    """Seconds left.
+
+    ``done``: bubble-steps that checkpoints (and finished runs) show done in
+    this session, in ``busy`` slot-seconds (the time those runs ran up to
+    the checkpoints that show them): their ratio is one slot's rate.
+    ``remaining``: bubble-steps left of each run not finished, as of its
+    last checkpoint (:meth:`RunWork.left`); ``unseen``: seconds each of them
+    has run since that checkpoint (0 for a queued run), whose work is taken
+    off at one slot's rate. The answer is the work left over all ``slots``,
+    and at least the largest run's remainder on one slot (a study ends with
+    its longest run). None before any work is seen."""
+    if done <= 0 or busy <= 0:
         return None
-    rate = credited / elapsed
-    left = float(sum(remaining))
-    if left <= 0:
+    rate = done / busy
+    unseen = unseen if unseen is not None else [0.0] * len(remaining)
+    left = [max(0.0, r - rate * u) for r, u in zip(remaining, unseen)]
+    if not left or sum(left) <= 0:
         return 0.0
-    tail = max(remaining) / (rate / max(1, slots))
-    return max(left / rate, tail)
+    return max(sum(left) / (rate * max(1, slots)), max(left) / rate)
 
 
 class StudyProgress:
@@ -1173,7 +1234,10 @@ class _Driver:
                 "planned_bubble_steps": run.planned_bubble_steps, "steps": status["steps"],
                 "bubble_steps": status["steps"] * run.scene.system.n_bubbles,
                 "wall_s": float(old.get("wall_s") or 0.0), "attempts": int(old.get("attempts") or 0),
-                "host": old.get("host"), "updated": old.get("updated"), "_resumable": status["resumable"]}
+                "host": old.get("host"), "updated": old.get("updated"), "_resumable": status["resumable"],
+                "_work": RunWork.of(run.scene),
+                "_progress": checkpoint_progress(run_dir) if status["resumable"] or status["state"] != "pending"
+                else None}
 
     def counts(self):
         c = collections.Counter(e["state"] for e in self.entries.values())
@@ -1244,18 +1308,26 @@ class _Stop(Exception):
 def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
     study, folder, entries = driver.study, driver.folder, driver.entries
     todo = [e for e in entries.values() if e["state"] in ("pending", "running")]
-    todo.sort(key=lambda e: -(e["planned_bubble_steps"] - e["bubble_steps"]))
     if not todo:
         return _summary(driver, 0)
     for e in todo:
         e["state"] = "pending"
+        if e.get("_fresh"):
+            e["_progress"] = None
+    # longest (what is left of it) first: a study ends with its longest run
+    todo.sort(key=lambda e: -e["_work"].left(e["_progress"] if e["_resumable"] else None, 1.0))
     tasks = [RunTask(run_id=e["id"], run_dir=os.path.abspath(os.path.join(folder, e["dir"])),
                      planned_bubble_steps=e["planned_bubble_steps"], n_bubbles=e["n_bubbles"], device=device,
                      fresh=bool(e.get("_fresh"))) for e in todo]
     by_id = {t.run_id: t for t in tasks}
-    start_steps = {e["id"]: (e["steps"] if e.get("_resumable") and not e.get("_fresh") else 0) for e in todo}
-    now_steps = dict(start_steps)
-    finished_credit = {}  # run id -> planned bubble-steps credited at its end (this session)
+    # the progress model: each run's position in its plan from its checkpoints
+    progress_of = {rid: e["_progress"] for rid, e in entries.items()}
+    for e in todo:
+        if not e["_resumable"] or e.get("_fresh"):
+            progress_of[e["id"]] = None  # starts again from step 0
+    start_steps = {rid: (progress_of[rid][0] if progress_of[rid] else 0) for rid in by_id}
+    works = {rid: e["_work"] for rid, e in entries.items()}
+    started, seen_time, finished_busy = {}, {}, {}  # when each run was first seen running, its checkpoint's time
     progress = StudyProgress(quiet=quiet, stream=stream, interval=progress_interval)
     executor = (executor_factory or ProcessExecutor)()
     slots = max(1, min(executor.slots, len(tasks)))  # at most this many advanced at once: the rate's parallelism
@@ -1263,7 +1335,6 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         stream.write(f"study {study.name}: {len(entries)} runs, {len(todo)} to run on {executor.description}; "
                      f"index in {os.path.join(folder, INDEX_FILE)}\n")
         stream.flush()
-    t0 = time.perf_counter()
     last_index = last_poll_files = 0.0
     interrupted = None
     previous_handler = None
@@ -1271,6 +1342,18 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         def on_term(signum, frame):
             raise _Stop(signum)
         previous_handler = signal.signal(signal.SIGTERM, on_term)
+
+    def note_progress(rid):
+        run_dir = os.path.join(folder, entries[rid]["dir"])
+        p = checkpoint_progress(run_dir)
+        if p is not None:
+            try:
+                seen_time[rid] = os.stat(os.path.join(run_dir, CHECKPOINT_FILE)).st_mtime
+            except OSError:
+                pass
+            progress_of[rid] = p
+            entries[rid]["steps"] = p[0]
+            entries[rid]["bubble_steps"] = p[0] * works[rid].n_bubbles
 
     def apply(task, res):
         e = entries[task.run_id]
@@ -1280,30 +1363,15 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         e["updated"] = _utc_now()
         state = res.get("state", "failed")
         e["state"], e["reason"], e["exit_code"] = state, res.get("reason"), res.get("exit_code")
-        run_dir = task.run_dir
-        if state == "done":
-            steps = res.get("steps")
-            if steps is None:
-                steps = checkpoint_step(run_dir) or e["steps"]
-            e["steps"] = int(steps)
-            e["bubble_steps"] = int(steps) * task.n_bubbles
-            now_steps[task.run_id] = int(steps)
-            if not res.get("already"):
-                finished_credit[task.run_id] = task.planned_bubble_steps - start_steps[task.run_id] * task.n_bubbles
-            else:
-                finished_credit[task.run_id] = 0
-        else:
-            step = checkpoint_step(run_dir)
-            if step is not None:
-                e["steps"] = step
-                e["bubble_steps"] = step * task.n_bubbles
-                now_steps[task.run_id] = step
+        note_progress(task.run_id)
+        finished_busy[task.run_id] = finished_busy.get(task.run_id, 0.0) + float(res.get("wall_s") or 0.0)
+        started.pop(task.run_id, None)
         if state == "failed":
-            failure = {"scene_sha256": results_hash(load_scene(os.path.join(run_dir, SCENE_FILE))),
+            failure = {"scene_sha256": results_hash(load_scene(os.path.join(task.run_dir, SCENE_FILE))),
                        "exit_code": e["exit_code"], "reason": e["reason"], "time": e["updated"],
                        "host": e["host"]}
             if e["exit_code"] != 3:  # a blow-up is in the run's own file
-                _write_atomic(os.path.join(run_dir, FAILURE_FILE), json.dumps(failure, indent=1) + "\n")
+                _write_atomic(os.path.join(task.run_dir, FAILURE_FILE), json.dumps(failure, indent=1) + "\n")
             if not quiet:
                 progress.close()
                 code = "" if e["exit_code"] is None else f" (exit {e['exit_code']})"
@@ -1312,28 +1380,40 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                 stream.flush()
 
     def show(force=False):
+        now = time.time()
         running = executor.running()
         for rid in by_id:
             e = entries[rid]
             if e["state"] in ("pending", "running"):
                 e["state"] = "running" if rid in running else "pending"
-        counts = driver.counts()
-        elapsed = time.perf_counter() - t0
-        credited, actual, remaining = 0.0, 0.0, []
+                if rid in running:
+                    started.setdefault(rid, now)
+        fraction_relaxed = relax_fraction([works[rid].relax_seen(p) for rid, p in progress_of.items()
+                                           if p is not None])
+        done = busy = 0.0
+        remaining, unseen = [], []
         for rid, task in by_id.items():
-            done_here = max(0, now_steps[rid] - start_steps[rid]) * task.n_bubbles
-            actual += done_here
-            if rid in finished_credit:
-                credited += finished_credit[rid]
-            elif entries[rid]["state"] in ("pending", "running"):
-                part = min(done_here, task.planned_bubble_steps)
-                credited += part
-                remaining.append(max(0.0, task.planned_bubble_steps - now_steps[rid] * task.n_bubbles))
-        total_work = sum(t.planned_bubble_steps - start_steps[t.run_id] * t.n_bubbles for t in by_id.values())
-        eta = eta_seconds(elapsed, credited, remaining, slots) if remaining else 0.0
-        progress.update(name=study.name, counts=counts, total=len(entries),
-                        fraction=credited / total_work if total_work > 0 else 1.0,
-                        rate=actual / elapsed if elapsed > 0 else 0.0, eta=eta, force=force)
+            step = progress_of[rid][0] if progress_of[rid] else 0
+            work = max(0, step - start_steps[rid]) * task.n_bubbles
+            state = entries[rid]["state"]
+            if rid in finished_busy:
+                done += work
+                busy += finished_busy[rid]
+            elif state in ("pending", "running"):
+                remaining.append(works[rid].left(progress_of[rid], fraction_relaxed))
+                if rid in started:
+                    seen_at = max(started[rid], seen_time.get(rid, 0.0))
+                    done += work if seen_at > started[rid] else 0.0
+                    busy += seen_at - started[rid]
+                    unseen.append(now - seen_at)
+                else:
+                    unseen.append(0.0)
+        eta = eta_seconds(done, busy, remaining, slots, unseen) if remaining else 0.0
+        rate = done / busy * max(1, len(running)) if busy > 0 else 0.0
+        total_left = sum(remaining)
+        progress.update(name=study.name, counts=driver.counts(), total=len(entries),
+                        fraction=done / (done + total_left) if done + total_left > 0 else 1.0,
+                        rate=rate, eta=eta, force=force)
 
     try:
         try:
@@ -1343,13 +1423,9 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                 for task, res in got:
                     apply(task, res)
                 now = time.perf_counter()
-                if now - last_poll_files > 5.0:  # the progress of runs under way, from their checkpoints
+                if now - last_poll_files > 5.0:  # the runs under way, from their checkpoints
                     for rid in executor.running():
-                        step = checkpoint_step(os.path.join(folder, entries[rid]["dir"]))
-                        if step is not None:
-                            now_steps[rid] = max(now_steps[rid], step)
-                            entries[rid]["steps"] = now_steps[rid]
-                            entries[rid]["bubble_steps"] = now_steps[rid] * by_id[rid].n_bubbles
+                        note_progress(rid)
                     last_poll_files = now
                 show(force=bool(got))
                 if got or now - last_index > 10.0:

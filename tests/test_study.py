@@ -1,0 +1,283 @@
+"""Studies without running the engine: the study file, its expansion and its
+errors, the statistics (blocking, the Bingham fit, χ²) and the ETA."""
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warpfoam.analysis import (block_average, bingham_fit, chi2_sf, linear_fit, mason_yield_stress)
+from warpfoam.scene import STABLE_STEPS, load_scene, results_hash, scene_from_toml
+from warpfoam.study import (RUN_FILE, StudyError, eta_seconds, expand, load_study, study_from_dict,
+                            study_warnings)
+
+STUDIES = Path(__file__).parent.parent / "scenes" / "studies"
+
+BASE = {
+    "system": {"n_bubbles": 108, "gas_fraction": 0.9, "seed": 0},
+    "record": {"every": 10},
+    "run": {"device": "cpu", "plot": False},
+    "protocol": [{"kind": "equilibrate", "max_steps": 100}, {"kind": "shear", "shear_rate": 0.1, "strain": 1.0}],
+}
+
+
+def make(axes, **sections):
+    data = {"study": {"name": "t"}, "base": BASE, "axes": axes}
+    data.update(sections)
+    return study_from_dict(data, source="t.toml")
+
+
+def test_the_example_study_expands_into_its_four_scenes():
+    study = load_study(STUDIES / "flow_curve_2x2.toml")
+    runs = expand(study)
+    assert [r.axes for r in runs] == [{"system.gas_fraction": phi, "protocol.shear_rate": rate}
+                                      for phi in (0.8, 0.9) for rate in (0.01, 0.1)]
+    assert len({r.run_id for r in runs}) == 4
+    for run in runs:
+        scene = run.scene
+        assert scene.system.gas_fraction == run.axes["system.gas_fraction"]
+        shear = scene.protocol[1]
+        assert shear.shear_rate == run.axes["protocol.shear_rate"]
+        assert shear.strain == (2.0 if shear.shear_rate < 0.03 else 3.0)  # the strain rule
+        assert shear.warmup_strain == 0.5
+        assert scene.run.output == RUN_FILE
+        # the id is the results hash of the scene file the study writes, read back
+        assert run.run_id == results_hash(scene_from_toml(run.scene_toml))[:12]
+    assert study_warnings(study, runs) == []
+
+
+def test_the_paper_grid_is_192_valid_runs_each_stable_at_its_rate():
+    study = load_study(STUDIES / "paper_grid.toml")
+    runs = expand(study)
+    assert len(runs) == 8 * 6 * 4 and len({r.run_id for r in runs}) == 192
+    assert study_warnings(study, runs) == []  # no dt or gdot dt past what was measured stable
+    limit = STABLE_STEPS["approximate"]["strain_per_step"]
+    for run in runs:
+        rate = run.scene.protocol[1].shear_rate
+        dt = run.scene.dynamics.dt
+        assert abs(rate) * dt <= limit and dt <= 0.02
+        assert run.scene.protocol[1].strain == (2.0 if rate < 1e-3 else 10.0)
+        assert run.scene.protocol[1].warmup_strain == 1.0
+        every = run.scene.record.every
+        assert every == max(1, round(0.01 / (rate * dt)))
+    by_rate = {r.scene.protocol[1].shear_rate: r for r in runs}
+    assert by_rate[10.0].scene.dynamics.dt == pytest.approx(0.002)
+    assert {r.scene.system.seed for r in runs} == {0, 1, 2, 3}
+
+
+def test_axes_take_lists_and_integer_ranges_and_stage_indices():
+    study = make({"system": {"seed": "0..2"}, "protocol[1].shear_rate": [0.1, 0.2]})
+    runs = expand(study)
+    assert [(r.scene.system.seed, r.scene.protocol[1].shear_rate) for r in runs] == [
+        (s, g) for s in (0, 1, 2) for g in (0.1, 0.2)]
+    dist = make({"system.distribution": ["wide", {"relative_width": 0.1}]})
+    widths = [expand(dist)[k].scene.system.distribution for k in (0, 1)]
+    assert widths[0] == "wide" and widths[1].relative_width == 0.1
+
+
+@pytest.mark.parametrize("axes, sections, where", [
+    ({"system.gas_fractoin": [0.8]}, {}, "axes.system.gas_fractoin: unknown key"),
+    ({"sytem.seed": [1]}, {}, "axes.sytem.seed: unknown key"),
+    ({"protocol[5].shear_rate": [0.1]}, {}, "axes.protocol[5].shear_rate: the base scene has 2 stages"),
+    ({"protocol.shear_rates": [[0.1]]}, {}, "axes.protocol.shear_rates: no stage of the base scene"),
+    ({"protocol[0].shear_rate": [0.1]}, {}, "axes.protocol[0].shear_rate: unknown key for a 'equilibrate' stage"),
+    ({"run.device": ["cpu", "cuda"]}, {}, "axes.run.device: changes no result"),
+    ({"run.output": ["a.h5md"]}, {}, "axes.run.output: cannot be an axis"),
+    ({"system.seed": "3..1"}, {}, "axes.system.seed: empty range"),
+    ({"system.seed": "a..b"}, {}, "axes.system.seed: a string axis is an integer range"),
+    ({"system.seed": []}, {}, "axes.system.seed: must be a non-empty list"),
+    ({"system.seed": [1, 1]}, {}, "axes.system.seed: gives a value twice"),
+    ({"system.gas_fraction": [0.9, 2.5]}, {}, "system.gas_fraction=2.5): system.gas_fraction: must be in"),
+    ({"protocol.strain": [1.0]}, {"study": {"strain": {"default": 2.0}}}, "is set by the strain rule"),
+    ({}, {"study": {"strain": {"below": [[0.1]]}}}, "study.strain.below: must be a list of [rate > 0"),
+    ({}, {"study": {"dt": {"max": 0.02}}}, "study.dt.strain_per_step: missing"),
+    ({}, {"collect": {"fit_rates": [0.1, 0.01]}}, "collect.fit_rates: must be [low, high]"),
+    ({}, {"study": {"nmae": "x"}}, "study.nmae: unknown key"),
+])
+def test_a_bad_study_is_one_line_naming_the_key(axes, sections, where):
+    data = {"study": {"name": "t"}, "base": BASE, "axes": axes}
+    for key, value in sections.items():
+        data[key] = {**data.get(key, {}), **value}
+    with pytest.raises(StudyError) as caught:
+        study_from_dict(data, source="t.toml")
+    message = str(caught.value)
+    assert "\n" not in message and message.startswith("t.toml: ") and where in message, message
+
+
+def test_a_flow_curve_stage_gets_the_largest_strain_its_rates_are_given():
+    base = dict(BASE, protocol=[{"kind": "flow_curve", "shear_rates": [1.0, 1e-4], "strain": 1.0}])
+    study = study_from_dict({"base": base, "study": {"strain": {"default": 10.0, "below": [[1e-3, 2.0]]},
+                                                     "dt": {"max": 0.02, "strain_per_step": 0.02}}},
+                            source="fc.toml")
+    (run,) = expand(study)
+    assert run.scene.protocol[0].strain == 10.0 and run.scene.dynamics.dt == pytest.approx(0.02)
+
+
+def test_the_command_refuses_a_bad_study_with_one_line(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('[base.system]\nn_bubbles = 108\n[[base.protocol]]\nkind = "shear"\n'
+                    '[axes]\nsystem.gas_fractoin = [0.8, 0.9]\n')
+    done = subprocess.run([sys.executable, "-m", "warpfoam", "study", str(path), "--out", str(tmp_path)],
+                          capture_output=True, text=True)
+    lines = [line for line in done.stderr.splitlines() if line.startswith("warpfoam:")]
+    assert done.returncode == 2 and len(lines) == 1, done.stderr
+    assert "axes.system.gas_fractoin: unknown key" in lines[0] and "Traceback" not in done.stderr
+    assert not (tmp_path / "bad").exists()
+
+
+# --- statistics ----------------------------------------------------------------------------
+
+def ar1(rng, n, rho, size):
+    """AR(1) series of unit stationary variance: its mean's true standard error
+    is about sqrt((1 + rho) / (1 - rho) / n)."""
+    noise = rng.normal(size=(size, n)) * math.sqrt(1 - rho ** 2)
+    x = np.empty((size, n))
+    x[:, 0] = rng.normal(size=size)
+    for t in range(1, n):
+        x[:, t] = rho * x[:, t - 1] + noise[:, t]
+    return x
+
+
+def test_blocking_gives_error_bars_that_cover_the_true_mean(rng):
+    n, rho = 4096, 0.9
+    series = ar1(rng, n, rho, 400)
+    results = [block_average(x) for x in series]
+    true_se = math.sqrt((1 + rho) / (1 - rho) / n)
+    sems = np.array([r.sem for r in results])
+    assert all(r.converged for r in results)
+    assert np.median(sems) == pytest.approx(true_se, rel=0.15)  # the naive SE would be 4.4x smaller
+    inside = np.mean([abs(r.mean) < 1.96 * r.sem for r in results])
+    assert 0.88 < inside < 0.99, inside
+    # a series shorter than its correlation length: flagged, not trusted
+    assert not block_average(ar1(rng, 64, 0.995, 1)[0]).converged
+    assert block_average([1.0]).n == 1 and math.isnan(block_average([]).mean)
+
+
+def test_the_bingham_fit_recovers_tau0_and_k_with_error_bars_that_cover_them(rng):
+    tau0, k = 0.08, 1.7
+    rates = np.array([1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1])
+    sigma = 0.004 + 0.02 * rates
+    inside0 = inside_k = 0
+    pulls = []
+    trials = 2000
+    for _ in range(trials):
+        tau = tau0 + k * rates + rng.normal(size=len(rates)) * sigma
+        fit = bingham_fit(rates, tau, sigma, (0.0, 0.1))
+        assert fit["n_points"] == 6 and fit["dof"] == 4 and fit["weighted"]
+        inside0 += abs(fit["tau0"] - tau0) < fit["tau0_err"]
+        inside_k += abs(fit["k"] - k) < fit["k_err"]
+        pulls.append((fit["tau0"] - tau0) / fit["tau0_err"])
+    # 1-sigma coverage: 68 % where the covariance is used as is, a little more
+    # where it is scaled up by a reduced chi2 above 1
+    assert 0.65 < inside0 / trials < 0.80 and 0.65 < inside_k / trials < 0.80, (inside0, inside_k)
+    assert abs(np.mean(pulls)) < 0.1  # unbiased
+    fit = bingham_fit(rates, tau0 + k * rates, sigma)
+    assert fit["tau0"] == pytest.approx(tau0, rel=1e-9) and fit["k"] == pytest.approx(k, rel=1e-9)
+    assert fit["quality"] == "ok" and fit["yield_stress"] == "resolved"
+
+
+def test_the_bingham_fit_says_where_it_is_poor_untested_or_impossible(rng):
+    rates = np.geomspace(1e-4, 0.1, 6)
+    sigma = np.full(6, 0.002)
+    # phi = 0.6-like: a power law without a yield stress is no Bingham fluid
+    power = 0.5 * rates ** 0.5 + rng.normal(size=6) * sigma
+    fit = bingham_fit(rates, power, sigma)
+    assert fit["quality"] == "poor" and fit["p_value"] < 0.01
+    two = bingham_fit(rates[:2], power[:2], sigma[:2])
+    assert two["quality"] == "untested" and two["dof"] == 0
+    assert bingham_fit(rates[:1], power[:1], sigma[:1])["quality"] == "no_fit"
+    # the fit range is honoured (inclusive): rates above it are left out
+    ranged = bingham_fit(np.append(rates, 10.0), np.append(power, 50.0), np.append(sigma, 1.0), (0.0, 0.1))
+    assert ranged["n_points"] == 6 and ranged["rate_max"] == pytest.approx(0.1)
+    assert linear_fit([0, 1, 2], [1, 3, 5], None)["weighted"] is False
+
+
+def test_chi2_p_values_match_scipy():
+    stats = pytest.importorskip("scipy.stats")
+    for dof in (1, 2, 3, 4, 7, 20, 60):
+        for x in (0.01, 0.5, 1.0, 3.0, 10.0, 40.0, 100.0):
+            assert chi2_sf(x, dof) == pytest.approx(stats.chi2.sf(x, dof), rel=1e-9, abs=1e-300)
+    assert math.isnan(chi2_sf(1.0, 0))
+
+
+def test_mason_line():
+    assert mason_yield_stress(0.6) == 0.0
+    assert mason_yield_stress(0.72) == pytest.approx(0.51 * 0.1 ** 2)
+
+
+# --- the ETA -----------------------------------------------------------------------------
+
+def simulate_study(rng, slots, n_runs, checkpoint_seconds=30.0):
+    """A study as the driver sees it, in simulated time: runs of an
+    equilibration (planned 20000 steps, of which each takes a random
+    fraction: it converges early) and a shear stretch whose length spans
+    decades (the slow rates), N = 256, handed longest first to ``slots``
+    workers; a relaxation step costs half a shear step; the driver sees a
+    run's progress only at its checkpoints (every ``checkpoint_seconds``).
+    Yields (true seconds left, the driver's ETA) at tenths of the study's
+    duration, from the first tenth on."""
+    from warpfoam.study import RunWork, relax_fraction
+
+    n, speed = 256, 1e6  # bubble-steps/s of one worker on shear steps
+    shear = (rng.lognormal(np.log(3e4), 1.5, size=n_runs)).astype(int) + 100
+    relax_max = 20000
+    used = (relax_max * rng.uniform(0.05, 1.0, size=n_runs)).astype(int)
+    works = [RunWork((relax_max, int(s)), (True, False), n) for s in shear]
+    cost = (used * n / (2 * speed)) + shear * n / speed  # seconds of each run
+    relax_time = used * n / (2 * speed)
+    order = sorted(range(n_runs), key=lambda i: -works[i].left(None, 1.0))
+    free = np.zeros(slots)
+    start = np.zeros(n_runs)
+    for i in order:
+        w = int(np.argmin(free))
+        start[i] = free[w]
+        free[w] += cost[i]
+    end = start + cost
+    total = end.max()
+
+    def checkpoint_at(i, t):
+        """(time of the last checkpoint the driver can see, its (step, segment, k)), or None."""
+        if t >= end[i]:
+            return end[i], (int(used[i] + shear[i]), 2, 0)
+        if t < start[i]:
+            return None
+        seen = start[i] + math.floor((t - start[i]) / checkpoint_seconds) * checkpoint_seconds
+        if seen <= start[i]:
+            return None
+        if seen - start[i] < relax_time[i]:
+            k = int((seen - start[i]) * 2 * speed / n)
+            return seen, (k, 0, k)
+        k = int((seen - start[i] - relax_time[i]) * speed / n)
+        return seen, (int(used[i]) + k, 1, k)
+
+    for tenth in range(1, 10):
+        t = total * tenth / 10
+        seen = [checkpoint_at(i, t) for i in range(n_runs)]
+        fraction = relax_fraction([works[i].relax_seen(c[1]) for i, c in enumerate(seen) if c is not None])
+        done = busy = 0.0
+        remaining, unseen = [], []
+        for i, c in enumerate(seen):
+            if c is not None:
+                done += c[1][0] * n
+                busy += c[0] - start[i]
+            if t < end[i]:
+                remaining.append(works[i].left(c[1] if c else None, fraction))
+                unseen.append(0.0 if t < start[i] else t - (c[0] if c else start[i]))
+        yield t, total - t, eta_seconds(done, busy, remaining, min(slots, n_runs), unseen)
+
+
+@pytest.mark.parametrize("slots", [2, 16])
+def test_the_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, slots):
+    ratios = []
+    for _ in range(200):
+        for t, true_left, eta in simulate_study(rng, slots, int(rng.integers(slots, 8 * slots))):
+            if true_left < 120 or t < 60:  # within a checkpoint or two of the start or the end
+                continue
+            assert eta is not None
+            ratios.append(eta / true_left)
+    assert len(ratios) > 100  # studies long enough to judge
+    assert 0.5 <= min(ratios) and max(ratios) <= 2.0, (min(ratios), max(ratios))

@@ -1,0 +1,310 @@
+"""Studies that run: on a Dask LocalCluster and in worker processes, the
+same files and table as `warpfoam run` of each scene, bit for bit; a driver
+or a worker killed mid-way, then the study again; a run that blows up."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from warpfoam.h5md import element_lengths, read_provenance
+
+STUDY = """
+[study]
+name = "{name}"
+
+[study.strain]
+default = 0.6
+
+[study.warmup_strain]
+default = 0.1
+
+[base.system]
+n_bubbles = 108
+distribution = "wide"
+seed = 3
+
+[base.dynamics]
+dt = 0.02
+
+[base.record]
+every = 10
+observables = ["stress", "energy", "contacts", "histogram"]
+checkpoint_every = 100
+
+[base.run]
+device = "cpu"
+plot = false
+
+[[base.protocol]]
+kind = "equilibrate"
+tolerance = 1e-3
+max_steps = 200
+check_every = 50
+
+[[base.protocol]]
+kind = "shear"
+shear_rate = 0.1
+
+[axes]
+system.gas_fraction = {phis}
+protocol.shear_rate = [0.01, 0.015]
+
+[collect]
+transient_strain = 0.2
+"""
+
+
+def write_study(folder, name="grid", phis="[0.85, 0.9]"):
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}.toml"
+    path.write_text(STUDY.format(name=name, phis=phis))
+    return path
+
+
+def warpfoam(*args, check=True, **kwargs):
+    done = subprocess.run([sys.executable, "-m", "warpfoam", *map(str, args)], capture_output=True, text=True,
+                          **kwargs)
+    if check and done.returncode != 0:
+        raise AssertionError(f"exit {done.returncode}\n{done.stdout}\n{done.stderr}")
+    return done
+
+
+def start(*args):
+    return subprocess.Popen([sys.executable, "-m", "warpfoam", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def index_of(folder):
+    with open(folder / "index.json") as f:
+        return json.load(f)
+
+
+def elements(path):
+    """Every time-dependent dataset of an H5MD file (observables and the
+    trajectory, the final positions among them), by path."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        for name in element_lengths(f):
+            for ds in ("step", "time", "value"):
+                out[f"{name}/{ds}"] = f[name][ds][()]
+    return out
+
+
+def events(path):
+    with h5py.File(path, "r") as f:
+        return [e["kind"] for e in read_provenance(f)["events"]]
+
+
+def assert_same_run(path, reference):
+    got, want = elements(path), elements(reference)
+    assert got.keys() == want.keys()
+    for key in want:
+        assert got[key].dtype == want[key].dtype and got[key].tobytes() == want[key].tobytes(), (path, key)
+
+
+def assert_same_study(folder, reference):
+    """Every run's file as the reference's, and the same collected tables."""
+    runs = index_of(reference)["runs"]
+    assert sorted(r["id"] for r in index_of(folder)["runs"]) == sorted(r["id"] for r in runs)
+    for run in runs:
+        assert_same_run(folder / run["dir"] / "run.h5md", reference / run["dir"] / "run.h5md")
+    warpfoam("collect", folder)
+    for name in ("results.csv", "bingham.csv"):
+        assert (folder / name).read_bytes() == (reference / name).read_bytes(), name
+    with h5py.File(folder / "results.h5", "r") as a, h5py.File(reference / "results.h5", "r") as b:
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                assert np.array_equal(obj[()], b[name][()], equal_nan=obj.dtype.kind == "f"), name
+        a.visititems(visit)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The study's four scenes, each run one by one with `warpfoam run`, and
+    the table `warpfoam collect` makes of them."""
+    tmp = tmp_path_factory.mktemp("reference")
+    study = write_study(tmp)
+    warpfoam("study", study, "--out", tmp / "out", "--dry-run")  # the scenes and the index, nothing run
+    folder = tmp / "out" / "grid"
+    runs = index_of(folder)["runs"]
+    assert len(runs) == 4 and all(r["state"] == "pending" for r in runs)
+    for run in runs:
+        warpfoam("run", folder / run["dir"] / "scene.toml", "--out", folder / run["dir"], "--quiet")
+    done = warpfoam("collect", folder)
+    assert "from 4 of 4 runs" in done.stdout, done.stdout
+    return folder
+
+
+def test_a_study_on_a_local_dask_cluster_is_warpfoam_run_bit_for_bit(tmp_path, reference):
+    study = write_study(tmp_path)
+    done = warpfoam("study", study, "--out", tmp_path / "out", "--local-cluster", "2")
+    folder = tmp_path / "out" / "grid"
+    assert "on Dask on a local cluster (2 worker threads)" in done.stderr, done.stderr
+    assert "4 runs: 4 done, 0 failed, 0 pending" in done.stdout
+    index = index_of(folder)
+    assert index["counts"] == {"pending": 0, "running": 0, "done": 4, "failed": 0}
+    assert {r["state"] for r in index["runs"]} == {"done"} and all(r["attempts"] == 1 for r in index["runs"])
+    assert_same_study(folder, reference)
+    # the study again: nothing to do, nothing redone
+    before = {r["id"]: events(folder / r["dir"] / "run.h5md") for r in index["runs"]}
+    again = warpfoam("study", study, "--out", tmp_path / "out", "--local-cluster", "2")
+    assert "4 done" in again.stdout and "to run on" not in again.stderr
+    assert {r["id"]: events(folder / r["dir"] / "run.h5md") for r in index["runs"]} == before
+
+
+def wait_for(predicate, timeout=120.0, what="a condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def mid_run(folder):
+    """(run dir, pid of its process) of a run under way with a checkpoint
+    past its start and well before its end, else None."""
+    runs = folder / "runs"
+    if not runs.exists():
+        return None
+    for run_dir in runs.iterdir():
+        lock, ckpt = run_dir / "run.lock", run_dir / "run.checkpoint.h5"
+        try:
+            holder = dict(zip(*[iter(lock.read_text().split())] * 2))
+            with h5py.File(ckpt, "r") as f:
+                segment, k = int(f.attrs["segment"]), int(f.attrs["k"])
+        except Exception:  # noqa: BLE001 - not there yet, or being replaced
+            continue
+        if segment == 2 and "pid" in holder and k <= 500:  # recording, at most a quarter of the way (2000 steps)
+            return run_dir, int(holder["pid"])
+    return None
+
+
+def lock_holders(folder):
+    out = []
+    for lock in (folder / "runs").glob("*/run.lock"):
+        try:
+            holder = dict(zip(*[iter(lock.read_text().split())] * 2))
+            out.append(int(holder["pid"]))
+        except (OSError, KeyError, ValueError):
+            continue
+    return out
+
+
+def alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie child of no one here counts as gone
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[-1][:1] != "Z"
+    except OSError:
+        return True
+
+
+def done_runs(folder):
+    out = []
+    runs = folder / "runs"
+    for run_dir in runs.iterdir() if runs.exists() else ():
+        try:
+            with h5py.File(run_dir / "run.checkpoint.h5", "r") as f:
+                if int(f.attrs["segment"]) == 3:
+                    out.append(run_dir.name)
+        except Exception:  # noqa: BLE001
+            continue
+    return out
+
+
+EXECUTORS = {"dask": ("--local-cluster", "2"), "processes": ("--workers", "2")}
+
+
+@pytest.mark.parametrize("executor", ["dask", "processes"])
+def test_a_killed_driver_leaves_a_study_that_goes_on_where_it_was(tmp_path, reference, executor):
+    study = write_study(tmp_path)
+    folder = tmp_path / "out" / "grid"
+    driver = start("study", study, "--out", tmp_path / "out", *EXECUTORS[executor])
+    try:
+        # once a run is done and another is under way past a checkpoint
+        found = wait_for(lambda: done_runs(folder) and mid_run(folder), what="a finished and a running run")
+        finished = done_runs(folder)
+        os.kill(driver.pid, signal.SIGKILL)
+        driver.wait(timeout=30)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+        driver.communicate()
+    # its workers go with it (Dask's at once, ours at their run's next chunk), and the runs they
+    # held are unlocked for the next driver
+    wait_for(lambda: not any(alive(p) for p in lock_holders(folder)), what="the workers to go")
+    finished = done_runs(folder)
+    interrupted = found[0].name
+    assert interrupted not in finished
+    finished_events = {rid: events(folder / "runs" / rid / "run.h5md") for rid in finished}
+    done = warpfoam("study", study, "--out", tmp_path / "out", *EXECUTORS[executor])
+    assert "4 runs: 4 done, 0 failed, 0 pending" in done.stdout, done.stderr
+    assert f"{4 - len(finished)} to run" in done.stderr, done.stderr
+    for rid in finished:  # not redone
+        assert events(folder / "runs" / rid / "run.h5md") == finished_events[rid]
+    kinds = events(folder / "runs" / interrupted / "run.h5md")
+    assert "resume" in kinds and kinds[-1] == "finished", kinds  # resumed from its checkpoint
+    assert_same_study(folder, reference)
+
+
+@pytest.mark.parametrize("executor", ["dask", "processes"])
+def test_a_killed_worker_loses_only_the_work_since_its_run_checkpointed(tmp_path, reference, executor):
+    study = write_study(tmp_path)
+    folder = tmp_path / "out" / "grid"
+    driver = start("study", study, "--out", tmp_path / "out", *EXECUTORS[executor])
+    try:
+        run_dir, pid = wait_for(lambda: mid_run(folder), what="a run under way")
+        os.kill(pid, signal.SIGKILL)  # the worker process running it
+        out, err = driver.communicate(timeout=300)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+            driver.communicate()
+    assert driver.returncode == 0, err
+    assert "4 runs: 4 done, 0 failed, 0 pending" in out, err
+    kinds = events(run_dir / "run.h5md")
+    assert kinds.count("start") == 1 and "resume" in kinds and kinds[-1] == "finished", kinds
+    assert_same_study(folder, reference)
+    entry = next(r for r in index_of(folder)["runs"] if r["id"] == run_dir.name)
+    assert entry["state"] == "done"
+
+
+def test_a_run_that_blows_up_is_reported_and_the_others_finish(tmp_path):
+    # at phi = 1.5 the first sheared steps move bubbles past the guard's limits
+    study = write_study(tmp_path, name="boom", phis="[0.9, 1.5]")
+    folder = tmp_path / "out" / "boom"
+    done = warpfoam("study", study, "--out", tmp_path / "out", "--workers", "2", check=False)
+    assert done.returncode == 1, done.stderr
+    assert "4 runs: 2 done, 2 failed, 0 pending" in done.stderr, done.stderr
+    failed_lines = [line for line in done.stderr.splitlines() if line.startswith("  failed ")]
+    assert len(failed_lines) == 2 and all("exit 3: " in line and "blow-up" in line for line in failed_lines)
+    index = index_of(folder)
+    by_phi = {}
+    for run in index["runs"]:
+        by_phi.setdefault(run["axes"]["system.gas_fraction"], []).append(run)
+    assert {r["state"] for r in by_phi[0.9]} == {"done"}
+    for run in by_phi[1.5]:
+        assert run["state"] == "failed" and run["exit_code"] == 3 and "blow-up at step" in run["reason"]
+    # started again: the failures are judged from the files (the blow-up in
+    # the provenance), not redone, and the finished runs are left alone
+    stamps = {r["id"]: os.stat(folder / r["dir"] / "run.h5md").st_mtime_ns for r in index["runs"]}
+    again = warpfoam("study", study, "--out", tmp_path / "out", "--workers", "2", check=False)
+    assert again.returncode == 1 and "to run on" not in again.stderr and "2 failed" in again.stderr
+    assert {r["id"]: os.stat(folder / r["dir"] / "run.h5md").st_mtime_ns for r in index["runs"]} == stamps
+    assert {r["id"]: r["state"] for r in index_of(folder)["runs"]} == {r["id"]: r["state"] for r in index["runs"]}
+    # collect takes the two that finished and names the two left out, with why
+    collected = warpfoam("collect", folder)
+    assert "from 2 of 4 runs" in collected.stdout
+    assert collected.stderr.count("left out") == 2 and "blow-up" in collected.stderr
