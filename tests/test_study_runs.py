@@ -281,6 +281,33 @@ def test_a_killed_worker_loses_only_the_work_since_its_run_checkpointed(tmp_path
     assert entry["state"] == "done"
 
 
+def test_ctrl_c_checkpoints_the_runs_under_way_and_the_study_goes_on(tmp_path, reference):
+    study = write_study(tmp_path)
+    folder = tmp_path / "out" / "grid"
+    driver = start("study", study, "--out", tmp_path / "out", "--workers", "2")
+    try:
+        wait_for(lambda: mid_run(folder), what="a run under way")
+        os.kill(driver.pid, signal.SIGINT)
+        out, err = driver.communicate(timeout=120)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+            driver.communicate()
+    assert driver.returncode == 130, err
+    assert "interrupted; the runs under way checkpoint and stop" in err
+    index = index_of(folder)
+    assert index["counts"]["running"] == 0 and index["counts"]["failed"] == 0
+    stopped = [r for r in index["runs"] if r["exit_code"] == 130]
+    assert stopped and all(r["state"] == "pending" and "interrupted at step" in r["reason"] for r in stopped)
+    for run in stopped:
+        assert events(folder / run["dir"] / "run.h5md")[-1] == "interrupted"
+    done = warpfoam("study", study, "--out", tmp_path / "out")
+    assert "4 runs: 4 done" in done.stdout
+    for run in stopped:
+        assert "resume" in events(folder / run["dir"] / "run.h5md")
+    assert_same_study(folder, reference)
+
+
 def test_a_run_that_blows_up_is_reported_and_the_others_finish(tmp_path):
     # at phi = 1.5 the first sheared steps move bubbles past the guard's limits
     study = write_study(tmp_path, name="boom", phis="[0.9, 1.5]")
@@ -308,3 +335,10 @@ def test_a_run_that_blows_up_is_reported_and_the_others_finish(tmp_path):
     collected = warpfoam("collect", folder)
     assert "from 2 of 4 runs" in collected.stdout
     assert collected.stderr.count("left out") == 2 and "blow-up" in collected.stderr
+    # --retry-failed runs them again from the start: they blow up again, the others stay as they are
+    retried = warpfoam("study", study, "--out", tmp_path / "out", "--retry-failed", check=False)
+    assert retried.returncode == 1 and "2 to run" in retried.stderr and "2 failed" in retried.stderr
+    for run in by_phi[1.5]:
+        assert events(folder / run["dir"] / "run.h5md").count("start") == 1  # started afresh, not resumed
+    for run in by_phi[0.9]:
+        assert os.stat(folder / run["dir"] / "run.h5md").st_mtime_ns == stamps[run["id"]]
