@@ -140,7 +140,9 @@ def guard_funcs(dtype):
         |w| above ``max_speed`` = max_step / Δt (mode 2). A few compares
         unless it trips."""
         if mode != GUARD_OFF:
-            if not (wp.isfinite(f) and wp.isfinite(p)):
+            # one scalar test: a NaN or inf anywhere makes the sum of squares so
+            # (as does |F| > 1e19 in float32, a blow-up as well)
+            if not wp.isfinite(wp.dot(f, f) + wp.dot(p, p)):
                 trip(i, 1, wp.float64(wp.length(f)), step_count[0] + step_offset, guard, guard_value)
             elif mode == GUARD_ALL and wp.dot(w, w) > max_speed * max_speed:
                 trip(i, 2, wp.float64(wp.length(w)), step_count[0] + step_offset, guard, guard_value)
