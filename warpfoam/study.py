@@ -117,17 +117,18 @@ class DtRule:
 
 @dataclasses.dataclass(frozen=True)
 class RecordRule:
-    """record.every = max(1, round(strain_per_record / (|γ̇|max Δt)))."""
+    """record.every = max(min_every, round(strain_per_record / (|γ̇|max Δt)))."""
 
     strain_per_record: float
+    min_every: int = 1
 
     def value(self, fastest, dt):
         if not fastest:
             return None
-        return max(1, int(round(self.strain_per_record / (fastest * dt))))
+        return max(self.min_every, int(round(self.strain_per_record / (fastest * dt))))
 
     def as_dict(self):
-        return {"strain_per_record": self.strain_per_record}
+        return {"strain_per_record": self.strain_per_record, "min_every": self.min_every}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,7 +330,12 @@ def study_from_dict(data: dict, source: str = "<study>", base_dir: str = ".", te
     s.used.add("record")
     if "record" in s.table:
         t = _Table(source, "study.record", s.table["record"])
-        rules["record"] = RecordRule(t.number("strain_per_record", None, required=True))
+        spr = t.number("strain_per_record", None, required=True)
+        t.used.add("min_every")
+        min_every = t.table.get("min_every", 1)
+        if isinstance(min_every, bool) or not isinstance(min_every, int) or min_every < 1:
+            t.fail("min_every", f"must be an integer >= 1, got {min_every!r}")
+        rules["record"] = RecordRule(spr, min_every)
         t.done()
     s.done()
 
@@ -779,6 +785,10 @@ def _worker_main(conn, parent_pid, grace):
     _IN_POOL_WORKER = True
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the runs (the runner's handler), not the idle loop
     threading.Thread(target=_watch_parent, args=(parent_pid, grace), daemon=True).start()
+    try:
+        conn.send({"ready": os.getpid()})
+    except (BrokenPipeError, OSError):
+        return
     while True:
         try:
             message = conn.recv()
@@ -801,6 +811,7 @@ class _Worker:
         self.proc.start()
         child.close()
         self.task = None
+        self.ready = False  # it said so: it started (a worker that dies before cannot run anything)
 
 
 class ProcessExecutor(Executor):
@@ -826,6 +837,7 @@ class ProcessExecutor(Executor):
         self._workers: list[_Worker] = []
         self._deaths = collections.Counter()
         self._stopping = False
+        self._startup_failures = 0
 
     def submit(self, tasks):
         self._queue.extend(tasks)
@@ -864,22 +876,39 @@ class ProcessExecutor(Executor):
         for w in busy:
             if w.conn not in ready and w.proc.sentinel not in ready:
                 continue
-            task, w.task = w.task, None
             message = None
-            if w.conn.poll():
+            while message is None and w.conn.poll():
                 try:
-                    message = w.conn.recv()
+                    received = w.conn.recv()
                 except (EOFError, OSError):
-                    message = None
+                    break
+                if isinstance(received, dict) and "ready" in received and "state" not in received:
+                    w.ready, self._startup_failures = True, 0
+                    continue
+                message = received
             if message is not None:
+                task, w.task = w.task, None
                 out.append((task, message))
                 continue
-            # the worker died with the run under way
+            if w.proc.is_alive():
+                continue  # only its start was said
+            # the worker died with the run under way (or before it started)
+            task, w.task = w.task, None
             w.proc.join(timeout=5)
             code = w.proc.exitcode
             self._workers.remove(w)
-            self._deaths[task.run_id] += 1
             how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+            if not w.ready:
+                self._queue.appendleft(task)  # it never ran: no death of the run's
+                self._startup_failures += 1
+                if self._startup_failures >= 3:
+                    self._stopping = True
+                    raise StudyError("--workers", "start", f"the worker processes die as they start ({how}; "
+                                     f"their error is on stderr above). A Python script that runs a study must "
+                                     f"do so under `if __name__ == \"__main__\":` (workers are spawned and "
+                                     f"import the main module)")
+                continue
+            self._deaths[task.run_id] += 1
             if self._deaths[task.run_id] >= self._max_deaths or self._stopping:
                 reason = (f"its worker process died {self._deaths[task.run_id]} times (last: {how})"
                           if not self._stopping else f"its worker process stopped ({how})")
@@ -1048,11 +1077,13 @@ def _task_failure(err) -> dict:
 class RunWork:
     """A run's plan as the progress model sees it: the planned steps of each
     segment (runner.plan), which are relaxations (they may end early: an
-    equilibration that converges) and N."""
+    equilibration that converges), N and the record interval. Runs of one
+    ``kind`` (the same plan, N and records: in a grid, one rate) cost alike."""
 
     segments: tuple
     relax: tuple
     n_bubbles: int
+    every: int = 1
 
     @classmethod
     def of(cls, scene):
@@ -1060,7 +1091,11 @@ class RunWork:
 
         segs = plan(scene)
         return cls(tuple(seg.steps for seg in segs), tuple(seg.mode == "relax" for seg in segs),
-                   scene.system.n_bubbles)
+                   scene.system.n_bubbles, scene.record.every)
+
+    @property
+    def kind(self):
+        return (self.segments, self.relax, self.n_bubbles, self.every)
 
     @property
     def planned(self) -> int:
@@ -1089,6 +1124,22 @@ class RunWork:
         return out * self.n_bubbles
 
 
+def run_order(runs) -> list:
+    """The order runs are handed out in, from (id, kind, work left) triples:
+    the longest first (a study ends with its longest run), except that the
+    longest run of each kind (in a grid, of each rate) comes before all
+    others, so that what each kind costs (its start-up, its records) is
+    known early, for the ETA."""
+    runs = sorted(runs, key=lambda r: -r[2])
+    firsts, kinds = [], set()
+    for run_id, kind, _ in runs:
+        if kind not in kinds:
+            kinds.add(kind)
+            firsts.append(run_id)
+    chosen = set(firsts)
+    return firsts + [r[0] for r in runs if r[0] not in chosen]
+
+
 def relax_fraction(observations) -> float:
     """The fraction of their planned steps that relaxations took, over
     (planned, used) pairs of :meth:`RunWork.relax_seen`; 1 before any has ended."""
@@ -1096,26 +1147,66 @@ def relax_fraction(observations) -> float:
     return sum(u for _, u in observations) / planned if planned > 0 else 1.0
 
 
-def eta_seconds(done: float, busy: float, remaining: list[float], slots: int, unseen=None) -> float | None:
-    """Seconds left.
+def time_model(finished, running=()):
+    """(a, b): a run takes a + b × work seconds (a: its start-up, end and
+    files; b: seconds a bubble-step), fitted by least squares to the
+    ``finished`` runs of this session, (work, seconds) pairs, once there are
+    3 of them whose work differs by 2× or more (a clamped into [0, the
+    shortest run], b then taken from the totals); before that a = 0 and b
+    from the totals of the finished runs and of the checkpoints of
+    ``running`` ones, (work seen, seconds it took) pairs. None without data."""
+    import numpy as np
 
-    ``done``: bubble-steps that checkpoints (and finished runs) show done in
-    this session, in ``busy`` slot-seconds (the time those runs ran up to
-    the checkpoints that show them): their ratio is one slot's rate.
-    ``remaining``: bubble-steps left of each run not finished, as of its
-    last checkpoint (:meth:`RunWork.left`); ``unseen``: seconds each of them
-    has run since that checkpoint (0 for a queued run), whose work is taken
-    off at one slot's rate. The answer is the work left over all ``slots``,
-    and at least the largest run's remainder on one slot (a study ends with
-    its longest run). None before any work is seen."""
-    if done <= 0 or busy <= 0:
+    w = np.array([f[0] for f in finished], dtype=float)
+    t = np.array([f[1] for f in finished], dtype=float)
+    if len(w) >= 3 and w.min() > 0 and w.max() >= 2 * w.min():
+        (a, _), *_ = np.linalg.lstsq(np.stack([np.ones_like(w), w], axis=1), t, rcond=None)
+        a = float(min(max(a, 0.0), t.min()))
+        return a, float((t.sum() - a * len(t)) / w.sum())
+    work = w.sum() + sum(r[0] for r in running)
+    seconds = t.sum() + sum(r[1] for r in running)
+    if work <= 0 or seconds <= 0:
         return None
-    rate = done / busy
-    unseen = unseen if unseen is not None else [0.0] * len(remaining)
-    left = [max(0.0, r - rate * u) for r, u in zip(remaining, unseen)]
-    if not left or sum(left) <= 0:
+    return 0.0, float(seconds / work)
+
+
+def eta_seconds(finished, running, queued, slots: int) -> float | None:
+    """Seconds left in a study.
+
+    ``finished``: (kind, work, seconds) of the runs finished in this
+    session; ``running``: (kind, left, since, from_checkpoint, done, busy) of
+    each run under way: the work left as of its last checkpoint of this
+    session (``from_checkpoint``) or of its start, the seconds since then,
+    and the work that checkpoint shows done in ``busy`` seconds of the run;
+    ``queued``: (kind, left) of each run not started. Work in bubble-steps
+    (:meth:`RunWork.left`), kind :attr:`RunWork.kind`.
+
+    A queued run takes what the finished runs of its kind took, in
+    proportion to its work (start-up, records and all); a run of a kind none
+    of which has finished, a + b × left (:func:`time_model`, over every run).
+    A run under way takes left at its own pace (the seconds per bubble-step
+    its checkpoint shows) less the time since that checkpoint (a + b × left
+    less the time since its start, where none is seen yet). The
+    answer is their sum over all ``slots``, and at least the longest of them
+    (a study ends with its longest run). None before any work is seen."""
+    model = time_model([f[1:] for f in finished], [(r[4], r[5]) for r in running if r[4] > 0])
+    if model is None:
+        return None
+    a, b = model
+    per_kind = {}
+    for kind, work, seconds in finished:
+        w, t = per_kind.get(kind, (0.0, 0.0))
+        per_kind[kind] = (w + work, t + seconds)
+    times = []
+    for kind, left in queued:
+        w, t = per_kind.get(kind, (0.0, 0.0))
+        times.append(t * left / w if w > 0 and t > 0 else a + b * left)
+    for kind, left, since, from_checkpoint, done, busy in running:
+        own = busy / done if from_checkpoint and done > 0 and busy > 0 else b  # its own pace, where seen
+        times.append(max(0.0, (own * left if from_checkpoint else a + b * left) - since))
+    if not times:
         return 0.0
-    return max(sum(left) / (rate * max(1, slots)), max(left) / rate)
+    return max(sum(times) / max(1, slots), max(times))
 
 
 class StudyProgress:
@@ -1314,8 +1405,9 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         e["state"] = "pending"
         if e.get("_fresh"):
             e["_progress"] = None
-    # longest (what is left of it) first: a study ends with its longest run
-    todo.sort(key=lambda e: -e["_work"].left(e["_progress"] if e["_resumable"] else None, 1.0))
+    order = run_order([(e["id"], e["_work"].kind, e["_work"].left(e["_progress"] if e["_resumable"] else None, 1.0))
+                       for e in todo])
+    todo = [entries[rid] for rid in order]
     tasks = [RunTask(run_id=e["id"], run_dir=os.path.abspath(os.path.join(folder, e["dir"])),
                      planned_bubble_steps=e["planned_bubble_steps"], n_bubbles=e["n_bubbles"], device=device,
                      fresh=bool(e.get("_fresh"))) for e in todo]
@@ -1390,29 +1482,33 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                     started.setdefault(rid, now)
         fraction_relaxed = relax_fraction([works[rid].relax_seen(p) for rid, p in progress_of.items()
                                            if p is not None])
-        done = busy = 0.0
-        remaining, unseen = [], []
+        finished, under_way, queued = [], [], []
+        done_work = 0.0
         for rid, task in by_id.items():
             step = progress_of[rid][0] if progress_of[rid] else 0
             work = max(0, step - start_steps[rid]) * task.n_bubbles
             state = entries[rid]["state"]
+            kind = works[rid].kind
             if rid in finished_busy:
-                done += work
-                busy += finished_busy[rid]
+                finished.append((kind, work, finished_busy[rid]))
+                done_work += work
             elif state in ("pending", "running"):
-                remaining.append(works[rid].left(progress_of[rid], fraction_relaxed))
+                left = works[rid].left(progress_of[rid], fraction_relaxed)
                 if rid in started:
-                    seen_at = max(started[rid], seen_time.get(rid, 0.0))
-                    done += work if seen_at > started[rid] else 0.0
-                    busy += seen_at - started[rid]
-                    unseen.append(now - seen_at)
+                    seen_at = seen_time.get(rid, 0.0)
+                    if seen_at > started[rid]:  # a checkpoint of this session
+                        under_way.append((kind, left, now - seen_at, True, work, seen_at - started[rid]))
+                        done_work += work
+                    else:
+                        under_way.append((kind, left, now - started[rid], False, 0.0, 0.0))
                 else:
-                    unseen.append(0.0)
-        eta = eta_seconds(done, busy, remaining, slots, unseen) if remaining else 0.0
-        rate = done / busy * max(1, len(running)) if busy > 0 else 0.0
-        total_left = sum(remaining)
+                    queued.append((kind, left))
+        eta = eta_seconds(finished, under_way, queued, slots) if (under_way or queued) else 0.0
+        model = time_model([f[1:] for f in finished], [(r[4], r[5]) for r in under_way if r[4] > 0])
+        rate = len(running) / model[1] if model and model[1] > 0 else 0.0
+        total_left = sum(q[1] for q in queued) + sum(r[1] for r in under_way)
         progress.update(name=study.name, counts=driver.counts(), total=len(entries),
-                        fraction=done / (done + total_left) if done + total_left > 0 else 1.0,
+                        fraction=done_work / (done_work + total_left) if done_work + total_left > 0 else 1.0,
                         rate=rate, eta=eta, force=force)
 
     try:
