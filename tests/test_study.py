@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warpfoam.analysis import (block_average, bingham_fit, chi2_sf, linear_fit, mason_yield_stress)
+from warpfoam.analysis import (across_seeds, block_average, bingham_fit, chi2_sf, linear_fit,
+                               mason_yield_stress)
 from warpfoam.scene import STABLE_STEPS, load_scene, results_hash, scene_from_toml
 from warpfoam.study import (RUN_FILE, StudyError, eta_seconds, expand, load_study, study_from_dict,
                             study_warnings)
@@ -203,6 +204,17 @@ def test_chi2_p_values_match_scipy():
         for x in (0.01, 0.5, 1.0, 3.0, 10.0, 40.0, 100.0):
             assert chi2_sf(x, dof) == pytest.approx(stats.chi2.sf(x, dof), rel=1e-9, abs=1e-300)
     assert math.isnan(chi2_sf(1.0, 0))
+
+
+def test_seed_groups_take_the_spread_of_their_means_but_no_less_than_the_runs_own_errors():
+    mean, sem, sd = across_seeds([1.0, 1.2, 1.4, 1.6], [0.01] * 4)
+    assert mean == pytest.approx(1.3) and sd == pytest.approx(np.std([1.0, 1.2, 1.4, 1.6], ddof=1))
+    assert sem == pytest.approx(sd / 2)
+    # two seeds that agree by chance: the runs' block errors bound the group's
+    mean, sem, sd = across_seeds([0.10655, 0.10648], [0.0023, 0.0009])
+    assert sd < 1e-4 and sem == pytest.approx(math.sqrt(0.0023 ** 2 + 0.0009 ** 2) / 2)
+    assert across_seeds([2.0], [0.1]) == (2.0, 0.1, pytest.approx(math.nan, nan_ok=True))
+    assert math.isnan(across_seeds([math.nan], [0.1])[0])
 
 
 def test_mason_line():

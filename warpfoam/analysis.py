@@ -21,8 +21,10 @@ The rules, stated once (docs/studies.md repeats them):
   bar to trust.
 * **across seeds**: the mean of the runs' means, their standard deviation
   (ddof = 1: the paper's error bars are standard deviations) and the standard
-  error sd/sqrt(n_seeds). With one seed the standard error is the run's
-  block SE and the standard deviation is NaN.
+  error sd/sqrt(n_seeds), but at least sqrt(Σ SE_i²)/n_seeds, what the runs'
+  own block errors give the mean (with few seeds the means can agree by
+  chance). With one seed the standard error is the run's block SE and the
+  standard deviation is NaN.
 * **Bingham fit** (eq. 14, τ = τ0 + k γ̇): weighted least squares over the
   rates in a stated range, weights 1/σ² from the seed groups' standard
   errors; parameter covariance (XᵀWX)⁻¹, multiplied by the reduced χ² when
@@ -106,16 +108,21 @@ def block_average(x, min_blocks: int = MIN_BLOCKS) -> BlockResult:
 # --- across seeds -------------------------------------------------------------
 
 def across_seeds(means, sems) -> tuple[float, float, float]:
-    """(mean, standard error, standard deviation) over seeds (the module's rule)."""
+    """(mean, standard error, standard deviation) over seeds (the module's
+    rule): the standard error is sd/sqrt(n), but never less than what the
+    runs' own block errors give the mean, sqrt(Σ sem_i²)/n (with few seeds
+    the spread of the means can be small by chance)."""
     means = np.asarray(means, dtype=float)
+    sems = np.asarray(sems, dtype=float)
     ok = np.isfinite(means)
-    means = means[ok]
+    means, sems = means[ok], sems[ok]
     if len(means) == 0:
         return math.nan, math.nan, math.nan
     if len(means) == 1:
-        return float(means[0]), float(np.asarray(sems, dtype=float)[ok][0]), math.nan
+        return float(means[0]), float(sems[0]), math.nan
     sd = float(np.std(means, ddof=1))
-    return float(np.mean(means)), sd / math.sqrt(len(means)), sd
+    within = float(np.sqrt(np.sum(sems ** 2)) / len(means)) if np.all(np.isfinite(sems)) else 0.0
+    return float(np.mean(means)), max(sd / math.sqrt(len(means)), within), sd
 
 
 # --- χ² and the Bingham fit ---------------------------------------------------

@@ -1811,8 +1811,8 @@ RULES_TEXT = {
     "blocks": "Flyvbjerg-Petersen blocking; block length: the smallest B = 2^k (at least 4 blocks) with "
               "B^3 > 2 n (SE(B)/SE(1))^4 (Lee et al. 2011); where none passes, the largest SE, "
               "block_converged = false",
-    "seeds": "group mean of the runs' means, sem = sd/sqrt(n_seeds), std = sd over seeds (ddof 1); one seed: "
-             "sem = the run's block SE, std = nan",
+    "seeds": "group mean of the runs' means, sem = max(sd/sqrt(n_seeds), sqrt(sum of the runs' SE^2)/n_seeds), "
+             "std = sd over seeds (ddof 1); one seed: sem = the run's block SE, std = nan",
     "bingham": "weighted least squares tau = tau0 + k rate over fit_rates (inclusive), weights 1/sem^2, "
                "covariance scaled by chi2_red where > 1; quality poor where p < 0.01, untested with < 3 rates",
 }
