@@ -28,8 +28,11 @@ def test_window_is_the_largest_force_of_every_step(device):
         b.relax(1, time_step=0.1, max_displacement=0.02)
     a.relax(30, time_step=0.1, max_displacement=0.02)
     expect = np.max(sampled, axis=0)
-    np.testing.assert_allclose(a.relax_window(), expect, rtol=1e-12)
-    assert np.all(b.relax_window() == np.max(sampled[1:] + [sampled[0]], axis=0))
+    if device == "cpu":
+        np.testing.assert_array_equal(a.relax_window(), expect)  # the same forces, to the bit
+    else:
+        np.testing.assert_allclose(a.relax_window(), expect, rtol=1e-12)
+    np.testing.assert_array_equal(b.relax_window(), expect)
     assert np.all(a.relax_window() == 0.0)  # each read begins a fresh window
     # a sample at the end of the window is no bound on it
     assert np.any(expect > b.observe(ONLY_FORCE)["max_force"])
@@ -41,8 +44,9 @@ def test_cycling_forces_never_count_as_converged():
     rule = Equilibration(1e-3, 0.1, patience=5, halvings=2)
     statuses = [rule.update([0.078]) for _ in range(40)]
     assert "converged" not in statuses
-    assert statuses[-1] == "limit_cycle" or "limit_cycle" in statuses
-    assert rule.time_step == pytest.approx(0.025)  # two halvings, then the verdict
+    # the first window sets the low; five stalled windows a halving, twice; five more: the verdict
+    assert statuses.index("limit_cycle") == 15 and set(statuses[:15]) == {None}
+    assert rule.time_step == pytest.approx(0.025)
     falling = Equilibration(1e-3, 0.1, patience=5)
     values = 0.1 * 0.85 ** np.arange(60)
     statuses = [falling.update([v, v / 2]) for v in values]
@@ -70,6 +74,19 @@ def test_float32_contact_edge_limit_cycle_is_reported():
     assert result.status == "limit_cycle" and not result.converged
     assert result.steps < 60_000 and result.max_force[0] >= 1e-3
     assert result.time_step < 0.1  # the damped stage ran first
+
+
+def test_a_window_under_way_goes_through_a_checkpoint():
+    sim = _sim((0, 1))
+    sim.relax(150, time_step=0.1, max_displacement=0.02)
+    again = Simulation.from_checkpoint_state(sim.checkpoint_state(), sim.config)
+    window = sim.relax_window()
+    assert np.all(window > 0.0)
+    np.testing.assert_array_equal(again.relax_window(), window)
+
+
+def test_non_finite_forces_are_no_limit_cycle():
+    assert Equilibration(1e-3, 0.1).update([1e-4, np.nan]) == "non_finite"
 
 
 def test_max_steps_status():

@@ -32,6 +32,23 @@ def test_each_blow_up_stops_with_its_cause(device, phi, dt, rate):
     # the state is the last one the guard saw as sound, and it is sound
     assert sim.steps_done == err.resumed_from < err.step
     assert np.all(np.isfinite(sim.observe()["energy_per_bubble"]))
+    # and it is that state in full: the engine goes on from it as a fresh one would
+    fresh = wf.Simulation.from_checkpoint_state(sim.checkpoint_state(), sim.config)
+    a, b = sim.observe(), fresh.observe()
+    for key in ("stress", "energy_per_bubble", "max_force", "mean_contacts"):
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    outcomes = []
+    for engine in (sim, fresh):
+        engine.set_shear_rate(rate)
+        try:
+            engine.step(20)
+            outcomes.append(engine.positions_host())
+        except wf.BlowUpError as again:  # these states stay violent: then both trip alike
+            outcomes.append((again.step, again.system, again.bubble, again.cause, again.value))
+    if isinstance(outcomes[0], tuple):
+        assert outcomes[0] == outcomes[1]
+    else:
+        np.testing.assert_array_equal(outcomes[0], outcomes[1])
 
 
 def test_without_the_guard_the_same_run_blows_up_silently():
@@ -41,23 +58,35 @@ def test_without_the_guard_the_same_run_blows_up_silently():
     assert not np.all(np.isfinite(series["max_force"])) or series["max_force"].max() > 1e3
 
 
-def test_the_reported_step_is_the_first_bad_one():
-    """One long call reports the step that calls of one step each find first."""
-    make = lambda: _batch(0.9, 0.1, seeds=(3,), precision="float64")  # noqa: E731
+PATHS = {"blocks": dict(system_blocks=True), "graphs": dict(system_blocks=False, graph=True),
+         "eager": dict(system_blocks=False, graph=False),
+         "decided": dict(system_blocks=False, list_rebuilds="device"),
+         "plain": dict(system_blocks=False, graph=False, skin=0.0)}
+
+
+@pytest.mark.parametrize("path", list(PATHS))
+def test_the_reported_step_is_the_first_bad_one(path):
+    """One long call, well into a run (several launches of system blocks,
+    chunks undone and replayed, device-decided builds), reports the step that
+    calls of one step each find first."""
+    def make():
+        sim = _batch(0.9, 0.1, seeds=(3,), precision="float64", **PATHS[path])
+        sim.relax(300, time_step=0.1, max_displacement=0.02)
+        sim.set_shear_rate(0.1)
+        return sim
+
     sim = make()
-    sim.set_shear_rate(0.1)
     with pytest.raises(wf.BlowUpError) as caught:
         sim.step(400)
     first = caught.value
-    assert sim.steps_done == 0
+    assert sim.steps_done == 300 and first.step > 350  # far from the call's first step
     sim = make()
-    sim.set_shear_rate(0.1)
-    for k in range(1, 401):
+    for k in range(301, 701):
         try:
             sim.step(1)
         except wf.BlowUpError as err:
             assert (err.step, err.system, err.bubble, err.cause) == (k, first.system, first.bubble, first.cause)
-            assert err.value == pytest.approx(first.value, rel=1e-12)
+            assert err.value == first.value
             assert sim.steps_done == k - 1
             break
     else:
@@ -74,8 +103,6 @@ def test_non_finite_force_names_system_and_bubble(device, fast):
     sim.set_shear_rate(0.1)
     sim.step(10)
     before = sim.state()
-    positions = sim.positions_host()
-    positions[1, 5, 0] = np.nan
     order = sim.bubble_order.host()
     storage = np.empty_like(order)
     storage[order] = np.arange(order.size)  # storage index of each given-order bubble
@@ -85,6 +112,7 @@ def test_non_finite_force_names_system_and_bubble(device, fast):
     with pytest.raises(wf.BlowUpError, match=r"step 311, system 1, bubble 5: non-finite") as caught:
         sim.step(10)
     assert caught.value.cause == "non-finite" and caught.value.resumed_from == 310
+    assert caught.value.detail == "position" and "its position is not finite" in str(caught.value)
     after = sim.state()
     assert np.isnan(after["positions"][1, 5, 0])  # rolled back to the (broken) state the call began with
     np.testing.assert_array_equal(np.delete(after["positions"].reshape(-1, 3), 256 + 5, axis=0),
@@ -148,16 +176,13 @@ def test_guard_config_errors():
     assert wf.EngineConfig(guard=False).guard.enabled is False
 
 
-@pytest.mark.parametrize("path", ["blocks", "graphs", "eager", "plain"])
+@pytest.mark.parametrize("path", list(PATHS))
 def test_guard_changes_no_result(device, path):
     """On a sound run the guarded engine gives the unguarded one's
     trajectory and observables to the last bit, on every step driver."""
-    paths = {"blocks": dict(system_blocks=True), "graphs": dict(system_blocks=False, graph=True),
-             "eager": dict(system_blocks=False, graph=False),
-             "plain": dict(system_blocks=False, graph=False, skin=0.0)}
     runs = []
     for guard in (True, False):
-        sim = _batch(0.85, 0.02, device=device, precision="float64", guard=guard, **paths[path])
+        sim = _batch(0.85, 0.02, device=device, precision="float64", guard=guard, **PATHS[path])
         sim.relax(300, time_step=0.1, max_displacement=0.02)
         series = wf.shear(sim, 0.05, steps=60, record_every=20)
         runs.append((sim.positions_host(), series["stress"], series["max_force"]))

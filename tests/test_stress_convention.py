@@ -98,4 +98,6 @@ def test_harmonic_viscosity_plateau_at_high_rates():
         late = series["strain"][:, 0] >= 1.0
         eta[rate] = series["viscosity"][late].mean()
         assert 0.4 < eta[rate] < 0.8
+        # the other entry misses the drag of the mean flow: it is a hundredth of that
+        assert -series["stress"][late][..., 0, 1].mean() / rate < 0.02 * eta[rate]
     assert eta[3.0] == pytest.approx(eta[10.0], rel=0.02)

@@ -108,7 +108,9 @@ def dynamics_kernels(dtype):
         if max_displacement > zero:
             # relaxation: the largest |F_i| of every step since the host last
             # read it (equilibration judges the whole window, not a sample)
-            wp.atomic_max(window_max_force, b, wp.float64(wp.length(force[i])))
+            f = wp.float64(wp.length(force[i]))
+            if f > window_max_force[b]:  # one atomic where it can raise the maximum, not one a bubble
+                wp.atomic_max(window_max_force, b, f)
         step = velocity[i] * dt
         # a cap (> 0) only for relaxation, where the path does not matter
         if max_displacement > zero:

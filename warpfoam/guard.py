@@ -8,9 +8,10 @@ own (the host reads one small flag where it reads already, at the end of
 each ``Simulation.step`` / ``relax`` call):
 
 * ``non-finite``: a position r_i or force F_i that is not finite (NaN or ±inf);
-* ``displacement``: a non-affine move |w_i| Δt past ``max_step`` (the
-  Verlet skin times ``GuardConfig.max_step_fraction``, 1 by default: 0.3 ⟨R⟩
-  at the default skin) at any evaluation of a step. A stable overdamped step
+* ``displacement``: a non-affine move |w_i| Δt past ``max_step`` (0.3 ⟨R⟩,
+  the default Verlet skin, times ``GuardConfig.max_step_fraction``, 1 by
+  default; the same whatever skin the engine uses, since the skin is a speed
+  setting) at any evaluation of a step. A stable overdamped step
   moves a bubble by a small part of its overlaps (at most 0.075 ⟨R⟩ measured
   over φ = 0.6–0.95, γ̇τ_d = 1e-5–10 at Δt = min(0.02, 0.05/γ̇τ_d),
   docs/engine.md); a step that moves one by a skin's width is far past the
@@ -18,13 +19,16 @@ each ``Simulation.step`` / ``relax`` call):
   steps, whose moves are capped, are checked for non-finite forces only;
 * ``overlap``: a contact whose compression ξ_ij = 1 − |r_ij|/(R_i + R_j)
   exceeds ``GuardConfig.max_overlap`` (by default the law's limit), checked at the end of each call at the
-  state reached, over the Verlet list as it stands (one walk, no rebuild: a
-  pair the list does not hold was farther apart than contact plus skin at the
-  last evaluation, and cannot have closed to ξ > 0.5 in the corrector's move
-  without the displacement check tripping).
+  state reached, over the Verlet list as it stands (one walk, no rebuild). A
+  pair the list does not hold was farther apart than contact plus skin at
+  the list's build, and can have closed since by at most ~1.9 skins (0.9 while
+  the list was valid, 2 max_step in the last move): ξ > 0.75 then needs
+  R_i + R_j < 0.76, two of the smallest bubbles; such a pair is found at the
+  next call's end, once the list has been rebuilt.
 
-The first violation is recorded (step, system, bubble, cause, value) and the
-engine raises :class:`BlowUpError` with the state rolled back to the start of
+One violation is recorded (step, system, bubble, cause, value: the first to
+reach the record; on a GPU, or among the systems of one launch of system
+blocks, not necessarily the earliest step) and the engine raises :class:`BlowUpError` with the state rolled back to the start of
 the stretch of steps in which it happened, which the guard saw as sound.
 """
 
@@ -39,8 +43,9 @@ import warp as wp
 from .box import box_funcs
 from .device import vec3_type
 
-#: cause codes written by the device (0: nothing tripped)
-CAUSES = {1: "non-finite", 2: "displacement", 3: "overlap"}
+#: cause codes written by the device (0: nothing tripped): 1 a force, 4 a
+#: position that is not finite
+CAUSES = {1: "non-finite", 2: "displacement", 3: "overlap", 4: "non-finite"}
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -55,8 +60,9 @@ class GuardConfig:
             bounded law). A lattice start at φ = 2 with the wide
             distribution has ξ < 0.6.
         max_step_fraction: largest non-affine move |w_i| Δt of one
-            evaluation, as a fraction of the Verlet skin (of 0.3 ⟨R⟩ where the
-            skin is 0), in (0, 1]; ``Simulation.guard_max_step`` gives it in ⟨R⟩.
+            evaluation, as a fraction of 0.3 ⟨R⟩ (the default Verlet skin,
+            whatever skin the engine uses), in (0, 1];
+            ``Simulation.guard_max_step`` gives it in ⟨R⟩.
     """
 
     enabled: bool = True
@@ -88,14 +94,17 @@ class BlowUpError(RuntimeError):
         limit: the limit it passed (nan for "non-finite").
         resumed_from: ``steps_done`` of the state the engine was rolled
             back to (the last state the guard saw as sound).
+        detail: for "non-finite", "force" or "position".
     """
 
     def __init__(self, *, step: int, system: int, bubble: int, cause: str, value: float, limit: float,
-                 resumed_from: int, hint: str = ""):
+                 resumed_from: int, hint: str = "", detail: str = ""):
         self.step, self.system, self.bubble, self.cause = int(step), int(system), int(bubble), cause
         self.value, self.limit, self.resumed_from = float(value), float(limit), int(resumed_from)
+        self.detail = detail
         what = {
-            "non-finite": f"its position or force is not finite (|F| = {self.value:.3g})",
+            "non-finite": ("its position is not finite" if detail == "position"
+                           else f"its force is not finite (|F| = {self.value:.3g})"),
             "displacement": f"one evaluation moved it by |w| dt = {self.value:.3g} <R> > {self.limit:.3g} <R>",
             "overlap": f"contact compression xi = {self.value:.3g} > {self.limit:.3g}",
         }[cause]
@@ -116,8 +125,9 @@ GUARD_OFF, GUARD_FINITE, GUARD_ALL = 0, 1, 2
 @wp.func
 def trip(i: int, cause: int, value: wp.float64, step: int, guard: wp.array(dtype=wp.int32),
          guard_value: wp.array(dtype=wp.float64)):
-    """Record a violation; the first one recorded wins (later ones only count)."""
-    if wp.atomic_add(guard, 0, 1) == 0:
+    """Record a violation: the first to reach the record keeps it (once it is
+    taken no thread adds to the count, which so cannot wrap)."""
+    if guard[0] == 0 and wp.atomic_add(guard, 0, 1) == 0:
         guard[1] = step
         guard[2] = i
         guard[3] = cause
@@ -134,8 +144,8 @@ def guard_funcs(dtype):
                      step_count: wp.array(dtype=wp.int32),
                      step_offset: int, guard: wp.array(dtype=wp.int32), guard_value: wp.array(dtype=wp.float64)):
         """Bubble i at ``p`` with force ``f`` and non-affine velocity ``w`` at
-        an evaluation of step ``step_count[0] + step_offset`` (1-based, the
-        numbering of ``Simulation.steps_done`` after it): non-finite r_i or
+        an evaluation of step ``step_count[0] + step_offset`` of the stretch
+        being made (1-based; the host adds the steps done before it): non-finite r_i or
         F_i (mode ≥ 1; a NaN position touches nothing, so its force is 0), or
         |w| above ``max_speed`` = max_step / Δt (mode 2). A few compares
         unless it trips."""
@@ -143,7 +153,10 @@ def guard_funcs(dtype):
             # one scalar test: a NaN or inf anywhere makes the sum of squares so
             # (as does |F| > 1e19 in float32, a blow-up as well)
             if not wp.isfinite(wp.dot(f, f) + wp.dot(p, p)):
-                trip(i, 1, wp.float64(wp.length(f)), step_count[0] + step_offset, guard, guard_value)
+                cause = int(1)
+                if not wp.isfinite(wp.dot(p, p)):
+                    cause = 4
+                trip(i, cause, wp.float64(wp.length(f)), step_count[0] + step_offset, guard, guard_value)
             elif mode == GUARD_ALL and wp.dot(w, w) > max_speed * max_speed:
                 trip(i, 2, wp.float64(wp.length(w)), step_count[0] + step_offset, guard, guard_value)
 
@@ -202,11 +215,13 @@ def state_copy_kernel(dtype):
         offset: wp.array(dtype=dtype), displacement: wp.array(dtype=vec3),
         strain_at_build: wp.array(dtype=wp.float64), build_count: wp.array(dtype=wp.int32),
         step_count: wp.array(dtype=wp.int32), guard: wp.array(dtype=wp.int32), guard_value: wp.array(dtype=wp.float64),
+        window: wp.array(dtype=wp.float64),
         positions_out: wp.array(dtype=vec3), strain_out: wp.array(dtype=wp.float64),
         offset64_out: wp.array(dtype=wp.float64), offset_out: wp.array(dtype=dtype),
         displacement_out: wp.array(dtype=vec3), strain_at_build_out: wp.array(dtype=wp.float64),
         build_count_out: wp.array(dtype=wp.int32), step_count_out: wp.array(dtype=wp.int32),
         guard_out: wp.array(dtype=wp.int32), guard_value_out: wp.array(dtype=wp.float64),
+        window_out: wp.array(dtype=wp.float64),
     ):
         i = wp.tid()
         if i < positions.shape[0]:
@@ -217,6 +232,7 @@ def state_copy_kernel(dtype):
             offset64_out[i] = offset64[i]
             offset_out[i] = offset[i]
             strain_at_build_out[i] = strain_at_build[i]
+            window_out[i] = window[i]
         if i < build_count.shape[0]:
             build_count_out[i] = build_count[i]
         if i < step_count.shape[0]:

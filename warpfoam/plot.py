@@ -177,7 +177,7 @@ def plot_file(path, png_path):
         if np.all(np.array(means) > 0):
             ax.set_yscale("log")
         ax.set_xlabel("shear rate * tau_d")
-        ax.set_ylabel("-<tau_xy> / (sigma/<R>)")
+        ax.set_ylabel("-<tau_yx> / (sigma/<R>)" if (a, b) == (1, 0) else "-<tau_xy> / (sigma/<R>)")
         ax.set_title("flow curve", fontsize=9)
         ax.grid(alpha=0.3)
     elif max_force is not None and record_step is not None:

@@ -20,10 +20,11 @@ class EquilibrationResult:
         steps: relaxation steps made.
         max_force: (B,) the largest max_i |F_i| of each system over the last
             window.
-        status: "converged"; "max_steps" (the budget ran out while the
-            forces still fell); or "limit_cycle" (they stopped falling, also
-            after the damped stage: the state is not at rest, see
-            :func:`equilibrate`).
+        status: "converged"; "max_steps" (the budget ran out first, the
+            forces still falling or the damped stage under way); "limit_cycle"
+            (they stopped falling, also after the damped stage: the state is
+            not at rest, see :func:`equilibrate`); or "non_finite" (a force
+            that is not finite, where the guard is off).
         time_step: the relaxation step in use at the end (halved by the
             damped stage).
     """
@@ -63,6 +64,17 @@ class Equilibration:
         self.best, self.stalled = math.inf, 0
         self.window = None
 
+    @staticmethod
+    def window_of(sim, first=False) -> np.ndarray:
+        """(B,) the largest max_i |F_i| of the relaxation steps since the last
+        call (``Simulation.relax_window``) and of the state reached; ``first``:
+        the window begins here (nothing before it counts)."""
+        window = sim.relax_window()
+        if first:
+            window[:] = 0.0
+        only_force = ObservableSet(stress=False, energy=False, contacts=False, max_force=True)
+        return np.maximum(window, sim.observe(only_force)["max_force"])
+
     def state(self) -> dict:
         """What the rule has learnt, as plain data (a checkpoint keeps it)."""
         return {"tolerance": self.tolerance, "time_step": self.time_step, "patience": self.patience,
@@ -75,14 +87,14 @@ class Equilibration:
         return rule
 
     def update(self, window) -> str | None:
-        """Take one window's (B,) max|F|; returns "converged", "limit_cycle"
-        or None (go on, with ``self.time_step``)."""
+        """Take one window's (B,) max|F|; returns "converged", "limit_cycle",
+        "non_finite" or None (go on, with ``self.time_step``)."""
         self.window = np.asarray(window, dtype=np.float64)
-        if np.all(self.window < self.tolerance):
-            return "converged"
         worst = float(np.max(self.window))
         if not math.isfinite(worst):
-            return "limit_cycle"
+            return "non_finite"
+        if np.all(self.window < self.tolerance):
+            return "converged"
         if worst < 0.9 * self.best:
             self.best, self.stalled = worst, 0
             return None
@@ -122,17 +134,14 @@ def equilibrate(sim, *, tolerance: float = 1e-5, max_steps: int = 200_000, check
     if not (isinstance(check_every, int) and check_every > 0):
         raise ValueError(f"check_every must be a positive integer, got {check_every!r}")
     sim.set_shear_rate(0.0)
-    only_force = ObservableSet(stress=False, energy=False, contacts=False, max_force=True)
     rule = Equilibration(tolerance, time_step or sim.config.dt, patience=patience, halvings=halvings)
-    sim.relax_window()  # a fresh window
-    status = rule.update(sim.observe(only_force)["max_force"])
+    status = rule.update(rule.window_of(sim, first=True))
     steps = 0
     while status is None and steps < max_steps:
         chunk = min(check_every, max_steps - steps)
         sim.relax(chunk, time_step=rule.time_step, max_displacement=max_displacement)
         steps += chunk
-        window = np.maximum(sim.relax_window(), sim.observe(only_force)["max_force"])
-        status = rule.update(window)
+        status = rule.update(rule.window_of(sim))
     status = status or "max_steps"
     return EquilibrationResult(status == "converged", steps, rule.window, status, rule.time_step)
 

@@ -608,7 +608,6 @@ class Runner:
         sim.profiler = profiler
         progress = Progress(quiet=self.quiet, stream=self.stream)
         wanted = config.observables
-        only_force = ObservableSet(stress=False, energy=False, contacts=False, max_force=True)
         only_contacts = ObservableSet(stress=False, energy=False, contacts=False, max_force=False)
         records, frames = [], []
         last_flush = last_checkpoint = time.perf_counter()
@@ -722,12 +721,12 @@ class Runner:
             (reduced on the device) and of the state reached. Returns the
             rule's verdict ("converged", "limit_cycle") or None."""
             rule = relax_rule(segment_index)
-            window = sim.relax_window()
-            if k_now == 0:
-                window[:] = 0.0  # nothing of this segment before its start
-            window = np.maximum(window, sim.observe(only_force)["max_force"])
+            saved = self.loop_state.get("equilibration")
+            if saved is not None and saved["segment"] == segment_index and saved.get("k") == k_now:
+                return saved["status"]  # made before the checkpoint this run resumed from (a blow-up's)
+            window = rule.window_of(sim, first=k_now == 0)  # nothing of this segment before its start
             status = rule.update(window)
-            self.loop_state["equilibration"] = {"segment": segment_index, "rule": rule.state(),
+            self.loop_state["equilibration"] = {"segment": segment_index, "k": k_now, "rule": rule.state(),
                                                 "status": status, "window": float(window[0])}
             return status
 
@@ -745,7 +744,7 @@ class Runner:
                                   f"{k_now} steps: max|F| = {window:.3g} over the last window >= tolerance "
                                   f"{seg.tolerance:g} (relaxation step halved to {rule.time_step:g}); the state is "
                                   f"not at rest (docs/engine.md, Equilibration)\n")
-            elif status == "max_steps":
+            elif status in ("max_steps", "non_finite"):
                 self.stream.write(f"\nwarning: equilibration (stage {seg.stage}) stopped after {k_now} steps with "
                                   f"max|F| = {window:.3g} over the last window >= tolerance {seg.tolerance:g}\n")
             flush(event=self._event("equilibrated", sim, stage=int(seg.stage), status=status, steps=int(k_now),

@@ -432,10 +432,12 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
 #: of N = 256 are about five hours on an H100 and months on a CPU
 MAX_STAGE_STEPS = 10**9
 
-#: the longest Δt and γ̇Δt at which each law's steps were measured stable
-#: (N = 256, φ = 0.95, 3 seeds, strain 3, the guard watching; docs/engine.md,
-#: "The blow-up guard"): law (9) tripped at Δt = 0.1 (γ̇τ_d = 0.1) and at
-#: γ̇Δt = 0.06 (γ̇τ_d = 3); Durian's law was stable to Δt = 1 and γ̇Δt = 0.5
+#: Δt and γ̇Δt past which a scene is warned, from runs measured stable (N =
+#: 256, φ = 0.95, 3 seeds, strain 3, the guard watching; docs/engine.md, "The
+#: blow-up guard"): law (9) was stable at Δt = 0.07 and tripped at 0.1
+#: (γ̇τ_d = 0.1); it tripped at γ̇Δt = 0.06 at γ̇τ_d = 3 and was stable at
+#: 0.075 at γ̇τ_d = 10 — 0.02 is a conservative bound below the trip, not the
+#: largest stable value. Durian's law was stable to Δt = 1 and γ̇Δt = 0.5
 STABLE_STEPS = {"approximate": {"dt": 0.05, "strain_per_step": 0.02},
                 "harmonic": {"dt": 1.0, "strain_per_step": 0.5}}
 #: a strain of this much per step moves the Lees–Edwards image by a whole box
@@ -470,7 +472,7 @@ def _check_step_counts(scene: Scene):
                                  f"a strain of {per_step:g} per step (|shear_rate| {abs(rate):g} x dynamics.dt "
                                  f"{dt:g}) cannot work; it must be < {MAX_STRAIN_PER_STEP:g}")
             for what, strain in (("strain", stage.strain), ("warmup_strain", stage.warmup_strain)):
-                steps = strain / per_step
+                steps = strain / per_step if per_step > 0 else math.inf  # a rate below the float range
                 if steps > MAX_STAGE_STEPS:
                     raise SceneError(scene.source, f"{prefix}.{what}",
                                      f"{what} {strain:g} at |shear_rate| {abs(rate):g} with dt {dt:g} is "

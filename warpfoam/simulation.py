@@ -476,8 +476,9 @@ class Simulation:
         self.block_rebuilds = (self.neighbour_list.method == "all-pairs") if rebuilds == "auto" else rebuilds
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self._guard_backup = [wp.empty_like(a) for a in self._state_arrays()] if self.config.guard.enabled else None
-        # a non-affine move of one evaluation past this trips the guard (⟨R⟩)
-        self.guard_max_step = self.config.guard.max_step_fraction * (self.skin if self.skin > 0 else SKIN_AUTO)
+        # a non-affine move of one evaluation past this trips the guard (⟨R⟩): a
+        # fraction of the default skin whatever the skin (a speed setting) is
+        self.guard_max_step = self.config.guard.max_step_fraction * SKIN_AUTO
         # and a contact compression past this (None: not checked)
         overlap = self.config.guard.max_overlap
         self.guard_max_overlap = getattr(self.law, "guard_overlap", None) if overlap is None else overlap
@@ -848,11 +849,13 @@ class Simulation:
         (device copies), the contacts' compression tested after (one walk of
         the list as it stands), and the guard's record read once (one host
         read). Where it tripped, the state goes back to the backup and
-        :class:`BlowUpError` is raised."""
+        :class:`BlowUpError` is raised; the neighbour list is rebuilt at the
+        next evaluation, and ``forces()``, ``velocities()`` and
+        ``contact_numbers()`` hold the failed stretch's values until then."""
         if not self.config.guard.enabled:
             self._run_steps(n, key)
             return
-        self._step_count.fill_(self.steps_done)
+        self._step_count.zero_()  # steps of this stretch (the host adds steps_done: no wrap)
         self._copy_state(self._state_arrays(), self._guard_backup)
         self._run_steps(n, key)
         nl = self.neighbour_list
@@ -861,16 +864,20 @@ class Simulation:
                 wp.launch(overlap_kernel(self.dtype), dim=self.n_total,
                           inputs=[nl.neighbours, nl.neighbour_count, self.positions, self.radii, self.box_length,
                                   self.offset, self.n_per_system, self.dtype(self.guard_max_overlap),
-                                  self.steps_done + n], outputs=[self._guard, self._guard_value], device=self.device)
+                                  n], outputs=[self._guard, self._guard_value], device=self.device)
             record = self._guard.numpy().copy()  # a view of the array on the CPU
         if record[0] == 0:
             return
         value = float(self._guard_value.numpy()[0])
         self._copy_state(self._guard_backup, self._state_arrays())
         self._guard.zero_()
-        _, step, index, cause = (int(v) for v in record)
+        # the list in place was built in the failed stretch: the next evaluation rebuilds
+        self.neighbour_list.rebuild.fill_(1)
+        self._list_age = 0
+        _, step, index, code = (int(v) for v in record)
+        step += self.steps_done
         user = int(self.bubble_order.host()[index]) if not self.bubble_order.identity else index
-        cause = CAUSES[cause]
+        cause = CAUSES[code]
         limit = {"non-finite": math.nan, "displacement": self.guard_max_step,
                  "overlap": self.guard_max_overlap}[cause]
         if cause == "displacement":
@@ -880,7 +887,8 @@ class Simulation:
                 "overlap": "bubbles have passed through each other: shorten the time step or lower the gas "
                            "fraction"}[cause]
         raise BlowUpError(step=step, system=user // self.n_per_system, bubble=user % self.n_per_system,
-                          cause=cause, value=value, limit=limit, resumed_from=self.steps_done, hint=hint)
+                          cause=cause, value=value, limit=limit, resumed_from=self.steps_done, hint=hint,
+                          detail={1: "force", 4: "position"}.get(code, ""))
 
     def sort_bubbles(self):
         """Re-sort each system's bubbles by cell now (storage order only;
@@ -1018,8 +1026,7 @@ class Simulation:
             # aim the chunk at the list's expected remaining life, so that
             # few chunks overrun it (an overrun costs the steps past expiry)
             chunk = int(min(remaining, MAX_CHUNK, max(4, 0.8 * self._lifetime - self._list_age)))
-            for dst, src in zip(self._backup, self._state_arrays()):
-                wp.copy(dst, src)
+            self._copy_state(self._state_arrays(), self._backup)
             self._expired_at.fill_(_NEVER)
             self._chunk_step.zero_()
             replay(chunk)
@@ -1032,8 +1039,7 @@ class Simulation:
                 continue
             expired = True
             sound = code // 2 - 1 + code % 2
-            for dst, src in zip(self._state_arrays(), self._backup):
-                wp.copy(dst, src)
+            self._copy_state(self._backup, self._state_arrays())
             if sound:
                 replay(sound)
             remaining -= sound
@@ -1061,12 +1067,10 @@ class Simulation:
         remaining = n
         while remaining > 0:
             chunk = int(min(remaining, MAX_CHUNK))
-            for dst, src in zip(self._backup, self._state_arrays()):
-                wp.copy(dst, src)
+            self._copy_state(self._state_arrays(), self._backup)
             replay(chunk)
             if nl.overflowed():
-                for dst, src in zip(self._state_arrays(), self._backup):
-                    wp.copy(dst, src)
+                self._copy_state(self._backup, self._state_arrays())
                 nl.grow()  # raises the rebuild flag: the chunk starts from a fresh list
                 self._graphs.clear()  # the graphs hold the old arrays
                 self.launch_counts["chunks_redone"] += 1
@@ -1090,7 +1094,7 @@ class Simulation:
         # the build count too: builds of an undone chunk are not counted
         # and the guard's: a violation in steps that are undone is undone too
         return [self.positions, self.strain, self.offset64, self.offset, nl.displacement, nl.strain_at_build,
-                nl.build_count, self._step_count, self._guard, self._guard_value]
+                nl.build_count, self._step_count, self._guard, self._guard_value, self._window_max_force]
 
     def step(self, n: int = 1, *, reduce: ObservableSet | None = None):
         """Advance every system by ``n`` steps of Δt with the configured integrator.
@@ -1103,9 +1107,10 @@ class Simulation:
 
     def relax(self, n: int, *, time_step: float, max_displacement: float):
         """``n`` forward-Euler steps with each bubble's displacement per step
-        capped at ``max_displacement`` (mean radii): for equilibration only.
-        They count in ``steps_done`` but not in ``time``; the largest |F_i|
-        of their steps is kept for :meth:`relax_window`."""
+        capped at ``max_displacement`` (mean radii): for equilibration only,
+        at γ̇ = 0 (at another rate the strain would advance while the time
+        does not). They count in ``steps_done`` but not in ``time``; the
+        largest |F_i| of their steps is kept for :meth:`relax_window`."""
         _check_steps(n)
         if not (time_step > 0 and math.isfinite(time_step)):
             raise ValueError(f"time_step must be a finite number > 0, got {time_step!r}")
