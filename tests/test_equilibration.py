@@ -154,6 +154,10 @@ def test_a_run_says_how_its_equilibration_ended(tmp_path):
     Runner(_write(tmp_path, "rest", seed=1, precision="float64"), tmp_path / "b", quiet=True, stream=stream).run()
     (event,) = _events(tmp_path / "b" / "rest.h5md")
     assert event["status"] == "converged" and event["max_force"] < 1e-3
+    from warpfoam.h5md import summary
+
+    assert "equilibration (stage 0): converged after" in summary(tmp_path / "b" / "rest.h5md")
+    assert "equilibration (stage 0): limit_cycle after" in summary(tmp_path / "a" / "cycle.h5md")
     assert "warning" not in stream.getvalue()
     with h5py.File(tmp_path / "b" / "rest.h5md", "r") as f:
         stage = f["observables/stage/value"][()]

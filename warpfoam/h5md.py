@@ -816,11 +816,17 @@ def summary(path) -> str:
             start = events[0]
             resumes = [e for e in events if e.get("kind") == "resume"]
             devices = sorted({str(e.get("device")) for e in events if e.get("device")})
-            ends = [e for e in events if e.get("kind") not in ("start", "resume")]
+            ends = [e for e in events if e.get("kind") not in ("start", "resume", "equilibrated")]
             lines.append(f"run: started {start.get('time', '?')} on {start.get('host', '?')}, "
                          f"device {', '.join(devices) or '?'}; {len(resumes)} resume(s); "
                          f"{len(prov.get('checkpoint_step', []))} checkpoint(s)"
                          + (f"; last: {ends[-1].get('kind')} at step {ends[-1].get('step')}" if ends else ""))
+        for e in events:
+            if e.get("kind") == "equilibrated":
+                lines.append(f"equilibration (stage {e.get('stage')}): {e.get('status')} after {e.get('steps')} "
+                             f"steps, max|F| = {float(e.get('max_force', float('nan'))):.3g} over the last window "
+                             f"(tolerance {float(e.get('tolerance', float('nan'))):g}, relaxation step "
+                             f"{float(e.get('time_step', float('nan'))):g})")
         name, meaning = _convention_text(shear_stress_entry(f))
         marked = "parameters/conventions" in f
         lines.append(f"shear_stress: {name}, {meaning}"
