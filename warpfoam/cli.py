@@ -27,6 +27,26 @@ def _one_line(text) -> str:
     return lines[0] if lines else ""
 
 
+def _write_png(out, draw, bad_input) -> int:
+    """``draw(path)`` into a hidden file beside ``out``, then renamed onto it:
+    an existing ``out`` is replaced only by a complete picture. Exit code 2
+    for ``bad_input`` errors, 4 where it cannot be written."""
+    partial = os.path.join(os.path.dirname(os.path.abspath(out)), "." + os.path.basename(out) + ".partial.png")
+    try:
+        draw(partial)
+        os.replace(partial, out)
+    except bad_input as err:
+        return _fail(_one_line(err))
+    except OSError as err:
+        print(f"warpfoam: error: {out}: cannot write: {err.strerror or _one_line(err)}", file=sys.stderr)
+        return 4
+    finally:
+        if os.path.exists(partial):
+            os.remove(partial)
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_run(args) -> int:
     from .runner import RunError, Runner
     from .scene import SceneError, load_scene, stability_warnings
@@ -102,20 +122,7 @@ def cmd_plot(args) -> int:
     except (OSError, ValueError, KeyError) as err:
         return _fail(_one_line(err))
     # drawn into a temporary file next to the output, renamed over it when complete
-    partial = os.path.join(os.path.dirname(os.path.abspath(out)), "." + os.path.basename(out) + ".partial.png")
-    try:
-        plot_file(args.file, partial)
-        os.replace(partial, out)
-    except (ValueError, KeyError) as err:
-        return _fail(_one_line(err))
-    except OSError as err:
-        print(f"warpfoam: error: {out}: cannot write: {err.strerror or _one_line(err)}", file=sys.stderr)
-        return 4
-    finally:
-        if os.path.exists(partial):
-            os.remove(partial)
-    print(f"wrote {out}")
-    return 0
+    return _write_png(out, lambda path: plot_file(args.file, path), (ValueError, KeyError))
 
 
 def _same_file(a, b) -> bool:
@@ -250,20 +257,7 @@ def cmd_plot_study(args) -> int:
     out = args.output or os.path.join(folder, "study.png")
     if os.path.exists(out) and not args.overwrite:
         return _fail(f"{out}: exists; pass --overwrite to replace it")
-    partial = os.path.join(os.path.dirname(os.path.abspath(out)), "." + os.path.basename(out) + ".partial.png")
-    try:
-        plot_study(folder, partial, study)
-        os.replace(partial, out)
-    except (StudyError, ValueError, KeyError) as err:
-        return _fail(_one_line(err))
-    except OSError as err:
-        print(f"warpfoam: error: {out}: cannot write: {err.strerror or _one_line(err)}", file=sys.stderr)
-        return 4
-    finally:
-        if os.path.exists(partial):
-            os.remove(partial)
-    print(f"wrote {out}")
-    return 0
+    return _write_png(out, lambda path: plot_study(folder, path, study), (StudyError, ValueError, KeyError))
 
 
 def build_parser():
