@@ -310,3 +310,26 @@ def test_the_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, slots
             ratios.append(eta / true_left)
     assert len(ratios) > 100  # studies long enough to judge
     assert 0.5 <= min(ratios) and max(ratios) <= 2.0, (min(ratios), max(ratios))
+
+
+def test_batches_take_queued_runs_that_share_an_engine_in_queue_order():
+    import collections
+
+    from warpfoam.study import BATCH_AUTO_BUBBLES, RunTask, _take_batch, batch_limit, resolve_batch
+
+    def task(i, key, n=256):
+        return RunTask(run_id=f"r{i}", run_dir=f"/x/r{i}", planned_bubble_steps=1, n_bubbles=n, batch_key=key)
+
+    queue = collections.deque([task(0, "a"), task(1, "b"), task(2, "a"), task(3, "a"), task(4, None), task(5, "a")])
+    assert [t.run_id for t in _take_batch(queue, 3)] == ["r0", "r2", "r3"]
+    assert [t.run_id for t in queue] == ["r1", "r4", "r5"]  # the others keep their places
+    assert [t.run_id for t in _take_batch(queue, 3)] == ["r1"]
+    assert [t.run_id for t in _take_batch(queue, 3)] == ["r4"]  # no key (its scene said why): alone
+    assert batch_limit(256, 10_000) == BATCH_AUTO_BUBBLES // 256 and batch_limit(256, 7) == 7
+    assert batch_limit(4000, 512) == 1  # a system that fills a GPU alone
+    assert resolve_batch("off", []) == 1 and resolve_batch("12", []) == 12
+    cpu_runs = expand(load_study(Path(__file__).parent.parent / "scenes" / "studies" / "flow_curve_2x2.toml"))
+    assert resolve_batch("auto", cpu_runs, device="cpu") == 1  # the CPU: one run a worker
+    for bad in ("0", "-3", "many"):
+        with pytest.raises(StudyError, match="--batch: .*must be auto, off or an integer >= 1"):
+            resolve_batch(bad, cpu_runs)

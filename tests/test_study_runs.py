@@ -342,3 +342,38 @@ def test_a_run_that_blows_up_is_reported_and_the_others_finish(tmp_path):
         assert events(folder / run["dir"] / "run.h5md").count("start") == 1  # started afresh, not resumed
     for run in by_phi[0.9]:
         assert os.stat(folder / run["dir"] / "run.h5md").st_mtime_ns == stamps[run["id"]]
+
+
+def assert_same_study_to_round_off(folder, reference):
+    """Every run's file as the reference's (the physical time to its last
+    bits: a batch sums it over other chunks) and the same tables."""
+    runs = index_of(reference)["runs"]
+    for run in runs:
+        got = elements(folder / run["dir"] / "run.h5md")
+        want = elements(reference / run["dir"] / "run.h5md")
+        assert got.keys() == want.keys()
+        for key in want:
+            if key.endswith("/time"):
+                np.testing.assert_allclose(got[key], want[key], rtol=1e-13, atol=0, err_msg=key)
+            else:
+                assert got[key].dtype == want[key].dtype and got[key].tobytes() == want[key].tobytes(), key
+    warpfoam("collect", folder)
+    for name in ("results.csv", "bingham.csv"):
+        assert (folder / name).read_bytes() == (reference / name).read_bytes(), name
+
+
+@pytest.mark.parametrize("executor", [["--workers", "1"], ["--local-cluster", "2"]], ids=["process", "dask"])
+def test_a_batched_study_gives_each_run_its_result_alone(tmp_path, reference, executor):
+    """Runs packed into batches (as on a GPU, here on the CPU): each run's
+    records, frames and the tables as `warpfoam run` of its scene gives."""
+    study = write_study(tmp_path)
+    done = warpfoam("study", study, "--out", tmp_path / "out", *executor, "--batch", "4")
+    assert "batches of up to 4 runs (mixed)" in done.stderr, done.stderr
+    assert "4 runs: 4 done, 0 failed, 0 pending" in done.stdout
+    folder = tmp_path / "out" / "grid"
+    index = index_of(folder)
+    assert all(r["state"] == "done" and r["attempts"] == 1 for r in index["runs"])
+    assert_same_study_to_round_off(folder, reference)
+    for run in index["runs"]:  # one engine for the four: each was told so in its log
+        log = (folder / run["dir"] / "run.log").read_text()
+        assert log.count("--- ") == 1

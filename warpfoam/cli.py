@@ -167,7 +167,8 @@ STUDY_EXIT_CODES = {
 
 def cmd_study(args) -> int:
     from .runner import RunError
-    from .study import DaskExecutor, ProcessExecutor, StudyError, expand, load_study, run_study, study_warnings
+    from .study import (DaskExecutor, ProcessExecutor, StudyError, expand, load_study, resolve_batch, run_study,
+                        study_warnings)
 
     chosen = [name for name, value in (("--workers", args.workers), ("--scheduler", args.scheduler),
                                        ("--local-cluster", args.local_cluster)) if value is not None]
@@ -184,15 +185,21 @@ def cmd_study(args) -> int:
     if not args.quiet or args.dry_run:
         for line in study_warnings(study, runs):
             print(f"warpfoam: warning: {line}", file=sys.stderr)
+    try:
+        batch = resolve_batch(args.batch, runs, args.device)
+    except StudyError as err:
+        return _fail(str(err))
     if args.scheduler is not None:
         def factory():
-            return DaskExecutor(scheduler=args.scheduler)
+            return DaskExecutor(scheduler=args.scheduler, batch=batch, batch_by=args.batch_by)
     elif args.local_cluster is not None:
         def factory():
-            return DaskExecutor(local_workers=args.local_cluster)
+            return DaskExecutor(local_workers=args.local_cluster, batch=batch, batch_by=args.batch_by)
     else:
         def factory():
-            return ProcessExecutor(args.workers)
+            # batches share one GPU: one worker unless told otherwise
+            workers = args.workers if args.workers is not None else (1 if batch > 1 else None)
+            return ProcessExecutor(workers, batch=batch, batch_by=args.batch_by)
     try:
         summary = run_study(study, args.out, factory, device=args.device, retry_failed=args.retry_failed,
                             dry_run=args.dry_run, quiet=args.quiet)
@@ -303,6 +310,12 @@ def build_parser():
     study.add_argument("--local-cluster", type=int, default=None, metavar="N",
                        help="start a Dask LocalCluster of N single-threaded worker processes")
     study.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto for every run (overrides the scenes)")
+    study.add_argument("--batch", default="auto", metavar="N",
+                       help="most runs in one engine (batch.py): auto (the default: batches on a GPU, "
+                            "single runs on the CPU), off, or a number")
+    study.add_argument("--batch-by", default="mixed", choices=("mixed", "rate"),
+                       help="which runs share a batch: any of the same engine set-up, each system at its own "
+                            "rate (mixed, the default), or only runs at the same rates (rate)")
     study.add_argument("--retry-failed", action="store_true", help="run failed runs again (a blow-up from the start)")
     study.add_argument("--dry-run", action="store_true", help="write the scenes and the index, run nothing")
     study.add_argument("--quiet", action="store_true", help="no progress line or summary")

@@ -101,7 +101,7 @@ class BlowUpError(RuntimeError):
                  resumed_from: int, hint: str = "", detail: str = ""):
         self.step, self.system, self.bubble, self.cause = int(step), int(system), int(bubble), cause
         self.value, self.limit, self.resumed_from = float(value), float(limit), int(resumed_from)
-        self.detail = detail
+        self.detail, self.hint = detail, hint
         what = {
             "non-finite": ("its position is not finite" if detail == "position"
                            else f"its force is not finite (|F| = {self.value:.3g})"),

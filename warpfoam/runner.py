@@ -237,6 +237,32 @@ class RunLock:
         self.fd = None
 
 
+def drive_alone(loop):
+    """Run a :meth:`Runner.loop` on the engine it builds; returns its result."""
+    request = next(loop)
+    while True:
+        if request[0] == "attach":
+            reply = request[1]
+        else:
+            _, sim, _, _, mode, steps, time_step, max_displacement = request
+            try:
+                if mode == "relax":
+                    sim.relax(steps, time_step=time_step, max_displacement=max_displacement)
+                else:
+                    sim.step(steps)
+            except BlowUpError as err:
+                try:
+                    request = loop.throw(err)
+                except StopIteration as end:
+                    return end.value
+                continue
+            reply = steps
+        try:
+            request = loop.send(reply)
+        except StopIteration as end:
+            return end.value
+
+
 class Runner:
     """Runs one scene into ``out_dir``.
 
@@ -525,6 +551,13 @@ class Runner:
     def run(self):
         """Run (or resume) the scene; returns a dict with the paths, the
         steps, the bubble-steps and, when profiled, the profile table."""
+        with self.session():
+            return drive_alone(self.loop())
+
+    @contextlib.contextmanager
+    def session(self):
+        """The checks, the output folder, the lock and the signal handlers
+        around a run (:meth:`run`, or a batch of runs, ``batch.py``)."""
         self._check_memory()
         try:
             os.makedirs(self.out_dir, exist_ok=True)
@@ -537,7 +570,7 @@ class Runner:
             self._check_files()
             with self._signals():
                 try:
-                    return self._run()
+                    yield self
                 except MemoryError:
                     raise RunError(f"{self.scene.source}: system.n_bubbles = {self.scene.system.n_bubbles}: "
                                    f"out of memory") from None
@@ -556,7 +589,25 @@ class Runner:
                                f"arrays do not fit in memory ({_first_line(err)})") from None
             raise
 
-    def _run(self):
+    def loop(self):
+        """The run as a generator of requests to its engine, driven by
+        :func:`drive_alone` (one engine of its own) or by a batch
+        (``batch.py``: one engine for several runs). It yields
+
+        - ``("attach", sim)`` once, with the engine it built (one system, from
+          the scene or the checkpoint), and goes on with the engine it is
+          sent (the same, or a view of one system of a batch's engine);
+        - ``("advance", sim, segment, k, mode, steps, time_step,
+          max_displacement)`` for each chunk: ``mode`` "relax" or "shear", at
+          most ``steps`` steps from step ``k`` of ``segment``. It is sent the
+          number of steps made (1 to ``steps``; 0 only where a batch stops
+          it), or thrown the engine's :class:`BlowUpError`.
+
+        A chunk cut short ends where it ends: the records, frames and checks
+        lie on the fixed grid of steps whatever the chunks (and on the CPU
+        how the steps are chunked changes no bit). It returns :meth:`run`'s
+        dict.
+        """
         import warp as wp
 
         if self.resume:
@@ -603,6 +654,7 @@ class Runner:
                     contact_numbers=rec.contact_numbers,
                     provenance={"run_id": meta["run_id"], "scene_sha256": meta["scene_sha256"],
                                 "started": start["time"], "start": start})
+        sim = yield ("attach", sim)
         self.sim = sim
         profiler = Profiler(sim.device) if self.profile else None
         sim.profiler = profiler
@@ -793,20 +845,19 @@ class Runner:
                     bounds.append(k + _next_multiple(sim.steps_done, every_steps) - sim.steps_done)
                 chunk = min(bounds) - k
                 steps_before = sim.steps_done
+                time_step = relax_rule(seg_index).time_step if seg.mode == "relax" else 0.0
                 try:
-                    if seg.mode == "relax":
-                        sim.relax(chunk, time_step=relax_rule(seg_index).time_step,
-                                  max_displacement=seg.max_displacement)
-                    else:
-                        sim.step(chunk)
+                    done = yield ("advance", sim, seg_index, k, seg.mode, chunk, time_step, seg.max_displacement)
                 except BlowUpError as err:
                     # the engine kept the last good state, sim.steps_done - steps_before steps into the chunk
                     k += sim.steps_done - steps_before
                     stop(seg_index, k, "blow-up", message=str(err), cause=err.cause)
                     raise BlownUp(f"{err}; that state is checkpointed in {self.checkpoint_path}") from err
-                k += chunk
+                k += done
                 now = time.perf_counter()
-                if every_steps and sim.steps_done % every_steps == 0:
+                if not done:
+                    pass  # a batch stopping this run: nothing new to write
+                elif every_steps and sim.steps_done % every_steps == 0:
                     checkpoint(seg_index, k)
                 elif auto_checkpoints and now - last_checkpoint >= self.checkpoint_seconds:
                     checkpoint(seg_index, k)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import abc
 import collections
+import contextlib
 import copy
 import dataclasses
 import datetime
@@ -666,7 +667,7 @@ def run_task(run_dir: str, device: str | None = None, fresh: bool = False, lock_
         import warp as wp
 
         wp.config.quiet = True
-        from .runner import Interrupted, LockedError, RunError, Runner
+        from .runner import Interrupted, LockedError
     except Exception as err:  # noqa: BLE001 - a worker without a working warpfoam
         return result("failed", exit_code=1, reason=f"cannot import warpfoam here: {type(err).__name__}: {err}")
     try:
@@ -677,16 +678,9 @@ def run_task(run_dir: str, device: str | None = None, fresh: bool = False, lock_
         status = run_state(run_dir, scene)
         if status["state"] == "done":
             return result("done", steps=status["steps"], already=True)
-        resume = status["resumable"] and not fresh
-        overwrite = not resume and any(os.path.lexists(os.path.join(run_dir, name))
-                                       for name in (RUN_FILE, CHECKPOINT_FILE, "run.png"))
         try:
             with open(os.path.join(run_dir, LOG_FILE), "a") as log:
-                log.write(f"--- {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')} "
-                          f"{'resume' if resume else 'start'} on {base['host']} pid {base['pid']}\n")
-                log.flush()
-                runner = Runner(scene, run_dir, device=device, resume=resume, overwrite=overwrite, quiet=True,
-                                stream=log, argv=["warpfoam", "study", "run_task", run_dir])
+                runner = _runner_for(run_dir, scene, status, device, fresh, log, base)
                 done = runner.run()
             return result("done", steps=done["steps"], bubble_steps=done["bubble_steps"])
         except LockedError:
@@ -696,15 +690,114 @@ def run_task(run_dir: str, device: str | None = None, fresh: bool = False, lock_
             if _IN_POOL_WORKER and err.exit_code == 128 + signal.SIGTERM:
                 os._exit(err.exit_code)  # checkpointed; the pool (or its driver) is going away
             return result("pending", exit_code=err.exit_code, reason=_one_line(err))
-        except RunError as err:
-            return result("failed", exit_code=err.exit_code, reason=_one_line(err))
-        except (ValueError, MemoryError) as err:  # a set-up the engine refuses
-            return result("failed", exit_code=2, reason=_one_line(err) or type(err).__name__)
-        except OSError as err:
-            return result("failed", exit_code=4, reason=f"{getattr(err, 'filename', '') or run_dir}: "
-                                                        f"{err.strerror or _one_line(err)}")
-        except Exception as err:  # noqa: BLE001 - one run's bug must not stop the study
-            return result("failed", exit_code=1, reason=f"{type(err).__name__}: {_one_line(err)}")
+        except Exception as err:  # noqa: BLE001 - one run's failure must not stop the study
+            return result("failed", **_failure_of(err, run_dir))
+
+
+def _runner_for(run_dir, scene, status, device, fresh, log, base, handle_signals=True):
+    """The Runner that resumes, restarts or starts the run in ``run_dir``,
+    after a line in its log."""
+    from .runner import Runner
+
+    resume = status["resumable"] and not fresh
+    overwrite = not resume and any(os.path.lexists(os.path.join(run_dir, name))
+                                   for name in (RUN_FILE, CHECKPOINT_FILE, "run.png"))
+    log.write(f"--- {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')} "
+              f"{'resume' if resume else 'start'} on {base['host']} pid {base['pid']}\n")
+    log.flush()
+    return Runner(scene, run_dir, device=device, resume=resume, overwrite=overwrite, quiet=True, stream=log,
+                  argv=["warpfoam", "study", "run_task", run_dir], handle_signals=handle_signals)
+
+
+def _failure_of(err, run_dir) -> dict:
+    """``exit_code`` and ``reason`` of a run that raised ``err``."""
+    from .runner import RunError
+
+    if isinstance(err, RunError):
+        return {"exit_code": err.exit_code, "reason": _one_line(err)}
+    if isinstance(err, (ValueError, MemoryError)):  # a set-up the engine refuses
+        return {"exit_code": 2, "reason": _one_line(err) or type(err).__name__}
+    if isinstance(err, OSError):
+        return {"exit_code": 4, "reason": f"{getattr(err, 'filename', '') or run_dir}: "
+                                          f"{err.strerror or _one_line(err)}"}
+    return {"exit_code": 1, "reason": f"{type(err).__name__}: {_one_line(err)}"}
+
+
+def run_batch_task(run_dirs: list[str], device: str | None = None, fresh=None, lock_poll: float = 2.0,
+                   batch_by: str = "mixed") -> list[dict]:
+    """Run the runs in ``run_dirs`` as one batch (``batch.py``: one engine
+    for all, each run's files its own); returns :func:`run_task`'s dict for
+    each, in order. Finished runs are recognised as such, interrupted ones
+    resume from their checkpoints; runs that cannot share the engine of the
+    first (another N or set-up under ``batch_by``), and runs locked by
+    another process, are run after the batch by :func:`run_task`. Each run's
+    ``wall_s`` is its share of the batch's wall time (``batch_wall_s``)."""
+    t0 = time.perf_counter()
+    base = {"host": socket.gethostname(), "pid": os.getpid()}
+    fresh = list(fresh) if fresh is not None else [False] * len(run_dirs)
+    out = [None] * len(run_dirs)
+
+    def result(state, **extra):
+        entry = dict(base, state=state, reason=None, exit_code=None, steps=None, bubble_steps=0, wall_s=0.0)
+        entry.update(extra)
+        return entry
+
+    try:
+        import warp as wp
+
+        wp.config.quiet = True
+        from .batch import Batch, batch_key
+        from .runner import Interrupted, LockedError
+    except Exception as err:  # noqa: BLE001 - a worker without a working warpfoam
+        return [result("failed", exit_code=1, reason=f"cannot import warpfoam here: {type(err).__name__}: {err}")
+                for _ in run_dirs]
+    members, alone, key = [], [], None
+    with contextlib.ExitStack() as logs:
+        for i, run_dir in enumerate(run_dirs):
+            try:
+                scene = load_scene(os.path.join(run_dir, SCENE_FILE))
+            except SceneError as err:
+                out[i] = result("failed", exit_code=2, reason=str(err))
+                continue
+            status = run_state(run_dir, scene)
+            if status["state"] == "done":
+                out[i] = result("done", steps=status["steps"], already=True)
+                continue
+            mine = batch_key(scene, batch_by)
+            if key is not None and mine != key:
+                alone.append(i)
+                continue
+            key = mine
+            try:
+                log = logs.enter_context(open(os.path.join(run_dir, LOG_FILE), "a"))
+                members.append((i, _runner_for(run_dir, scene, status, device, fresh[i], log, base,
+                                               handle_signals=False)))
+            except Exception as err:  # noqa: BLE001
+                out[i] = result("failed", **_failure_of(err, run_dir))
+        outcomes = []
+        if members:
+            try:
+                outcomes = Batch([r for _, r in members]).run()
+            except Exception as err:  # noqa: BLE001 - the batch as a whole could not run
+                outcomes = [(None, err)] * len(members)
+    share = (time.perf_counter() - t0) / max(1, len(members))
+    terminated = False
+    for (i, runner), (done, err) in zip(members, outcomes):
+        timing = {"wall_s": share, "batch_wall_s": share * len(members), "batch_size": len(members)}
+        if err is None:
+            out[i] = result("done", steps=done["steps"], bubble_steps=done["bubble_steps"], **timing)
+        elif isinstance(err, LockedError):
+            alone.append(i)
+        elif isinstance(err, Interrupted):
+            terminated |= err.exit_code == 128 + signal.SIGTERM
+            out[i] = result("pending", exit_code=err.exit_code, reason=_one_line(err), **timing)
+        else:
+            out[i] = result("failed", **_failure_of(err, run_dirs[i]), **timing)
+    if terminated and _IN_POOL_WORKER:
+        os._exit(128 + signal.SIGTERM)  # checkpointed; the pool (or its driver) is going away
+    for i in sorted(alone):
+        out[i] = run_task(run_dirs[i], device, fresh[i], lock_poll)
+    return out
 
 
 def _one_line(text) -> str:
@@ -722,6 +815,7 @@ class RunTask:
     n_bubbles: int
     device: str | None = None
     fresh: bool = False
+    batch_key: str | None = None  # runs with the same key can share one engine (batch.py)
 
 
 class Executor(abc.ABC):
@@ -796,7 +890,7 @@ def _worker_main(conn, parent_pid, grace):
             return
         if message is None:
             return
-        out = run_task(**message)
+        out = run_batch_task(**message) if "run_dirs" in message else run_task(**message)
         try:
             conn.send(out)
         except (BrokenPipeError, OSError):
@@ -810,13 +904,103 @@ class _Worker:
                                 name="warpfoam-study-worker")
         self.proc.start()
         child.close()
-        self.task = None
+        self.task = None  # the tasks it runs (a list: one run, or a batch)
         self.ready = False  # it said so: it started (a worker that dies before cannot run anything)
+
+
+#: "auto" batch size on a GPU: runs of up to this many bubbles in all in one
+#: engine (N = 256: 512 systems, where an H100 reaches 2.5e9 bubble-steps/s,
+#: docs/PERFORMANCE.md), and only runs of N <= BATCH_MAX_N (larger systems
+#: fill a GPU alone)
+BATCH_AUTO_BUBBLES = 1 << 17
+BATCH_MAX_N = 2048
+
+
+def _check_batch(batch, batch_by) -> int:
+    from .batch import BATCH_BY
+
+    if batch_by not in BATCH_BY:
+        raise StudyError("--batch-by", "value", f"must be one of {', '.join(BATCH_BY)}, got {batch_by!r}")
+    if batch is None:
+        return 1
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise StudyError("--batch", "value", f"must be an integer >= 1 (1: no batches), got {batch!r}")
+    return batch
+
+
+#: runs of a batch under --batch auto on a GPU (then at most BATCH_AUTO_BUBBLES bubbles)
+BATCH_AUTO = 512
+
+
+def resolve_batch(setting, runs, device=None) -> int:
+    """The batch size for ``--batch`` (``"auto"``, ``"off"`` or a number):
+    "auto" is BATCH_AUTO where the runs run on a GPU (``device``, else the
+    first run's ``run.device``), else 1 (one run a worker)."""
+    text = str(setting).strip().lower()
+    if text == "off":
+        return 1
+    if text != "auto":
+        try:
+            value = int(text)
+        except ValueError:
+            value = 0
+        if value < 1:
+            raise StudyError("--batch", "value", f"must be auto, off or an integer >= 1, got {setting!r}")
+        return value
+    if not runs:
+        return 1
+    from .device import resolve_device
+
+    try:
+        target = resolve_device(device or runs[0].scene.run.device)
+    except (ValueError, RuntimeError):
+        return 1  # the runs will say what is wrong with the device
+    return BATCH_AUTO if target.is_cuda else 1
+
+
+def batch_limit(n_bubbles: int, batch: int) -> int:
+    """How many runs of N bubbles one batch takes under the setting ``batch``
+    (the most runs; batches hold at most BATCH_AUTO_BUBBLES bubbles)."""
+    if n_bubbles > BATCH_MAX_N:
+        return 1
+    return max(1, min(batch, BATCH_AUTO_BUBBLES // max(1, n_bubbles)))
+
+
+def _take_batch(queue, batch) -> list:
+    """The next task of ``queue`` and, up to ``batch`` in all, the queued
+    tasks that can share its engine (the same ``batch_key``), in queue order."""
+    first = queue.popleft()
+    limit = batch_limit(first.n_bubbles, batch) if first.batch_key else 1
+    if limit <= 1:
+        return [first]
+    taken, kept = [first], collections.deque()
+    while queue and len(taken) < limit:
+        task = queue.popleft()
+        (taken if task.batch_key == first.batch_key else kept).append(task)
+    queue.extendleft(reversed(kept))
+    return taken
+
+
+def with_batch_keys(tasks, batch_by) -> list:
+    """``tasks`` with their ``batch_key`` under ``batch_by`` (from each run's scene)."""
+    from .batch import batch_key
+
+    out = []
+    for task in tasks:
+        try:
+            key = batch_key(load_scene(os.path.join(task.run_dir, SCENE_FILE)), batch_by)
+        except SceneError:
+            key = None  # runs alone, and says why
+        out.append(dataclasses.replace(task, batch_key=key))
+    return out
 
 
 class ProcessExecutor(Executor):
     """One worker process per slot on this machine (``spawn``ed, each running
-    one run at a time; by default as many as there are cores). A worker
+    one run at a time; by default as many as there are cores), or, with
+    ``batch`` > 1, each running batches of up to ``batch`` runs that can share
+    an engine (``batch.py``; under ``batch_by``, "rate" or "mixed"): the
+    default on a GPU, one worker. A worker
     that dies (killed, out of memory) loses only its run's work since that
     run's last checkpoint: the run is queued again and resumes, up to
     ``max_deaths`` deaths a run, after which it is reported failed.
@@ -825,11 +1009,16 @@ class ProcessExecutor(Executor):
     at the next chunk's end with a checkpoint (SIGTERM to itself) and exits.
     """
 
-    def __init__(self, workers: int | None = None, *, max_deaths: int = 3, grace: float = 120.0):
+    def __init__(self, workers: int | None = None, *, max_deaths: int = 3, grace: float = 120.0,
+                 batch: int | None = None, batch_by: str = "mixed"):
         import multiprocessing
 
         self.slots = max(1, int(workers or os.cpu_count() or 1))
+        self.batch = _check_batch(batch, batch_by)
+        self.batch_by = batch_by
         self.description = f"{self.slots} worker process{'es' if self.slots != 1 else ''} on this machine"
+        if self.batch > 1:
+            self.description += f", batches of up to {self.batch} runs ({batch_by})"
         self._ctx = multiprocessing.get_context("spawn")
         self._grace = grace
         self._max_deaths = max_deaths
@@ -840,7 +1029,7 @@ class ProcessExecutor(Executor):
         self._startup_failures = 0
 
     def submit(self, tasks):
-        self._queue.extend(tasks)
+        self._queue.extend(with_batch_keys(tasks, self.batch_by) if self.batch > 1 else tasks)
         self._dispatch()
 
     def _dispatch(self):
@@ -852,15 +1041,20 @@ class ProcessExecutor(Executor):
                     return
                 idle = _Worker(self._ctx, self._grace)
                 self._workers.append(idle)
-            task = self._queue.popleft()
+            tasks = _take_batch(self._queue, self.batch)
+            if len(tasks) == 1:
+                message = {"run_dir": tasks[0].run_dir, "device": tasks[0].device, "fresh": tasks[0].fresh}
+            else:
+                message = {"run_dirs": [t.run_dir for t in tasks], "device": tasks[0].device,
+                           "fresh": [t.fresh for t in tasks], "batch_by": self.batch_by}
             try:
-                idle.conn.send({"run_dir": task.run_dir, "device": task.device, "fresh": task.fresh})
+                idle.conn.send(message)
             except (BrokenPipeError, OSError):
-                self._queue.appendleft(task)
+                self._queue.extendleft(reversed(tasks))
                 idle.proc.join(timeout=1)
                 self._workers.remove(idle)
                 continue
-            idle.task = task
+            idle.task = tasks
 
     def poll(self, timeout):
         from multiprocessing.connection import wait
@@ -887,19 +1081,19 @@ class ProcessExecutor(Executor):
                     continue
                 message = received
             if message is not None:
-                task, w.task = w.task, None
-                out.append((task, message))
+                tasks, w.task = w.task, None
+                out.extend(zip(tasks, message if isinstance(message, list) else [message]))
                 continue
             if w.proc.is_alive():
                 continue  # only its start was said
-            # the worker died with the run under way (or before it started)
-            task, w.task = w.task, None
+            # the worker died with its runs under way (or before it started)
+            tasks, w.task = w.task, None
             w.proc.join(timeout=5)
             code = w.proc.exitcode
             self._workers.remove(w)
             how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit status {code}"
             if not w.ready:
-                self._queue.appendleft(task)  # it never ran: no death of the run's
+                self._queue.extendleft(reversed(tasks))  # they never ran: no death of the runs'
                 self._startup_failures += 1
                 if self._startup_failures >= 3:
                     self._stopping = True
@@ -908,23 +1102,26 @@ class ProcessExecutor(Executor):
                                      f"do so under `if __name__ == \"__main__\":` (workers are spawned and "
                                      f"import the main module)")
                 continue
-            self._deaths[task.run_id] += 1
-            if self._deaths[task.run_id] >= self._max_deaths or self._stopping:
-                reason = (f"its worker process died {self._deaths[task.run_id]} times (last: {how})"
-                          if not self._stopping else f"its worker process stopped ({how})")
-                out.append((task, {"state": "pending" if self._stopping else "failed", "exit_code": None
-                                   if self._stopping else 1, "reason": reason, "steps": None, "bubble_steps": 0,
-                                   "wall_s": 0.0, "worker_died": True}))
-            else:
-                self._queue.appendleft(task)  # resumes from its checkpoint on the next free worker
+            again = []
+            for task in tasks:
+                self._deaths[task.run_id] += 1
+                if self._deaths[task.run_id] >= self._max_deaths or self._stopping:
+                    reason = (f"its worker process died {self._deaths[task.run_id]} times (last: {how})"
+                              if not self._stopping else f"its worker process stopped ({how})")
+                    out.append((task, {"state": "pending" if self._stopping else "failed", "exit_code": None
+                                       if self._stopping else 1, "reason": reason, "steps": None, "bubble_steps": 0,
+                                       "wall_s": 0.0, "worker_died": True}))
+                else:
+                    again.append(task)  # resumes from its checkpoint on the next free worker
+            self._queue.extendleft(reversed(again))
         self._dispatch()
         return out
 
     def running(self):
-        return {w.task.run_id for w in self._workers if w.task is not None}
+        return {t.run_id for w in self._workers if w.task is not None for t in w.task}
 
     def outstanding(self):
-        return len(self._queue) + sum(w.task is not None for w in self._workers)
+        return len(self._queue) + sum(len(w.task) for w in self._workers if w.task is not None)
 
     def interrupt(self):
         self._stopping = True
@@ -978,9 +1175,18 @@ class DaskExecutor(Executor):
     ``scheduler``: the address of a running scheduler (tcp://host:8786), or
     a ``distributed.Client``; ``local_workers``: start a LocalCluster of that
     many single-threaded worker processes here instead.
+
+    With ``batch`` > 1, runs that can share an engine go as batch tasks
+    (:func:`run_batch_task`, keyed ``warpfoam-batch-<hash of the run ids>``,
+    up to ``batch`` runs each): GPU workers take batches, CPU workers single
+    runs. Workers started with the Dask resource ``GPU`` (``dask worker
+    --resources GPU=1``) are the GPU workers: where the cluster has any, batch
+    tasks ask for ``GPU=1`` and the single runs go to the others; where it
+    has none, batch tasks go anywhere.
     """
 
-    def __init__(self, scheduler=None, local_workers: int | None = None):
+    def __init__(self, scheduler=None, local_workers: int | None = None, *, batch: int | None = None,
+                 batch_by: str = "mixed"):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
@@ -999,36 +1205,62 @@ class DaskExecutor(Executor):
                                         processes=True, dashboard_address=None, silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
         self.slots = max(1, sum(self.client.nthreads().values()))
+        self.batch, self.batch_by = _check_batch(batch, batch_by), batch_by
         where = "a local cluster" if self.cluster is not None else f"the scheduler {self.client.scheduler.address}"
         self.description = f"Dask on {where} ({self.slots} worker thread{'s' if self.slots != 1 else ''})"
+        if self.batch > 1:
+            self.description += f", batches of up to {self.batch} runs ({batch_by})"
         self._futures = {}  # key -> (future, task)
         self._last_processing = (0.0, set())
 
+    def _gpu_resources(self):
+        try:
+            workers = self.client.scheduler_info()["workers"].values()
+        except Exception:  # noqa: BLE001
+            return None
+        return {"GPU": 1} if any(w.get("resources", {}).get("GPU") for w in workers) else None
+
     def submit(self, tasks):
-        for rank, task in enumerate(tasks):
-            key = f"warpfoam-run-{task.run_id}"
-            future = self.client.submit(run_task, task.run_dir, task.device, task.fresh, key=key, pure=False,
-                                        priority=len(tasks) - rank)
-            self._futures[key] = (future, task)
+        if self.batch > 1:
+            queue, groups = collections.deque(with_batch_keys(tasks, self.batch_by)), []
+            while queue:
+                groups.append(_take_batch(queue, self.batch))
+        else:
+            groups = [[task] for task in tasks]
+        resources = self._gpu_resources() if self.batch > 1 else None
+        for rank, group in enumerate(groups):
+            if len(group) == 1:
+                task = group[0]
+                key = f"warpfoam-run-{task.run_id}"
+                future = self.client.submit(run_task, task.run_dir, task.device, task.fresh, key=key, pure=False,
+                                            priority=len(groups) - rank)
+            else:
+                ids = ",".join(t.run_id for t in group)
+                key = f"warpfoam-batch-{hashlib.sha256(ids.encode()).hexdigest()[:16]}"
+                future = self.client.submit(run_batch_task, [t.run_dir for t in group], group[0].device,
+                                            [t.fresh for t in group], batch_by=self.batch_by, key=key, pure=False,
+                                            priority=len(groups) - rank, resources=resources)
+            self._futures[key] = (future, group)
 
     def poll(self, timeout):
         deadline = time.monotonic() + timeout
         while True:
             out = []
-            for key, (future, task) in list(self._futures.items()):
+            for key, (future, group) in list(self._futures.items()):
                 if not future.done():
                     continue
                 del self._futures[key]
                 if future.status == "finished":
                     try:
-                        out.append((task, future.result()))
+                        got = future.result()
+                        out.extend(zip(group, got if isinstance(got, list) else [got]))
                     except Exception as err:  # noqa: BLE001
-                        out.append((task, _task_failure(err)))
+                        out.extend((task, _task_failure(err)) for task in group)
                 elif future.status == "cancelled":
-                    out.append((task, {"state": "pending", "reason": "cancelled", "exit_code": None, "steps": None,
-                                       "bubble_steps": 0, "wall_s": 0.0}))
+                    out.extend((task, {"state": "pending", "reason": "cancelled", "exit_code": None, "steps": None,
+                                       "bubble_steps": 0, "wall_s": 0.0}) for task in group)
                 else:
-                    out.append((task, _task_failure(future.exception())))
+                    out.extend((task, _task_failure(future.exception())) for task in group)
                 future.release()
             if out or time.monotonic() >= deadline or not self._futures:
                 return out
@@ -1043,10 +1275,10 @@ class DaskExecutor(Executor):
                 keys = self._last_processing[1]
             self._last_processing = (now, keys)
         keys = self._last_processing[1]
-        return {task.run_id for key, (_, task) in self._futures.items() if key in keys}
+        return {task.run_id for key, (_, group) in self._futures.items() if key in keys for task in group}
 
     def outstanding(self):
-        return len(self._futures)
+        return sum(len(group) for _, group in self._futures.values())
 
     def interrupt(self):
         futures = [f for f, _ in self._futures.values()]

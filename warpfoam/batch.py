@@ -1,0 +1,450 @@
+"""Several runs in one engine: a batch of scenes of the same N and the same
+static parameters stepped by the same launches, each writing the files it
+writes alone.
+
+Each run is an ordinary :class:`~warpfoam.runner.Runner` whose loop
+(:meth:`Runner.loop`) asks for its chunks of steps instead of making them.
+The batch gathers the runs that ask for the same kind of step — shear steps
+(each system at its own rate), or relaxation steps of the same step size and
+cap — into one :class:`~warpfoam.simulation.Simulation` (a *cohort*) and
+advances them together by the shortest chunk any of them asked for; a run
+whose chunk was longer goes on from where the batch stopped it, on the same
+grid of records, frames and checks. Runs that ask for something else (a
+relaxation that has converged while others go on, a halved relaxation step,
+another stage) wait: the batch always advances the run furthest behind, with
+every run that can share its launch.
+
+A run that leaves the group — it converged, finished, or blew up — leaves
+its state in the cohort's engine; the next cohort is built from the states
+of its members (exactly: :meth:`Simulation.checkpoint_state`), so each run
+gets the trajectory it gets alone up to the order of sums over partners
+(the neighbour list is built afresh where a cohort is). Its files — the H5MD
+file, the checkpoint, the plot, the lock — are those it writes alone, so
+that it can be resumed alone or in another batch.
+
+Each system's clock (``steps_done``, ``time``) is its own: a cohort keeps
+every member's offset from the engine's clock, and the views it hands the
+runners (:class:`SystemView`) read like a :class:`Simulation` of one system.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import signal
+import threading
+
+import numpy as np
+
+from .guard import BlowUpError
+from .simulation import Simulation
+
+
+#: keys a batch's runs may differ in: what each system is (its gas fraction,
+#: its radii and their seed), the output's name
+SYSTEM_KEYS = ("gas_fraction", "seed", "distribution")
+#: batching policies: "rate" batches only runs whose plans are the same step
+#: for step (so, in a study, runs at the same shear rates); "mixed" batches
+#: every run of the same engine set-up, each system at its own rate and
+#: stopping at its own strain
+BATCH_BY = ("rate", "mixed")
+
+
+def batch_key(scene, by: str = "rate") -> str:
+    """A key equal for runs that can share one engine under policy ``by``.
+
+    Runs that share a key have the same N and the same static parameters (law,
+    time step, precision, observables, guard, device); under "rate" their
+    protocols and records are the same too, so that they advance in lockstep.
+    """
+    if by not in BATCH_BY:
+        raise ValueError(f"batch_by must be one of {', '.join(BATCH_BY)}, got {by!r}")
+    data = scene.to_dict()
+    for key in SYSTEM_KEYS:
+        data["system"].pop(key, None)
+    data["run"].pop("output", None)
+    data["run"].pop("plot", None)
+    data["record"].pop("checkpoint_every", None)
+    if by == "mixed":
+        data.pop("protocol")
+        for key in ("every", "trajectory_every"):
+            data["record"].pop(key, None)
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# --- states of single systems ---------------------------------------------------
+
+def join_states(states: list[dict]) -> dict:
+    """One checkpoint state of B systems from B states of one system each
+    (their clocks set to zero: a :class:`Cohort` keeps them)."""
+    n = len(np.asarray(states[0]["radii"]).ravel())
+    orders = []
+    for b, s in enumerate(states):
+        order = np.asarray(s.get("bubble_order", np.arange(n)), dtype=np.int64).ravel()
+        orders.append(order + b * n)
+    joined = {
+        "positions": np.concatenate([np.asarray(s["positions"]).reshape(-1, 3) for s in states]),
+        "radii": np.concatenate([np.asarray(s["radii"]).ravel() for s in states]),
+        "bubble_order": np.concatenate(orders).astype(np.int32),
+        "time": np.float64(0.0),
+        "steps_done": np.int64(0),
+        "n_systems": np.int64(len(states)),
+    }
+    for key in ("box_length", "strain", "offset64", "offset", "shear_rate", "relax_window"):
+        joined[key] = np.concatenate([np.asarray(s[key]).ravel() for s in states])
+    return joined
+
+
+def slice_state(state: dict, b: int, n: int, *, steps_done: int, time: float) -> dict:
+    """System ``b`` of a checkpoint state of several systems of ``n`` bubbles,
+    as the checkpoint state of one system with its own clock."""
+    rows = slice(b * n, (b + 1) * n)
+    out = {
+        "positions": np.asarray(state["positions"])[rows].copy(),
+        "radii": np.asarray(state["radii"])[rows].copy(),
+        "bubble_order": (np.asarray(state["bubble_order"])[rows] - b * n).astype(np.int32),
+        "time": np.float64(time),
+        "steps_done": np.int64(steps_done),
+        "n_systems": np.int64(1),
+    }
+    for key in ("box_length", "strain", "offset64", "offset", "shear_rate", "relax_window"):
+        out[key] = np.asarray(state[key])[b:b + 1].copy()
+    return out
+
+
+# --- a cohort and its views -------------------------------------------------------
+
+class Cohort:
+    """Members' systems in one engine, with each member's clock offset.
+
+    Args:
+        members: objects with a ``state`` (a one-system checkpoint state) and
+            a ``view`` (:class:`SystemView`), rebound to this cohort.
+        config: the engine's :class:`EngineConfig` (the same for all).
+    """
+
+    def __init__(self, members, config):
+        self.members = list(members)
+        states = [m.view.state_now() if m.view.cohort is not None else m.state for m in self.members]
+        self.sim = Simulation.from_checkpoint_state(join_states(states), config)
+        self.n = self.sim.n_per_system
+        self.steps0 = np.array([int(s["steps_done"]) for s in states], dtype=np.int64)
+        self.time0 = np.array([float(s["time"]) for s in states])
+        # the largest |F_i| of each system's relaxation window so far (the
+        # engine's own window is read after every advance and kept here)
+        self.window = np.concatenate([np.asarray(s["relax_window"], dtype=np.float64).ravel() for s in states])
+        self.sim._window_max_force.zero_()
+        self.generation = 0
+        self._cache = {}
+        for b, m in enumerate(self.members):
+            m.view.bind(self, b)
+
+    def _cached(self, key, compute):
+        key = (self.generation,) + key
+        if key not in self._cache:
+            if len(self._cache) > 16:
+                self._cache.clear()
+            self._cache[key] = compute()
+        return self._cache[key]
+
+    def _sync_rates(self):
+        rates = np.array([m.view.rate for m in self.members], dtype=np.float64)
+        if not np.array_equal(rates, self.sim.shear_rate_host):
+            self.sim.set_shear_rate(rates)
+        return tuple(rates)
+
+    def observe(self, wanted):
+        rates = self._sync_rates()
+        return self._cached(("observe", wanted, rates), lambda: self.sim.observe(wanted))
+
+    def contact_numbers(self):
+        return self._cached(("contacts",), self.sim.contact_numbers)
+
+    def positions_engine(self):
+        return self._cached(("positions",), self.sim.positions_engine)
+
+    def checkpoint_state(self):
+        return self._cached(("checkpoint",), self.sim.checkpoint_state)
+
+    def state_of(self, b):
+        state = self.checkpoint_state()
+        out = slice_state(state, b, self.n, steps_done=int(self.sim.steps_done + self.steps0[b]),
+                          time=float(self.sim.time + self.time0[b]))
+        out["relax_window"] = self.window[b:b + 1].copy()
+        return out
+
+    def advance(self, mode, steps, time_step, max_displacement):
+        """``steps`` steps of every member; returns the steps made (fewer
+        where the guard tripped: then it raises BlowUpError with the system
+        of this cohort, after the steps made are accounted)."""
+        self._sync_rates()
+        before = self.sim.steps_done
+        try:
+            if mode == "relax":
+                self.sim.relax(steps, time_step=time_step, max_displacement=max_displacement)
+            else:
+                self.sim.step(steps)
+        except BlowUpError as err:
+            err.steps_made = self.sim.steps_done - before  # the state the engine kept
+            raise
+        finally:
+            self.generation += 1
+            if mode == "relax":
+                self.window = np.maximum(self.window, self.sim.relax_window())
+        return self.sim.steps_done - before
+
+
+class _Column:
+    """One system's entry of a per-system device array, read like the array."""
+
+    def __init__(self, array, b):
+        self._array, self._b = array, b
+
+    def numpy(self):
+        return self._array.numpy()[self._b:self._b + 1].copy()
+
+
+class SystemView:
+    """System ``b`` of a cohort, read like a :class:`Simulation` of one system
+    (every per-system array of length 1, its own clock). The runner's loop
+    reads it; the batch advances the cohort."""
+
+    def __init__(self, sim_alone: Simulation):
+        self.cohort = None
+        self.b = 0
+        self.config = sim_alone.config
+        self.device = sim_alone.device
+        self.dtype = sim_alone.dtype
+        self.n_per_system = self.n_total = sim_alone.n_per_system
+        self.n_systems = 1
+        self.skin = sim_alone.skin
+        self.rate = float(sim_alone.shear_rate_host[0])
+        self.profiler = None
+
+    def bind(self, cohort, b):
+        self.cohort, self.b = cohort, b
+
+    # the clock and the rate
+    @property
+    def steps_done(self) -> int:
+        return int(self.cohort.sim.steps_done + self.cohort.steps0[self.b])
+
+    @property
+    def time(self) -> float:
+        return float(self.cohort.sim.time + self.cohort.time0[self.b])
+
+    def set_shear_rate(self, rate):
+        rate = np.asarray(rate, dtype=np.float64).ravel()
+        if rate.size != 1 or not np.isfinite(rate[0]):
+            raise ValueError(f"shear_rate must be one finite number, got {rate}")
+        self.rate = float(rate[0])
+
+    @property
+    def shear_rate_host(self) -> np.ndarray:
+        return np.array([self.rate])
+
+    @property
+    def box_length_host(self) -> np.ndarray:
+        return self.cohort.sim.box_length_host[self.b:self.b + 1].copy()
+
+    @property
+    def offset64(self):
+        return _Column(self.cohort.sim.offset64, self.b)
+
+    # reading
+    def _row(self, values):
+        return {key: (v[self.b:self.b + 1] if isinstance(v, np.ndarray) and v.ndim and v.shape[0] ==
+                      self.cohort.sim.n_systems else v) for key, v in values.items()}
+
+    def observe(self, wanted=None):
+        out = self._row(self.cohort.observe(wanted or self.config.observables))
+        out["time"] = np.array([self.time])
+        return out
+
+    def relax_window(self) -> np.ndarray:
+        window = self.cohort.window[self.b:self.b + 1].copy()
+        self.cohort.window[self.b] = 0.0
+        return window
+
+    def contact_numbers(self):
+        return self.cohort.contact_numbers()[self.b:self.b + 1]
+
+    def positions_engine(self):
+        return self.cohort.positions_engine()[self.b:self.b + 1]
+
+    def state_now(self) -> dict:
+        return self.cohort.state_of(self.b)
+
+    def checkpoint_state(self) -> dict:
+        return self.state_now()
+
+    def state(self) -> dict:
+        s = self.state_now()
+        return {"positions": np.asarray(s["positions"], dtype=np.float64).reshape(1, -1, 3),
+                "radii": np.asarray(s["radii"], dtype=np.float64).reshape(1, -1),
+                "box_length": s["box_length"], "strain": s["strain"], "shear_rate": self.shear_rate_host,
+                "time": self.time, "steps_done": self.steps_done}
+
+
+# --- the batch --------------------------------------------------------------------
+
+class _Member:
+    def __init__(self, index, runner):
+        self.index = index
+        self.runner = runner
+        self.loop = None
+        self.request = None
+        self.view = None
+        self.state = None
+        self.config = None
+        self.result = None  # the loop's return value
+        self.error = None  # the exception that ended it
+
+    @property
+    def active(self):
+        return self.result is None and self.error is None
+
+    def send(self, reply=None, error=None):
+        try:
+            self.request = self.loop.throw(error) if error is not None else self.loop.send(reply)
+        except StopIteration as end:
+            self.result = end.value if end.value is not None else {}
+            self.request = None
+        except BaseException as err:  # noqa: BLE001 - this run's end, reported per run
+            if isinstance(err, (KeyboardInterrupt, SystemExit)):
+                raise
+            self.error = err
+            self.request = None
+
+
+def _group_key(request):
+    _, _, _, _, mode, _, time_step, max_displacement = request
+    return ("relax", time_step, max_displacement) if mode == "relax" else ("shear",)
+
+
+class Batch:
+    """Runs :class:`~warpfoam.runner.Runner` s together (see the module).
+
+    Args:
+        runners: Runners of scenes with the same N and the same engine
+            configuration (``batch_key(scene, "mixed")`` equal), each with
+            ``handle_signals=False`` (the batch takes SIGINT/SIGTERM and
+            passes them on). Runners whose :meth:`Runner.session` refuses to
+            start (a lock, files in the way) are reported and left out.
+
+    :meth:`run` returns, in the given order, ``(result, None)`` or
+    ``(None, exception)`` for each runner. ``cohorts_built`` counts the
+    engines it built.
+    """
+
+    def __init__(self, runners):
+        self.members = [_Member(i, r) for i, r in enumerate(runners)]
+        self.cohorts_built = 0
+        self.advances = 0
+        self._stop = None
+
+    def _on_signal(self, signum, frame):
+        if self._stop is None:
+            self._stop = signum
+            for m in self.members:
+                m.runner.stop_signal = signum
+        elif signum == signal.SIGINT:
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def _signals(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    def run(self):
+        with contextlib.ExitStack() as stack, self._signals():
+            started = []
+            for m in self.members:
+                try:
+                    stack.enter_context(m.runner.session())
+                except BaseException as err:  # noqa: BLE001
+                    if isinstance(err, (KeyboardInterrupt, SystemExit)):
+                        raise
+                    m.error = err
+                    continue
+                m.loop = m.runner.loop()
+                try:
+                    m.request = next(m.loop)
+                except StopIteration as end:
+                    m.result = end.value or {}
+                    continue
+                except BaseException as err:  # noqa: BLE001
+                    if isinstance(err, (KeyboardInterrupt, SystemExit)):
+                        raise
+                    m.error = err
+                    continue
+                started.append(m)
+            self._start(started)
+            self._drive()
+        return [(m.result, m.error) for m in self.members]
+
+    def _start(self, started):
+        """Every run built its engine of one system ("attach"): one cohort of
+        them all, then each goes on with its view of it."""
+        configs = [m.request[1].config for m in started]
+        for m, config in zip(started, configs):
+            if config != configs[0]:
+                raise ValueError(f"{m.runner.scene.source}: its engine set-up differs from "
+                                 f"{started[0].runner.scene.source}'s: they cannot share a batch")
+        for m in started:
+            sim = m.request[1]
+            m.state, m.config, m.view = sim.checkpoint_state(), sim.config, SystemView(sim)
+        if started:
+            Cohort(started, started[0].config)
+            self.cohorts_built += 1
+        for m in started:
+            m.send(m.view)
+
+    def _drive(self):
+        while True:
+            waiting = [m for m in self.members if m.active and m.request is not None]
+            if not waiting:
+                return
+            if self._stop is not None:
+                for m in waiting:  # each stops where it stands, with a checkpoint
+                    m.send(0)
+                continue
+            lead = min(waiting, key=lambda m: (m.request[2], m.request[3], m.index))
+            key = _group_key(lead.request)
+            group = [m for m in waiting if _group_key(m.request) == key]
+            steps = min(m.request[5] for m in group)
+            cohort = group[0].view.cohort
+            if cohort.members != group or any(m.view.cohort is not cohort for m in group):
+                cohort = Cohort(group, group[0].config)
+                self.cohorts_built += 1
+            self.advances += 1
+            _, _, _, _, mode, _, time_step, max_displacement = lead.request
+            try:
+                done = cohort.advance(mode, steps, time_step, max_displacement)
+            except BlowUpError as err:
+                self._blow_up(cohort, err)
+                continue
+            for m in group:
+                m.send(done)
+
+    def _blow_up(self, cohort, err):
+        """The guard tripped in one system: it gets the error in its own
+        numbering; the others' chunk ends where the engine kept the state."""
+        culprit = cohort.members[err.system]
+        offset = int(cohort.steps0[err.system])
+        mine = BlowUpError(step=err.step + offset, system=0, bubble=err.bubble, cause=err.cause, value=err.value,
+                           limit=err.limit, resumed_from=err.resumed_from + offset, hint=err.hint,
+                           detail=err.detail)
+        culprit.send(error=mine)
+        for m in cohort.members:
+            if m is not culprit and m.active:
+                m.send(err.steps_made)
