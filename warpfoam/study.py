@@ -694,7 +694,7 @@ def run_task(run_dir: str, device: str | None = None, fresh: bool = False, lock_
             return result("failed", **_failure_of(err, run_dir))
 
 
-def _runner_for(run_dir, scene, status, device, fresh, log, base, handle_signals=True):
+def _runner_for(run_dir, scene, status, device, fresh, log, base, handle_signals=True, **timing):
     """The Runner that resumes, restarts or starts the run in ``run_dir``,
     after a line in its log."""
     from .runner import Runner
@@ -706,7 +706,7 @@ def _runner_for(run_dir, scene, status, device, fresh, log, base, handle_signals
               f"{'resume' if resume else 'start'} on {base['host']} pid {base['pid']}\n")
     log.flush()
     return Runner(scene, run_dir, device=device, resume=resume, overwrite=overwrite, quiet=True, stream=log,
-                  argv=["warpfoam", "study", "run_task", run_dir], handle_signals=handle_signals)
+                  argv=["warpfoam", "study", "run_task", run_dir], handle_signals=handle_signals, **timing)
 
 
 def _failure_of(err, run_dir) -> dict:
@@ -752,6 +752,11 @@ def run_batch_task(run_dirs: list[str], device: str | None = None, fresh=None, l
         return [result("failed", exit_code=1, reason=f"cannot import warpfoam here: {type(err).__name__}: {err}")
                 for _ in run_dirs]
     members, alone, key = [], [], None
+    # every run of a batch writes its file (~50 ms for a run's buffered
+    # records) and its checkpoint at about the same chunk: at most this often,
+    # so that the writes of B runs take no more than a few per cent of the time
+    writes = dict(flush_seconds=max(5.0, BATCH_WRITE_SECONDS * len(run_dirs)),
+                  checkpoint_seconds=max(30.0, BATCH_WRITE_SECONDS * len(run_dirs)))
     with contextlib.ExitStack() as logs:
         for i, run_dir in enumerate(run_dirs):
             try:
@@ -771,7 +776,7 @@ def run_batch_task(run_dirs: list[str], device: str | None = None, fresh=None, l
             try:
                 log = logs.enter_context(open(os.path.join(run_dir, LOG_FILE), "a"))
                 members.append((i, _runner_for(run_dir, scene, status, device, fresh[i], log, base,
-                                               handle_signals=False)))
+                                               handle_signals=False, **writes)))
             except Exception as err:  # noqa: BLE001
                 out[i] = result("failed", **_failure_of(err, run_dir))
         outcomes = []
@@ -928,6 +933,9 @@ def _check_batch(batch, batch_by) -> int:
     return batch
 
 
+#: seconds between the writes of a batch's runs, per run in the batch (see
+#: run_batch_task): a kill loses at most about this much of the batch's work
+BATCH_WRITE_SECONDS = 1.0
 #: runs of a batch under --batch auto on a GPU (then at most BATCH_AUTO_BUBBLES bubbles)
 BATCH_AUTO = 512
 

@@ -20,10 +20,14 @@ bench() {  # name, folder, extra flags
       > "$OUT/$name.log" 2>&1 )
   echo "== $name $*"; grep -E "^cuda" "$OUT/$name.log" | sort -u
 }
-bench guard . 
-bench no_guard . --no-guard
-[ -d tmp_old/base ] && bench base tmp_old/base
-bench guard_again .
+BENCHES=${BENCHES:-guard no_guard base guard_again}
+for b in $BENCHES; do
+  case $b in
+    guard|guard_again) bench "$b" . ;;
+    no_guard) bench no_guard . --no-guard ;;
+    base) [ -d tmp_old/base ] && bench base tmp_old/base ;;
+  esac
+done
 if [ -n "${TESTS:-}" ]; then
   PYTHONPATH=${WARP_SITE:-/tmp/site}:$PWD timeout ${TEST_LIMIT:-150} python3 -m pytest -q -p no:cacheprovider $TESTS \
     -k "${TEST_K:-cuda}" > "$OUT/pytest_gpu.log" 2>&1
