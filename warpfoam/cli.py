@@ -1,4 +1,4 @@
-"""The ``warpfoam`` command: run, info, plot, export, study, collect."""
+"""The ``warpfoam`` command: run, info, plot, export, study, collect, reproduce."""
 
 from __future__ import annotations
 
@@ -165,18 +165,70 @@ STUDY_EXIT_CODES = {
 }
 
 
-def cmd_study(args) -> int:
-    from .runner import RunError
-    from .study import (DaskExecutor, ProcessExecutor, StudyError, expand, load_study, resolve_batch, run_study,
-                        study_warnings)
+def _executor_factory(args, runs):
+    """The executor that --workers, --scheduler, --local-cluster, --batch and
+    --batch-by ask for (raises StudyError for a bad --batch)."""
+    from .study import DaskExecutor, ProcessExecutor, resolve_batch
 
+    batch = resolve_batch(args.batch, runs, args.device)
+    if args.scheduler is not None:
+        return lambda: DaskExecutor(scheduler=args.scheduler, batch=batch, batch_by=args.batch_by)
+    if args.local_cluster is not None:
+        return lambda: DaskExecutor(local_workers=args.local_cluster, batch=batch, batch_by=args.batch_by)
+    # batches share one GPU: one worker unless told otherwise
+    workers = args.workers if args.workers is not None else (1 if batch > 1 else None)
+    return lambda: ProcessExecutor(workers, batch=batch, batch_by=args.batch_by)
+
+
+def _exclusive_executors(args):
     chosen = [name for name, value in (("--workers", args.workers), ("--scheduler", args.scheduler),
                                        ("--local-cluster", args.local_cluster)) if value is not None]
     if len(chosen) > 1:
-        return _fail(f"{' and '.join(chosen)} exclude each other")
+        return f"{' and '.join(chosen)} exclude each other"
     for name, value in (("--workers", args.workers), ("--local-cluster", args.local_cluster)):
         if value is not None and value < 1:
-            return _fail(f"{name}: must be at least 1, got {value}")
+            return f"{name}: must be at least 1, got {value}"
+    return None
+
+
+def cmd_reproduce(args) -> int:
+    from .reproduce import PRESETS, figure_names, load_studies, reproduce
+    from .runner import RunError
+    from .study import StudyError, expand
+
+    problem = _exclusive_executors(args)
+    if problem:
+        return _fail(problem)
+    preset = PRESETS["quick" if args.quick else "full" if args.full else "default"]
+    out = args.out or os.path.join("reproduction", preset.name)
+    figures = args.figures or os.path.join(out, "figures")
+    existing = [os.path.join(figures, name) for name in figure_names() if os.path.exists(os.path.join(figures, name))]
+    if existing and not args.overwrite:
+        return _fail(f"{existing[0]}: exists; pass --overwrite to redraw the figures (the runs already done "
+                     f"are kept either way)")
+    try:
+        studies = load_studies(preset)
+        factory = _executor_factory(args, expand(next(iter(studies.values()))))
+        done = reproduce(preset, out, factory, figures_dir=figures, device=args.device, quiet=args.quiet)
+    except StudyError as err:
+        return _fail(str(err))
+    except RunError as err:
+        print(f"warpfoam: error: {_one_line(err)}", file=sys.stderr)
+        return err.exit_code
+    for name, summary in done["failed"].items():
+        print(f"warpfoam: warning: study {name}: {summary['counts']['failed']} failed, "
+              f"{summary['counts']['pending']} pending ({summary['folder']})", file=sys.stderr)
+    print(f"reproduction ({preset.name}): {len(done['figures'])} figures in {figures}; report {done['report']}")
+    return 1 if done["failed"] else 0
+
+
+def cmd_study(args) -> int:
+    from .runner import RunError
+    from .study import StudyError, expand, load_study, run_study, study_warnings
+
+    problem = _exclusive_executors(args)
+    if problem:
+        return _fail(problem)
     try:
         study = load_study(args.study)
         runs = expand(study)
@@ -186,20 +238,9 @@ def cmd_study(args) -> int:
         for line in study_warnings(study, runs):
             print(f"warpfoam: warning: {line}", file=sys.stderr)
     try:
-        batch = resolve_batch(args.batch, runs, args.device)
+        factory = _executor_factory(args, runs)
     except StudyError as err:
         return _fail(str(err))
-    if args.scheduler is not None:
-        def factory():
-            return DaskExecutor(scheduler=args.scheduler, batch=batch, batch_by=args.batch_by)
-    elif args.local_cluster is not None:
-        def factory():
-            return DaskExecutor(local_workers=args.local_cluster, batch=batch, batch_by=args.batch_by)
-    else:
-        def factory():
-            # batches share one GPU: one worker unless told otherwise
-            workers = args.workers if args.workers is not None else (1 if batch > 1 else None)
-            return ProcessExecutor(workers, batch=batch, batch_by=args.batch_by)
     try:
         summary = run_study(study, args.out, factory, device=args.device, retry_failed=args.retry_failed,
                             dry_run=args.dry_run, quiet=args.quiet)
@@ -320,6 +361,27 @@ def build_parser():
     study.add_argument("--dry-run", action="store_true", help="write the scenes and the index, run nothing")
     study.add_argument("--quiet", action="store_true", help="no progress line or summary")
     study.set_defaults(func=cmd_study)
+    reproduce = sub.add_parser("reproduce", help="reproduce the paper's figures and claims (docs/REPRODUCTION.md)")
+    size = reproduce.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="small systems and strains: minutes on a CPU")
+    size.add_argument("--full", action="store_true", help="the paper's long strains at the lowest rates")
+    reproduce.add_argument("--out", default=None, help="folder of the studies and the report "
+                                                       "(default: reproduction/<preset>)")
+    reproduce.add_argument("--figures", default=None, help="folder of the figures (default: <out>/figures)")
+    reproduce.add_argument("--overwrite", action="store_true", help="redraw figures that exist")
+    reproduce.add_argument("--quiet", action="store_true", help="no progress lines")
+    reproduce.add_argument("--workers", type=int, default=None, help="worker processes here (default: one per core)")
+    reproduce.add_argument("--scheduler", default=None, help="address of a dask.distributed scheduler")
+    reproduce.add_argument("--local-cluster", type=int, default=None, metavar="N",
+                       help="start a Dask LocalCluster of N single-threaded worker processes")
+    reproduce.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto for every run (overrides the scenes)")
+    reproduce.add_argument("--batch", default="auto", metavar="N",
+                       help="most runs in one engine (batch.py): auto (the default: batches on a GPU, "
+                            "single runs on the CPU), off, or a number")
+    reproduce.add_argument("--batch-by", default="mixed", choices=("mixed", "rate"),
+                       help="which runs share a batch: any of the same engine set-up, each system at its own "
+                            "rate (mixed, the default), or only runs at the same rates (rate)")
+    reproduce.set_defaults(func=cmd_reproduce)
     collect = sub.add_parser("collect", help="steady-state averages and Bingham fits of a study")
     collect.add_argument("study", help="a study folder or a study file")
     collect.add_argument("--out", default=None, help="for a study file: the folder holding its study folder")
