@@ -377,3 +377,11 @@ def test_a_batched_study_gives_each_run_its_result_alone(tmp_path, reference, ex
     for run in index["runs"]:  # one engine for the four: each was told so in its log
         log = (folder / run["dir"] / "run.log").read_text()
         assert log.count("--- ") == 1
+
+
+def test_collected_contact_distributions_are_probabilities(reference):
+    """P(n) of every run and group sums to 1 (the file holds P(n) itself)."""
+    with h5py.File(reference / "results.h5", "r") as f:
+        mean = f["table/P_n/mean"][()]
+    assert mean.shape[0] == 8 and np.all(np.isfinite(mean.sum(axis=1)))
+    np.testing.assert_allclose(np.nansum(mean, axis=1), 1.0, rtol=1e-12)

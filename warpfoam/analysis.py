@@ -260,7 +260,6 @@ def steady_segments(path, scene, transient_strain: float) -> list[dict]:
     from .runner import plan
 
     segments = plan(scene)
-    n_bubbles = scene.system.n_bubbles
     out = []
     with h5py.File(path, "r") as f:
         obs = f["observables"]
@@ -301,7 +300,7 @@ def steady_segments(path, scene, transient_strain: float) -> list[dict]:
             if "minus_tau_xy" in series:
                 series["eta"] = series["minus_tau_xy"] / abs(seg.shear_rate)
             if hist is not None:
-                series["P_n"] = np.asarray(hist[keep], dtype=np.float64) / n_bubbles
+                series["P_n"] = np.asarray(hist[keep], dtype=np.float64)  # the file holds P(n) itself
             used = float(np.ptp(strain[keep])) if len(keep) else 0.0
             out.append({"segment": index, "stage": seg.stage, "shear_rate": float(seg.shear_rate),
                         "strain_recorded": float(seg.strain), "warmup_strain": float(warm), "strain_used": used,

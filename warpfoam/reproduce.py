@@ -186,7 +186,7 @@ def shear_records(path, scene) -> dict | None:
         return {"strain": np.abs(strain - strain[0]), "minus_tau_xy": -np.asarray(tau, dtype=np.float64),
                 "n1": read("n1"), "n2": read("n2"), "energy": read("energy_per_bubble"),
                 "mean_contacts": read("mean_contacts"), "mu2": read("contact_variance"),
-                "P_n": None if hist is None else hist / scene.system.n_bubbles,
+                "P_n": hist,  # the file holds P(n), each record summing to 1
                 "rate": float(segments[index].shear_rate)}
 
 
@@ -374,11 +374,12 @@ def fig_normal(data: Data, out, rates=(0.1, 0.01)):
                 ax.plot(strain, values.mean(axis=0), color=COLOURS[dist], lw=1.8, ls=style,
                         label=f"{key.upper()} {dist}")
         ax.set_xlabel("strain γ")
-        ax.set_ylabel("N1 = τxx − τyy (solid), N2 = τyy − τzz (dashed)  [σ/⟨R⟩]")
+        ax.set_ylabel("N1 (solid), N2 (dashed) [σ/⟨R⟩]")
         ax.set_title(f"φ = 0.95, γ̇τ_d = {rate:g}, N = {data.preset.n_bubbles}")
         ax.axhline(0, color="0.7", lw=0.5)
         ax.legend(fontsize=8)
-    fig.suptitle("Fig. 4: normal stress differences after the onset of shear", fontsize=10)
+    fig.suptitle("Fig. 4: normal stress differences N1 = τxx − τyy, N2 = τyy − τzz after the onset of shear",
+                 fontsize=10)
     return _save(plt, fig, os.path.join(out, "fig04_startup_normal_stresses.png"))
 
 
@@ -437,8 +438,9 @@ def max_startup_stress(data: Data):
 def fig_yield(data: Data, out):
     plt, fig, axes = _figure(1, 1, size=(6.5, 4.8))
     ax = axes[0][0]
-    phis = np.linspace(0.6, 1.0, 200)
+    phis = np.linspace(0.625, 1.0, 200)
     ax.plot(phis, mason_yield_stress(phis), color="k", lw=1, label="Mason et al.: 0.51(φ − 0.62)²")
+    ax.set_xlim(0.58, 1.0)
     peaks = max_startup_stress(data)
     for dist in data.preset.distributions:
         fits = sorted((b for b in data.bingham() if b["distribution"] == dist), key=lambda b: b["gas_fraction"])
@@ -454,6 +456,7 @@ def fig_yield(data: Data, out):
                         color=COLOURS[dist], marker="^", mfc="none", ls="none", capsize=2,
                         label=f"maximum start-up stress (lowest rate), {dist}")
     ax.set_yscale("log")
+    ax.set_ylim(bottom=1e-4)
     ax.set_xlabel("gas fraction φ")
     ax.set_ylabel("stress [σ/⟨R⟩]")
     ax.set_title(f"Fig. 8: dynamic yield stress and maximum stress, N = {data.preset.n_bubbles}", fontsize=10)
@@ -486,11 +489,10 @@ def fig_contacts(data: Data, out, phi=0.95):
             x = [g["rate_tau_d"] for g in rows]
             ax.errorbar(x, [g[f"{key}_mean"] for g in rows], yerr=[g[f"{key}_sem"] for g in rows],
                         color=COLOURS[dist], marker="o", ms=4, capsize=2, label=f"sheared, {dist}")
-            if dist in rest:
+            if dist in rest:  # the paper's arrows on the axis: the relaxed foam's value
                 value = rest[dist][0 if key == "mean_contacts" else 1]
                 ax.axhline(value, color=COLOURS[dist], ls="--", lw=1, label=f"unsheared, {dist}")
-                ax.annotate("", xy=(x[0] / 3, value), xytext=(x[0] / 12, value),
-                            arrowprops=dict(arrowstyle="->", color=COLOURS[dist]))
+                ax.plot([x[0] / 2.5], [value], marker="<", color=COLOURS[dist], ms=8)
         ax.set_xscale("log")
         ax.set_xlabel("γ̇τ_d")
         ax.set_ylabel(label)

@@ -3,9 +3,11 @@
 # fit one device call (PART=a, b, c; the study folders stay in tmp_gpu/ on a
 # warm machine, and a study cut short resumes in the next part):
 #   a: a batch against its runs alone on CUDA (scripts/dev/batch_check.py);
-#      the paper's grid (8 phi x 6 rates x 4 seeds, N = 256) batched, under
-#      --batch-by mixed and rate; its seed-0 quarter (48 runs) batched
+#      the seed-0 quarter (48 runs) of the paper's grid batched under
+#      --batch-by mixed and rate; the whole grid (8 phi x 6 rates x 4 seeds,
+#      N = 256) batched (mixed)
 #   b: the seed-0 quarter one run after another (--batch off --workers 1)
+#   r: the default reproduction (warpfoam reproduce; resumable)
 #   c: what b left, then the engine's step beside the previous engine's
 #      (scripts/dev/gpu_guard_round.sh; tmp_old/base)
 # Walls in $OUT/walls.txt; each study's index, tables and plot in $OUT/*.tar.gz.
@@ -38,14 +40,25 @@ a)
   python3 -c "import warp as wp; wp.init(); print([d.alias for d in wp.get_devices()])"
   timeout 200 python3 scripts/dev/batch_check.py --device cuda:0 --precision float64 | tee -a "$OUT/walls.txt"
   timeout 120 python3 scripts/dev/batch_check.py --device cuda:0 --precision float32 | tee -a "$OUT/walls.txt"
+  study seed0_mixed tmp_gpu/paper_grid_seed0.toml seed0_mixed --batch-by mixed
+  study seed0_rate tmp_gpu/paper_grid_seed0.toml seed0_rate --batch-by rate
   study mixed scenes/studies/paper_grid.toml mixed --batch-by mixed
-  study rate scenes/studies/paper_grid.toml rate --batch-by rate
-  study seed0_batched tmp_gpu/paper_grid_seed0.toml seed0_batched
-  pack part_a tmp_gpu/mixed/paper_grid tmp_gpu/rate/paper_grid tmp_gpu/seed0_batched/paper_grid_seed0
+  pack part_a tmp_gpu/mixed/paper_grid tmp_gpu/seed0_mixed/paper_grid_seed0 tmp_gpu/seed0_rate/paper_grid_seed0
   ;;
 b)
   study seed0_one_by_one tmp_gpu/paper_grid_seed0.toml seed0_one_by_one --batch off --workers 1
   pack part_b tmp_gpu/seed0_one_by_one/paper_grid_seed0
+  ;;
+r)
+  # the default reproduction (docs/REPRODUCTION.md), resumable: a part cut short goes on in the next
+  t0=$(date +%s.%N)
+  timeout "${REPRO_LIMIT:-570}" python3 -m warpfoam reproduce --out tmp_gpu/repro --figures tmp_gpu/repro/figures \
+    --device cuda:0 --overwrite > tmp_gpu/repro.log 2>&1
+  rc=$?; t1=$(date +%s.%N)
+  echo "reproduce rc=$rc wall_s=$(python3 -c "print(round($t1-$t0,1))")" | tee -a "$OUT/walls.txt"
+  tail -5 tmp_gpu/repro.log
+  tar -czf "$OUT/repro.tar.gz" tmp_gpu/repro/REPORT.md tmp_gpu/repro/figures tmp_gpu/repro.log \
+    $(ls -d tmp_gpu/repro/*/index.json tmp_gpu/repro/*/results.* tmp_gpu/repro/*/bingham.csv 2>/dev/null)
   ;;
 c)
   STUDY_LIMIT=${STUDY_LIMIT:-300} study seed0_one_by_one_more tmp_gpu/paper_grid_seed0.toml seed0_one_by_one \
