@@ -158,10 +158,22 @@ def load_studies(p: Preset, base_dir="."):
 
 # --- reading runs -----------------------------------------------------------------
 
+def shear_start(f, first_record_step) -> int:
+    """The step at which a run's last shear stage began: its last
+    equilibration's end (the provenance's last "equilibrated" event), else its
+    first record. (Where an equilibration ends on a record's step, that
+    record — the relaxed, unsheared state — is filed under the equilibration.)"""
+    from .h5md import read_provenance
+
+    ends = [int(e["step"]) for e in read_provenance(f).get("events", []) if e.get("kind") == "equilibrated"]
+    return ends[-1] if ends and ends[-1] <= first_record_step else int(first_record_step)
+
+
 def shear_records(path, scene) -> dict | None:
-    """The records of a run's last recorded shear segment: ``strain`` (from
-    its start), ``minus_tau_xy``, ``n1``, ``n2``, ``energy``, ``mean_contacts``,
-    ``mu2``, ``P_n`` (records × n), ``rate``."""
+    """The records of a run's last recorded shear segment from the state it
+    started from: ``strain`` (from its start), ``minus_tau_xy``, ``n1``, ``n2``,
+    ``energy``, ``mean_contacts``, ``mu2``, ``P_n`` (records × n), ``rate``,
+    ``start_step``. The first record is the unsheared state."""
     import h5py
 
     from .h5md import shear_stress_entry
@@ -173,21 +185,24 @@ def shear_records(path, scene) -> dict | None:
         return None
     with h5py.File(path, "r") as f:
         obs = f["observables"]
-        rows = np.nonzero(obs["segment"]["value"][()] == index)[0]
-        if len(rows) == 0:
+        segment, steps = obs["segment"]["value"][()], obs["segment"]["step"][()]
+        mine = np.nonzero(segment == index)[0]
+        if len(mine) == 0:
             return None
+        start = shear_start(f, int(steps[mine[0]]))
+        rows = np.nonzero((segment == index) | (steps == start))[0]
+        rows = rows[steps[rows] >= start]
 
         def read(name):
             return np.asarray(obs[name]["value"][()][rows], dtype=np.float64) if name in obs else None
 
         tau = read("shear_stress") if shear_stress_entry(f) == (1, 0) else obs["stress"]["value"][()][rows, 1, 0]
         strain = read("strain")
-        hist = read("contact_histogram")
         return {"strain": np.abs(strain - strain[0]), "minus_tau_xy": -np.asarray(tau, dtype=np.float64),
                 "n1": read("n1"), "n2": read("n2"), "energy": read("energy_per_bubble"),
                 "mean_contacts": read("mean_contacts"), "mu2": read("contact_variance"),
-                "P_n": hist,  # the file holds P(n), each record summing to 1
-                "rate": float(segments[index].shear_rate)}
+                "P_n": read("contact_histogram"),  # the file holds P(n), each record summing to 1
+                "rate": float(segments[index].shear_rate), "start_step": start}
 
 
 def contact_frames(path) -> dict:
@@ -503,26 +518,18 @@ def fig_contacts(data: Data, out, phi=0.95):
 
 def contacts_by_radius(data: Data):
     """Per run of the contacts study: unsheared and sheared (n, R) samples."""
-    import h5py
-
     unsh, sh = [], []
     for r in data.runs.get("contacts", []):
         frames = contact_frames(r["path"])
-        with h5py.File(r["path"], "r") as f:
-            obs = f["observables"]
-            rows = np.nonzero(obs["segment"]["value"][()] == max(obs["segment"]["value"][()]))[0]
-            start = int(obs["segment"]["step"][()][rows[0]])
-            strain0 = float(obs["strain"]["value"][()][rows[0]])
-        steps = frames["step"]
+        start = data.records(r)["start_step"]
         rate, dt = abs(r["scene"].protocol[-1].shear_rate), r["scene"].dynamics.dt
         radii = np.asarray(frames["radii"]).reshape(-1)
-        for i, step in enumerate(steps):
+        for i, step in enumerate(frames["step"]):
             into = (step - start) * rate * dt
             if step == start:
                 unsh.append((frames["n"][i], radii))
             elif into >= data.preset.transient_strain - 1e-9:
                 sh.append((frames["n"][i], radii))
-        del strain0
     return unsh, sh
 
 
@@ -808,10 +815,13 @@ def claims(data: Data) -> list[dict]:
     verdict, lines = "not shown", []
     if unsh and sh:
         radius = np.concatenate([s[1] for s in unsh])
-        big = radius >= np.quantile(radius, 0.75)
-        small = radius <= np.quantile(radius, 0.25)
-        d_big = float(np.mean([s[0][big].mean() for s in sh]) - np.mean([s[0][big].mean() for s in unsh]))
-        d_small = float(np.mean([s[0][small].mean() for s in sh]) - np.mean([s[0][small].mean() for s in unsh]))
+        hi, lo = np.quantile(radius, 0.75), np.quantile(radius, 0.25)
+
+        def mean_n(samples, pick):
+            return float(np.mean([n[pick(r)].mean() for n, r in samples]))
+
+        d_big = mean_n(sh, lambda r: r >= hi) - mean_n(unsh, lambda r: r >= hi)
+        d_small = mean_n(sh, lambda r: r <= lo) - mean_n(unsh, lambda r: r <= lo)
         lines.append(f"change of mean n under shear: largest quarter of bubbles {d_big:+.3f}, smallest quarter "
                      f"{d_small:+.3f} ({len(sh)} sheared frames, {len(unsh)} unsheared)")
         verdict = "agrees" if d_big < d_small else "disagrees"
