@@ -731,7 +731,8 @@ def run_batch_task(run_dirs: list[str], device: str | None = None, fresh=None, l
     resume from their checkpoints; runs that cannot share the engine of the
     first (another N or set-up under ``batch_by``), and runs locked by
     another process, are run after the batch by :func:`run_task`. Each run's
-    ``wall_s`` is its share of the batch's wall time (``batch_wall_s``)."""
+    ``wall_s`` is the batch's wall time (its runs advance together, as runs
+    on several workers do), ``batch_size`` how many runs it held."""
     t0 = time.perf_counter()
     base = {"host": socket.gethostname(), "pid": os.getpid()}
     fresh = list(fresh) if fresh is not None else [False] * len(run_dirs)
@@ -785,10 +786,10 @@ def run_batch_task(run_dirs: list[str], device: str | None = None, fresh=None, l
                 outcomes = Batch([r for _, r in members]).run()
             except Exception as err:  # noqa: BLE001 - the batch as a whole could not run
                 outcomes = [(None, err)] * len(members)
-    share = (time.perf_counter() - t0) / max(1, len(members))
+    wall = time.perf_counter() - t0
     terminated = False
     for (i, runner), (done, err) in zip(members, outcomes):
-        timing = {"wall_s": share, "batch_wall_s": share * len(members), "batch_size": len(members)}
+        timing = {"wall_s": wall, "batch_size": len(members)}
         if err is None:
             out[i] = result("done", steps=done["steps"], bubble_steps=done["bubble_steps"], **timing)
         elif isinstance(err, LockedError):
@@ -1021,10 +1022,12 @@ class ProcessExecutor(Executor):
                  batch: int | None = None, batch_by: str = "mixed"):
         import multiprocessing
 
-        self.slots = max(1, int(workers or os.cpu_count() or 1))
+        self.workers = max(1, int(workers or os.cpu_count() or 1))
         self.batch = _check_batch(batch, batch_by)
         self.batch_by = batch_by
-        self.description = f"{self.slots} worker process{'es' if self.slots != 1 else ''} on this machine"
+        # runs advanced at once (the ETA's): a batch's runs advance together
+        self.slots = self.workers * self.batch
+        self.description = f"{self.workers} worker process{'es' if self.workers != 1 else ''} on this machine"
         if self.batch > 1:
             self.description += f", batches of up to {self.batch} runs ({batch_by})"
         self._ctx = multiprocessing.get_context("spawn")
@@ -1045,7 +1048,7 @@ class ProcessExecutor(Executor):
             idle = next((w for w in self._workers if w.task is None and w.proc.is_alive()), None)
             if idle is None:
                 self._workers = [w for w in self._workers if w.proc.is_alive() or w.task is not None]
-                if len(self._workers) >= self.slots:
+                if len(self._workers) >= self.workers:
                     return
                 idle = _Worker(self._ctx, self._grace)
                 self._workers.append(idle)
@@ -1212,10 +1215,11 @@ class DaskExecutor(Executor):
             self.cluster = LocalCluster(n_workers=int(local_workers or os.cpu_count() or 1), threads_per_worker=1,
                                         processes=True, dashboard_address=None, silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
-        self.slots = max(1, sum(self.client.nthreads().values()))
+        threads = max(1, sum(self.client.nthreads().values()))
         self.batch, self.batch_by = _check_batch(batch, batch_by), batch_by
+        self.slots = threads * self.batch  # runs advanced at once (the ETA's): a batch's runs advance together
         where = "a local cluster" if self.cluster is not None else f"the scheduler {self.client.scheduler.address}"
-        self.description = f"Dask on {where} ({self.slots} worker thread{'s' if self.slots != 1 else ''})"
+        self.description = f"Dask on {where} ({threads} worker thread{'s' if threads != 1 else ''})"
         if self.batch > 1:
             self.description += f", batches of up to {self.batch} runs ({batch_by})"
         self._futures = {}  # key -> (future, task)
