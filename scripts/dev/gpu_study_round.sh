@@ -35,7 +35,21 @@ pack() {  # name, study folders...
   tar -czf "$OUT/$name.tar.gz" $(for f in "$@"; do ls -d "$f"/index.json "$f"/results.* "$f"/bingham.csv \
     "$f"/study.png 2>/dev/null; done) tmp_gpu/*.log 2>/dev/null
 }
+START=$(date +%s)
+left() { echo $(( ${ALL_LIMIT:-560} - ($(date +%s) - START) )); }
 case $PART in
+all)
+  # a, then as much of b as the call has left (the index keeps each finished run's wall)
+  python3 -c "import warp as wp; wp.init(); print([d.alias for d in wp.get_devices()])"
+  timeout 150 python3 scripts/dev/batch_check.py --device cuda:0 --precision float64 | tee -a "$OUT/walls.txt"
+  STUDY_LIMIT=$(left) study seed0_mixed tmp_gpu/paper_grid_seed0.toml seed0_mixed --batch-by mixed
+  STUDY_LIMIT=$(left) study seed0_rate tmp_gpu/paper_grid_seed0.toml seed0_rate --batch-by rate
+  STUDY_LIMIT=$(left) study mixed scenes/studies/paper_grid.toml mixed --batch-by mixed
+  STUDY_LIMIT=$(( $(left) - 25 )) study seed0_one_by_one tmp_gpu/paper_grid_seed0.toml seed0_one_by_one \
+    --batch off --workers 1
+  pack part_all tmp_gpu/mixed/paper_grid tmp_gpu/seed0_mixed/paper_grid_seed0 tmp_gpu/seed0_rate/paper_grid_seed0 \
+    tmp_gpu/seed0_one_by_one/paper_grid_seed0
+  ;;
 a)
   python3 -c "import warp as wp; wp.init(); print([d.alias for d in wp.get_devices()])"
   timeout 200 python3 scripts/dev/batch_check.py --device cuda:0 --precision float64 | tee -a "$OUT/walls.txt"
