@@ -57,9 +57,15 @@ def measure(sim, rate):
     early, late = strain[:, 0] <= 1.0, strain[:, 0] >= 1.0
     hist = s["contact_histogram"][late]  # P(n) of each record and system
     outside = float(np.mean(hist[..., :2].sum(-1) + hist[..., 21:].sum(-1)))
-    return {"peak": float(tau_yx[early].max(axis=0).mean()), "steady": float(tau_yx[late].mean()),
-            "steady_xy": float(tau_xy[late].mean()), "peak_xy": float(tau_xy[early].max(axis=0).mean()),
-            "mean_contacts": float(s["mean_contacts"][late].mean()), "outside_2_20": outside}
+    per_seed = {"peak": tau_yx[early].max(axis=0), "steady": tau_yx[late].mean(axis=0),
+                "peak_xy": tau_xy[early].max(axis=0), "steady_xy": tau_xy[late].mean(axis=0),
+                "mean_contacts": s["mean_contacts"][late].mean(axis=0)}
+    out = {"outside_2_20": outside}
+    for key, values in per_seed.items():  # the mean over seeds and its standard error
+        out[key] = float(values.mean())
+        out[key + "_se"] = float(values.std(ddof=1) / np.sqrt(len(values)))
+        out[key + "_seeds"] = [float(v) for v in values]
+    return out
 
 
 def main():
@@ -78,9 +84,11 @@ def main():
                 sim, status = relaxed(dist, law, how)
                 row = dict(dist=dist, variant=name, rate=rate, relaxed=status, **measure(sim, rate))
                 out.append(row)
-                print(f"{dist:6s} {name:16s} rate {rate:<5g} relaxed {status:9s} peak {row['peak']:.4f} "
-                      f"steady {row['steady']:.4f} (tau[x,y]: peak {row['peak_xy']:.4f} steady {row['steady_xy']:.4f}) "
-                      f"<n> {row['mean_contacts']:.3f} outside[2,20] {row['outside_2_20']:.2e}", flush=True)
+                print(f"{dist:6s} {name:16s} rate {rate:<5g} relaxed {status:9s} "
+                      f"peak {row['peak']:.4f}±{row['peak_se']:.4f} steady {row['steady']:.4f}±{row['steady_se']:.4f} "
+                      f"(tau[x,y]: peak {row['peak_xy']:.4f} steady {row['steady_xy']:.4f}±{row['steady_xy_se']:.4f}) "
+                      f"<n> {row['mean_contacts']:.3f}±{row['mean_contacts_se']:.3f} "
+                      f"outside[2,20] {row['outside_2_20']:.2e}", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
