@@ -257,10 +257,14 @@ def run_reproduction(preset: Preset, out, executor_factory, *, device=None, quie
 class Data:
     """Everything the figures and the report read, from the studies' folders."""
 
-    def __init__(self, preset: Preset, folders: dict, studies: dict):
+    def __init__(self, preset: Preset, folders: dict, studies: dict, startup: bool = True):
         from .study import collect_study
 
         self.preset = preset
+        #: whether each run's records begin at the start of its shear (a
+        #: study with a warm-up before its records has no start-up, nor an
+        #: unsheared first record)
+        self.has_startup = startup
         self.tables = {}
         self.runs = {}
         for name, folder in folders.items():
@@ -439,7 +443,7 @@ def max_startup_stress(data: Data):
     """{(φ, distribution): (mean, sd, n, rate)} of the largest −τ_xy before the
     transient's end at the lowest rate of each φ."""
     out = {}
-    for r in data.steady_runs():
+    for r in data.steady_runs() if data.has_startup else ():
         sc = r["scene"]
         phi, dist = sc.system.gas_fraction, _dist(sc)
         rec = data.records(r)
@@ -482,7 +486,7 @@ def fig_yield(data: Data, out):
 def unsheared(data: Data, phi=0.95):
     """{distribution: (⟨n⟩ mean, μ2 mean, P(n) mean)} of the relaxed foams (first record of each run)."""
     out = {}
-    for r in data.steady_runs():
+    for r in data.steady_runs() if data.has_startup else ():
         sc = r["scene"]
         if not math.isclose(sc.system.gas_fraction, phi):
             continue
@@ -659,7 +663,7 @@ def claims(data: Data) -> list[dict]:
     by the rule stated in ``rule``: "agrees", "disagrees" or "not shown"."""
     p = data.preset
     out = []
-    fits = data.bingham()
+    fits = [b for b in data.bingham() if np.isfinite(b["tau0"])]  # series with too few rates have no fit
 
     # 1. Bingham above phi_c, none at 0.6
     lines, good_high, bad_low = [], [], []
