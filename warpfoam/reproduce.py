@@ -303,6 +303,8 @@ class Data:
     def startup(self, phi, rate, distribution, name="steady"):
         """The start-up records (strain ≤ the transient) of the runs at
         (φ, rate, distribution)."""
+        if not self.has_startup:
+            return []
         runs = self.steady_runs() if name == "steady" else self.runs.get(name, [])
         out = []
         for r in runs:

@@ -38,6 +38,12 @@ pack() {  # name, study folders...
 START=$(date +%s)
 left() { echo $(( ${ALL_LIMIT:-560} - ($(date +%s) - START) )); }
 case $PART in
+mini)
+  # the least that says something: a batch against its runs alone on CUDA, the seed-0 quarter batched
+  timeout 100 python3 scripts/dev/batch_check.py --device cuda:0 --precision float64 | tee -a "$OUT/walls.txt"
+  STUDY_LIMIT=$(( $(left) - 15 )) study seed0_mixed tmp_gpu/paper_grid_seed0.toml seed0_mixed --batch-by mixed
+  pack part_mini tmp_gpu/seed0_mixed/paper_grid_seed0
+  ;;
 all)
   # a, then as much of b as the call has left (the index keeps each finished run's wall)
   python3 -c "import warp as wp; wp.init(); print([d.alias for d in wp.get_devices()])"
