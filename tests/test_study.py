@@ -312,6 +312,99 @@ def test_the_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, slots
     assert 0.5 <= min(ratios) and max(ratios) <= 2.0, (min(ratios), max(ratios))
 
 
+def simulate_batch(rng, kinds, replicas, fixed_share, progress_seconds=2.0, chunk=500):
+    """One batch of a grid as the driver sees it, in simulated time: ``kinds``
+    rates, ``replicas`` runs each, N = 256, each run a relaxation of a random
+    length and a shear stretch whose length spans decades over the rates.
+    All its runs advance together (the batch's steps, in chunks of ``chunk``
+    steps); a step costs a + b × (bubbles still stepped), a the share
+    ``fixed_share`` of the first step's cost (0: a cost proportional to the
+    bubbles, a CPU; 1: a cost a step that does not fall as runs end, a GPU
+    far from full), each chunk ±10 % at random. The batch fits its cost
+    (batch.StepCost) and writes it, with each run's step, to the progress
+    files every ``progress_seconds``, which is what the driver sees. Yields
+    (time, true seconds left, the driver's ETA) at tenths of the batch's
+    duration."""
+    from warpfoam.batch import StepCost
+    from warpfoam.study import batch_seconds, eta_seconds, recent_pace
+
+    n = 256
+    shear = np.repeat(np.geomspace(300, 1.5e6, kinds).astype(int), replicas)
+    total = shear + rng.integers(500, 20000, size=shear.size)  # each run's steps, its relaxation included
+    count = total.size
+    first = 1e-4 * rng.uniform(0.5, 2.0)  # seconds of a step of the whole batch
+    a, b = fixed_share * first, (1 - fixed_share) * first / (count * n)
+    cost = StepCost()
+    t = step = 0.0
+    written = -1.0
+    views = []  # (time, each run's step, the fit) at each write of the progress files
+    while step < total.max():
+        stepped = total > step
+        steps = min(chunk, int((total[stepped] - step).min()))  # a chunk ends where a run ends
+        seconds = steps * (a + b * stepped.sum() * n) * rng.uniform(0.9, 1.1)
+        cost.add(stepped.sum() * n, steps, seconds)
+        t, step = t + seconds, step + steps
+        if t - written >= progress_seconds:
+            views.append((t, np.minimum(total, step), cost.fit()))
+            written = t
+    duration = t
+    seen = [[] for _ in range(count)]
+    v = 0
+    for tenth in range(1, 10):
+        until = duration * tenth / 10
+        while v < len(views) and views[v][0] <= until:
+            for i in range(count):
+                seen[i].append((views[v][0], int(views[v][1][i])))
+            v += 1
+        if not seen[0]:
+            continue  # nothing seen yet: the driver shows no ETA
+        at, fit = views[v - 1][0], views[v - 1][2]
+        steps_left = total - np.array([s[-1][1] for s in seen])
+        if fit[1] is not None:
+            eta = eta_seconds([], [], [], count, batched=True, batched_runs=count,
+                              batch_times=[batch_seconds([(float(x), n) for x in steps_left], *fit) - (until - at)])
+        else:  # one cohort size seen so far: the two bounds
+            running = []
+            for i in range(count):
+                done, busy = recent_pace(seen[i], n)
+                running.append(("k", float(steps_left[i]) * n, until - at, True, done, busy))
+            eta = eta_seconds([], running, [], count, batched=True)
+        yield until, duration - until, eta
+
+
+@pytest.mark.parametrize("fixed_share", [0.0, 0.5, 0.9, 1.0])
+def test_a_batch_s_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, fixed_share):
+    # the paper's grid in one batch: each rate 10x the steps of the next, the
+    # same number of runs at each (replicas: gas fractions x seeds)
+    ratios = []
+    for _ in range(60):
+        grid = simulate_batch(rng, kinds=int(rng.integers(2, 7)), replicas=int(rng.integers(1, 40)),
+                              fixed_share=fixed_share)
+        for t, true_left, eta in grid:
+            if true_left < 10 * 2.0:  # within a few progress files of the end
+                continue
+            ratios.append(eta / true_left)
+    assert len(ratios) > 200
+    assert 0.5 <= min(ratios) and max(ratios) <= 2.0, (min(ratios), max(ratios))
+
+
+def test_a_batch_s_cost_fit_recovers_its_two_parts():
+    from warpfoam.batch import StepCost
+
+    cost = StepCost()
+    assert cost.fit() is None
+    cost.add(1000, 10, 0.5)
+    assert cost.fit() == pytest.approx((0.05, None))  # one size: its pace alone
+    cost = StepCost()
+    for n in (256, 2560, 25600):
+        cost.add(n, 100, 100 * (2e-5 + 3e-9 * n))
+    assert cost.fit() == pytest.approx((2e-5, 3e-9))
+    from warpfoam.study import batch_seconds
+
+    # two runs: 10 steps of both (2 × 100 bubbles), then 5 of the longer alone
+    assert batch_seconds([(15, 100), (10, 100)], 1.0, 0.01) == pytest.approx(10 * 3.0 + 5 * 2.0)
+
+
 def test_batches_take_queued_runs_that_share_an_engine_in_queue_order():
     import collections
 

@@ -32,12 +32,15 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import signal
 import threading
+import time
 
 import numpy as np
 
 from .guard import BlowUpError
+from .progress import write_progress
 from .simulation import Simulation
 
 
@@ -290,6 +293,41 @@ class SystemView:
 
 # --- the batch --------------------------------------------------------------------
 
+class StepCost:
+    """A batch's seconds a step as a + b × (bubbles stepped), fitted by least
+    squares to its chunks (their steps, the bubbles of their cohort, their
+    seconds with the members' records and writes), each chunk's misfit
+    weighed by its steps. A batch's cohorts shrink as its runs end, which
+    is what tells a (launches, chunk ends: the cost of a step of few
+    bubbles) from b (the cost a bubble)."""
+
+    def __init__(self):
+        self._sums = np.zeros(6)  # Σ steps, Σ steps·n, Σ steps·n², Σ seconds, Σ seconds·n, chunks
+
+    def add(self, n_bubbles, steps, seconds):
+        if steps > 0 and seconds > 0:
+            n = float(n_bubbles)
+            self._sums += (steps, steps * n, steps * n * n, seconds, seconds * n, 1)
+
+    def fit(self):
+        """(a, b) in seconds, or None before a chunk; b is None while every
+        chunk stepped the same bubbles (a is then their pace)."""
+        s0, s1, s2, t0, t1, chunks = self._sums
+        if s0 <= 0:
+            return None
+        # the weighted normal equations of seconds/steps = a + b n
+        det = s0 * s2 - s1 * s1
+        if det <= 1e-9 * s0 * s2:
+            return (t0 / s0, None)
+        a = (s2 * t0 - s1 * t1) / det
+        b = (s0 * t1 - s1 * t0) / det
+        if a < 0:  # noise on a narrow spread of sizes: the nearer of the two pure forms
+            return (0.0, float(t0 / s1))
+        if b < 0:
+            return (float(t0 / s0), 0.0)
+        return (float(a), float(b))
+
+
 class _Member:
     def __init__(self, index, runner):
         self.index = index
@@ -334,15 +372,24 @@ class Batch:
             passes them on). Runners whose :meth:`Runner.session` refuses to
             start (a lock, files in the way) are reported and left out.
 
+        progress_seconds: at most this long between writes of each run's
+            position (:func:`write_progress`); a batch writes its runs'
+            records and checkpoints seldom (one write of B files costs B
+            times one), and a study's progress line reads these instead.
+
     :meth:`run` returns, in the given order, ``(result, None)`` or
     ``(None, exception)`` for each runner. ``cohorts_built`` counts the
     engines it built.
     """
 
-    def __init__(self, runners):
+    def __init__(self, runners, *, progress_seconds=2.0):
         self.members = [_Member(i, r) for i, r in enumerate(runners)]
         self.cohorts_built = 0
         self.advances = 0
+        self.progress_seconds = progress_seconds
+        self._progress_written = time.perf_counter()
+        self.cost = StepCost()
+        self.batch_id = f"{os.getpid()}-{id(self):x}"
         self._stop = None
 
     def _on_signal(self, signum, frame):
@@ -428,6 +475,7 @@ class Batch:
                 self.cohorts_built += 1
             self.advances += 1
             _, _, _, _, mode, _, time_step, max_displacement = lead.request
+            started = time.perf_counter()
             try:
                 done = cohort.advance(mode, steps, time_step, max_displacement)
             except BlowUpError as err:
@@ -435,6 +483,18 @@ class Batch:
                 continue
             for m in group:
                 m.send(done)
+            # the chunk's cost with its members' records and writes, for the study's ETA
+            self.cost.add(cohort.sim.n_total, done, time.perf_counter() - started)
+            if time.perf_counter() - self._progress_written >= self.progress_seconds:
+                self._write_progress()
+
+    def _write_progress(self):
+        cost = self.cost.fit()
+        for m in self.members:
+            if m.active and m.request is not None and m.request[0] == "advance":
+                write_progress(m.runner.progress_path, step=m.view.steps_done, segment=m.request[2],
+                               k=m.request[3], batch=self.batch_id, cost=cost)
+        self._progress_written = time.perf_counter()
 
     def _blow_up(self, cohort, err):
         """The guard tripped in one system: it gets the error in its own

@@ -1,7 +1,10 @@
-"""A one-line progress bar on stderr: stage, strain done, ETA, bubble-steps/s."""
+"""A one-line progress bar on stderr: stage, strain done, ETA, bubble-steps/s;
+and the small file in which a batch says where each of its runs stands."""
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 import time
 
@@ -39,3 +42,33 @@ class Progress:
         if not self.quiet and self._width:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def write_progress(path, *, step, segment, k, batch=None, cost=None):
+    """Where a run stands (its step, and the segment and step within it that
+    its checkpoint would hold), in a small JSON file replaced atomically;
+    nothing resumes from it (a resume takes the checkpoint). ``batch``: an
+    id shared by the runs of one batch; ``cost``: that batch's seconds a
+    step, (a, b) of a + b × bubbles (``batch.StepCost``)."""
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        json.dump({"step": int(step), "segment": int(segment), "k": int(k), "batch": batch,
+                   "cost": list(cost) if cost is not None else None}, f)
+    os.replace(tmp, path)
+
+
+def read_progress(path, since=0.0):
+    """The progress file at ``path`` written at or after the time ``since``
+    (seconds since the epoch): a dict of step, segment, k, batch, cost and
+    mtime; or None."""
+    try:
+        mtime = os.stat(path).st_mtime
+        if mtime < since:
+            return None
+        with open(path) as f:
+            p = json.load(f)
+        cost = p.get("cost")
+        return {"step": int(p["step"]), "segment": int(p["segment"]), "k": int(p["k"]), "batch": p.get("batch"),
+                "cost": tuple(cost) if cost else None, "mtime": mtime}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None

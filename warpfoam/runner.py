@@ -305,6 +305,8 @@ class Runner:
         self.checkpoint_path = os.path.join(self.out_dir, stem + ".checkpoint.h5")
         self.plot_path = os.path.join(self.out_dir, stem + ".png")
         self.lock_path = os.path.join(self.out_dir, stem + ".lock")
+        # where a batch says how far the run is between its checkpoints (batch.py)
+        self.progress_path = os.path.join(self.out_dir, stem + ".progress.json")
         if resume and not scene.run.output and not os.path.exists(self.path):
             legacy = os.path.join(self.out_dir, stem + ".h5")  # the default name before .h5md
             if os.path.exists(legacy):
@@ -639,7 +641,7 @@ class Runner:
             meta = {"run_id": uuid.uuid4().hex, "scene_sha256": results_hash(self.scene)}
             with self._output("the output files", self.out_dir):
                 for p in (self.path, self.checkpoint_path, self.plot_path, self.path + ".journal",
-                          self.path + ".tmp", self.checkpoint_path + ".tmp"):
+                          self.path + ".tmp", self.checkpoint_path + ".tmp", self.progress_path):
                     if os.path.lexists(p):
                         os.remove(p)
                 start = self._event("start", sim)

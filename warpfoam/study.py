@@ -40,6 +40,7 @@ import sys
 import threading
 import time
 
+from .progress import read_progress
 from .scene import (NOT_IN_RESULTS, STAGES, DynamicsSection, Scene, SceneError, load_scene, results_hash,
                     scene_from_dict, stability_warnings)
 
@@ -52,6 +53,7 @@ else:  # pragma: no cover
 SCENE_FILE = "scene.toml"
 RUN_FILE = "run.h5md"
 CHECKPOINT_FILE = "run.checkpoint.h5"
+PROGRESS_FILE = "run.progress.json"  # a batch's word on where a run stands between checkpoints
 LOG_FILE = "run.log"
 FAILURE_FILE = "failure.json"
 INDEX_FILE = "index.json"
@@ -1414,14 +1416,47 @@ def time_model(finished, running=()):
     return 0.0, float(seconds / work)
 
 
-def eta_seconds(finished, running, queued, slots: int) -> float | None:
+#: seconds of a run's recent positions that give its pace (a batch speeds up
+#: as its shorter runs end, and a run's pace since its start lags behind)
+PACE_WINDOW = 30.0
+
+
+def recent_pace(seen, n_bubbles, window=PACE_WINDOW):
+    """(bubble-steps, seconds) between a run's last position seen and its
+    earliest one within ``window`` seconds before it; (0, 0) where there
+    are not two. ``seen``: (time, step) pairs in the order seen."""
+    if len(seen) < 2:
+        return 0.0, 0.0
+    t1, s1 = seen[-1]
+    earlier = [(t, st) for t, st in seen[:-1] if t >= t1 - window and t < t1] or [seen[-2]]
+    t0, s0 = earlier[0]
+    if s1 <= s0 or t1 <= t0:
+        return 0.0, 0.0
+    return float((s1 - s0) * n_bubbles), float(t1 - t0)
+
+
+def batch_seconds(members, a, b) -> float:
+    """Seconds a batch needs to end, its members ``(steps left, bubbles)``,
+    at a + b × (bubbles still stepped) seconds a step: the cohort shrinks as
+    its shorter runs end."""
+    t = done = 0.0
+    stepped = sum(n for _, n in members)
+    for left, n in sorted(members):
+        t += (left - done) * (a + b * stepped)
+        done, stepped = left, stepped - n
+    return t
+
+
+def eta_seconds(finished, running, queued, slots: int, *, batched=False, batch_times=(),
+                batched_runs=0) -> float | None:
     """Seconds left in a study.
 
     ``finished``: (kind, work, seconds) of the runs finished in this
     session; ``running``: (kind, left, since, from_checkpoint, done, busy) of
-    each run under way: the work left as of its last checkpoint of this
-    session (``from_checkpoint``) or of its start, the seconds since then,
-    and the work that checkpoint shows done in ``busy`` seconds of the run;
+    each run under way: the work left as of its last position seen in this
+    session (``from_checkpoint``: a checkpoint or a batch's progress file)
+    or of its start, the seconds since then, and the work ``done`` in
+    ``busy`` seconds of the run (its recent pace, :func:`recent_pace`);
     ``queued``: (kind, left) of each run not started. Work in bubble-steps
     (:meth:`RunWork.left`), kind :attr:`RunWork.kind`.
 
@@ -1432,24 +1467,51 @@ def eta_seconds(finished, running, queued, slots: int) -> float | None:
     its checkpoint shows) less the time since that checkpoint (a + b × left
     less the time since its start, where none is seen yet). The
     answer is their sum over all ``slots``, and at least the longest of them
-    (a study ends with its longest run). None before any work is seen."""
+    (a study ends with its longest run). None before any work is seen.
+
+    ``batched``: the runs under way advance together in batches, so that
+    each run's pace is its batch's, and a batch speeds up as its shorter
+    runs end. Two bounds then hold: the batch keeps its bubble-steps per
+    second (a cost per step proportional to the bubbles stepped: the sum
+    of the times over the runs under way), or it keeps its steps per second
+    (a cost per step that does not fall as runs leave: the longest time).
+    The answer is the geometric mean of the two, within the square root of
+    their ratio of the truth wherever the cost lies between them (a batch's
+    cost per step has a fixed part, launches and chunk ends, and a part
+    that grows with its bubbles, in proportions that differ by device and
+    size). ``batch_times``: the seconds left of each batch under way whose
+    cost model is known (:func:`batch_seconds`; its ``batched_runs`` runs
+    are not in ``running``), which a study's end waits for."""
     model = time_model([f[1:] for f in finished], [(r[4], r[5]) for r in running if r[4] > 0])
     if model is None:
-        return None
+        if not batch_times:
+            return None
+        model = (0.0, 0.0)
     a, b = model
     per_kind = {}
     for kind, work, seconds in finished:
         w, t = per_kind.get(kind, (0.0, 0.0))
         per_kind[kind] = (w + work, t + seconds)
-    times = []
+    waiting, under_way = [], []
     for kind, left in queued:
         w, t = per_kind.get(kind, (0.0, 0.0))
-        times.append(t * left / w if w > 0 and t > 0 else a + b * left)
+        waiting.append(t * left / w if w > 0 and t > 0 else a + b * left)
     for kind, left, since, from_checkpoint, done, busy in running:
         own = busy / done if from_checkpoint and done > 0 and busy > 0 else b  # its own pace, where seen
-        times.append(max(0.0, (own * left if from_checkpoint else a + b * left) - since))
-    if not times:
+        under_way.append(max(0.0, (own * left if from_checkpoint else a + b * left) - since))
+    times = waiting + under_way
+    batch_times = [max(0.0, t) for t in batch_times]
+    if not times and not batch_times:
         return 0.0
+    if batched and (under_way or batch_times):
+        together = len(under_way) + batched_runs  # the runs that advance at once, in one batch or several
+        after = sum(waiting) / together
+        known = max(batch_times, default=0.0) + after
+        if not under_way:
+            return known
+        lower = sum(times) / together
+        upper = max(under_way) + after
+        return max(known, math.sqrt(lower * max(lower, upper)))
     return max(sum(times) / max(1, slots), max(times))
 
 
@@ -1664,9 +1726,13 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
     start_steps = {rid: (progress_of[rid][0] if progress_of[rid] else 0) for rid in by_id}
     works = {rid: e["_work"] for rid, e in entries.items()}
     started, seen_time, finished_busy = {}, {}, {}  # when each run was first seen running, its checkpoint's time
+    session_start = time.time()
+    seen_steps = {}  # each run's (time, step) of the positions seen in this session
+    batch_cost = {}  # run -> (its batch, that batch's cost model) from its progress file
     progress = StudyProgress(quiet=quiet, stream=stream, interval=progress_interval)
     executor = (executor_factory or ProcessExecutor)()
     slots = max(1, min(executor.slots, len(tasks)))  # at most this many advanced at once: the rate's parallelism
+    batched = getattr(executor, "batch", 1) > 1
     if not quiet:
         stream.write(f"study {study.name}: {len(entries)} runs, {len(todo)} to run on {executor.description}; "
                      f"index in {os.path.join(folder, INDEX_FILE)}\n")
@@ -1682,11 +1748,23 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
     def note_progress(rid):
         run_dir = os.path.join(folder, entries[rid]["dir"])
         p = checkpoint_progress(run_dir)
+        seen = None
         if p is not None:
             try:
-                seen_time[rid] = os.stat(os.path.join(run_dir, CHECKPOINT_FILE)).st_mtime
+                seen = os.stat(os.path.join(run_dir, CHECKPOINT_FILE)).st_mtime
             except OSError:
                 pass
+        # a batch's runs checkpoint seldom; their progress files, of this session, say more
+        live = read_progress(os.path.join(run_dir, PROGRESS_FILE), since=session_start)
+        if live is not None and (p is None or live["step"] > p[0]):
+            p, seen = (live["step"], live["segment"], live["k"]), live["mtime"]
+            if live["cost"] is not None and live["cost"][1] is not None:
+                batch_cost[rid] = (live["batch"], live["cost"])
+        if p is not None:
+            if seen is not None:
+                if seen != seen_time.get(rid):
+                    seen_steps.setdefault(rid, []).append((seen, p[0]))
+                seen_time[rid] = seen
             progress_of[rid] = p
             entries[rid]["steps"] = p[0]
             entries[rid]["bubble_steps"] = p[0] * works[rid].n_bubbles
@@ -1727,6 +1805,7 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         fraction_relaxed = relax_fraction([works[rid].relax_seen(p) for rid, p in progress_of.items()
                                            if p is not None])
         finished, under_way, queued = [], [], []
+        batches = collections.defaultdict(list)  # batch -> (steps left, bubbles, seconds since seen) of its runs
         done_work = 0.0
         for rid, task in by_id.items():
             step = progress_of[rid][0] if progress_of[rid] else 0
@@ -1741,16 +1820,28 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                 if rid in started:
                     seen_at = seen_time.get(rid, 0.0)
                     if seen_at > started[rid]:  # a checkpoint of this session
-                        under_way.append((kind, left, now - seen_at, True, work, seen_at - started[rid]))
                         done_work += work
+                        if rid in batch_cost and rid in running:
+                            batch, cost = batch_cost[rid]
+                            batches[(batch, cost)].append((left / task.n_bubbles, task.n_bubbles, now - seen_at))
+                            continue
+                        done, busy = recent_pace(seen_steps.get(rid, []), task.n_bubbles)
+                        if done <= 0:
+                            done, busy = work, seen_at - started[rid]
+                        under_way.append((kind, left, now - seen_at, True, done, busy))
                     else:
                         under_way.append((kind, left, now - started[rid], False, 0.0, 0.0))
                 else:
                     queued.append((kind, left))
-        eta = eta_seconds(finished, under_way, queued, slots) if (under_way or queued) else 0.0
-        model = time_model([f[1:] for f in finished], [(r[4], r[5]) for r in under_way if r[4] > 0])
-        rate = len(running) / model[1] if model and model[1] > 0 else 0.0
-        total_left = sum(q[1] for q in queued) + sum(r[1] for r in under_way)
+        batch_times = [batch_seconds([m[:2] for m in members], *cost) - min(m[2] for m in members)
+                       for (_, cost), members in batches.items()]
+        eta = (eta_seconds(finished, under_way, queued, slots, batched=batched, batch_times=batch_times,
+                           batched_runs=sum(len(m) for m in batches.values()))
+               if (under_way or queued or batch_times) else 0.0)
+        # this session's bubble-steps over its seconds: finished runs and what the running ones showed
+        rate = done_work / (now - session_start) if now > session_start else 0.0
+        total_left = (sum(q[1] for q in queued) + sum(r[1] for r in under_way)
+                      + sum(m[0] * m[1] for members in batches.values() for m in members))
         progress.update(name=study.name, counts=driver.counts(), total=len(entries),
                         fraction=done_work / (done_work + total_left) if done_work + total_left > 0 else 1.0,
                         rate=rate, eta=eta, force=force)
