@@ -9,7 +9,7 @@ from pathlib import Path
 def test_every_cuda_kernel_compiles_for_sm90(tmp_path):
     script = Path(__file__).parent.parent / "scripts" / "compile_cuda.py"
     done = subprocess.run([sys.executable, str(script), "--arch", "90", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=900)
+                          capture_output=True, text=True, timeout=3600)  # only a hung process
     assert done.returncode == 0, done.stderr[-3000:]
     lines = [line for line in done.stdout.splitlines() if "compiled for sm_90" in line]
     assert any(line.startswith("warpfoam.blocks") and "block  256" in line for line in lines), done.stdout

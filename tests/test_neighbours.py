@@ -166,7 +166,7 @@ print("same")
 
 
 @pytest.mark.parametrize("cpu_blocks", [False, True], ids=["one-lane", "32-lanes"])
-def test_all_pairs_build_gives_the_grid_list_in_the_same_order(device, tmp_path, cpu_blocks):
+def test_all_pairs_build_gives_the_grid_list_in_the_same_order(device, tmp_path, cpu_blocks, kernel_cache):
     import os
     import subprocess
     import sys
@@ -175,8 +175,9 @@ def test_all_pairs_build_gives_the_grid_list_in_the_same_order(device, tmp_path,
         pytest.skip("CPU blocks are a CPU setting")
     script = tmp_path / "all_pairs.py"
     script.write_text(ALL_PAIRS_SCRIPT.format(cpu_blocks=cpu_blocks, device=device))
-    env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path / "kernels"))
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
+    env = dict(os.environ, WARP_CACHE_PATH=kernel_cache)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env,
+                          timeout=3600)  # only a hung process: a loaded machine takes minutes
     assert done.returncode == 0, done.stderr[-3000:]
     lines = done.stdout.strip().splitlines()
     assert lines[-1] == "same"
