@@ -26,7 +26,7 @@ from warpfoam.ordering import _kernels as ordering_kernels
 BLOCK_DIMS = {
     "warpfoam.forces": (256, PARTNER_LANES),
     "warpfoam.observables": (256, PARTNER_LANES),
-    "warpfoam.blocks": (32, 128, 256, 512, 1024),
+    "warpfoam.blocks": (32, 128, 256),
     "warpfoam.dynamics": (256,),
     "warpfoam.neighbours": (256, ALL_PAIRS_LANES),
     "warpfoam.box": (256,),
@@ -61,11 +61,9 @@ def build_all_variants():
                     force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1)
                     force_kernel(dtype, law, lanes, sum_block, False, False, with_sums=False, heun=2, with_energy=False)
             block_step_kernel(dtype, law)
-            block_step_kernel(dtype, law, False, None, False, 1, False, True, True)  # dissipative from the forces
-            block_step_kernel(dtype, law, False, None, True)  # packed gathers
-            for lanes in (2, 4):
-                block_step_kernel(dtype, law, False, None, False, lanes)
-            block_step_kernel(dtype, law, False, None, False, 1, True)  # rebuilds inside the blocks
+            block_step_kernel(dtype, law, False, False, False, True, True)  # dissipative from the forces
+            block_step_kernel(dtype, law, False, True)  # packed gathers
+            block_step_kernel(dtype, law, False, False, True)  # rebuilds inside the blocks
     for dtype in (wp.float32, wp.float64):
         dynamics_kernels(dtype)
         neighbour_kernels(dtype)
@@ -106,19 +104,16 @@ def fast_variants():
             (count_kernel(wp.float32, law, 1, True, masked=True, moments=True), (256,)),  # with the moments
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True, True, 1, masked=True,
                           with_energy=False, moments=True), (SUM_BLOCK,)),  # the stress alone, the moments given
-            (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True, True), (256,)),  # the same
+            (block_step_kernel(wp.float32, law, True, True, True, True, True, True), (256,)),  # the same
             (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),
-            (block_step_kernel(wp.float32, law, True, None, True, 1, True, True, True), (256,)),
-            (block_step_kernel(wp.float32, law, True, None, True, 2, True, True, True), (512,)),
+            (block_step_kernel(wp.float32, law, True, True, True, True, True), (256,)),
             (count_kernel(wp.float32, law, 1, True, True), (256,)),
             (dissipative_kernel(wp.float32, 1, 0, True, True, True), (256,)),
             (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),
             (dissipative_kernel(wp.float32, PARTNER_LANES, 0, True), (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True), (256,)),
-            (block_step_kernel(wp.float32, law, True, None, False, 1, True), (256,)),
-            (block_step_kernel(wp.float32, law, True, None, True), (256,)),
-            (block_step_kernel(wp.float32, law, True, None, False, 2), (512,)),
-            (block_step_kernel(wp.float32, law, True, None, True, 4), (1024,))]
+            (block_step_kernel(wp.float32, law, True, False, True), (256,)),
+            (block_step_kernel(wp.float32, law, True, True), (256,))]
 
 
 def compile_module(module, block_dim, arch, target):

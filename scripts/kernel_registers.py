@@ -24,7 +24,6 @@ def main():
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--n", type=int, default=256)
     parser.add_argument("--batch", type=int, default=2)
-    parser.add_argument("--block-lanes", type=int, default=1, choices=(1, 2, 4))
     # each on or off, or the engine's default where neither is given
     for name in ("packed-gathers", "block-sums", "block-rebuilds"):
         parser.add_argument(f"--{name}", action="store_true")
@@ -38,7 +37,6 @@ def main():
             benchmark.VARIANT[name] = True
         elif getattr(args, "no_" + name):
             benchmark.VARIANT[name] = False
-    benchmark.VARIANT["block_lanes"] = args.block_lanes
     if args.dissipative_stress:
         benchmark.VARIANT["dissipative_stress"] = args.dissipative_stress
     cuda = ctypes.CDLL("libcuda.so.1")
@@ -62,11 +60,10 @@ def main():
                                                   threads)
         packed = sim.packed_blocks
         if blocks:
-            kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, None, packed,
-                                                                sim.block_lanes, sim.block_rebuilds,
-                                                                sim.config.block_sums, in_forces,
+            kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, packed,
+                                                                sim.block_rebuilds, sim.config.block_sums, in_forces,
                                                                 system_blocks_module.BLOCK_WARP_TOTALS),
-                                              block_threads(sim.n_per_system, sim.device, sim.block_lanes))}
+                                              block_threads(sim.n_per_system, sim.device))}
         if sim.neighbour_list.method == "all-pairs":
             kernels["build_list_all_pairs"] = (all_pairs_kernel(sim.dtype, ALL_PAIRS_LANES), ALL_PAIRS_LANES)
         for name, (kernel, threads) in kernels.items():

@@ -26,6 +26,21 @@ def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="a
     return sim
 
 
+_PLAIN_RUNS = {}
+
+
+def plain_sheared(device, law, integrator):
+    """(strain, positions, observe()) of the plain path's run of
+    test_fast_path_equals_plain_path_float64, made once a process: it is
+    the reference of every fast path there."""
+    key = (device, law, integrator)
+    if key not in _PLAIN_RUNS:
+        sim = sheared(device, "float64", law=law, integrator=integrator, **PLAIN)
+        _PLAIN_RUNS[key] = (float(sim.strain.numpy()[0]), sim.positions_host().copy(),
+                            {k: np.array(v, copy=True) for k, v in sim.observe().items()})
+    return _PLAIN_RUNS[key]
+
+
 @pytest.mark.parametrize("law", ["approximate", "harmonic"])
 @pytest.mark.parametrize("integrator", ["heun", "euler"])
 @pytest.mark.parametrize("fast", [dict(skin=0.3, graph=False, system_blocks=False),
@@ -55,14 +70,14 @@ def sheared(device, precision, *, steps=300, rate=1.0, n=108, specs=None, law="a
 def test_fast_path_equals_plain_path_float64(device, law, integrator, fast):
     # γ̇ = 1 for 300 steps of 0.02: strain 6, so the offset wraps six times and
     # the list is rebuilt many times
-    plain = sheared(device, "float64", law=law, integrator=integrator, **PLAIN)
+    strain, positions, a = plain_sheared(device, law, integrator)
     quick = sheared(device, "float64", law=law, integrator=integrator, **fast)
-    assert plain.strain.numpy()[0] == pytest.approx(6.0)
+    assert strain == pytest.approx(6.0)
     # sums run over contacts in ascending partner order either way, so the
     # trajectories agree to the last bit on the CPU and to round-off on a GPU
     tol = 0.0 if device == "cpu" else 1e-9
-    np.testing.assert_allclose(quick.positions_host(), plain.positions_host(), rtol=0, atol=tol)
-    a, b = plain.observe(), quick.observe()
+    np.testing.assert_allclose(quick.positions_host(), positions, rtol=0, atol=tol)
+    b = quick.observe()
     for key in ("stress", "energy_per_bubble", "mean_contacts"):
         # on a GPU the float64 atomics of the per-system sums add ~10^3 parts
         # in no fixed order: a rounding of ~10^3 · 2^-52 of the largest part,
@@ -394,7 +409,7 @@ def test_long_plain_relaxation_agrees_across_devices():
 
 
 
-LANES_PARTS = ("lanes", "warp_sums", "fold", "block_totals", "block_lanes", "uncovered", "end_of_step", "overflow",
+LANES_PARTS = ("lanes", "warp_sums", "fold", "block_totals", "blocks", "uncovered", "end_of_step", "overflow",
                "block_sums")
 
 
@@ -402,7 +417,7 @@ LANES_PARTS = ("lanes", "warp_sums", "fold", "block_totals", "block_lanes", "unc
 def test_thread_blocks_give_the_one_thread_result(device, part, kernel_cache):
     # several threads per bubble (the GPU's default for small systems) and
     # system blocks of many threads (500 bubbles: 256 threads, two bubbles
-    # each, barriers between phases; groups of 2 and 4 lanes a bubble) against
+    # each, barriers between phases) against
     # one thread per bubble: the same
     # trajectories up to the order of the sums; and per-system sums reduced
     # over blocks of bubbles equal each bubble's own atomics. The CPU runs real

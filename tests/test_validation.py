@@ -74,9 +74,8 @@ def test_other_bad_config():
         wf.EngineConfig(dissipative_stress="pairs")
     with pytest.raises(ValueError, match="partner_lanes must be 'auto' or a power of two"):
         wf.EngineConfig(partner_lanes=4.0)
-    for lanes in (3, 8, True, "2", 2.0):
-        with pytest.raises(ValueError, match=r"block_lanes must be 'auto' or one of \(1, 2, 4\)"):
-            wf.EngineConfig(block_lanes=lanes)
+    with pytest.raises(TypeError, match="block_lanes"):  # system blocks walk with one thread a bubble
+        wf.EngineConfig(block_lanes=2)
     with pytest.raises(ValueError, match="relative_width must be in"):
         SizeDistribution(relative_width=-0.1)
     with pytest.raises(ValueError, match="size distribution must be one of"):

@@ -143,8 +143,6 @@ def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=300
 def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3000):
     import warp as wp
 
-    from . import blocks as system_blocks
-
     sim, wanted = _prepared(n_bubbles, n_systems, device, relax_steps=relax_steps)
     builds = sim.neighbour_list.builds
     blocks = []
@@ -159,7 +157,6 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
     assert np.all(np.isfinite(stress)) and np.any(stress != 0), "no finite stress: the benchmark state is broken"
     return {
         "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
-        "block_registers": system_blocks.BLOCK_MAX_REGISTERS, "block_lanes": sim.block_lanes,
         "packed_gathers": sim.config.packed_gathers, "packed_blocks": sim.packed_blocks,
         "packed_steps": sim.packed_steps, "dissipative_stress": sim.config.dissipative_stress,
         "device_rebuilds": sim.device_rebuilds, "skin": sim.skin,
@@ -198,8 +195,6 @@ def time_numpy(n_bubbles, *, steps, repeats=3):
 #: module, attribute, kind) with kind "switch" (``--flag`` on, ``--no-flag``
 #: off), or the least integer allowed, or a tuple of the values allowed
 MODULE_SETTINGS = (
-    ("block-registers", "blocks", "BLOCK_MAX_REGISTERS", 1,
-     "cap on a thread's registers in system blocks on GPUs (an experiment)"),
     ("warp-totals", "forces", "WARP_TOTALS", "switch",
      "the one-lane force walk sums its entries in one transposed butterfly"),
     ("block-warp-totals", "blocks", "BLOCK_WARP_TOTALS", "switch",
@@ -389,8 +384,6 @@ def main(argv=None):
                         help="system blocks rebuild an expired list themselves (the default)")
     parser.add_argument("--no-block-rebuilds", action="store_true",
                         help="system blocks stop where a list expires, for the host to rebuild it")
-    parser.add_argument("--block-lanes", type=int, default=None, choices=(1, 2, 4),
-                        help="threads per bubble in system blocks (default: the engine's auto)")
     add_module_flags(parser)
     parser.add_argument("--no-fast-math", action="store_true",
                         help="IEEE single-precision math on GPUs (default: fast math for float32 there)")
@@ -406,7 +399,7 @@ def main(argv=None):
                                  ("sort", "sort_interval", None), ("no_fast_math", "fast_math", False),
                                  ("list_build", "list_build", None), ("list_layout", "list_layout", None),
                                  ("list_rebuilds", "list_rebuilds", None),
-                                 ("packed_gathers", "packed_gathers", True), ("block_lanes", "block_lanes", None),
+                                 ("packed_gathers", "packed_gathers", True),
                                  ("dissipative_stress", "dissipative_stress", None),
                                  ("block_rebuilds", "block_rebuilds", True),
                                  ("no_block_sums", "block_sums", False), ("no_block_rebuilds", "block_rebuilds", False),

@@ -49,7 +49,7 @@ from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
 from .guard import guard_funcs
 from .neighbours import all_pairs_func
-from .forces import (WARP, gather_funcs, lane_sum_f32, lane_sum_f64, lane_sum_i32, neighbour_funcs, sum_funcs,
+from .forces import (WARP, gather_funcs, lane_sum_f64, neighbour_funcs, sum_funcs,
                      totals_funcs)
 from .observables import dissipative_funcs
 
@@ -58,10 +58,6 @@ wp.set_module_options({"enable_backward": False})
 
 #: most threads a system's block gets (bubbles beyond take turns)
 BLOCK_THREADS_MAX = 256
-#: cap on a thread's registers on CUDA devices (None: the compiler's choice,
-#: 110 in float32 with fast math on an H100, two blocks of 256 threads an SM;
-#: caps of 80 and 64 gained nothing there)
-BLOCK_MAX_REGISTERS = None
 #: the force walk's 19 per-system entries summed over each warp in one
 #: transposed butterfly (forces.warp_totals) instead of a butterfly each: one
 #: system of 256 on an H100 went from 20.3 to 19.1 us a step with it, 512 of
@@ -74,32 +70,6 @@ def block_sync():
     """Barrier of the block: every thread's writes before it are seen by all
     after it (__syncthreads on CUDA; nothing to do for a one-thread CPU block)."""
     ...
-
-
-#: threads per bubble that system blocks can give (``block_lanes``): the
-#: lanes of a group split the bubble's partners and sum their parts
-BLOCK_LANES = (1, 2, 4)
-
-@functools.cache
-def lane_sum_funcs(dtype):
-    """Group sums of a scalar, an int, a vec3 and a 3x3 matrix in ``dtype``."""
-    vec3 = vec3_type(dtype)
-    mat33 = mat33_type(dtype)
-    real = lane_sum_f32 if dtype == wp.float32 else lane_sum_f64
-
-    @wp.func
-    def lane_sum_vec3(v: vec3, thread: int, lanes: int):
-        return vec3(real(v[0], thread, lanes), real(v[1], thread, lanes), real(v[2], thread, lanes))
-
-    @wp.func
-    def lane_sum_mat33(a: mat33, thread: int, lanes: int):
-        out = mat33()
-        for r in range(3):
-            for c in range(3):
-                out[r, c] = real(a[r, c], thread, lanes)
-        return out
-
-    return SimpleNamespace(real=real, int=lane_sum_i32, vec3=lane_sum_vec3, mat33=lane_sum_mat33)
 
 
 @functools.cache
@@ -146,13 +116,13 @@ def round_bubble(first: int, local: int, n_per_system: int, lane: int):
     return first + wp.min(local, n_per_system - 1), local < n_per_system and lane == 0
 
 
-def block_threads(n_per_system: int, device, lanes: int = 1) -> int:
-    """Threads of a system's block: ``lanes`` per bubble, for the system
-    rounded up to whole warps, at most ``BLOCK_THREADS_MAX`` groups (a CPU
-    block is one thread unless ``wp.config.enable_cpu_blocks`` is set)."""
+def block_threads(n_per_system: int, device) -> int:
+    """Threads of a system's block: one a bubble, for the system rounded up
+    to whole warps, at most ``BLOCK_THREADS_MAX`` (a CPU block is one thread
+    unless ``wp.config.enable_cpu_blocks`` is set)."""
     if device.is_cpu and not wp.config.enable_cpu_blocks:
         return 1
-    return lanes * min(BLOCK_THREADS_MAX, -(-n_per_system // 32) * 32)
+    return min(BLOCK_THREADS_MAX, -(-n_per_system // 32) * 32)
 
 
 @functools.cache
@@ -172,17 +142,14 @@ def pack_kernel(dtype):
 
 
 @functools.cache
-def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, lanes=1, rebuilds=False,
-                      warp_sums=False, dissipative_in_forces=False, totals=False):
-    """The system-block kernel for ``law`` in ``dtype``; ``fast``: fast math
-    (device.engine_kernel); ``max_registers``: a register cap; ``packed``: the
+def block_step_kernel(dtype, law, fast=False, packed=False, rebuilds=False, warp_sums=False,
+                      dissipative_in_forces=False, totals=False):
+    """The system-block kernel for ``law`` in ``dtype``, one thread a bubble;
+    ``fast``: fast math (device.engine_kernel); ``packed``: the
     neighbour walks gather (x, y, z, R) points (``points``,
     ``points_predicted``, kept beside the positions) instead of positions and
     radii apart. Unpacked, ``points`` and ``points_predicted`` are the
-    position arrays themselves. ``lanes``: threads per bubble (BLOCK_LANES),
-    lane l walking list entries l, l + lanes, … and the group summing its
-    parts; the kernel is then compiled for blocks of up to
-    ``lanes · BLOCK_THREADS_MAX`` threads. ``rebuilds``: where a system's list
+    position arrays themselves. ``rebuilds``: where a system's list
     expires, its block rebuilds it (every other bubble of the system tested,
     neighbours.all_pairs_func) and goes on, instead of stopping for the
     host to rebuild; it stops only where the list overflows its capacity.
@@ -194,8 +161,6 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     that counts them in its force walk). ``totals`` (with ``warp_sums``):
     the force walk's entries in one transposed butterfly
     (``BLOCK_WARP_TOTALS``)."""
-    if lanes not in BLOCK_LANES:
-        raise ValueError(f"lanes must be one of {BLOCK_LANES}, got {lanes!r}")
     vec3 = vec3_type(dtype)
     point = gather_funcs(dtype, packed).point
     mat33 = mat33_type(dtype)
@@ -211,18 +176,18 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
     bubble_dissipative, dissipative_and_contacts = diss.bubble_dissipative, diss.bubble_dissipative_and_contacts
     dyn = dynamics_funcs(dtype)
     list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
-    group_sum = lane_sum_funcs(dtype)
     by_warps = warp_sum_funcs(dtype)
     all_pairs_list = all_pairs_func(dtype)
     check_bubble = guard_funcs(dtype).check_bubble
     zero3 = vec3(dtype(0.0), dtype(0.0), dtype(0.0))
-    split = lanes > 1
+    # the walks are those of the per-step kernels, whose threads can split a
+    # bubble's partners (forces.py): here one thread walks them all
+    lanes = 1
     # the dissipative stress from a walk of its own (after every w0 is known)
     walk_dissipative = not dissipative_in_forces
     diss_flag = 1 if dissipative_in_forces else 0
-    bound = lanes * BLOCK_THREADS_MAX if split else None
 
-    @engine_kernel(fast, max_registers, bound)
+    @engine_kernel(fast)
     def heun_system_blocks(
         steps: int,
         fresh: int,
@@ -278,8 +243,8 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
         # none): 2m at the predicted point of step m (from 1), 2m + 1 at its
         # end, -1 where a list rebuilt in the block outgrew its capacity
         b, t = wp.tid()
-        # groups of `lanes` adjacent threads take the system's bubbles in
-        # turn; every thread runs the same rounds, as the group sums need
+        # the block's threads take the system's bubbles in turn; every thread
+        # runs the same rounds, as the barriers need
         lane = t % lanes
         groups = wp.block_dim() // lanes
         group = t // lanes
@@ -341,8 +306,6 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 for k in range(rounds):
                     i, keep = round_bubble(first, group + k * groups, n_per_system, lane)
                     n = bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity, points, radii, L, off)
-                    if wp.static(split):
-                        n = group_sum.int(n, t, lanes)
                     if keep:
                         contact_number[i] = n
             block_sync()
@@ -353,17 +316,6 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                 f, n, energy, stress, sum_d, sum_dd = bubble_forces(i, lane, lanes, neighbours, neighbour_count,
                                                                     capacity, points, radii, L, off, contact_number,
                                                                     want_stress, want_energy)
-                if wp.static(split):
-                    f = group_sum.vec3(f, t, lanes)
-                    if wp.static(count_here):
-                        n = group_sum.int(n, t, lanes)
-                    if want_stress != 0:
-                        stress = group_sum.mat33(stress, t, lanes)
-                        if wp.static(dissipative_in_forces):
-                            sum_d = group_sum.vec3(sum_d, t, lanes)
-                            sum_dd = group_sum.vec3(sum_dd, t, lanes)
-                    if want_energy != 0:
-                        energy = group_sum.real(energy, t, lanes)
                 diss = mat33()
                 if keep:
                     n = settled_contacts(i, n, contact_number)
@@ -441,12 +393,6 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                             else:
                                 n = bubble_contacts(i, lane, lanes, neighbours, neighbour_count, capacity,
                                                     points_predicted, radii, L, off_new)
-                    if wp.static(split):
-                        if wp.static(walk_dissipative):
-                            if want_stress != 0:
-                                stress = group_sum.mat33(stress, t, lanes)
-                        if wp.static(not count_here):
-                            n = group_sum.int(n, t, lanes)
                     if keep:
                         if wp.static(walk_dissipative):
                             if want_stress != 0 and not by_warp:
@@ -473,10 +419,6 @@ def block_step_kernel(dtype, law, fast=False, max_registers=None, packed=False, 
                     f, n, energy, stress, sum_d, sum_dd = bubble_forces(i, lane, lanes, neighbours, neighbour_count,
                                                                         capacity, points_predicted, radii, L,
                                                                         off_new, contact_number, 0, 0)
-                if wp.static(split):
-                    f = group_sum.vec3(f, t, lanes)
-                    if wp.static(count_here):
-                        n = group_sum.int(n, t, lanes)
                 if keep:
                     n = settled_contacts(i, n, contact_number)
                     w1 = drag_velocity(f, n, drag)

@@ -23,7 +23,7 @@ from . import forces as _forces
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
 from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
-from .blocks import BLOCK_LANES, BLOCK_THREADS_MAX, block_step_kernel, block_threads, pack_kernel
+from .blocks import BLOCK_THREADS_MAX, block_step_kernel, block_threads, pack_kernel
 from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
 from .guard import (CAUSES, GUARD_ALL, GUARD_FINITE, GUARD_OFF, BlowUpError, GuardConfig, overlap_kernel,
                     state_copy_kernel)
@@ -131,14 +131,6 @@ class EngineConfig:
             (blocks.py): True (wherever they apply), False, or "auto" (on
             the CPU; on a GPU for systems of up to 256 bubbles, one thread
             each: measured faster there on an H100, slower for 1372).
-        block_lanes: threads per bubble in system blocks: 1, 2 or 4 (the
-            lanes split the bubble's partners and sum their parts with warp
-            shuffles), or "auto" (1). On an H100, 2 lanes gained nothing for
-            one system of 256 over the list by columns (28.2 against 28.4 us a
-            step) and lost 1.27x for 512 systems; 4 lanes (1024 threads of at
-            most 64 registers, which spill) lost everywhere
-            (docs/PERFORMANCE.md). A CPU block is one thread unless
-            ``wp.config.enable_cpu_blocks`` is set, so there any count gives 1.
         block_rebuilds: where a system's list expires inside system blocks,
             its block rebuilds it (every other bubble of the system tested,
             the all-pairs build with one thread a bubble: the same list) and
@@ -249,7 +241,6 @@ class EngineConfig:
     graph: bool | str = "auto"
     partner_lanes: int | str = "auto"
     system_blocks: bool | str = "auto"
-    block_lanes: int | str = "auto"
     block_rebuilds: bool | str = "auto"
     block_sums: bool = True
     sort_interval: int | str = "auto"
@@ -307,23 +298,11 @@ class EngineConfig:
             if self.dissipative_stress == "fused":
                 raise ValueError("list_rebuilds='device' needs dissipative_stress 'forces' or 'walk' "
                                  "(the fused walk is placed by the host, on the host's rebuild decision)")
-        if self.block_lanes != "auto" and (not isinstance(self.block_lanes, (int, np.integer))
-                                           or isinstance(self.block_lanes, bool) or self.block_lanes not in BLOCK_LANES):
-            raise ValueError(f"block_lanes must be 'auto' or one of {BLOCK_LANES}, got {self.block_lanes!r}")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
                                              or not isinstance(self.partner_lanes, (int, np.integer))
                                              or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
             raise ValueError(f"partner_lanes must be 'auto' or a power of two from 1 to 64, "
                              f"got {self.partner_lanes!r}")
-
-
-def system_block_lanes(device, setting="auto") -> int:
-    """Threads per bubble of system blocks: 1 on a CPU without
-    ``wp.config.enable_cpu_blocks`` (a CPU block is one thread) and for
-    "auto"; else the count asked for."""
-    if setting == "auto" or (device.is_cpu and not wp.config.enable_cpu_blocks):
-        return 1
-    return int(setting)
 
 
 def _check_steps(n):
@@ -365,7 +344,6 @@ class Simulation:
         self.n_total = self.n_systems * self.n_per_system
         self.lanes = partner_lanes(self.device, self.n_total, self.config.partner_lanes)
         self.fast_math = fast_math_for(self.config.fast_math, self.device, self.dtype)
-        self.block_lanes = system_block_lanes(self.device, self.config.block_lanes)
         self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system) if self.config.block_sums else 0
         self.skin = self._resolve_skin()
         # packed gathers: "auto" gives them to system blocks on a GPU, which
@@ -989,11 +967,10 @@ class Simulation:
         self._system_expired.zero_()
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
-        kernel = block_step_kernel(dt, self.law, self.fast_math, _blocks.BLOCK_MAX_REGISTERS, packed,
-                                   self.block_lanes, self.block_rebuilds, self.config.block_sums,
+        kernel = block_step_kernel(dt, self.law, self.fast_math, packed, self.block_rebuilds, self.config.block_sums,
                                    self.config.dissipative_stress == "forces", _blocks.BLOCK_WARP_TOTALS)
         wp.launch_tiled(
-            kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device, self.block_lanes),
+            kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
                     nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
                     self.shear_rate64, nl.strain_at_build, self.n_per_system, dt(nl.reach), dt(nl.trigger),

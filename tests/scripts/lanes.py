@@ -24,7 +24,7 @@ from warpfoam import blocks as system_blocks  # noqa: E402
 from warpfoam import forces  # noqa: E402
 from warpfoam.simulation import Simulation  # noqa: E402
 
-PART_NAMES = ("lanes", "warp_sums", "fold", "block_totals", "block_lanes", "uncovered", "end_of_step", "overflow",
+PART_NAMES = ("lanes", "warp_sums", "fold", "block_totals", "blocks", "uncovered", "end_of_step", "overflow",
               "block_sums")
 unknown = set(PARTS) - set(PART_NAMES)
 if unknown:
@@ -146,19 +146,15 @@ if "block_totals" in PARTS:
         **{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
            for k in ("stress_contact", "stress_dissipative", "energy_per_bubble")})
 
-if "block_lanes" in PARTS:
+if "blocks" in PARTS:
     # system blocks with real multi-thread blocks (barriers between phases), one
-    # lane per bubble and groups of 2 and 4 lanes (group sums; with 4 lanes the
-    # 500 bubbles take two rounds of 256 groups)
+    # thread a bubble (the 500 bubbles take two rounds of 256 threads)
     for law in ("approximate", "harmonic"):
         cfg = dict(device=DEVICE, precision="float64", dt=0.02, law=law, skin=0.3)
         engines = [dict(system_blocks=False), dict(system_blocks=True, list_layout="columns", packed_gathers=True),
-                   dict(system_blocks=True, block_lanes=2), dict(system_blocks=True, block_lanes=4,
-                                                                 list_layout="columns", packed_gathers=True),
                    dict(system_blocks=True, block_rebuilds=True, block_sums=True),
-                   dict(system_blocks=True, block_rebuilds=True, block_lanes=2, block_sums=True),
                    # the dissipative stress from a walk of its own, with the contacts at r*
-                   dict(system_blocks=True, block_lanes=2, dissipative_stress="fused")]
+                   dict(system_blocks=True, dissipative_stress="fused")]
         runs = []
         for engine in engines:
             sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
@@ -181,11 +177,10 @@ if "block_lanes" in PARTS:
         a, oa = runs[0]
         for engine, (b, ob) in zip(engines[1:], runs[1:]):
             assert b.launch_counts["heun_system_blocks"] > 0
-            assert b.block_lanes == engine.get("block_lanes", 1), b.block_lanes
             if b.block_rebuilds:  # the lists expired and were rebuilt inside one launch
                 assert b.launch_counts["heun_system_blocks"] == 1 and b.timed_builds > 2, (
                     b.launch_counts, b.timed_builds)
-            out[f"blocks {law} lanes {b.block_lanes} rebuilds {b.block_rebuilds} warp sums {b.config.block_sums}"] = dict(
+            out[f"blocks {law} {engine}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0,
                 mean_contacts=0.0, **{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300)))
@@ -197,12 +192,12 @@ if "uncovered" in PARTS:
     # partner by many threads, and systems that progress each at its own pace
     for law in ("approximate", "harmonic"):
         runs = []
-        for blocks, lanes, rebuilds in ((False, 1, False), (True, 1, False), (True, 4, False), (True, 1, True)):
+        for blocks, rebuilds in ((False, False), (True, False), (True, True)):
             # (with rebuilds inside the blocks, also the warp sums)
             sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=s) for s in (8, 9)],
                                            wf.EngineConfig(guard=False, device=DEVICE, precision="float64", dt=0.02, law=law,
                                                            skin=0.01 if blocks else 0.0, graph=False,
-                                                           system_blocks=blocks, block_lanes=lanes,
+                                                           system_blocks=blocks,
                                                            block_rebuilds=rebuilds, block_sums=rebuilds))
             sim.relax(150, time_step=0.05, max_displacement=0.02)
             sim.set_shear_rate([1.0, 0.01])
@@ -213,7 +208,7 @@ if "uncovered" in PARTS:
         assert np.abs(a.forces()).max() < 50, np.abs(a.forces()).max()
         for b, ob in runs[1:]:
             assert b.every_partner_steps.numpy()[0] > 5, b.every_partner_steps.numpy()
-            out[f"uncovered steps {law} lanes {b.block_lanes} rebuilds {b.block_rebuilds}"] = dict(
+            out[f"uncovered steps {law} rebuilds {b.block_rebuilds}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
                 strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()),
