@@ -9,7 +9,7 @@ is launch latency and host work.
 
 ``--profile-steps K`` then runs K more steps between ``cuProfilerStart`` and
 ``cuProfilerStop``, so that a profiler started with ``--profile-from-start
-off`` (Nsight Compute: ``scripts/gpu_profile.sh``) sees those steps alone.
+off`` (Nsight Compute: ``scripts/dev/gpu_profile.sh``) sees those steps alone.
 """
 
 import argparse

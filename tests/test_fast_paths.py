@@ -204,7 +204,7 @@ def test_batched_fast_path_equals_single_plain(device, path):
     cfg_fast = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, skin=0.3, **path)
     # relaxed first: sheared straight from the lattice, the loosest system
     # amplifies a rounding of 1e-14 to O(1) within 30 steps (measured on the
-    # CPU and an H200, scripts/gpu_batch_check.py), which a GPU's fused
+    # CPU and an H200, scripts/dev/gpu_batch_check.py), which a GPU's fused
     # multiply-adds would then show as a difference of paths
     batch = wf.Simulation.from_specs(specs, cfg_fast)
     batch.relax(100, time_step=0.05, max_displacement=0.02)

@@ -1120,7 +1120,7 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
 #: threads per block of the launches whose per-system sums are added over warps:
 #: the force walk that gives the stress holds 91-94 registers a thread, so
 #: an SM holds 5 blocks of 128 (20 warps) against 2 of 256 (16); N = 702464
-#: on an H100 went from 407.7 to 381.0 us a step with 128 (docs/PERFORMANCE.md, v10)
+#: on an H100 went from 407.7 to 381.0 us a step with 128 (docs/bench/HISTORY.md, v10)
 SUM_BLOCK = 128
 #: blocks of SUM_BLOCK threads an SM must hold at once in the force walk of one
 #: lane a bubble (CUDA ``__launch_bounds__``; 0: the compiler's choice). With
@@ -1132,14 +1132,14 @@ FORCE_BLOCKS_PER_SM = 0
 #: the one-lane force walk sums its 19 per-system entries over each warp in
 #: one transposed butterfly (``warp_totals``) where no warp reaches a second
 #: system, instead of a butterfly each: N = 702464 on an H100 went from 718
-#: to 624 us a step with it (docs/PERFORMANCE.md, v9)
+#: to 624 us a step with it (docs/bench/HISTORY.md, v9)
 WARP_TOTALS = True
 
 
 #: the one-lane count walk writes each bubble's contact mask (a bit for each
 #: of its first 32 list entries that touches) and the force walk at the same
 #: positions visits those contacts alone, not every list entry (N = 702464
-#: on an H100: 377.1 -> 373.4 us a step; docs/PERFORMANCE.md, v10)
+#: on an H100: 377.1 -> 373.4 us a step; docs/bench/HISTORY.md, v10)
 CONTACT_MASKS = True
 #: a force walk whose per-system sums nobody wants (the second evaluation of
 #: a Heun step, relaxation) is a kernel compiled without them
@@ -1153,7 +1153,7 @@ BARE_WALKS = True
 #: ``force_kernel`` ``moments``): the walk with the stress (without the
 #: energy) then holds 79 registers instead of 90 on sm_90 (6 blocks of 128 an
 #: SM, 24 warps, instead of 5) and the count walk 48 instead of 40; N =
-#: 702464 on an H100 367.5 -> 363.1 us a step (docs/PERFORMANCE.md, v11)
+#: 702464 on an H100 367.5 -> 363.1 us a step (docs/bench/HISTORY.md, v11)
 MOMENTS_IN_COUNT = True
 #: threads a block of the one-lane count walk on GPUs (Warp's default)
 COUNT_BLOCK = 256

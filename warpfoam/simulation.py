@@ -47,7 +47,7 @@ SYSTEM_BLOCKS_MAX = 2048
 MAX_CHUNK = 256
 #: whether list_rebuilds "auto" gives the device the decisions (on a GPU,
 #: above GRAPH_AUTO_MAX bubbles): N = 702464 on an H100 went from 914 to 718
-#: us a step with it, eager (docs/PERFORMANCE.md, v9)
+#: us a step with it, eager (docs/bench/HISTORY.md, v9)
 DEVICE_REBUILDS_AUTO = True
 #: in a captured CUDA graph, the builds the device decides sit in conditional
 #: nodes (CUDA 12.4+), skipped where nothing expired, instead of kernels
@@ -73,7 +73,7 @@ SORT_INTERVAL_AUTO = 1000
 #: whose force walks visit the contacts alone (a longer list costs only the
 #: count walks): N = 702464 on an H100 ran 356.9, 350.5, 345.0 and 347.3 us a
 #: step at skins 0.3, 0.4, 0.45 and 0.5 (packed gathers); 256 x 512 in system
-#: blocks 52.1 at 0.3 against 52.9 at 0.4 (docs/PERFORMANCE.md, v11)
+#: blocks 52.1 at 0.3 against 52.9 at 0.4 (docs/bench/HISTORY.md, v11)
 SKIN_AUTO = 0.3
 SKIN_AUTO_DEVICE = 0.45
 _NEVER = 2**31 - 1

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # What the blow-up guard costs on a GPU, in one device call: the benchmark's
 # step with the guard, without it (--no-guard), and the engine before the
-# guard (an export of the commit before it, in tmp_old/base), then the guard
+# guard (an export of the commit before it in $BASE, default tmp_old/base:
+# `git archive COMMIT | tar -x -C tmp_old/base`), then the guard
 # again (the spread of one version between two runs). Sizes and batches as
 # the speed targets: N = 256 (B = 1 and 512) and N = 702464. Logs and JSON
 # land in $OUT; the summary lines on stdout.
@@ -25,7 +26,7 @@ for b in $BENCHES; do
   case $b in
     guard|guard_again) bench "$b" . ;;
     no_guard) bench no_guard . --no-guard ;;
-    base) [ -d tmp_old/base ] && bench base tmp_old/base ;;
+    base) [ -d "${BASE:-tmp_old/base}" ] && bench base "${BASE:-tmp_old/base}" ;;
   esac
 done
 if [ -n "${TESTS:-}" ]; then

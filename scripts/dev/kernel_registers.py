@@ -2,7 +2,7 @@
 kernels on a GPU, from the CUDA driver (cuFuncGetAttribute and the occupancy
 calculator), after a few steps of the benchmark's state have loaded them.
 
-    python scripts/kernel_registers.py --device cuda:0 --n 256 --batch 2
+    python scripts/dev/kernel_registers.py --device cuda:0 --n 256 --batch 2
 """
 
 import argparse
@@ -69,7 +69,7 @@ def main():
         for name, (kernel, threads) in kernels.items():
             if not kernel.module.execs:
                 print(f"{name:22s} not loaded at this size (the one-lane walks of large systems: read their "
-                      "registers from scripts/compile_cuda.py's cubins or scripts/gpu_profile.sh)", flush=True)
+                      "registers from scripts/compile_cuda.py's cubins or scripts/dev/gpu_profile.sh)", flush=True)
             for (_, block_dim), module_exec in kernel.module.execs.items():
                 try:
                     function = ctypes.c_void_p(module_exec.get_kernel_hooks(kernel).forward)

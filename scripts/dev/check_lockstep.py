@@ -2,7 +2,7 @@
 compare after every block of steps. A block that departs by more than
 round-off locates the step that goes wrong.
 
-    python scripts/check_lockstep.py --device cuda:0 --steps 6000 --out /tmp/out
+    python scripts/dev/check_lockstep.py --device cuda:0 --steps 6000 --out /tmp/out
 
 The protocol is the benchmark's (docs/PERFORMANCE.md): 400 capped relaxation
 steps, then shear at γ̇ = 0.01 with Δt = 0.02. The device run uses the

@@ -3,7 +3,8 @@
 # variants in RUNS (by default the one-lane force walk at three blocks an SM, the
 # dissipative stress from a walk of its own fused with the predicted point's
 # contacts, and the per-system sums without warp sums); the skin at the largest size (SKINS); an earlier engine
-# in tmp_old/base beside them (default and system blocks); the registers and
+# in $BASE (default tmp_old/base: `mkdir -p tmp_old/base && git archive COMMIT | tar -x -C tmp_old/base`,
+# carried to the device) beside them (default and system blocks); the registers and
 # occupancy of the kernels; then the engine tests that exercise the GPU's own
 # paths (TESTS, e.g. with -k cuda). Everything lands in one archive,
 # $OUT/round.tgz (one file to copy back), and the summary
@@ -32,12 +33,13 @@ for run in "${runs[@]}"; do
   bench "${run%%:*}" ${RUN_LIMIT:-120} --sizes $SIZES --batches $BATCHES ${run#*:}
 done
 for skin in ${SKINS:-}; do bench "skin_$skin" 60 --sizes 702464 --batches --skin "$skin"; done
-if [ -d tmp_old/base ] && [ -z "${NO_BASE:-}" ]; then
+BASE=${BASE:-tmp_old/base}
+if [ -d "$BASE" ] && [ -z "${NO_BASE:-}" ]; then
   # BASE_RUNS: "name:flags;…" for the earlier engine, as RUNS
   IFS=';' read -ra base_runs <<< "${BASE_RUNS:-"default:;blocks:--blocks"}"
   for run in "${base_runs[@]}"; do
     name=base_${run%%:*}
-    ( cd tmp_old/base && PYTHONPATH=${WARP_SITE:-/tmp/site}:$PWD timeout ${BASE_LIMIT:-120} $BENCH --sizes ${BASE_SIZES:-$SIZES} \
+    ( cd "$BASE" && PYTHONPATH=${WARP_SITE:-/tmp/site}:$PWD timeout ${BASE_LIMIT:-120} $BENCH --sizes ${BASE_SIZES:-$SIZES} \
         --batches ${BASE_BATCHES:-$BATCHES} ${run#*:} --json "$WORK/bench_cuda_$name.json" > "$WORK/$name.log" 2>&1
       echo "== $name ${run#*:}"; grep -E "^cuda" "$WORK/$name.log" | sort -u | head -12 )
     tar czf "$OUT/round.tgz" -C "$WORK" .
@@ -46,7 +48,7 @@ fi
 # REGISTERS: "flags;flags" for kernel_registers.py, each after --n 256 --batch 2
 IFS=';' read -ra register_runs <<< "${REGISTERS:-" "}"
 for flags in "${register_runs[@]}"; do
-  timeout 90 python3 scripts/kernel_registers.py --n 256 --batch 2 $flags 2>&1 | grep -v "^Warp\|^Module" | tee -a "$WORK/registers.txt"
+  timeout 90 python3 scripts/dev/kernel_registers.py --n 256 --batch 2 $flags 2>&1 | grep -v "^Warp\|^Module" | tee -a "$WORK/registers.txt"
 done
 tar czf "$OUT/round.tgz" -C "$WORK" .
 # the tests last: the timings are archived even if the machine's time runs out during them

@@ -2,7 +2,7 @@
 kernel's device time per step (CUDA events), list builds and launches in the
 timed steps, with the stress reduced every step and with nothing reduced.
 
-    python scripts/block_probe.py --device cuda:0 --batches 1 64 512
+    python scripts/dev/block_probe.py --device cuda:0 --batches 1 64 512
 """
 
 import argparse

@@ -2,7 +2,7 @@
 state and a sheared trajectory, float32 with IEEE math and with fast math,
 each against float64 on the same device from the same state.
 
-    python scripts/fast_math_error.py --device cuda:0
+    python scripts/dev/fast_math_error.py --device cuda:0
 """
 
 import argparse

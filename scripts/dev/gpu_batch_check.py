@@ -4,7 +4,7 @@ the fast paths (graphs, system blocks) against the device's plain path, for
 the batch of tests/test_fast_paths.py (violent start from the lattice) and
 for the same systems relaxed first.
 
-    python scripts/gpu_batch_check.py --device cuda:0
+    python scripts/dev/gpu_batch_check.py --device cuda:0
 """
 
 import argparse

@@ -7,9 +7,9 @@ A pair whose gap |r_ij| − (R_i + R_j) is within ``--rounding`` (relative) of
 zero may be counted either way by float32 arithmetic; such disagreements are
 counted and reported, not failed.
 
-    python scripts/check_list_builds.py --device cuda:0 --steps 6000
+    python scripts/dev/check_list_builds.py --device cuda:0 --steps 6000
 
-The benchmark's protocol (docs/PERFORMANCE.md, "Open problem"): 400 capped
+The benchmark's protocol (docs/bench/HISTORY.md, "Open problem"): 400 capped
 relaxation steps, then shear at γ̇ = 0.01 with Δt = 0.02.
 """
 
