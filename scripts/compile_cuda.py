@@ -87,22 +87,21 @@ def fast_variants():
             (force_kernel(wp.float32, law, 1, 0, True), (256,)),
             (force_kernel(wp.float32, law, 1, 0, True, True), (256,)),
             (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True), (SUM_BLOCK,)),
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 3), (SUM_BLOCK,)),  # launch bounds
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True), (SUM_BLOCK,)),  # warp totals
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False), (SUM_BLOCK,)),  # no sums
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True, True, 1), (SUM_BLOCK,)),  # predict
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False, 2), (SUM_BLOCK,)),  # correct
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True, True, 1, masked=True),
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, True), (SUM_BLOCK,)),  # warp totals
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, True, False), (SUM_BLOCK,)),  # no sums
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, True, True, 1), (SUM_BLOCK,)),  # predict
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, True, False, 2), (SUM_BLOCK,)),  # correct
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, True, True, 1, masked=True),
              (SUM_BLOCK,)),  # predict over the contact masks
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False, 2, masked=True),
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, True, False, 2, masked=True),
              (SUM_BLOCK,)),  # correct over the contact masks
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, 0, True, False, 1, masked=True),
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, False, True, False, 1, masked=True),
              (SUM_BLOCK,)),  # predict without sums (steps that reduce nothing)
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, True, True, 0, True, True, 1, masked=True),
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, True, True, True, True, 1, masked=True),
              (SUM_BLOCK,)),  # predict into packed points
             (count_kernel(wp.float32, law, 1, True, masked=True), (256,)),
             (count_kernel(wp.float32, law, 1, True, masked=True, moments=True), (256,)),  # with the moments
-            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, 0, True, True, 1, masked=True,
+            (force_kernel(wp.float32, law, 1, SUM_BLOCK, True, False, True, True, True, 1, masked=True,
                           with_energy=False, moments=True), (SUM_BLOCK,)),  # the stress alone, the moments given
             (block_step_kernel(wp.float32, law, True, True, True, True, True, True), (256,)),  # the same
             (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),

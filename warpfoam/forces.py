@@ -783,15 +783,13 @@ def zero_slots(thread: int, threads: int, zero_pairs: int, zero_diss: int, pair_
 
 
 @functools.cache
-def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False, moments=False, blocks_per_sm=0):
+def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False, moments=False):
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
     math, see ``device.engine_kernel``; ``packed``: ``positions`` are
     (x, y, z, R) points, ``gather_funcs``; ``masked``, one lane a
     bubble: also each bubble's contact mask, ``CONTACT_MASKS``; ``moments``,
     with ``masked``: also D_i and T_i into ``moment_d`` and ``moment_dd``,
-    for a force walk compiled with ``moments``, ``MOMENTS_IN_COUNT``;
-    ``blocks_per_sm`` > 0, one lane a bubble: CUDA launch bounds asking for
-    that many blocks of COUNT_BLOCK threads an SM, ``COUNT_BLOCKS_PER_SM``). With
+    for a force walk compiled with ``moments``, ``MOMENTS_IN_COUNT``). With
     ``zero_pairs`` / ``zero_diss`` it also sets the per-system sums of the
     force walk that follows to zero (no memsets of their own)."""
     if masked and lanes != 1:
@@ -802,9 +800,8 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False, mo
     point = gather_funcs(dtype, packed).point
     loops = neighbour_funcs(dtype, law, packed=packed)
 
-    bounds = (COUNT_BLOCK, blocks_per_sm) if blocks_per_sm > 0 and lanes == 1 else None
     # a key of its own: a Heun step's graph holds both variants
-    @engine_kernel(fast, launch_bounds=bounds, name="count_contacts_moments" if moments else None)
+    @engine_kernel(fast, name="count_contacts_moments" if moments else None)
     def count_contacts(
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
@@ -854,8 +851,7 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False, mo
 
 
 @functools.cache
-def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, blocks_per_sm=0,
-                 totals=False, with_sums=True, heun=0, masked=False, with_energy=True, moments=False):
+def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dissipative=False, totals=False, with_sums=True, heun=0, masked=False, with_energy=True, moments=False):
     """``pair_forces`` for ``law``, compiled for ``dtype`` and ``lanes``
     threads per bubble (see ``launch_partners``); ``sum_block`` > 0 (with one
     lane) reduces the per-system sums over blocks of that many bubbles;
@@ -864,9 +860,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     ``dissipative``: with ``want_stress`` the walk also gives the
     dissipative stress at these positions, each bubble's term
     (``dissipative_term``) into ``diss_sums`` (else not touched), so that it
-    needs no walk of its own; ``blocks_per_sm`` > 0 (with ``sum_block``):
-    CUDA launch bounds asking for that many blocks an SM at once
-    (``FORCE_BLOCKS_PER_SM``); ``totals`` (with ``sum_block``): the sums as
+    needs no walk of its own; ``totals`` (with ``sum_block``): the sums as
     transposed warp totals where no warp reaches a second system
     (``WARP_TOTALS``); ``with_sums`` False: a walk that gives no per-system sums
     whatever ``want_stress`` and ``want_energy`` say (the second evaluation
@@ -914,11 +908,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
         lanes_of.block_sum_vec3, lanes_of.block_sum_mat33, lanes_of.add_block_sums, lanes_of.add_warp_totals)
     zero = dtype(0.0)
 
-    # a key of its own: a Heun step's graph holds both variants. One lane a
-    # bubble (large systems): optionally blocks_per_sm blocks an SM (launch
-    # bounds), so that registers do not cut the warps that hide the gathers'
-    # latency
-    bounds = (sum_block, blocks_per_sm) if sum_block > 0 and blocks_per_sm > 0 else None
+    # a key of its own: a Heun step's graph holds both variants
     diss_flag = 1 if dissipative else 0
     name = "pair_forces_dissipative" if dissipative else (None if with_sums else "pair_forces_bare")
     if heun:
@@ -933,7 +923,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     list_expired, mark_expired, heun_corrector = motion.list_expired, motion.mark_expired, motion.heun_corrector
     check_bubble = guard_funcs(dtype).check_bubble
 
-    @engine_kernel(fast, launch_bounds=bounds, name=name)
+    @engine_kernel(fast, name=name)
     def pair_forces(
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
@@ -1122,13 +1112,6 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
 #: an SM holds 5 blocks of 128 (20 warps) against 2 of 256 (16); N = 702464
 #: on an H100 went from 407.7 to 381.0 us a step with 128 (docs/bench/HISTORY.md, v10)
 SUM_BLOCK = 128
-#: blocks of SUM_BLOCK threads an SM must hold at once in the force walk of one
-#: lane a bubble (CUDA ``__launch_bounds__``; 0: the compiler's choice). With
-#: blocks of 128 the walk that gives the stress takes 94-96 registers (5 blocks,
-#: 20 warps an SM); 6 caps it at 80 with 56-64 bytes of spill (sm_90), not yet
-#: timed (bench.py --force-blocks-per-sm 6). With blocks of 256, 3 (85
-#: registers) spilled and lost: 656 against 624 us at 702464 (v9)
-FORCE_BLOCKS_PER_SM = 0
 #: the one-lane force walk sums its 19 per-system entries over each warp in
 #: one transposed butterfly (``warp_totals``) where no warp reaches a second
 #: system, instead of a butterfly each: N = 702464 on an H100 went from 718
@@ -1155,11 +1138,6 @@ BARE_WALKS = True
 #: SM, 24 warps, instead of 5) and the count walk 48 instead of 40; N =
 #: 702464 on an H100 367.5 -> 363.1 us a step (docs/bench/HISTORY.md, v11)
 MOMENTS_IN_COUNT = True
-#: threads a block of the one-lane count walk on GPUs (Warp's default)
-COUNT_BLOCK = 256
-#: blocks of COUNT_BLOCK threads an SM must hold at once in the one-lane
-#: count walk on GPUs (CUDA ``__launch_bounds__``; 0: the compiler's choice)
-COUNT_BLOCKS_PER_SM = 0
 
 
 def sum_block_size(device, lanes, n_per_system) -> int:

@@ -642,10 +642,8 @@ class Simulation:
                                       self.nonaffine_start, packed, contacts_at=(points, self.offset))
                 else:
                     # the count walk zeroes the sums the force walk adds to
-                    # launch bounds where they cost no spills in the partner loop (not with the moments)
-                    bounds = 0 if moments else _forces.COUNT_BLOCKS_PER_SM
                     self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, masked,
-                                                       moments, bounds),
+                                                       moments),
                                           common + [int(want_stress or want_energy), int(in_forces)],
                                           [self.contact_number, self._contact_mask, self._pair_sums,
                                            self._diss_sums, self._moment_d, self._moment_dd])
@@ -661,7 +659,7 @@ class Simulation:
                 if in_forces:
                     self._diss_sums.zero_()
             kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
-                                  _forces.FORCE_BLOCKS_PER_SM, _forces.WARP_TOTALS,
+                                  _forces.WARP_TOTALS,
                                   with_sums=want_stress or want_energy or not _forces.BARE_WALKS, heun=heun,
                                   masked=masked, with_energy=want_energy or not _forces.BARE_WALKS,
                                   moments=moments)

@@ -48,15 +48,15 @@ def main():
         # threads a block: the lanes of one bubble, or whole blocks of one lane a bubble (warp sums)
         threads = sim.lanes if sim.lanes > 1 else (sim.sum_block or 256)
         kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed,
-                                                False, forces.FORCE_BLOCKS_PER_SM, forces.WARP_TOTALS), threads),
+                                                False, forces.WARP_TOTALS), threads),
                    "pair_forces_bare": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math,
-                                                     packed, False, forces.FORCE_BLOCKS_PER_SM, forces.WARP_TOTALS,
+                                                     packed, False, forces.WARP_TOTALS,
                                                      False), threads),
                    "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), threads)}
         if in_forces:  # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
             kernels["pair_forces_dissipative"] = (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
                                                                sim.fast_math, packed, True,
-                                                               forces.FORCE_BLOCKS_PER_SM, forces.WARP_TOTALS),
+                                                               forces.WARP_TOTALS),
                                                   threads)
         packed = sim.packed_blocks
         if blocks:
