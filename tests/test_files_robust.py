@@ -172,7 +172,6 @@ def test_a_second_writer_is_refused_while_the_first_lives(tmp_path, reference):
         lock = (out / "s.lock").read_text()
         assert f"pid {first.pid}" in lock and "host" in lock
         for extra in (["--resume"], ["--overwrite"], []):
-            before = (out / "s.checkpoint.h5").stat().st_mtime_ns
             second = warpfoam("run", scene, "--out", out, "--quiet", *extra)
             lines = error_lines(second.stderr)
             assert second.returncode == 5, second.stderr

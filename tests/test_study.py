@@ -2,7 +2,6 @@
 errors, the statistics (blocking, the Bingham fit, χ²) and the ETA."""
 
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +11,7 @@ import pytest
 
 from warpfoam.analysis import (across_seeds, block_average, bingham_fit, chi2_sf, linear_fit,
                                mason_yield_stress)
-from warpfoam.scene import STABLE_STEPS, load_scene, results_hash, scene_from_toml
+from warpfoam.scene import STABLE_STEPS, results_hash, scene_from_toml
 from warpfoam.study import (RUN_FILE, StudyError, eta_seconds, expand, load_study, study_from_dict,
                             study_warnings)
 

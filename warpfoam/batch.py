@@ -302,17 +302,17 @@ class StepCost:
     bubbles) from b (the cost a bubble)."""
 
     def __init__(self):
-        self._sums = np.zeros(6)  # Σ steps, Σ steps·n, Σ steps·n², Σ seconds, Σ seconds·n, chunks
+        self._sums = np.zeros(5)  # Σ steps, Σ steps·n, Σ steps·n², Σ seconds, Σ seconds·n
 
     def add(self, n_bubbles, steps, seconds):
         if steps > 0 and seconds > 0:
             n = float(n_bubbles)
-            self._sums += (steps, steps * n, steps * n * n, seconds, seconds * n, 1)
+            self._sums += (steps, steps * n, steps * n * n, seconds, seconds * n)
 
     def fit(self):
         """(a, b) in seconds, or None before a chunk; b is None while every
         chunk stepped the same bubbles (a is then their pace)."""
-        s0, s1, s2, t0, t1, chunks = self._sums
+        s0, s1, s2, t0, t1 = self._sums
         if s0 <= 0:
             return None
         # the weighted normal equations of seconds/steps = a + b n

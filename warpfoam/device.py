@@ -67,26 +67,16 @@ def fast_math_for(setting, device, dtype) -> bool:
     return setting is not False and device.is_cuda and dtype == wp.float32
 
 
-def engine_kernel(fast: bool = False, max_registers: int | None = None,
-                  launch_bounds: int | tuple[int, int] | None = None, name: str | None = None):
+def engine_kernel(fast: bool = False, name: str | None = None):
     """The kernel decorator of the hot loops. ``fast``: compile the kernel in
     a module of its own with fast math (approximate single-precision
     division, square root and powers, denormals flushed to zero); Warp's
     fast_math is a per-module CUDA option that leaves double precision and
-    the CPU untouched. ``max_registers``: cap a CUDA thread's registers (more
-    resident blocks, at the risk of spills). ``launch_bounds``: the most
-    threads a CUDA block of the kernel will have (the compiler then keeps a
-    thread's registers within what that many threads can share), or (that
-    many, the fewest blocks an SM must be able to hold at once). ``name``:
+    the CPU untouched. ``name``:
     the kernel's key, for a variant that can share a graph with another
     variant of the same function (Warp's CPU graphs replay a launch by key
     and module: two variants under one key would replay as one)."""
-    options = {} if max_registers is None else {"cuda_max_registers": int(max_registers)}
-    if name is not None:
-        options["name"] = name
-    if launch_bounds is not None:
-        options["launch_bounds"] = (int(launch_bounds) if isinstance(launch_bounds, int)
-                                    else tuple(int(v) for v in launch_bounds))
+    options = {} if name is None else {"name": name}
     if fast:
         options.update(module="unique", module_options={"fast_math": True, "enable_backward": False})
     return functools.partial(wp.kernel, **options) if options else wp.kernel

@@ -103,20 +103,8 @@ _LANE_SUM = """
 """
 
 
-@wp.func_native(_LANE_SUM.replace("TYPE", "float"))
-def lane_sum_f32(x: wp.float32, thread: int, lanes: int) -> wp.float32:
-    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
-    ...
-
-
 @wp.func_native(_LANE_SUM.replace("TYPE", "double"))
 def lane_sum_f64(x: wp.float64, thread: int, lanes: int) -> wp.float64:
-    """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
-    ...
-
-
-@wp.func_native(_LANE_SUM.replace("TYPE", "int"))
-def lane_sum_i32(x: int, thread: int, lanes: int) -> int:
     """Sum of x over this thread's group of ``lanes`` (see _LANE_SUM)."""
     ...
 

@@ -1728,7 +1728,7 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
     started, seen_time, finished_busy = {}, {}, {}  # when each run was first seen running, its checkpoint's time
     session_start = time.time()
     seen_steps = {}  # each run's (time, step) of the positions seen in this session
-    batch_cost = {}  # run -> (its batch, that batch's cost model) from its progress file
+    batch_cost = {}  # run -> (its batch, that batch's cost model, when written) from its progress file
     progress = StudyProgress(quiet=quiet, stream=stream, interval=progress_interval)
     executor = (executor_factory or ProcessExecutor)()
     slots = max(1, min(executor.slots, len(tasks)))  # at most this many advanced at once: the rate's parallelism
@@ -1759,11 +1759,15 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         if live is not None and (p is None or live["step"] > p[0]):
             p, seen = (live["step"], live["segment"], live["k"]), live["mtime"]
             if live["cost"] is not None and live["cost"][1] is not None:
-                batch_cost[rid] = (live["batch"], live["cost"])
+                batch_cost[rid] = (live["batch"], live["cost"], live["mtime"])
         if p is not None:
             if seen is not None:
                 if seen != seen_time.get(rid):
-                    seen_steps.setdefault(rid, []).append((seen, p[0]))
+                    history = seen_steps.setdefault(rid, [])
+                    history.append((seen, p[0]))
+                    # recent_pace reads the last PACE_WINDOW seconds and one position before them
+                    while len(history) > 2 and history[1][0] < seen - PACE_WINDOW:
+                        del history[0]
                 seen_time[rid] = seen
             progress_of[rid] = p
             entries[rid]["steps"] = p[0]
@@ -1805,7 +1809,8 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         fraction_relaxed = relax_fraction([works[rid].relax_seen(p) for rid, p in progress_of.items()
                                            if p is not None])
         finished, under_way, queued = [], [], []
-        batches = collections.defaultdict(list)  # batch -> (steps left, bubbles, seconds since seen) of its runs
+        batches = collections.defaultdict(list)  # batch id -> (steps left, bubbles, seconds since seen) of its runs
+        newest_cost = {}  # batch id -> (when written, its cost model): the files of one batch differ in age
         done_work = 0.0
         for rid, task in by_id.items():
             step = progress_of[rid][0] if progress_of[rid] else 0
@@ -1822,8 +1827,9 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                     if seen_at > started[rid]:  # a checkpoint of this session
                         done_work += work
                         if rid in batch_cost and rid in running:
-                            batch, cost = batch_cost[rid]
-                            batches[(batch, cost)].append((left / task.n_bubbles, task.n_bubbles, now - seen_at))
+                            batch, cost, written = batch_cost[rid]
+                            batches[batch].append((left / task.n_bubbles, task.n_bubbles, now - seen_at))
+                            newest_cost[batch] = max(newest_cost.get(batch, (written, cost)), (written, cost))
                             continue
                         done, busy = recent_pace(seen_steps.get(rid, []), task.n_bubbles)
                         if done <= 0:
@@ -1833,8 +1839,8 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                         under_way.append((kind, left, now - started[rid], False, 0.0, 0.0))
                 else:
                     queued.append((kind, left))
-        batch_times = [batch_seconds([m[:2] for m in members], *cost) - min(m[2] for m in members)
-                       for (_, cost), members in batches.items()]
+        batch_times = [batch_seconds([m[:2] for m in members], *newest_cost[batch][1]) - min(m[2] for m in members)
+                       for batch, members in batches.items()]
         eta = (eta_seconds(finished, under_way, queued, slots, batched=batched, batch_times=batch_times,
                            batched_runs=sum(len(m) for m in batches.values()))
                if (under_way or queued or batch_times) else 0.0)
