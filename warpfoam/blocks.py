@@ -59,9 +59,8 @@ wp.set_module_options({"enable_backward": False})
 #: most threads a system's block gets (bubbles beyond take turns)
 BLOCK_THREADS_MAX = 256
 #: the force walk's 19 per-system entries summed over each warp in one
-#: transposed butterfly (forces.warp_totals) instead of a butterfly each: one
-#: system of 256 on an H100 went from 20.3 to 19.1 us a step with it, 512 of
-#: them from 57.9 to 57.7 (docs/bench/HISTORY.md, v9)
+#: transposed butterfly (forces.warp_totals) instead of a butterfly each
+#: (docs/bench/HISTORY.md, v9)
 BLOCK_WARP_TOTALS = True
 
 

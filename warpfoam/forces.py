@@ -1079,8 +1079,9 @@ def sum_funcs(dtype):
 
 #: threads per bubble in the neighbour loops of small systems on CUDA devices (one warp)
 PARTNER_LANES = 32
-#: "auto" shares partners among lanes up to this many bubbles in all (measured
-#: on an H100: 32 lanes win below ~10^4 bubbles and lose 3x at 7·10^5)
+#: "auto" shares partners among lanes up to this many bubbles in all: above,
+#: one lane a bubble already fills the GPU and 32 lanes only add idle
+#: threads (the crossover measured near 10^4, docs/bench/HISTORY.md)
 PARTNER_LANES_AUTO_MAX = 12_000
 
 
@@ -1097,20 +1098,19 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
 
 #: threads per block of the launches whose per-system sums are added over warps:
 #: the force walk that gives the stress holds 91-94 registers a thread, so
-#: an SM holds 5 blocks of 128 (20 warps) against 2 of 256 (16); N = 702464
-#: on an H100 went from 407.7 to 381.0 us a step with 128 (docs/bench/HISTORY.md, v10)
+#: an SM holds 5 blocks of 128 (20 warps) against 2 of 256 (16), and the
+#: walk is latency-bound (docs/bench/HISTORY.md, v10)
 SUM_BLOCK = 128
 #: the one-lane force walk sums its 19 per-system entries over each warp in
 #: one transposed butterfly (``warp_totals``) where no warp reaches a second
-#: system, instead of a butterfly each: N = 702464 on an H100 went from 718
-#: to 624 us a step with it (docs/bench/HISTORY.md, v9)
+#: system, instead of a butterfly each: fewer shuffles (docs/bench/HISTORY.md, v9)
 WARP_TOTALS = True
 
 
 #: the one-lane count walk writes each bubble's contact mask (a bit for each
 #: of its first 32 list entries that touches) and the force walk at the same
-#: positions visits those contacts alone, not every list entry (N = 702464
-#: on an H100: 377.1 -> 373.4 us a step; docs/bench/HISTORY.md, v10)
+#: positions visits those contacts alone, not every list entry (a list with
+#: a skin holds more entries than contacts; docs/bench/HISTORY.md, v10)
 CONTACT_MASKS = True
 #: a force walk whose per-system sums nobody wants (the second evaluation of
 #: a Heun step, relaxation) is a kernel compiled without them
@@ -1123,8 +1123,8 @@ BARE_WALKS = True
 #: dissipative stress and the force walk reads them (``count_kernel`` and
 #: ``force_kernel`` ``moments``): the walk with the stress (without the
 #: energy) then holds 79 registers instead of 90 on sm_90 (6 blocks of 128 an
-#: SM, 24 warps, instead of 5) and the count walk 48 instead of 40; N =
-#: 702464 on an H100 367.5 -> 363.1 us a step (docs/bench/HISTORY.md, v11)
+#: SM, 24 warps, instead of 5) and the count walk 48 instead of 40
+#: (docs/bench/HISTORY.md, v11)
 MOMENTS_IN_COUNT = True
 
 

@@ -20,8 +20,7 @@ wp.set_module_options({"enable_backward": False})
 
 # CUDA: the byte offset i * stride as one 32 x 32 -> 64-bit multiply
 # (mul.wide.s32). The CPU keeps Warp's own indexing: there the raw load
-# showed no gain (1372 bubbles: 1.06-1.13x slower in three pairs of runs,
-# within the noise of a VM whose runs of one engine spread by 1.4x).
+# showed no gain.
 _LOAD_1D = """
 #if defined(__CUDA_ARCH__)
     assert(i >= 0 && i < a.shape[0]);

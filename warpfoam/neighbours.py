@@ -450,8 +450,7 @@ def list_build_method(device, grid_cells, method="auto", device_decides=False) -
     the grid would have at most 3 cells an axis (``grid_cells``), where every
     grid query walks the whole system one candidate at a time; elsewhere the
     cell bins where the device decides the rebuilds (``device_decides``: a
-    build it can skip), else the hash grid. (Measured: N = 256, 3 cells an
-    axis, ~480 µs a grid build on an H200.)"""
+    build it can skip), else the hash grid."""
     if method not in LIST_BUILDS:
         raise ValueError(f"list_build must be one of {LIST_BUILDS}, got {method!r}")
     if method == "auto":
@@ -615,9 +614,8 @@ class NeighbourList:
         ``conditional`` (while a CUDA graph is captured): the build's kernels
         and ``then``'s go into one conditional node on ``rebuild`` itself,
         so that a replay where nothing expired skips them instead of
-        launching kernels that return at once (~5 us each at 702464
-        bubbles), with no decision kernel (the build's reset lowers
-        ``rebuild``, read once when the node starts;
+        launching kernels that return at once, with no decision kernel (the
+        build's reset lowers ``rebuild``, read once when the node starts;
         ``CONDITION_ON_REBUILD``). Otherwise ``decide_build`` moves the flag
         into ``building``, which guards the build's kernels and ``then``'s
         (and is the node's condition)."""

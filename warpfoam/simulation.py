@@ -46,21 +46,20 @@ SYSTEM_BLOCKS_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
 #: whether list_rebuilds "auto" gives the device the decisions (on a GPU,
-#: above GRAPH_AUTO_MAX bubbles): N = 702464 on an H100 went from 914 to 718
-#: us a step with it, eager (docs/bench/HISTORY.md, v9)
+#: above GRAPH_AUTO_MAX bubbles): no host wait twice a step, measured faster
+#: at large N (docs/PERFORMANCE.md)
 DEVICE_REBUILDS_AUTO = True
 #: in a captured CUDA graph, the builds the device decides sit in conditional
 #: nodes (CUDA 12.4+), skipped where nothing expired, instead of kernels
 #: launched at every evaluation that return at once
 CONDITIONAL_BUILDS = True
 #: whether graph "auto" replays graphs at every size where the device decides
-#: the rebuilds (N = 702464 on an H100: 437 us a step against 641 eager,
-#: where Python's launches had come to take longer than the kernels)
+#: the rebuilds: there Python's launches take longer than the kernels
 DEVICE_GRAPHS_AUTO = True
 #: a Heun step whose force walks also integrate (the predictor in the walk at
-#: t, the corrector in the walk at r*: no integration kernels, whose streams
-#: of positions and velocities cost ~50 us a step at 702464 on an H100)
-#: where the device decides the rebuilds (``Simulation._fold_heun``)
+#: t, the corrector in the walk at r*: no integration kernels and no extra
+#: streams of positions and velocities) where the device decides the
+#: rebuilds (``Simulation._fold_heun``)
 FOLD_HEUN = True
 #: most steps of one launch of system blocks (each system stops where its list expires)
 MAX_BLOCK_STEPS = 4096
@@ -71,9 +70,8 @@ SORT_INTERVAL_AUTO = 1000
 #: skin "auto": SKIN_AUTO, but SKIN_AUTO_DEVICE where the per-step kernels step
 #: with the device's decisions (large systems on a GPU), whose builds cost the most and
 #: whose force walks visit the contacts alone (a longer list costs only the
-#: count walks): N = 702464 on an H100 ran 356.9, 350.5, 345.0 and 347.3 us a
-#: step at skins 0.3, 0.4, 0.45 and 0.5 (packed gathers); 256 x 512 in system
-#: blocks 52.1 at 0.3 against 52.9 at 0.4 (docs/bench/HISTORY.md, v11)
+#: count walks); both are the fastest skins measured for their paths
+#: (docs/PERFORMANCE.md)
 SKIN_AUTO = 0.3
 SKIN_AUTO_DEVICE = 0.45
 _NEVER = 2**31 - 1
@@ -125,12 +123,12 @@ class EngineConfig:
             from Python) or "auto" (graphs for up to 20 000 bubbles in all,
             and at every size where the device decides the rebuilds: its
             builds then sit in conditional nodes, skipped where nothing
-            expired; N = 702464 on an H100 went from 641 to 437 us a step).
+            expired).
         system_blocks: run Heun steps of systems of up to 2048 bubbles as one
             launch per chunk of steps, a block of threads per system
             (blocks.py): True (wherever they apply), False, or "auto" (on
             the CPU; on a GPU for systems of up to 256 bubbles, one thread
-            each: measured faster there on an H100, slower for 1372).
+            each, the sizes where they were measured faster).
         block_rebuilds: where a system's list expires inside system blocks,
             its block rebuilds it (every other bubble of the system tested,
             the all-pairs build with one thread a bubble: the same list) and
@@ -138,8 +136,7 @@ class EngineConfig:
             a block then stops only where a list outgrows its capacity. True
             or False, or "auto" (the default: where the host builds the
             list all-pairs too, i.e. small systems on a GPU, list_build
-            "all-pairs"; there, with block_sums, one system of 256 went from
-            27.6 to 22.9 us a step on an H100, docs/PERFORMANCE.md; where the
+            "all-pairs", where it was measured faster; where the
             host builds a grid, as on the CPU, a block's one thread testing
             every pair of its system would be O(N^2) against O(N)).
         block_sums: add the per-system sums (stress, energy) over each warp
@@ -147,10 +144,7 @@ class EngineConfig:
             entry: in system blocks (blocks of at least a warp) and in the
             per-step kernels with one lane a bubble on a GPU, for systems of
             at least 32 bubbles (forces.py). True (the default) or False.
-            On an H100 N = 702464 went from 850 to 790 us a step with them
-            (the earlier form, block reductions through shared memory, was
-            16 % slower there). One-thread CPU blocks always add each
-            bubble's own.
+            One-thread CPU blocks always add each bubble's own.
         partner_lanes: threads that share one bubble's neighbour loop
             (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
             from 1 to 64.
@@ -178,8 +172,7 @@ class EngineConfig:
             size; an overflow of the list is found after each chunk of up to
             256 steps, which is then made again with more room: the same
             results), or "auto" (the device on a GPU above 20 000 bubbles in
-            all, with a skin and a build it can skip; else the host; N =
-            702464 on an H100 went from 914 to 718 us a step, eager). The
+            all, with a skin and a build it can skip; else the host). The
             device's way needs
             skin > 0, list_build "cells", "all-pairs" or "auto", and
             dissipative_stress other than "fused".
@@ -189,9 +182,7 @@ class EngineConfig:
             bubble each, read one line instead of 32) or "auto" (columns
             wherever one thread walks a bubble's partners: system blocks and
             one-lane per-step kernels; rows where the per-step kernels give a
-            bubble several lanes). Same results. On an H100 columns made
-            system blocks 1.11-1.16x and N = 702464 1.03x faster
-            (docs/PERFORMANCE.md).
+            bubble several lanes). Same results.
         packed_gathers: the neighbour walks gather (x, y, z, R) of each
             partner from one 16-byte point kept beside the positions (packed
             before each evaluation of the per-step kernels; system blocks
@@ -199,11 +190,8 @@ class EngineConfig:
             GPU in float32 instead of four. True, False, or "auto" (the
             default: on a GPU, system blocks and the per-step kernels that
             step with the device's decisions, whose folded Heun step packs
-            once a step). Same results. On an H100 system blocks ran 1.05x
-            (256 x 1) and 1.02-1.03x (256 x 512) faster with them, the
-            per-step kernels at N = 702464 1.05x slower with two pack
-            launches a step (v10) and 1.02x faster with one (v11;
-            docs/PERFORMANCE.md); on the CPU they were slower.
+            once a step: where one pack a step pays; the CPU has no
+            128-bit gather). Same results.
         dissipative_stress: how the dissipative stress b Σ r_ij ⊗ (v_j − v_i)
             is reduced where it is wanted. "forces" (the default): from two
             running sums of the force walk, D_i = Σ_j r_ij and
@@ -219,10 +207,9 @@ class EngineConfig:
             CUDA's fast single-precision math (approximate division, square
             root and powers; denormals flushed to zero), and in system blocks
             the whole step: "auto" or True (on), or False (IEEE rules).
-            float64 and the CPU are IEEE either way. On an H100 it made system
-            blocks 1.32x and N = 702464 1.24x faster (the 32-lane per-step
-            kernels of small systems gained nothing), and float32 forces stay
-            as far from float64 as they are without it (docs/PERFORMANCE.md).
+            float64 and the CPU are IEEE either way. float32 forces stay as
+            far from float64 with it as without it (measured on a GPU,
+            docs/bench/HISTORY.md, v5).
         guard: the blow-up guard (guard.py): a :class:`GuardConfig`, or
             True / False for the default limits / none. Where it trips,
             ``step`` and ``relax`` raise :class:`BlowUpError` with the state
@@ -349,9 +336,9 @@ class Simulation:
         # packed gathers: "auto" gives them to system blocks on a GPU, which
         # keep the points themselves, and to the per-step kernels where the
         # device decides the rebuilds, whose folded Heun step packs once a
-        # step (the walk at t writes r* packed): N = 702464 on an H100 356.9
-        # against 363.1 us a step (v11). Elsewhere the per-step kernels would
-        # pack before every evaluation, and at 702464 that lost (v10)
+        # step (the walk at t writes r* packed). Elsewhere the per-step
+        # kernels would pack before every evaluation, which costs more than
+        # the gathers save (docs/bench/HISTORY.md, v10 and v11)
         packed = self.config.packed_gathers
         folds = (FOLD_HEUN and self.lanes == 1 and self.config.integrator == "heun"
                  and self.config.dissipative_stress == "forces")  # the steps that _fold_heun folds (but relax's)
@@ -901,8 +888,8 @@ class Simulation:
     def _list_layout(self) -> str:
         """The list's layout: "auto" stores it by columns wherever one thread
         walks a bubble's partners (system blocks, and the per-step kernels
-        with one lane), where that measured 1.11-1.16x faster in system blocks
-        and 1.03x at N = 702464 on an H100; by rows where the per-step
+        with one lane: a warp's threads then read one line of the list, not
+        32); by rows where the per-step
         kernels give a bubble many lanes (they then read one row together)."""
         if self.config.list_layout != "auto":
             return self.config.list_layout
@@ -917,8 +904,8 @@ class Simulation:
         if self.n_per_system > SYSTEM_BLOCKS_MAX:
             return False  # one block per system: a large system would leave the GPU idle
         # on a GPU a block's 256 threads take one bubble each up to 256
-        # bubbles; beyond, they take turns, and one system of 1372 ran at
-        # 152 us a step against 84 us on the per-step kernels (H100)
+        # bubbles; beyond, they take turns, and a system of 1372 was measured
+        # slower that way than on the per-step kernels (docs/bench/HISTORY.md)
         return config.system_blocks is True or self.device.is_cpu or self.n_per_system <= BLOCK_THREADS_MAX
 
     def _use_blocks(self, key) -> bool:

@@ -917,9 +917,9 @@ class _Worker:
 
 
 #: "auto" batch size on a GPU: runs of up to this many bubbles in all in one
-#: engine (N = 256: 512 systems, where an H100 reaches 2.5e9 bubble-steps/s,
-#: docs/PERFORMANCE.md), and only runs of N <= BATCH_MAX_N (larger systems
-#: fill a GPU alone)
+#: engine (N = 256: 512 systems, the batch of the benchmark's throughput
+#: target, docs/PERFORMANCE.md), and only runs of N <= BATCH_MAX_N (larger
+#: systems fill a GPU alone)
 BATCH_AUTO_BUBBLES = 1 << 17
 BATCH_MAX_N = 2048
 
