@@ -22,60 +22,72 @@ from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, cell_kernels,
 from warpfoam.observables import bubble_sums_kernel, dissipative_kernel
 from warpfoam.ordering import _kernels as ordering_kernels
 
-#: module -> block sizes it is launched with (256 is Warp's default)
-BLOCK_DIMS = {
-    "warpfoam.forces": (256, PARTNER_LANES),
-    "warpfoam.observables": (256, PARTNER_LANES),
-    "warpfoam.blocks": (32, 128, 256),
-    "warpfoam.dynamics": (256,),
-    "warpfoam.neighbours": (256, ALL_PAIRS_LANES),
-    "warpfoam.box": (256,),
-    "warpfoam.ordering": (256,),
-    "warpfoam.guard": (256,),
-}
+#: Warp's block size where a launch names none
+DEFAULT_BLOCK = 256
+
+#: the engine's modules, whose variants --modules selects
+MODULES = ("warpfoam.forces", "warpfoam.observables", "warpfoam.blocks", "warpfoam.dynamics",
+           "warpfoam.neighbours", "warpfoam.box", "warpfoam.ordering", "warpfoam.guard")
 
 
 def build_all_variants():
+    """(kernel, block sizes) of every kernel variant the engine may launch,
+    each once (a module of its own, see ``device.engine_kernel``), with the
+    block size it is launched with: a bubble's lanes where several threads
+    share a bubble (tiles), the block of the per-system sums where it has
+    one, else Warp's default. System blocks take their block size at run
+    time (``wp.block_dim()``), which changes no code: one size suffices."""
+    built = []
+
+    def add(kernels, block_dims=(DEFAULT_BLOCK,)):
+        for kernel in kernels if isinstance(kernels, tuple) else (kernels,):
+            if all(kernel is not k for k, _ in built):
+                built.append((kernel, block_dims))
+
     for law in ("approximate", "harmonic"):
         law = contact_law(law)
         for dtype in (wp.float32, wp.float64):
             for lanes, sum_block in ((1, 0), (1, SUM_BLOCK), (PARTNER_LANES, 0)):
-                force_kernel(dtype, law, lanes, sum_block)
-                count_kernel(dtype, law, lanes)
+                dims = (lanes,) if lanes > 1 else (sum_block or DEFAULT_BLOCK,)
+                add(force_kernel(dtype, law, lanes, sum_block), dims)
+                add(count_kernel(dtype, law, lanes), dims)
                 if lanes == 1 and law.needs_contact_numbers:  # contact masks
-                    count_kernel(dtype, law, lanes, masked=True)
-                    count_kernel(dtype, law, lanes, masked=True, moments=True)  # with the stress's moments
-                    force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True)
-                    force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True,
-                                 with_energy=False, moments=True)  # the stress alone, the moments given
-                    force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True,
-                                 with_energy=False)
-                dissipative_kernel(dtype, lanes, sum_block)
-                dissipative_kernel(dtype, lanes, sum_block, False, False, True)  # with the contacts
+                    add(count_kernel(dtype, law, lanes, masked=True), dims)
+                    add(count_kernel(dtype, law, lanes, masked=True, moments=True), dims)  # with the stress's moments
+                    add(force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True), dims)
+                    add(force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True,
+                            with_energy=False, moments=True), dims)  # the stress alone, the moments given
+                    add(force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True,
+                                     with_energy=False), dims)
+                add(dissipative_kernel(dtype, lanes, sum_block), dims)
+                add(dissipative_kernel(dtype, lanes, sum_block, False, False, True), dims)  # with the contacts
                 for packed in (False, True):
-                    force_kernel(dtype, law, lanes, sum_block, False, packed)
-                    force_kernel(dtype, law, lanes, sum_block, False, packed, True)  # with the dissipative stress
-                    # no sums
-                    force_kernel(dtype, law, lanes, sum_block, False, packed, with_sums=False, with_energy=False)
+                    add(force_kernel(dtype, law, lanes, sum_block, False, packed), dims)
+                    # with the dissipative stress; with no sums
+                    add(force_kernel(dtype, law, lanes, sum_block, False, packed, True), dims)
+                    add(force_kernel(dtype, law, lanes, sum_block, False, packed, with_sums=False, with_energy=False),
+                        dims)
                 if lanes == 1:  # the walks that make a Heun step's halves
-                    force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1)
-                    force_kernel(dtype, law, lanes, sum_block, False, False, with_sums=False, heun=2, with_energy=False)
-            block_step_kernel(dtype, law)
-            block_step_kernel(dtype, law, False, False, False, True, True)  # dissipative from the forces
-            block_step_kernel(dtype, law, False, True)  # packed gathers
-            block_step_kernel(dtype, law, False, False, True)  # rebuilds inside the blocks
+                    add(force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1), dims)
+                    add(force_kernel(dtype, law, lanes, sum_block, False, False, with_sums=False, heun=2,
+                                     with_energy=False), dims)
+            add(block_step_kernel(dtype, law))
+            add(block_step_kernel(dtype, law, False, False, False, True, True))  # dissipative from the forces
+            add(block_step_kernel(dtype, law, False, True))  # packed gathers
+            add(block_step_kernel(dtype, law, False, False, True))  # rebuilds inside the blocks
     for dtype in (wp.float32, wp.float64):
-        dynamics_kernels(dtype)
-        neighbour_kernels(dtype)
-        cell_kernels(dtype)
-        all_pairs_kernel(dtype, ALL_PAIRS_LANES)
-        all_pairs_kernel(dtype, 1)
-        _advance_kernel(dtype)
-        bubble_sums_kernel(dtype)
-        pack_kernel(dtype)
-        ordering_kernels(dtype)
-        overlap_kernel(dtype)
-        state_copy_kernel(dtype)
+        add(dynamics_kernels(dtype))
+        add(neighbour_kernels(dtype))
+        add(cell_kernels(dtype))
+        add(all_pairs_kernel(dtype, ALL_PAIRS_LANES), (ALL_PAIRS_LANES,))
+        add(all_pairs_kernel(dtype, 1))
+        add(_advance_kernel(dtype))
+        add(bubble_sums_kernel(dtype))
+        add(pack_kernel(dtype))
+        add(ordering_kernels(dtype))
+        add(overlap_kernel(dtype))
+        add(state_copy_kernel(dtype))
+    return built
 
 
 def fast_variants():
@@ -128,19 +140,16 @@ def _init_worker():
 
 
 def _compile_task(task, arch, out):
-    """One (kind, key, block size) of the work list, in a worker process:
-    a module of every variant, or the fast-math module of one variant."""
-    kind, key, block_dim = task
-    if kind == "module":
-        module = wp.get_module(key)
-        cubins = compile_module(module, block_dim, arch, os.path.join(out, f"{key}_{block_dim}"))
-        return (f"{key:<22} block {block_dim:4d}: {len(module.kernels)} kernels (every variant) compiled for "
-                f"sm_{arch} ({', '.join(os.path.basename(c) for c in cubins)})")
-    kernel = fast_variants()[key][0]
-    assert kernel.module.options["fast_math"], kernel.key
-    cubins = compile_module(kernel.module, block_dim, arch, os.path.join(out, f"fast{key}_{block_dim}"))
-    return (f"fast math {kernel.key.rsplit('__', 1)[-1]:<12} block {block_dim:4d}: 1 kernel compiled for "
-            f"sm_{arch} ({', '.join(os.path.basename(c) for c in cubins)})")
+    """One (kind, number, block size) of the work list, in a worker process:
+    the module of one variant, or of one fast-math variant."""
+    kind, number, block_dim = task
+    kernel = (build_all_variants() if kind == "variant" else fast_variants())[number][0]
+    if kind == "fast":
+        assert kernel.module.options["fast_math"], kernel.key
+    cubins = compile_module(kernel.module, block_dim, arch, os.path.join(out, f"{kind}{number}_{block_dim}"))
+    label = kernel.func.__module__ if kind == "variant" else "fast math"
+    return (f"{label:<22} block {block_dim:4d}: {kernel.key.rsplit('__', 1)[-1]} compiled for sm_{arch} "
+            f"({', '.join(os.path.basename(c) for c in cubins)})")
 
 
 def main(argv=None):
@@ -150,7 +159,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--arch", type=int, default=90)
     parser.add_argument("--out", default=None)
-    parser.add_argument("--modules", nargs="*", default=list(BLOCK_DIMS))
+    parser.add_argument("--modules", nargs="*", default=list(MODULES), choices=MODULES,
+                        help="the engine modules whose variants to compile (default: all)")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                         help="compiling processes (default: one a core)")
     args = parser.parse_args(argv)
@@ -158,13 +168,14 @@ def main(argv=None):
         parser.error(f"--jobs must be an integer >= 1, got {args.jobs}")
     wp.config.quiet = True
     wp.init()
-    build_all_variants()
+    variants = build_all_variants()
     out = args.out or tempfile.mkdtemp(prefix="warpfoam_cubins_")
-    tasks = [("module", name, block_dim) for name in args.modules for block_dim in BLOCK_DIMS[name]]
+    tasks = [("variant", number, block_dim) for number, (kernel, block_dims) in enumerate(variants)
+             if kernel.func.__module__ in args.modules for block_dim in block_dims]
     tasks += [("fast", number, block_dim) for number, (_, block_dims) in enumerate(fast_variants())
               for block_dim in block_dims]
-    # the modules are independent: one process a core, each loading the
-    # variants itself, the longest tasks (whole modules) first
+    # the modules are independent: one process a core, each building the
+    # variants itself
     with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn"),
                                                 initializer=_init_worker) as pool:
         lines = list(pool.map(_compile_task, tasks, [args.arch] * len(tasks), [out] * len(tasks)))

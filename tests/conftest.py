@@ -25,13 +25,6 @@ def device(request):
     return request.param
 
 
-@pytest.fixture(scope="session")
-def kernel_cache(tmp_path_factory):
-    """One Warp kernel cache for the test run's subprocesses (WARP_CACHE_PATH):
-    a kernel variant that several of them build is compiled once."""
-    return str(tmp_path_factory.mktemp("kernels"))
-
-
 @pytest.fixture(params=["float32", "float64"])
 def precision(request):
     return request.param

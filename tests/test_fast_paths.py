@@ -414,7 +414,7 @@ LANES_PARTS = ("lanes", "warp_sums", "fold", "block_totals", "blocks", "uncovere
 
 
 @pytest.mark.parametrize("part", LANES_PARTS)
-def test_thread_blocks_give_the_one_thread_result(device, part, kernel_cache):
+def test_thread_blocks_give_the_one_thread_result(device, part):
     # several threads per bubble (the GPU's default for small systems) and
     # system blocks of many threads (500 bubbles: 256 threads, two bubbles
     # each, barriers between phases) against
@@ -429,10 +429,8 @@ def test_thread_blocks_give_the_one_thread_result(device, part, kernel_cache):
     from pathlib import Path
 
     script = Path(__file__).parent / "scripts" / "lanes.py"
-    env = dict(__import__("os").environ, WARP_CACHE_PATH=kernel_cache)
     # the timeout only stops a hung process: a loaded machine takes minutes
-    done = subprocess.run([sys.executable, str(script), device, part], capture_output=True, text=True, env=env,
-                          timeout=3600)
+    done = subprocess.run([sys.executable, str(script), device, part], capture_output=True, text=True, timeout=3600)
     assert done.returncode == 0, done.stderr[-3000:]
     results = json.loads(done.stdout.strip().splitlines()[-1])
     assert results, "the part ran no case"
@@ -446,46 +444,16 @@ def test_thread_blocks_give_the_one_thread_result(device, part, kernel_cache):
             assert r.get(key, 0.0) < 1e-9, (name, key, r)
 
 
-BOUNDS_SCRIPT = r"""
-import warp as wp
-wp.config.enable_cpu_blocks = True
-wp.config.mode = "debug"  # every array index checked against its bounds
-import warpfoam as wf
-
-wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
-# per-step kernels with warp sums: launches padded past the last bubble, warps
-# that straddle systems (108 and 500 are not multiples of 32)
-for n in (108, 500):
-    sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
-                                   wf.EngineConfig(guard=False, device="cpu", precision="float64", dt=0.02, graph=False,
-                                                   system_blocks=False, partner_lanes=1, block_sums=True))
-    assert sim.sum_block == 128
-    sim.relax(5, time_step=0.05, max_displacement=0.02)
-    sim.set_shear_rate(0.5)
-    sim.step(3, reduce=wanted)
-    sim.observe(wanted)
-# system blocks with warp sums and lists rebuilt inside the blocks
-sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=s) for s in (1, 2)],
-                               wf.EngineConfig(guard=False, device="cpu", precision="float64", dt=0.02, skin=0.05,
-                                               system_blocks=True, block_sums=True, block_rebuilds=True))
-sim.relax(5, time_step=0.05, max_displacement=0.02)
-sim.set_shear_rate(0.5)
-sim.step(10, reduce=wanted)
-assert sim.launch_counts["heun_system_blocks"] > 0
-print("in bounds")
-"""
 
 
-def test_warp_sums_and_block_rebuilds_stay_inside_their_arrays(tmp_path):
+def test_warp_sums_and_block_rebuilds_stay_inside_their_arrays():
     # Warp's debug mode checks every index; an access out of bounds aborts
-    import os
     import subprocess
     import sys
+    from pathlib import Path
 
-    script = tmp_path / "bounds.py"
-    script.write_text(BOUNDS_SCRIPT)
-    env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path / "kernels"))
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=3600)
+    script = Path(__file__).parent / "scripts" / "bounds.py"
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=3600)
     assert done.returncode == 0 and "in bounds" in done.stdout, (done.stdout[-2000:], done.stderr[-3000:])
 
 

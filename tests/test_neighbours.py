@@ -132,52 +132,19 @@ def test_list_grows_when_it_overflows(device, build, layout):
     assert engine_pairs(sim) == expected
 
 
-ALL_PAIRS_SCRIPT = r"""
-import sys
-import numpy as np
-import warp as wp
-wp.config.enable_cpu_blocks = {cpu_blocks}
-import warpfoam as wf
-
-rng = np.random.default_rng(11)
-for trial, n in enumerate((61, 300, 333)):
-    # a batch of boxes of different sides and offsets: lanes past the end of
-    # a system, rounds with no hit and with 32, capacity overflow and regrowth
-    L = np.array([8.0, 9.5, 11.0])
-    pos = rng.uniform(0, 1, (3, n, 3)) * L[:, None, None]
-    pos[0, : n // 4, 1] = rng.uniform(0, 0.5, n // 4)  # crowd the y face of the first box
-    radii = rng.uniform(0.5, 1.4, (3, n))
-    lists = []
-    for build, layout in (("grid", "rows"), ("all-pairs", "rows"), ("all-pairs", "columns"), ("grid", "columns"),
-                          ("cells", "rows"), ("cells", "columns")):
-        sim = wf.Simulation(pos, radii, L, wf.EngineConfig(device="{device}", precision="float64", skin=0.5,
-                                                          list_build=build, list_layout=layout),
-                            strain=[0.0, 0.37, 0.9999])
-        sim.observe()
-        nl = sim.neighbour_list
-        assert nl.method == build
-        rows, counts = nl.partners_host()
-        lists.append([list(rows[i, : c]) for i, c in enumerate(counts)])
-        lanes = nl.lanes
-    assert all(other == lists[0] for other in lists[1:]), trial
-    print(trial, lanes, sum(map(len, lists[0])))
-print("same")
-"""
 
 
 @pytest.mark.parametrize("cpu_blocks", [False, True], ids=["one-lane", "32-lanes"])
-def test_all_pairs_build_gives_the_grid_list_in_the_same_order(device, tmp_path, cpu_blocks, kernel_cache):
-    import os
+def test_all_pairs_build_gives_the_grid_list_in_the_same_order(device, cpu_blocks):
     import subprocess
     import sys
+    from pathlib import Path
 
     if device != "cpu" and cpu_blocks:
         pytest.skip("CPU blocks are a CPU setting")
-    script = tmp_path / "all_pairs.py"
-    script.write_text(ALL_PAIRS_SCRIPT.format(cpu_blocks=cpu_blocks, device=device))
-    env = dict(os.environ, WARP_CACHE_PATH=kernel_cache)
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env,
-                          timeout=3600)  # only a hung process: a loaded machine takes minutes
+    script = Path(__file__).parent / "scripts" / "all_pairs.py"
+    done = subprocess.run([sys.executable, str(script), device, "blocks" if cpu_blocks else "one-lane"],
+                          capture_output=True, text=True, timeout=3600)  # only a hung process: a loaded machine takes minutes
     assert done.returncode == 0, done.stderr[-3000:]
     lines = done.stdout.strip().splitlines()
     assert lines[-1] == "same"

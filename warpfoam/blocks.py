@@ -131,7 +131,7 @@ def pack_kernel(dtype):
     vec3 = vec3_type(dtype)
     point = gather_funcs(dtype, True).point
 
-    @wp.kernel
+    @engine_kernel()
     def pack_points(positions: wp.array(dtype=vec3), radii: wp.array(dtype=dtype), points: wp.array(dtype=point)):
         i = wp.tid()
         p = positions[i]

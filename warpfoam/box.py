@@ -18,7 +18,7 @@ from types import SimpleNamespace
 import numpy as np
 import warp as wp
 
-from .device import vec3_type
+from .device import engine_kernel, vec3_type
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -122,7 +122,7 @@ def strain_offset(strain: wp.float64, box_length: wp.float64):
 
 @functools.cache
 def _advance_kernel(dtype):
-    @wp.kernel
+    @engine_kernel()
     def advance_box_kernel(
         shear_rate: wp.array(dtype=wp.float64),
         box_length: wp.array(dtype=wp.float64),

@@ -68,15 +68,19 @@ def fast_math_for(setting, device, dtype) -> bool:
 
 
 def engine_kernel(fast: bool = False, name: str | None = None):
-    """The kernel decorator of the hot loops. ``fast``: compile the kernel in
-    a module of its own with fast math (approximate single-precision
-    division, square root and powers, denormals flushed to zero); Warp's
-    fast_math is a per-module CUDA option that leaves double precision and
-    the CPU untouched. ``name``:
-    the kernel's key, for a variant that can share a graph with another
-    variant of the same function (Warp's CPU graphs replay a launch by key
-    and module: two variants under one key would replay as one)."""
-    options = {} if name is None else {"name": name}
+    """The decorator of every kernel that a factory makes (one variant per
+    dtype, law and option set): each variant is compiled in a module of its
+    own, named by its content hash, so that building one variant never
+    changes the hash of (and so never recompiles) another, and every
+    process that builds the same variant finds it in Warp's kernel cache.
+    ``fast``: with fast math (approximate single-precision division, square
+    root and powers, denormals flushed to zero); Warp's fast_math is a
+    per-module CUDA option that leaves double precision and the CPU
+    untouched. ``name``: the kernel's key, for a variant that can share a
+    graph with another variant of the same function (Warp's CPU graphs
+    replay a launch by key and module)."""
+    options = {"enable_backward": False}
     if fast:
-        options.update(module="unique", module_options={"fast_math": True, "enable_backward": False})
-    return functools.partial(wp.kernel, **options) if options else wp.kernel
+        options["fast_math"] = True
+    return functools.partial(wp.kernel, module="unique", module_options=options,
+                             **({} if name is None else {"name": name}))

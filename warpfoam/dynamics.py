@@ -27,7 +27,7 @@ from types import SimpleNamespace
 import warp as wp
 
 from .box import box_funcs
-from .device import vec3_type
+from .device import engine_kernel, vec3_type
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -81,7 +81,7 @@ def dynamics_kernels(dtype):
     list_expired, mark_expired, heun_corrector = funcs.list_expired, funcs.mark_expired, funcs.heun_corrector
     half, zero = dtype(0.5), dtype(0.0)
 
-    @wp.kernel
+    @engine_kernel()
     def euler_update(
         velocity: wp.array(dtype=vec3),
         dt: dtype,
@@ -128,7 +128,7 @@ def dynamics_kernels(dtype):
         if list_expired(d, strain[b] - strain_at_build[b], reach, trigger):
             mark_expired(rebuild, expired_at, chunk_step, 1)
 
-    @wp.kernel
+    @engine_kernel()
     def heun_predict(
         velocity: wp.array(dtype=vec3),
         nonaffine: wp.array(dtype=vec3),
@@ -162,7 +162,7 @@ def dynamics_kernels(dtype):
         if list_expired(displacement[i] + w * dt, strain[b] - strain_at_build[b], reach, trigger):
             mark_expired(rebuild, expired_at, chunk_step, 0)
 
-    @wp.kernel
+    @engine_kernel()
     def heun_correct(
         positions_start: wp.array(dtype=vec3),
         velocity_start: wp.array(dtype=vec3),
@@ -193,7 +193,7 @@ def dynamics_kernels(dtype):
         if list_expired(d, strain[b] - strain_at_build[b], reach, trigger):
             mark_expired(rebuild, expired_at, chunk_step, 1)
 
-    @wp.kernel
+    @engine_kernel()
     def restart_tracking_at_prediction(
         guard: wp.array(dtype=wp.int32),
         nonaffine_start: wp.array(dtype=vec3),

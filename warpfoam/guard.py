@@ -41,7 +41,7 @@ from types import SimpleNamespace
 import warp as wp
 
 from .box import box_funcs
-from .device import vec3_type
+from .device import engine_kernel, vec3_type
 
 #: cause codes written by the device (0: nothing tripped): 1 a force, 4 a
 #: position that is not finite
@@ -171,7 +171,7 @@ def overlap_kernel(dtype):
     box = box_funcs(dtype)
     one = dtype(1.0)
 
-    @wp.kernel
+    @engine_kernel()
     def overlap_guard(
         neighbours: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
@@ -209,7 +209,7 @@ def state_copy_kernel(dtype):
     small system's step)."""
     vec3 = vec3_type(dtype)
 
-    @wp.kernel
+    @engine_kernel()
     def copy_state(
         positions: wp.array(dtype=vec3), strain: wp.array(dtype=wp.float64), offset64: wp.array(dtype=wp.float64),
         offset: wp.array(dtype=dtype), displacement: wp.array(dtype=vec3),

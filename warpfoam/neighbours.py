@@ -58,7 +58,7 @@ import numpy as np
 import warp as wp
 
 from .box import box_funcs
-from .device import vec3_type
+from .device import engine_kernel, vec3_type
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -136,7 +136,7 @@ def neighbour_kernels(dtype):
     pad_rel, pad_abs = dtype(1.0 + QUERY_PADDING[0]), dtype(QUERY_PADDING[1])
     zero = dtype(0.0)
 
-    @wp.kernel
+    @engine_kernel()
     def scale_positions(
         positions: wp.array(dtype=vec3),
         box_length: wp.array(dtype=dtype),
@@ -146,7 +146,7 @@ def neighbour_kernels(dtype):
         i = wp.tid()
         scaled[i] = positions[i] / box_length[i // n_per_system]
 
-    @wp.kernel
+    @engine_kernel()
     def build_list(
         grid: wp.uint64,
         positions: wp.array(dtype=vec3),
@@ -180,7 +180,7 @@ def neighbour_kernels(dtype):
                                                   count)
         finish_list(i, count, capacity, neighbours, neighbour_count, overflow)
 
-    @wp.kernel
+    @engine_kernel()
     def reset_tracking(
         guard: wp.array(dtype=wp.int32),
         strain: wp.array(dtype=wp.float64),
@@ -254,7 +254,7 @@ def cell_kernels(dtype):
         # s = x / L in [0, 1); rounding at the top stays in the last cell
         return wp.clamp(int(wp.floor(s * dtype(dims))), 0, dims - 1)
 
-    @wp.kernel
+    @engine_kernel()
     def bin_bubbles(
         guard: wp.array(dtype=wp.int32),
         positions: wp.array(dtype=vec3),
@@ -277,7 +277,7 @@ def cell_kernels(dtype):
         else:
             wp.atomic_max(bin_overflow, 0, slot + 1)
 
-    @wp.kernel
+    @engine_kernel()
     def build_list_cells(
         guard: wp.array(dtype=wp.int32),
         positions: wp.array(dtype=vec3),
@@ -383,7 +383,7 @@ def all_pairs_kernel(dtype, lanes):
     listed = listed_func(dtype)
     one_lane = all_pairs_func(dtype)
 
-    @wp.kernel
+    @engine_kernel()
     def build_list_all_pairs(
         guard: wp.array(dtype=wp.int32),
         positions: wp.array(dtype=vec3),

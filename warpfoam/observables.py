@@ -266,7 +266,7 @@ def bubble_sums_kernel(dtype):
     histogram, max |F|, dissipation rate) into the per-system slot sums."""
     vec3 = vec3_type(dtype)
 
-    @wp.kernel
+    @engine_kernel()
     def bubble_sums(
         contact_number: wp.array(dtype=wp.int32),
         force: wp.array(dtype=vec3),

@@ -24,7 +24,7 @@ import functools
 import numpy as np
 import warp as wp
 
-from .device import vec3_type
+from .device import engine_kernel, vec3_type
 
 wp.set_module_options({"enable_backward": False})
 
@@ -49,7 +49,7 @@ def _keys_kernel(dtype):
     top_cell = 2**MORTON_BITS - 1
     system_shift = 3 * MORTON_BITS
 
-    @wp.kernel
+    @engine_kernel()
     def morton_keys(
         positions: wp.array(dtype=vec3),
         box_length: wp.array(dtype=dtype),
@@ -77,19 +77,19 @@ def _kernels(dtype):
     """(Morton keys, gathers of vec3, scalar and int32 arrays) for ``dtype``."""
     vec3 = vec3_type(dtype)
 
-    @wp.kernel
+    @engine_kernel()
     def gather_vec3(source: wp.array(dtype=vec3), permutation: wp.array(dtype=wp.int32),
                     out: wp.array(dtype=vec3)):
         k = wp.tid()
         out[k] = source[permutation[k]]
 
-    @wp.kernel
+    @engine_kernel()
     def gather_scalar(source: wp.array(dtype=dtype), permutation: wp.array(dtype=wp.int32),
                       out: wp.array(dtype=dtype)):
         k = wp.tid()
         out[k] = source[permutation[k]]
 
-    @wp.kernel
+    @engine_kernel()
     def gather_int(source: wp.array(dtype=wp.int32), permutation: wp.array(dtype=wp.int32),
                    out: wp.array(dtype=wp.int32)):
         k = wp.tid()
