@@ -66,9 +66,9 @@ def main():
     parser.add_argument("--list-rebuilds", choices=("auto", "host", "device"), default=None,
                         help="who decides the list's rebuilds (default: the engine's)")
     parser.add_argument("--packed-gathers", action="store_true", help="every walk gathers (x, y, z, R) points")
-    benchmark.add_module_flags(parser)
+    benchmark.add_tuning_flags(parser)
     args = parser.parse_args()
-    benchmark.apply_module_flags(args, parser)
+    benchmark.apply_tuning_flags(args, parser)
     benchmark.VARIANT["graph"] = False
     if args.dissipative_stress:
         benchmark.VARIANT["dissipative_stress"] = args.dissipative_stress

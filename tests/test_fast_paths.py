@@ -121,28 +121,27 @@ def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin
 
 @pytest.mark.parametrize("graph", [False, True])
 @pytest.mark.parametrize("packed", [False, True])
-def test_walks_that_integrate_and_visit_the_contacts_alone_give_the_same_steps(device, graph, packed,
-                                                                               monkeypatch):
-    # Heun's predictor and corrector inside the force walks (FOLD_HEUN),
-    # force walks over the count walk's contact masks (CONTACT_MASKS), the
-    # dissipative stress's moments from the count walk (MOMENTS_IN_COUNT)
+def test_walks_that_integrate_and_visit_the_contacts_alone_give_the_same_steps(device, graph, packed):
+    # Heun's predictor and corrector inside the force walks (fold_heun),
+    # force walks over the count walk's contact masks (contact_masks), the
+    # dissipative stress's moments from the count walk (moments_in_count)
     # and a walk compiled without the energy where only the stress is
     # wanted, against the separate integration kernels and walks over every
     # list entry: the same steps and sums, bit for bit on the CPU. A wide
     # distribution and a wide skin give bubbles of more than 32 list entries
     # (past the mask); the device decides the rebuilds (the fold's
     # condition), in graphs with conditional build nodes on a GPU.
-    from warpfoam import forces, simulation
+    from warpfoam import forces
+    from warpfoam.plan import Tuning
 
     wanted = wf.ObservableSet(stress=True, energy=True, contacts=True, max_force=True)
     stress_only = wf.ObservableSet(stress=True, energy=False, contacts=False, max_force=False)
     runs = {}
     for new in (False, True):
-        monkeypatch.setattr(simulation, "FOLD_HEUN", new)
-        monkeypatch.setattr(forces, "CONTACT_MASKS", new)
-        monkeypatch.setattr(forces, "MOMENTS_IN_COUNT", new)
+        tuning = Tuning(fold_heun=new, contact_masks=new, moments_in_count=new)
         cfg = wf.EngineConfig(guard=False, device=device, precision="float64", dt=0.02, skin=1.2, graph=graph,
-                              system_blocks=False, partner_lanes=1, packed_gathers=packed, list_rebuilds="device")
+                              system_blocks=False, partner_lanes=1, packed_gathers=packed, list_rebuilds="device",
+                              tuning=tuning)
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=500, gas_fraction=0.9, seed=8, distribution="wide")],
                                        cfg)
         sim.relax(60, time_step=0.05, max_displacement=0.02)

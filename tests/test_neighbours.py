@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import warpfoam as wf
-from warpfoam import neighbours
+from warpfoam.plan import Tuning
 from warpfoam.box import np_le_min_image
 
 import reference
@@ -48,9 +48,7 @@ def boundary_configuration(rng, box_length):
     # cell bins: the same queries, over the cells of fixed-capacity bins
     ("cells", "rows", 1), ("cells", "columns", 1), ("cells", "rows", 2), ("cells", "columns", 3)])
 @pytest.mark.parametrize("offset_fraction", [0.0, 1.0 / 3.0, 0.5, "below"])
-def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction, build, layout, subdivision,
-                                           monkeypatch):
-    monkeypatch.setattr(neighbours, "GRID_SUBDIVISION", subdivision)
+def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fraction, build, layout, subdivision):
     box_length = 9.0
     positions = boundary_configuration(rng, box_length)
     radii = rng.uniform(0.4, 1.3, size=len(positions))
@@ -61,7 +59,7 @@ def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fracti
     skin = 0.2
     sim = wf.Simulation(positions, radii, box_length,
                         wf.EngineConfig(precision=precision, device=device, skin=skin, list_build=build,
-                                        list_layout=layout),
+                                        list_layout=layout, tuning=Tuning(grid_subdivision=subdivision)),
                         strain=offset / box_length)
     engine_offset = float(sim.offset.numpy()[0])
     sim.observe()
@@ -86,12 +84,12 @@ def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fracti
 
 
 @pytest.mark.parametrize("build,subdivision", [("grid", 2), ("grid", 3), ("cells", 1), ("cells", 2), ("cells", 3)])
-def test_grid_subdivision_gives_the_same_list(device, build, subdivision, monkeypatch):
+def test_grid_subdivision_gives_the_same_list(device, build, subdivision):
     # a system of 2048 sheared bubbles (4 cells a reach wide an axis): finer
     # cells, and the cell bins, find the hash grid's partners, stored in the same order
-    def listed(build="grid"):
+    def listed(build="grid", subdivision=1):
         cfg = wf.EngineConfig(device=device, precision="float64", dt=0.02, skin=0.3, list_build=build,
-                              system_blocks=False, graph=False)
+                              system_blocks=False, graph=False, tuning=Tuning(grid_subdivision=subdivision))
         sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=2048, gas_fraction=0.9, seed=5), cfg)
         sim.relax(20, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate(0.5)
@@ -100,8 +98,7 @@ def test_grid_subdivision_gives_the_same_list(device, build, subdivision, monkey
         return sim.neighbour_list
 
     coarse = listed()
-    monkeypatch.setattr(neighbours, "GRID_SUBDIVISION", subdivision)
-    fine = listed(build)
+    fine = listed(build, subdivision)
     assert fine.method == build
     assert coarse.dims >= 4 and fine.grid_dims == subdivision * coarse.dims == subdivision * fine.dims
     (a, na), (b, nb) = coarse.partners_host(), fine.partners_host()
@@ -180,12 +177,15 @@ def test_list_build_auto_and_bad_values():
 def test_list_rebuilds_auto_and_bad_values():
     from types import SimpleNamespace
 
-    from warpfoam.simulation import GRAPH_AUTO_MAX, Simulation
+    from warpfoam.plan import GRAPH_AUTO_MAX, resolve_plan
 
     def decides(n_total, cuda=True, **engine):
-        fake = SimpleNamespace(config=wf.EngineConfig(**engine), device=SimpleNamespace(is_cuda=cuda),
-                               n_total=n_total)
-        return Simulation._device_decides(fake)
+        # the plan of one system of n_total bubbles at phi = 0.9 on a GPU (or the CPU) of no driver
+        device = SimpleNamespace(is_cuda=cuda, is_cpu=not cuda, alias="cuda:0" if cuda else "cpu")
+        box = (4.0 / 3.0 * np.pi * n_total / 0.9) ** (1.0 / 3.0)
+        plan = resolve_plan(wf.EngineConfig(**engine), device, n_systems=1, n_per_system=n_total,
+                            box_lengths=np.array([box]), radius_max=1.5)
+        return plan.list_rebuilds == "device"
 
     # "auto": the device on a GPU above the host-decided graphs' range, with
     # graphs or without (a graph holds its builds in conditional nodes)

@@ -107,7 +107,7 @@ def test_skin_auto_is_resolved_per_engine():
     # may step the systems, SKIN_AUTO_DEVICE where the per-step kernels step
     # with the device's decisions (large systems on a GPU; here asked for),
     # and a number as given; the neighbour list takes the resolved skin
-    from warpfoam import simulation
+    from warpfoam import plan
 
     spec = wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=1)
     host = wf.Simulation.from_specs(spec, wf.EngineConfig(device="cpu", list_rebuilds="host", system_blocks=False))
@@ -117,9 +117,9 @@ def test_skin_auto_is_resolved_per_engine():
     given = wf.Simulation.from_specs(spec, wf.EngineConfig(device="cpu", skin=0.2, system_blocks=False,
                                                            list_rebuilds="device"))
     assert wf.EngineConfig().skin == "auto"
-    assert host.skin == host.neighbour_list.skin == simulation.SKIN_AUTO == 0.3
-    assert device.skin == device.neighbour_list.skin == simulation.SKIN_AUTO_DEVICE == 0.45
-    assert blocks.skin == 0.3 and blocks._blocks_may_run()
+    assert host.skin == host.neighbour_list.skin == plan.SKIN_AUTO == 0.3
+    assert device.skin == device.neighbour_list.skin == plan.SKIN_AUTO_DEVICE == 0.45
+    assert blocks.skin == 0.3 and blocks.plan.system_blocks
     assert given.skin == given.neighbour_list.skin == 0.2
     # packed gathers "auto": GPUs only (on the CPU they were slower)
     assert not (device.packed_steps or host.packed_steps or blocks.packed_steps)

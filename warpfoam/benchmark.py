@@ -30,6 +30,7 @@ import numpy as np
 
 from .box import np_le_min_image, np_le_wrap
 from .laws import ApproximateLaw
+from .plan import Tuning
 
 PHI, RATE, DT = 0.9, 0.01, 0.02
 SIZES = (256, 1372, 10976, 87808, 702464)
@@ -113,6 +114,8 @@ def numpy_step(positions, radii, box_length, strain, shear_rate=RATE, dt=DT):
 
 #: engine options of the timed variant (the defaults: Verlet list, graphs)
 VARIANT = {}
+#: the engine's implementation choices the timed variant overrides (plan.Tuning fields)
+TUNING = {}
 #: start from the lattice with the bubbles stored in a random order (as a long
 #: run whose bubbles have mixed would be, unsorted)
 START = {"shuffled": False}
@@ -125,7 +128,7 @@ def _prepared(n_bubbles, n_systems, device, precision="float32", relax_steps=300
 
     specs = [wf.SystemSpec(n_bubbles=n_bubbles, gas_fraction=PHI, distribution="wide", seed=s)
              for s in range(n_systems)]
-    cfg = wf.EngineConfig(device=device, precision=precision, dt=DT, **VARIANT)
+    cfg = wf.EngineConfig(device=device, precision=precision, dt=DT, tuning=Tuning(**TUNING), **VARIANT)
     sim = wf.Simulation.from_specs(specs, cfg)
     if START["shuffled"]:
         state = sim.state()
@@ -163,7 +166,7 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
         "block_rebuilds": sim.block_rebuilds, "block_sums": sim.config.block_sums,
         "fast_math": sim.fast_math, "guard": sim.config.guard.enabled,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
-        "grid_dims": sim.neighbour_list.grid_dims, **_module_settings(),
+        "grid_dims": sim.neighbour_list.grid_dims, "plan": sim.plan.to_dict(),
         "sorts": sim.bubble_order.sorts, "n_bubbles": n_bubbles, "n_systems": n_systems,
         "steps": steps,
         "us_per_step": per_step * 1e6, "bubble_steps_per_s": n_bubbles * n_systems / per_step,
@@ -191,44 +194,34 @@ def time_numpy(n_bubbles, *, steps, repeats=3):
             "us_per_step_best": min(blocks) * 1e6, "spread": (max(blocks) - min(blocks)) / per_step}
 
 
-#: module-level engine settings that benchmark flags may change: (flag,
-#: module, attribute, kind) with kind "switch" (``--flag`` on, ``--no-flag``
-#: off), or the least integer allowed, or a tuple of the values allowed
-MODULE_SETTINGS = (
-    ("warp-totals", "forces", "WARP_TOTALS", "switch",
-     "the one-lane force walk sums its entries in one transposed butterfly"),
-    ("block-warp-totals", "blocks", "BLOCK_WARP_TOTALS", "switch",
+#: benchmark flags of the engine's implementation choices: (flag, Tuning
+#: field, kind, help) with kind "switch" (``--flag`` on, ``--no-flag`` off),
+#: or the least integer allowed, or a tuple of the values allowed
+TUNING_FLAGS = (
+    ("warp-totals", "warp_totals", "switch", "the one-lane force walk sums its entries in one transposed butterfly"),
+    ("block-warp-totals", "block_warp_totals", "switch",
      "system blocks sum the force walk's entries in one transposed butterfly"),
-    ("grid-subdivision", "neighbours", "GRID_SUBDIVISION", 1, "hash-grid cells per reach along each axis"),
-    ("bare-walks", "forces", "BARE_WALKS", "switch",
-     "a force walk whose sums nobody wants is compiled without them"),
-    ("conditional-builds", "simulation", "CONDITIONAL_BUILDS", "switch",
+    ("grid-subdivision", "grid_subdivision", 1, "hash-grid cells per reach along each axis"),
+    ("bare-walks", "bare_walks", "switch", "a force walk whose sums nobody wants is compiled without them"),
+    ("conditional-builds", "conditional_builds", "switch",
      "builds the device decides sit in conditional nodes of captured CUDA graphs"),
-    ("device-graphs", "simulation", "DEVICE_GRAPHS_AUTO", "switch",
+    ("device-graphs", "device_graphs", "switch",
      "graph 'auto' replays graphs at every size where the device decides the rebuilds"),
-    ("fold-heun", "simulation", "FOLD_HEUN", "switch",
-     "a Heun step's force walks also integrate (no integration kernels)"),
-    ("contact-masks", "forces", "CONTACT_MASKS", "switch",
-     "the one-lane force walk visits the contacts the count walk found"),
-    ("sum-block", "forces", "SUM_BLOCK", (64, 128, 256),
-     "threads a block of the one-lane force walk on GPUs"),
-    ("moments-in-count", "forces", "MOMENTS_IN_COUNT", "switch",
+    ("fold-heun", "fold_heun", "switch", "a Heun step's force walks also integrate (no integration kernels)"),
+    ("contact-masks", "contact_masks", "switch", "the one-lane force walk visits the contacts the count walk found"),
+    ("sum-block", "sum_block_threads", (64, 128, 256), "threads a block of the one-lane force walk on GPUs"),
+    ("moments-in-count", "moments_in_count", "switch",
      "the count walk adds the dissipative stress's moments for the force walk that gives the stress"),
-    ("condition-on-rebuild", "neighbours", "CONDITION_ON_REBUILD", "switch",
+    ("condition-on-rebuild", "condition_on_rebuild", "switch",
      "a conditional build node reads the rebuild flag itself (no decision kernel)"),
 )
 
 
-def _module(name):
-    import importlib
-
-    return importlib.import_module(f"{__package__}.{name}")
-
-
-def add_module_flags(parser):
-    """The flags of MODULE_SETTINGS (default: the module's own value)."""
-    for flag, module, attribute, kind, text in MODULE_SETTINGS:
-        where = f" (default: {module}.{attribute})"
+def add_tuning_flags(parser):
+    """The flags of TUNING_FLAGS (default: the engine's, ``plan.Tuning``)."""
+    defaults = Tuning()
+    for flag, field, kind, text in TUNING_FLAGS:
+        where = f" (default: {getattr(defaults, field)})"
         if kind == "switch":
             parser.add_argument(f"--{flag}", dest=flag, action="store_const", const=True, default=None,
                                 help=text + where)
@@ -239,30 +232,23 @@ def add_module_flags(parser):
             parser.add_argument(f"--{flag}", dest=flag, type=int, default=None, help=text + where)
 
 
-def apply_module_flags(args, parser):
-    """Set the module settings that ``args`` (from add_module_flags) name."""
-    for flag, module, attribute, kind, _ in MODULE_SETTINGS:
+def apply_tuning_flags(args, parser):
+    """The Tuning fields that ``args`` (from add_tuning_flags) name, into ``TUNING``."""
+    for flag, field, kind, _ in TUNING_FLAGS:
         given = getattr(args, flag)
         if given is None:
             continue
         if isinstance(kind, int) and not isinstance(kind, bool) and given < kind:
             parser.error(f"--{flag} must be an integer >= {kind}, got {given}")
-        setattr(_module(module), attribute, given)
-
-
-def _module_settings():
-    """The module-level settings a benchmark flag may change (a spawned
-    worker starts from the modules' defaults)."""
-    return {attribute.lower(): getattr(_module(module), attribute) for _, module, attribute, _, _ in MODULE_SETTINGS}
+        TUNING[field] = given
 
 
 def _ensemble_worker(args):
-    n_bubbles, n_systems, steps, variant, start, settings = args
+    n_bubbles, n_systems, steps, variant, tuning, start = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     VARIANT.update(variant)  # a spawned process starts from the module's defaults
+    TUNING.update(tuning)
     START.update(start)
-    for _, module, attribute, _, _ in MODULE_SETTINGS:
-        setattr(_module(module), attribute, settings[attribute.lower()])
     result = time_engine(n_bubbles, n_systems, "cpu", steps=steps, repeats=1, relax_steps=500)
     return result["bubble_steps_per_s"]
 
@@ -277,12 +263,12 @@ def time_cpu_ensemble(n_bubbles, n_systems, *, steps, workers=None):
     share = [n_systems // workers + (1 if k < n_systems % workers else 0) for k in range(workers)]
     share = [s for s in share if s]
     with concurrent.futures.ProcessPoolExecutor(len(share), mp_context=multiprocessing.get_context("spawn")) as pool:
-        rates = list(pool.map(_ensemble_worker, [(n_bubbles, s, steps, dict(VARIANT), dict(START), _module_settings())
+        rates = list(pool.map(_ensemble_worker, [(n_bubbles, s, steps, dict(VARIANT), dict(TUNING), dict(START))
                                                 for s in share]))
     total = sum(rates)
     return {"device": f"cpu x{len(share)} processes", "n_bubbles": n_bubbles, "n_systems": n_systems,
             "steps": steps, "us_per_step": n_bubbles * n_systems / total * 1e6, "bubble_steps_per_s": total,
-            "spread": 0.0, "variant": dict(VARIANT), **_module_settings()}
+            "spread": 0.0, "variant": dict(VARIANT), "tuning": dict(TUNING)}
 
 
 def steps_for(n_total, device):
@@ -380,7 +366,7 @@ def main(argv=None):
                         help="system blocks rebuild an expired list themselves (the default)")
     parser.add_argument("--no-block-rebuilds", action="store_true",
                         help="system blocks stop where a list expires, for the host to rebuild it")
-    add_module_flags(parser)
+    add_tuning_flags(parser)
     parser.add_argument("--no-fast-math", action="store_true",
                         help="IEEE single-precision math on GPUs (default: fast math for float32 there)")
     parser.add_argument("--no-guard", action="store_true",
@@ -405,7 +391,7 @@ def main(argv=None):
             VARIANT[setting] = given
         elif fixed is not None and given:
             VARIANT[setting] = fixed
-    apply_module_flags(args, parser)
+    apply_tuning_flags(args, parser)
     START["shuffled"] = args.shuffled
     import warp as wp
 
@@ -422,7 +408,7 @@ def main(argv=None):
     text = summary(rows)
     print(text)
     if args.json:
-        meta = {"variant": dict(VARIANT), "start": dict(START), "warp": wp.config.version, "python": sys.version.split()[0], "machine": platform.machine(),
+        meta = {"variant": dict(VARIANT), "tuning": dict(TUNING), "start": dict(START), "warp": wp.config.version, "python": sys.version.split()[0], "machine": platform.machine(),
                 "devices": {d: wp.get_device(d).name for d in devices if not d.startswith("numpy")},
                 "step": {"phi": PHI, "shear_rate": RATE, "dt": DT, "law": "approximate", "integrator": "heun",
                          "stress": "every step"}}

@@ -58,10 +58,6 @@ wp.set_module_options({"enable_backward": False})
 
 #: most threads a system's block gets (bubbles beyond take turns)
 BLOCK_THREADS_MAX = 256
-#: the force walk's 19 per-system entries summed over each warp in one
-#: transposed butterfly (forces.warp_totals) instead of a butterfly each
-#: (docs/bench/HISTORY.md, v9)
-BLOCK_WARP_TOTALS = True
 
 
 @wp.func_native("WP_TILE_SYNC();")
@@ -159,7 +155,7 @@ def block_step_kernel(dtype, law, fast=False, packed=False, rebuilds=False, warp
     the predicted point then counts contacts only (and is skipped for a law
     that counts them in its force walk). ``totals`` (with ``warp_sums``):
     the force walk's entries in one transposed butterfly
-    (``BLOCK_WARP_TOTALS``)."""
+    (``Tuning.block_warp_totals``)."""
     vec3 = vec3_type(dtype)
     point = gather_funcs(dtype, packed).point
     mat33 = mat33_type(dtype)

@@ -47,12 +47,35 @@ def _write_png(out, draw, bad_input) -> int:
     return 0
 
 
+def _print_plan(scene, device) -> int:
+    """``warpfoam run --plan``: the execution plan the scene would run with
+    (plan.py), and nothing run or written."""
+    from .construction import fcc_system
+    from .device import resolve_device
+    from .plan import resolve_plan
+    from .scene import engine_config
+
+    try:
+        config = engine_config(scene, device)
+        where = resolve_device(config.device)
+    except ValueError as err:
+        return _fail(f"--device: {err}" if device is not None else f"{scene.source}: {_one_line(err)}")
+    s = scene.system
+    _, radii, box_length = fcc_system(s.n_bubbles, s.gas_fraction, s.distribution, s.seed)
+    plan = resolve_plan(config, where, n_systems=1, n_per_system=s.n_bubbles, box_lengths=[box_length],
+                        radius_max=float(radii.max()))
+    print(plan.table())
+    return 0
+
+
 def cmd_run(args) -> int:
     from .runner import RunError, Runner
     from .scene import SceneError, load_scene, stability_warnings
 
     try:
         scene = load_scene(args.scene)
+        if args.plan:
+            return _print_plan(scene, args.device)
         for line in stability_warnings(scene):
             print(f"warpfoam: warning: {line}", file=sys.stderr)
         runner = Runner(scene, args.out, device=args.device, overwrite=args.overwrite, resume=args.resume,
@@ -325,6 +348,8 @@ def build_parser():
     run.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     run.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     run.add_argument("--profile", action="store_true", help="print where the time went")
+    run.add_argument("--plan", action="store_true",
+                     help="print the execution plan (how the engine would run the scene) and exit")
     run.set_defaults(func=cmd_run)
     info = sub.add_parser("info", help="what an H5MD file holds")
     info.add_argument("file")

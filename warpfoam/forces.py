@@ -775,9 +775,9 @@ def count_kernel(dtype, law, lanes=1, fast=False, packed=False, masked=False, mo
     """``count_contacts`` for ``lanes`` threads per bubble (``fast``: fast
     math, see ``device.engine_kernel``; ``packed``: ``positions`` are
     (x, y, z, R) points, ``gather_funcs``; ``masked``, one lane a
-    bubble: also each bubble's contact mask, ``CONTACT_MASKS``; ``moments``,
+    bubble: also each bubble's contact mask, ``Tuning.contact_masks``; ``moments``,
     with ``masked``: also D_i and T_i into ``moment_d`` and ``moment_dd``,
-    for a force walk compiled with ``moments``, ``MOMENTS_IN_COUNT``). With
+    for a force walk compiled with ``moments``, ``Tuning.moments_in_count``). With
     ``zero_pairs`` / ``zero_diss`` it also sets the per-system sums of the
     force walk that follows to zero (no memsets of their own)."""
     if masked and lanes != 1:
@@ -850,12 +850,12 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     (``dissipative_term``) into ``diss_sums`` (else not touched), so that it
     needs no walk of its own; ``totals`` (with ``sum_block``): the sums as
     transposed warp totals where no warp reaches a second system
-    (``WARP_TOTALS``); ``with_sums`` False: a walk that gives no per-system sums
+    (``Tuning.warp_totals``); ``with_sums`` False: a walk that gives no per-system sums
     whatever ``want_stress`` and ``want_energy`` say (the second evaluation
     of a Heun step): compiled without their accumulators, so that it holds
     fewer registers and more warps an SM. ``heun`` (one lane a bubble): the
     walk also makes its bubble's part of a Heun step, so that the step
-    needs no integration kernels (``FOLD_HEUN``): 1, the walk at t predicts
+    needs no integration kernels (``Tuning.fold_heun``): 1, the walk at t predicts
     r* = r + v Δt into ``moved`` (wrapped with ``offset_new``, the offset at
     t + Δt), with ``packed`` also as (x, y, z, R) into ``moved_points`` for
     the walks at r*, and checks the list at r*; 2, the walk at r* corrects
@@ -865,13 +865,13 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     0: neither (``moved`` and the rest are not touched).
     ``masked`` (one lane a bubble, a law that needs contact numbers): the
     walk visits the contacts of ``contact_mask`` (the count walk's at these
-    positions, ``CONTACT_MASKS``), not every list entry. ``with_energy``
+    positions, ``Tuning.contact_masks``), not every list entry. ``with_energy``
     False: a walk that gives no pair energy whatever ``want_energy`` says,
     compiled without its accumulator. ``moments`` (with ``masked`` and
     ``dissipative``): the walk takes D_i, T_i from ``moment_d`` and
     ``moment_dd``, which the count walk at these positions wrote
     (``count_kernel(moments=True)``), instead of adding them itself: six
-    accumulators fewer in the partner loop (``MOMENTS_IN_COUNT``)."""
+    accumulators fewer in the partner loop (``Tuning.moments_in_count``)."""
     if masked and (lanes != 1 or not law.needs_contact_numbers):
         raise ValueError("contact masks need one lane a bubble and a law that needs contact numbers")
     if moments and not (masked and dissipative):
@@ -1101,42 +1101,16 @@ def partner_lanes(device, n_total, lanes="auto") -> int:
 #: an SM holds 5 blocks of 128 (20 warps) against 2 of 256 (16), and the
 #: walk is latency-bound (docs/bench/HISTORY.md, v10)
 SUM_BLOCK = 128
-#: the one-lane force walk sums its 19 per-system entries over each warp in
-#: one transposed butterfly (``warp_totals``) where no warp reaches a second
-#: system, instead of a butterfly each: fewer shuffles (docs/bench/HISTORY.md, v9)
-WARP_TOTALS = True
 
-
-#: the one-lane count walk writes each bubble's contact mask (a bit for each
-#: of its first 32 list entries that touches) and the force walk at the same
-#: positions visits those contacts alone, not every list entry (a list with
-#: a skin holds more entries than contacts; docs/bench/HISTORY.md, v10)
-CONTACT_MASKS = True
-#: a force walk whose per-system sums nobody wants (the second evaluation of
-#: a Heun step, relaxation) is a kernel compiled without them
-#: (``force_kernel(with_sums=False)``), and one that gives the stress but not
-#: the energy without the energy's accumulator (``with_energy=False``):
-#: fewer registers, more warps an SM
-BARE_WALKS = True
-#: where the stress is wanted and the force walk follows a masked count walk
-#: at the same positions, the count walk adds the moments D_i, T_i of the
-#: dissipative stress and the force walk reads them (``count_kernel`` and
-#: ``force_kernel`` ``moments``): the walk with the stress (without the
-#: energy) then holds 79 registers instead of 90 on sm_90 (6 blocks of 128 an
-#: SM, 24 warps, instead of 5) and the count walk 48 instead of 40
-#: (docs/bench/HISTORY.md, v11)
-MOMENTS_IN_COUNT = True
-
-
-def sum_block_size(device, lanes, n_per_system) -> int:
+def sum_block_size(device, lanes, n_per_system, threads=SUM_BLOCK) -> int:
     """Threads per block of a launch padded to whole blocks, so that the
-    per-system sums can be added over each warp before the atomics: 128 for
-    one lane per bubble on a GPU (or with CPU blocks) in systems of at least
-    32 bubbles (a warp then spans at most two systems), else 0 (each bubble
-    adds its own)."""
+    per-system sums can be added over each warp before the atomics:
+    ``threads`` (``Tuning.sum_block_threads``) for one lane per bubble on a
+    GPU (or with CPU blocks) in systems of at least 32 bubbles (a warp then
+    spans at most two systems), else 0 (each bubble adds its own)."""
     if lanes > 1 or n_per_system < WARP or (device.is_cpu and not wp.config.enable_cpu_blocks):
         return 0
-    return SUM_BLOCK
+    return threads
 
 
 def launch_partners(kernel, n_bubbles, lanes, inputs, outputs, device, sum_block=0):

@@ -17,7 +17,7 @@ Layout written by :class:`H5MDWriter`::
       <name>/                  step, time, value (T, …)     one per observable
     parameters/                the resolved scene (attributes, one group per
                                section, protocol/<k>), scene_toml, versions,
-                               engine (what the engine made of "auto", e.g. skin),
+                               engine (the execution plan: "auto" decided),
                                units, conventions, provenance
 
 Units are reduced (lengths in ⟨R⟩, time in τ_d, …): no dataset carries an
@@ -496,8 +496,10 @@ class H5MDWriter:
         parameters: nested dict of the resolved scene (``Scene.to_dict()``).
         scene_toml: the same as TOML text.
         versions: e.g. {"warpfoam": "0.1.0", "warp": "1.19.0"}.
-        engine: what the engine made of the scene's "auto" settings, e.g.
-            {"skin": 0.3} (``parameters/engine``; not part of the scene).
+        engine: how the engine ran the scene, its execution plan
+            (``ExecutionPlan.to_dict``: every "auto" decided, e.g.
+            {"skin": 0.3, "lanes": 1, …}; ``parameters/engine``; not part of
+            the scene).
         position_dtype: float32 or float64, as the engine computes.
         contact_numbers: whether trajectory frames carry contact numbers.
         provenance: {"run_id", "scene_sha256", "start": {...}}: the run's

@@ -18,7 +18,7 @@ Scheme (argued here once):
 * A query returns every point of the overlapped cells, unfiltered: the
   distance test is ours. Warp caps traversal at one pass over each axis, so
   a grid with fewer cells an axis than a query spans (fewer than 3 cells a
-  reach wide, or 2n + 1 of a reach / n, ``GRID_SUBDIVISION``) visits no
+  reach wide, or 2n + 1 of a reach / n, ``grid_subdivision``) visits no
   cell twice.
 * The list is a full list (i sees j and j sees i), each bubble's partners
   sorted by index: per-bubble sums then need no atomics and come out in one
@@ -207,13 +207,6 @@ def neighbour_kernels(dtype):
             build_count[0] = build_count[0] + 1  # counted on the device: graphs replay builds too
 
     return scale_positions, build_list, reset_tracking
-
-
-#: a conditional build node (``launch_decided_build``) reads ``rebuild``
-#: itself, with no decision kernel before it: two graph nodes fewer an
-#: evaluation (the decision kernel and, at r*, the node of the tracking's
-#: restart, which joins the build's)
-CONDITION_ON_REBUILD = True
 
 
 @wp.kernel
@@ -466,14 +459,6 @@ def grid_dimension(box_lengths, reach_max: float) -> int:
     return max(1, int(math.floor(float(np.min(box_lengths)) / (reach_max * (1.0 + 2 * QUERY_PADDING[0])))))
 
 
-#: grid cells per reach along each axis: 1 gives cells one reach wide (a
-#: query visits 2-3 cells an axis); n > 1 cells 1/n as wide, so that a query
-#: box, ±reach around the bubble, covers less volume beyond the sphere it
-#: needs (at N = 702464, ~275 candidates a bubble with 1, ~95 with 2, in
-#: ~4x the cells). Which is faster is the hardware's to say (bench.py
-#: --grid-subdivision).
-GRID_SUBDIVISION = 1
-
 #: a list is declared expired when the worst-case closing of a left-out pair
 #: reaches this fraction of the skin (margin for the Heun predictor's point)
 SKIN_TRIGGER = 0.9
@@ -505,10 +490,14 @@ class NeighbourList:
             build overflows it.
         cell_capacity: bubbles a cell bin holds (method "cells"; the bins'
             second axis); grows likewise.
+
+    ``grid_subdivision``: hash-grid cells per reach along each axis
+    (``Tuning.grid_subdivision``); ``condition_on_rebuild``: a conditional
+    build node reads ``rebuild`` itself (``Tuning.condition_on_rebuild``).
     """
 
     def __init__(self, *, n_systems, n_per_system, dtype, device, box_lengths, radius_max, skin, capacity=32,
-                 method="auto", layout="rows", device_decides=False):
+                 method="auto", layout="rows", device_decides=False, grid_subdivision=1, condition_on_rebuild=True):
         self.n_systems = n_systems
         self.n_per_system = n_per_system
         self.n_total = n_systems * n_per_system
@@ -521,8 +510,9 @@ class NeighbourList:
         self.method = list_build_method(device, self.dims, method, device_decides)
         # one lane per bubble where a block is one thread (the CPU, unless wp.config.enable_cpu_blocks)
         self.lanes = 1 if device.is_cpu and not wp.config.enable_cpu_blocks else ALL_PAIRS_LANES
-        # the grid's cells per axis: whole fractions of a reach (GRID_SUBDIVISION)
-        self.grid_dims = self.dims * GRID_SUBDIVISION
+        # the grid's cells per axis: whole fractions of a reach
+        self.grid_dims = self.dims * int(grid_subdivision)
+        self.condition_on_rebuild = bool(condition_on_rebuild)
         if self.method == "grid":
             self.grid = wp.HashGrid(self.grid_dims, self.grid_dims, self.grid_dims, device=device, dtype=dtype)
             self.grid.reserve(self.n_total, with_groups=True)
@@ -616,10 +606,10 @@ class NeighbourList:
         so that a replay where nothing expired skips them instead of
         launching kernels that return at once, with no decision kernel (the
         build's reset lowers ``rebuild``, read once when the node starts;
-        ``CONDITION_ON_REBUILD``). Otherwise ``decide_build`` moves the flag
+        ``condition_on_rebuild``). Otherwise ``decide_build`` moves the flag
         into ``building``, which guards the build's kernels and ``then``'s
         (and is the node's condition)."""
-        guard = self._always if conditional and CONDITION_ON_REBUILD else self.building
+        guard = self._always if conditional and self.condition_on_rebuild else self.building
 
         def build():
             self.launch_build(positions, radii, box_length, offset, strain, guard=guard)

@@ -651,7 +651,7 @@ class Runner:
                     versions={"warpfoam": __version__, "warp": wp.config.version,
                               "python": platform.python_version(), "numpy": np.__version__,
                               "h5py": h5py.__version__, "hdf5": h5py.version.hdf5_version},
-                    engine={"skin": sim.skin},
+                    engine=sim.plan.to_dict(),
                     position_dtype=np.float32 if self.scene.run.precision == "float32" else np.float64,
                     contact_numbers=rec.contact_numbers,
                     provenance={"run_id": meta["run_id"], "scene_sha256": meta["scene_sha256"],

@@ -17,19 +17,18 @@ from collections.abc import Sequence
 import numpy as np
 import warp as wp
 
-from . import blocks as _blocks
 from . import box as _box
-from . import forces as _forces
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
-from .device import fast_math_for, resolve_device, resolve_precision, vec3_type
+from .device import resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
-from .blocks import BLOCK_THREADS_MAX, block_step_kernel, block_threads, pack_kernel
-from .forces import count_kernel, force_kernel, launch_partners, partner_lanes, sum_block_size
+from .blocks import block_step_kernel, block_threads, pack_kernel
+from .forces import count_kernel, force_kernel, launch_partners
 from .guard import (CAUSES, GUARD_ALL, GUARD_FINITE, GUARD_OFF, BlowUpError, GuardConfig, overlap_kernel,
                     state_copy_kernel)
 from .laws import ApproximateLaw, contact_law
 from .neighbours import LIST_BUILDS, LIST_LAYOUTS, LIST_REBUILDS, NeighbourList
 from .ordering import BubbleOrder, to_storage, to_user
+from .plan import SKIN_AUTO, ExecutionPlan, Tuning, resolve_plan
 from .observables import (HISTOGRAM_BINS, SUMS, ObservableSet, bubble_sums_kernel, combine_slots, derive,
                           dissipative_kernel)
 
@@ -38,42 +37,10 @@ INTEGRATORS = ("heun", "euler")
 DISSIPATIVE_STRESS = ("forces", "fused", "walk")
 #: least partial sums per system for the observables (see forces.py)
 REDUCTION_SLOTS = 64
-#: "auto" replays graphs with the host's decisions up to this many bubbles in
-#: all (and with the device's at every size above, DEVICE_GRAPHS_AUTO)
-GRAPH_AUTO_MAX = 20_000
-#: systems of up to this many bubbles are stepped as system blocks (blocks.py)
-SYSTEM_BLOCKS_MAX = 2048
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
-#: whether list_rebuilds "auto" gives the device the decisions (on a GPU,
-#: above GRAPH_AUTO_MAX bubbles): no host wait twice a step, measured faster
-#: at large N (docs/PERFORMANCE.md)
-DEVICE_REBUILDS_AUTO = True
-#: in a captured CUDA graph, the builds the device decides sit in conditional
-#: nodes (CUDA 12.4+), skipped where nothing expired, instead of kernels
-#: launched at every evaluation that return at once
-CONDITIONAL_BUILDS = True
-#: whether graph "auto" replays graphs at every size where the device decides
-#: the rebuilds: there Python's launches take longer than the kernels
-DEVICE_GRAPHS_AUTO = True
-#: a Heun step whose force walks also integrate (the predictor in the walk at
-#: t, the corrector in the walk at r*: no integration kernels and no extra
-#: streams of positions and velocities) where the device decides the
-#: rebuilds (``Simulation._fold_heun``)
-FOLD_HEUN = True
 #: most steps of one launch of system blocks (each system stops where its list expires)
 MAX_BLOCK_STEPS = 4096
-#: "auto" sorts bubbles by cell in systems of at least this many bubbles
-SORT_AUTO_MIN = 8192
-#: "auto": steps between sorts by cell
-SORT_INTERVAL_AUTO = 1000
-#: skin "auto": SKIN_AUTO, but SKIN_AUTO_DEVICE where the per-step kernels step
-#: with the device's decisions (large systems on a GPU), whose builds cost the most and
-#: whose force walks visit the contacts alone (a longer list costs only the
-#: count walks); both are the fastest skins measured for their paths
-#: (docs/PERFORMANCE.md)
-SKIN_AUTO = 0.3
-SKIN_AUTO_DEVICE = 0.45
 _NEVER = 2**31 - 1
 
 
@@ -215,6 +182,12 @@ class EngineConfig:
             ``step`` and ``relax`` raise :class:`BlowUpError` with the state
             rolled back to the start of the stretch of steps in which it
             tripped.
+        tuning: the engine's implementation choices (plan.py,
+            :class:`Tuning`): what benchmarks and tests compare; the
+            defaults are the fastest measured.
+
+    Every "auto" is decided by :func:`~warpfoam.plan.resolve_plan` for the
+    systems at hand; ``Simulation.plan`` holds the result.
     """
 
     law: object = dataclasses.field(default_factory=ApproximateLaw)
@@ -238,6 +211,7 @@ class EngineConfig:
     dissipative_stress: str = "forces"
     fast_math: bool | str = "auto"
     guard: GuardConfig | bool = dataclasses.field(default_factory=GuardConfig)
+    tuning: Tuning = dataclasses.field(default_factory=Tuning)
 
     def __post_init__(self):
         object.__setattr__(self, "law", contact_law(self.law))
@@ -245,6 +219,8 @@ class EngineConfig:
             object.__setattr__(self, "guard", GuardConfig(enabled=self.guard))
         if not isinstance(self.guard, GuardConfig):
             raise ValueError(f"guard must be a GuardConfig, True or False, got {self.guard!r}")
+        if not isinstance(self.tuning, Tuning):
+            raise ValueError(f"tuning must be a warpfoam.plan.Tuning, got {self.tuning!r}")
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
         for name in ("dt", "drag"):
@@ -329,26 +305,18 @@ class Simulation:
         validate_radii(radii.ravel())
         self.n_systems, self.n_per_system = radii.shape
         self.n_total = self.n_systems * self.n_per_system
-        self.lanes = partner_lanes(self.device, self.n_total, self.config.partner_lanes)
-        self.fast_math = fast_math_for(self.config.fast_math, self.device, self.dtype)
-        self.sum_block = sum_block_size(self.device, self.lanes, self.n_per_system) if self.config.block_sums else 0
-        self.skin = self._resolve_skin()
-        # packed gathers: "auto" gives them to system blocks on a GPU, which
-        # keep the points themselves, and to the per-step kernels where the
-        # device decides the rebuilds, whose folded Heun step packs once a
-        # step (the walk at t writes r* packed). Elsewhere the per-step
-        # kernels would pack before every evaluation, which costs more than
-        # the gathers save (docs/bench/HISTORY.md, v10 and v11)
-        packed = self.config.packed_gathers
-        folds = (FOLD_HEUN and self.lanes == 1 and self.config.integrator == "heun"
-                 and self.config.dissipative_stress == "forces")  # the steps that _fold_heun folds (but relax's)
-        self.packed_steps = packed is True or (packed == "auto" and not self.device.is_cpu and folds
-                                               and self._steps_decided_on_device())
-        self.packed_blocks = packed is True or (packed == "auto" and not self.device.is_cpu and self._blocks_may_run())
         box_length = self._per_system("box_length", box_length)
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
             raise ValueError(f"box_length must be finite and > 0, got {box_length}")
         self.box_length_host = box_length
+        # every "auto" decided, once (plan.py); the attributes below are the
+        # plan's working copies
+        self.plan: ExecutionPlan = resolve_plan(self.config, self.device, n_systems=self.n_systems,
+                                                n_per_system=self.n_per_system, box_lengths=box_length,
+                                                radius_max=float(radii.max()))
+        plan = self.plan
+        self.lanes, self.fast_math, self.sum_block, self.skin = plan.lanes, plan.fast_math, plan.sum_block, plan.skin
+        self.packed_steps, self.packed_blocks = plan.packed_steps, plan.packed_blocks
         reach = 2.0 * radii.max(axis=1) + self.skin
         too_small = box_length <= 2.0 * reach
         if too_small.any():
@@ -424,21 +392,17 @@ class Simulation:
         self._step_count = wp.zeros(1, dtype=wp.int32, device=d)
         # the largest |F_i| of each system over the relaxation steps since the last read (relax_window)
         self._window_max_force = wp.zeros(self.n_systems, dtype=wp.float64, device=d)
-        self.device_rebuilds = self._device_decides()
+        self.device_rebuilds = plan.list_rebuilds == "device"
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.skin,
-            method=self.config.list_build, layout=self._list_layout(), device_decides=self.device_rebuilds,
+            method=plan.list_build, layout=plan.list_layout, device_decides=self.device_rebuilds,
+            grid_subdivision=plan.tuning.grid_subdivision, condition_on_rebuild=plan.tuning.condition_on_rebuild,
         )
-        if self.device_rebuilds and not self.neighbour_list.device_may_decide:
-            self.device_rebuilds = False  # "auto" on a hash grid: the host decides
+        assert self.neighbour_list.method == plan.list_build
         if self.device_rebuilds:
             self._positions_predicted = wp.zeros_like(self.positions)  # not where a graph is captured
-        # "auto": system blocks rebuild an expired list themselves where the
-        # host builds it without a grid too (every other bubble of the system
-        # tested: small systems on a GPU)
-        rebuilds = self.config.block_rebuilds
-        self.block_rebuilds = (self.neighbour_list.method == "all-pairs") if rebuilds == "auto" else rebuilds
+        self.block_rebuilds = plan.block_rebuilds
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self._guard_backup = [wp.empty_like(a) for a in self._state_arrays()] if self.config.guard.enabled else None
         # a non-affine move of one evaluation past this trips the guard (⟨R⟩): a
@@ -449,10 +413,7 @@ class Simulation:
         self.guard_max_overlap = getattr(self.law, "guard_overlap", None) if overlap is None else overlap
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
                                         device=d)
-        interval = self.config.sort_interval
-        if interval == "auto":
-            interval = SORT_INTERVAL_AUTO if self.n_per_system >= SORT_AUTO_MIN else 0
-        self.sort_interval = int(interval)
+        self.sort_interval = plan.sort_interval
         # enough partial sums that at most ~256 bubbles share one address
         self.slots = min(self.n_per_system, max(REDUCTION_SLOTS, self.n_per_system // 256))
         shape = (self.n_systems, self.slots)
@@ -460,30 +421,6 @@ class Simulation:
         self._diss_sums = wp.zeros(shape + (9,), dtype=wp.float64, device=d)
         self._sums = wp.zeros(shape + (len(SUMS),), dtype=wp.float64, device=d)
         self._histogram = wp.zeros(shape + (HISTOGRAM_BINS,), dtype=wp.int32, device=d)
-
-    def _device_decides(self) -> bool:
-        """Whether the device decides the list's rebuilds (``list_rebuilds``)."""
-        config = self.config
-        if config.list_rebuilds != "auto":
-            return config.list_rebuilds == "device"
-        if not DEVICE_REBUILDS_AUTO:
-            return False
-        return (self.device.is_cuda and (config.skin == "auto" or config.skin > 0.0)
-                and config.dissipative_stress != "fused" and config.list_build != "grid"
-                and self.n_total > GRAPH_AUTO_MAX)
-
-    def _resolve_skin(self) -> float:
-        """The Verlet skin of ``EngineConfig.skin``, "auto" resolved."""
-        if self.config.skin != "auto":
-            return float(self.config.skin)
-        return SKIN_AUTO_DEVICE if self._steps_decided_on_device() else SKIN_AUTO
-
-    def _steps_decided_on_device(self) -> bool:
-        """Whether the per-step kernels step these systems with the device's
-        decisions (large systems on a GPU; system blocks, where they may run,
-        decide in their own way): where skin and packed gathers "auto" choose
-        otherwise."""
-        return self._device_decides() and not self._blocks_may_run()
 
     # --- construction ---------------------------------------------------
 
@@ -617,11 +554,11 @@ class Simulation:
         # the dissipative stress from the force walk's own sums (forces.py)
         in_forces = want_stress and self.config.dissipative_stress == "forces"
         # the force walk visits the contacts the count walk found (one lane a bubble)
-        masked = (_forces.CONTACT_MASKS and self.lanes == 1 and self.law.needs_contact_numbers
+        masked = (self.plan.tuning.contact_masks and self.lanes == 1 and self.law.needs_contact_numbers
                   and not dissipative_start)
         counted = self.law.needs_contact_numbers and not dissipative_start
         # the count walk adds the moments of the dissipative stress for the force walk
-        moments = _forces.MOMENTS_IN_COUNT and masked and in_forces
+        moments = self.plan.tuning.moments_in_count and masked and in_forces
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
                 if dissipative_start:
@@ -646,9 +583,9 @@ class Simulation:
                 if in_forces:
                     self._diss_sums.zero_()
             kernel = force_kernel(dt, self.law, self.lanes, self.sum_block, self.fast_math, packed, in_forces,
-                                  _forces.WARP_TOTALS,
-                                  with_sums=want_stress or want_energy or not _forces.BARE_WALKS, heun=heun,
-                                  masked=masked, with_energy=want_energy or not _forces.BARE_WALKS,
+                                  self.plan.tuning.warp_totals,
+                                  with_sums=want_stress or want_energy or not self.plan.tuning.bare_walks, heun=heun,
+                                  masked=masked, with_energy=want_energy or not self.plan.tuning.bare_walks,
                                   moments=moments)
             # the walk's part of a Heun step (heun 1, 2); untouched otherwise
             moved = {1: self._positions_predicted, 2: self.positions}.get(heun, self.positions)
@@ -708,11 +645,11 @@ class Simulation:
 
     def _fold_heun(self, integrator: str, max_displacement: float, wanted: ObservableSet | None) -> bool:
         """Whether a Heun step is made by its two force walks alone
-        (``FOLD_HEUN``; ``_evaluate``'s ``heun``): where the device decides
-        the rebuilds, one lane walks a bubble, and the stress, if wanted,
-        comes from the force walk."""
-        return (FOLD_HEUN and integrator == "heun" and max_displacement == 0.0 and self.device_rebuilds
-                and self.lanes == 1 and self.config.dissipative_stress != "fused"
+        (``ExecutionPlan.fold_heun``; ``_evaluate``'s ``heun``): where the
+        plan folds (the device decides the rebuilds, one lane walks a
+        bubble), the step displaces freely, and the stress, if wanted, comes
+        from the force walk."""
+        return (self.plan.fold_heun and integrator == "heun" and max_displacement == 0.0
                 and (wanted is None or not wanted.stress or self.config.dissipative_stress == "forces"))
 
     def _step_launches(self, integrator: str, time_step: float, max_displacement: float = 0.0,
@@ -768,22 +705,9 @@ class Simulation:
 
     def _conditional_nodes(self) -> bool:
         """Whether the device's build decisions go into conditional graph
-        nodes (while a CUDA graph is captured; ``CONDITIONAL_BUILDS``)."""
-        return (self._capturing and self.device.is_cuda and CONDITIONAL_BUILDS
+        nodes (while a CUDA graph is captured; ``Tuning.conditional_builds``)."""
+        return (self._capturing and self.device.is_cuda and self.plan.tuning.conditional_builds
                 and wp.is_conditional_graph_supported())  # CUDA 12.4+; else the guarded launches
-
-    def _use_graph(self) -> bool:
-        # a list rebuilt at every evaluation (skin 0) is the plain path. "auto":
-        # graphs (CUDA graphs; Warp's CPU graphs replay in C++) where launches
-        # cost more than the work, i.e. below GRAPH_AUTO_MAX bubbles in all; a
-        # large system's list expires every few steps somewhere, and replayed
-        # chunks would mostly be undone
-        if not self.config.graph or self.neighbour_list.skin == 0.0:
-            return False
-        # where the device decides, no chunk is undone but for an overflow:
-        # graphs at every size (DEVICE_GRAPHS_AUTO)
-        return (self.config.graph is True or self.n_total <= GRAPH_AUTO_MAX
-                or (self.device_rebuilds and DEVICE_GRAPHS_AUTO))
 
     def _steps(self, n: int, integrator: str, time_step: float, max_displacement: float = 0.0,
                wanted: ObservableSet | None = None):
@@ -875,7 +799,7 @@ class Simulation:
             for _ in range(k):
                 self._step_launches(*key)
 
-        graphs = self._use_graph() and self.profiler is None
+        graphs = self.plan.graphs and self.profiler is None
         if self._use_blocks(key):
             self._block_run(n, key)
         elif self.device_rebuilds:
@@ -885,32 +809,9 @@ class Simulation:
         else:
             launch(n)
 
-    def _list_layout(self) -> str:
-        """The list's layout: "auto" stores it by columns wherever one thread
-        walks a bubble's partners (system blocks, and the per-step kernels
-        with one lane: a warp's threads then read one line of the list, not
-        32); by rows where the per-step
-        kernels give a bubble many lanes (they then read one row together)."""
-        if self.config.list_layout != "auto":
-            return self.config.list_layout
-        return "columns" if self.lanes == 1 or self._blocks_may_run() else "rows"
-
-    def _blocks_may_run(self) -> bool:
-        """Whether system blocks may step these systems at all (the steps they
-        take are decided per call, ``_use_blocks``)."""
-        config = self.config
-        if not config.system_blocks or config.skin == 0.0:  # "auto" is never 0
-            return False
-        if self.n_per_system > SYSTEM_BLOCKS_MAX:
-            return False  # one block per system: a large system would leave the GPU idle
-        # on a GPU a block's 256 threads take one bubble each up to 256
-        # bubbles; beyond, they take turns, and a system of 1372 was measured
-        # slower that way than on the per-step kernels (docs/bench/HISTORY.md)
-        return config.system_blocks is True or self.device.is_cpu or self.n_per_system <= BLOCK_THREADS_MAX
-
     def _use_blocks(self, key) -> bool:
         integrator, _, max_displacement, wanted = key
-        if not self._blocks_may_run() or self.profiler is not None:
+        if not self.plan.system_blocks or self.profiler is not None:
             return False
         # what blocks.py does not do
         return integrator == "heun" and max_displacement == 0.0 and not (wanted is not None
@@ -953,7 +854,7 @@ class Simulation:
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         kernel = block_step_kernel(dt, self.law, self.fast_math, packed, self.block_rebuilds, self.config.block_sums,
-                                   self.config.dissipative_stress == "forces", _blocks.BLOCK_WARP_TOTALS)
+                                   self.config.dissipative_stress == "forces", self.plan.tuning.block_warp_totals)
         wp.launch_tiled(
             kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device),
             inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,

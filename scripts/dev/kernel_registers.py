@@ -10,8 +10,7 @@ import ctypes
 
 import warp as wp
 
-from warpfoam import benchmark, forces
-from warpfoam import blocks as system_blocks_module
+from warpfoam import benchmark
 from warpfoam.blocks import block_step_kernel, block_threads
 from warpfoam.forces import count_kernel, force_kernel
 from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel
@@ -29,9 +28,9 @@ def main():
         parser.add_argument(f"--{name}", action="store_true")
         parser.add_argument(f"--no-{name}", action="store_true")
     parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None)
-    benchmark.add_module_flags(parser)
+    benchmark.add_tuning_flags(parser)
     args = parser.parse_args()
-    benchmark.apply_module_flags(args, parser)
+    benchmark.apply_tuning_flags(args, parser)
     for name in ("block_sums", "block_rebuilds", "packed_gathers"):
         if getattr(args, name):
             benchmark.VARIANT[name] = True
@@ -48,21 +47,21 @@ def main():
         # threads a block: the lanes of one bubble, or whole blocks of one lane a bubble (warp sums)
         threads = sim.lanes if sim.lanes > 1 else (sim.sum_block or 256)
         kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed,
-                                                False, forces.WARP_TOTALS), threads),
+                                                False, sim.plan.tuning.warp_totals), threads),
                    "pair_forces_bare": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math,
-                                                     packed, False, forces.WARP_TOTALS,
+                                                     packed, False, sim.plan.tuning.warp_totals,
                                                      False), threads),
                    "count_contacts": (count_kernel(sim.dtype, sim.law, sim.lanes, sim.fast_math, packed), threads)}
         if in_forces:  # the force walk that also gives the dissipative stress (the stress-reducing evaluation)
             kernels["pair_forces_dissipative"] = (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block,
                                                                sim.fast_math, packed, True,
-                                                               forces.WARP_TOTALS),
+                                                               sim.plan.tuning.warp_totals),
                                                   threads)
         packed = sim.packed_blocks
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, packed,
                                                                 sim.block_rebuilds, sim.config.block_sums, in_forces,
-                                                                system_blocks_module.BLOCK_WARP_TOTALS),
+                                                                sim.plan.tuning.block_warp_totals),
                                               block_threads(sim.n_per_system, sim.device))}
         if sim.neighbour_list.method == "all-pairs":
             kernels["build_list_all_pairs"] = (all_pairs_kernel(sim.dtype, ALL_PAIRS_LANES), ALL_PAIRS_LANES)

@@ -20,8 +20,7 @@ PARTS = sys.argv[2].split(",")
 wp.config.enable_cpu_blocks = DEVICE == "cpu"
 
 import warpfoam as wf  # noqa: E402
-from warpfoam import blocks as system_blocks  # noqa: E402
-from warpfoam import forces  # noqa: E402
+from warpfoam.plan import Tuning  # noqa: E402
 from warpfoam.simulation import Simulation  # noqa: E402
 
 PART_NAMES = ("lanes", "warp_sums", "fold", "block_totals", "blocks", "uncovered", "end_of_step", "overflow",
@@ -67,22 +66,19 @@ if "warp_sums" in PARTS:
     # atomics: a butterfly per entry, and transposed warp totals where no warp
     # reaches a second system (one system; systems of whole warps; where warps
     # straddle two, the butterflies stay)
-    totals_default = forces.WARP_TOTALS
     for sizes in ((500,), (256, 256), (500, 500)):
         res = []
         for sums, totals in ((False, False), (True, False), (True, True)):
-            forces.WARP_TOTALS = totals
             sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=k)
                                             for k, n in enumerate(sizes)],
                                            wf.EngineConfig(guard=False, device=DEVICE, precision="float64", dt=0.02, skin=0.3,
                                                            graph=False, system_blocks=False, partner_lanes=1,
-                                                           block_sums=sums))
+                                                           block_sums=sums, tuning=Tuning(warp_totals=totals)))
             sim.relax(30, time_step=0.05, max_displacement=0.02)
             sim.set_shear_rate(0.5)
             wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
             sim.step(10, reduce=wanted)
             res.append((sim, sim.reduced(wanted)))
-        forces.WARP_TOTALS = totals_default
         a, oa = res[0]
         for name, (b, ob) in zip(("butterflies", "totals"), res[1:]):
             assert b.sum_block > 0 and a.sum_block == 0, (a.sum_block, b.sum_block)
@@ -98,21 +94,19 @@ if "fold" in PARTS:
     # energy (a stress-only reduction), its sums over warps of blocks of 128,
     # against the separate kernels with each bubble's own atomics
     stress_only = wf.ObservableSet(stress=True, energy=False, contacts=False, max_force=False)
-    masks_default, moments_default = forces.CONTACT_MASKS, forces.MOMENTS_IN_COUNT
     for sizes in ((500,), (256, 256)):
         res = []
         for fold in (False, True):
-            forces.CONTACT_MASKS = forces.MOMENTS_IN_COUNT = fold
             sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=k)
                                             for k, n in enumerate(sizes)],
                                            wf.EngineConfig(guard=False, device=DEVICE, precision="float64", dt=0.02, skin=0.3,
                                                            graph=False, system_blocks=False, partner_lanes=1,
-                                                           block_sums=fold, list_rebuilds="device" if fold else "host"))
+                                                           block_sums=fold, list_rebuilds="device" if fold else "host",
+                                                           tuning=Tuning(contact_masks=fold, moments_in_count=fold)))
             sim.relax(30, time_step=0.05, max_displacement=0.02)
             sim.set_shear_rate(0.5)
             sim.step(10, reduce=stress_only)
             res.append((sim, sim.reduced(stress_only)))
-        forces.CONTACT_MASKS, forces.MOMENTS_IN_COUNT = masks_default, moments_default
         (a, oa), (b, ob) = res
         assert b.sum_block > 0 and a.sum_block == 0, (a.sum_block, b.sum_block)
         assert b.launch_counts["count_contacts_moments"] == 10 and a.launch_counts["count_contacts_moments"] == 0
@@ -124,21 +118,19 @@ if "fold" in PARTS:
 
 if "block_totals" in PARTS:
     # system blocks' sums of the force walk in one transposed butterfly against a
-    # butterfly per entry (blocks.BLOCK_WARP_TOTALS)
-    block_totals_default = system_blocks.BLOCK_WARP_TOTALS
+    # butterfly per entry (Tuning.block_warp_totals)
     res = []
     for totals in (False, True):
-        system_blocks.BLOCK_WARP_TOTALS = totals
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=256, gas_fraction=0.9, seed=k) for k in (1, 2)],
                                        wf.EngineConfig(guard=False, device=DEVICE, precision="float64", dt=0.02, skin=0.3,
-                                                       system_blocks=True, block_sums=True))
+                                                       system_blocks=True, block_sums=True,
+                                                       tuning=Tuning(block_warp_totals=totals)))
         sim.relax(30, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate(0.5)
         wanted = wf.ObservableSet(stress=True, energy=True, contacts=False, max_force=False)
         sim.step(20, reduce=wanted)
         assert sim.launch_counts["heun_system_blocks"] > 0
         res.append((sim, sim.reduced(wanted)))
-    system_blocks.BLOCK_WARP_TOTALS = block_totals_default
     (a, oa), (b, ob) = res
     out["block warp totals"] = dict(
         capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
