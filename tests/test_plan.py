@@ -137,3 +137,34 @@ def test_the_plan_is_printed_and_saved_in_the_output(tmp_path):
     assert set(saved) == set(table)
     for key, value in table.items():
         assert str(saved[key]) == value.strip(), key
+
+
+@pytest.mark.parametrize("engine", [dict(system_blocks=True), dict(system_blocks=False, graph=True)],
+                         ids=["system-blocks", "graphs"])
+def test_profiling_times_the_engine_that_runs(device, engine):
+    # a profiled run makes the steps its plan says (system blocks, replayed
+    # graphs), the same steps as without the profiler, and charges them to
+    # the phase of the launches that made them
+    from warpfoam.profiling import Profiler
+
+    spec = wf.SystemSpec(n_bubbles=108, gas_fraction=0.9, seed=4)
+    runs = []
+    for profiled in (False, True):
+        sim = wf.Simulation.from_specs(spec, wf.EngineConfig(device=device, dt=0.02, skin=0.3, **engine))
+        sim.relax(20, time_step=0.05, max_displacement=0.02)
+        sim.set_shear_rate(0.5)
+        sim.profiler = Profiler(sim.device) if profiled else None
+        sim.launch_counts.clear()
+        sim.step(40)
+        runs.append(sim)
+    plain, profiled = runs
+    seconds = profiled.profiler.seconds
+    if engine["system_blocks"]:
+        assert profiled.launch_counts["heun_system_blocks"] == plain.launch_counts["heun_system_blocks"] > 0
+        assert seconds["system blocks"] > 0 and seconds["graph replays"] == 0
+    else:
+        assert profiled.launch_counts["heun_system_blocks"] == 0 and seconds["graph replays"] > 0
+        assert seconds["forces"] < seconds["graph replays"]  # the eager steps, if any, are the few at expiries
+    tol = 0.0 if device == "cpu" else 1e-6
+    np.testing.assert_allclose(profiled.positions_host(), plain.positions_host(), rtol=0, atol=tol)
+    assert "system blocks" in profiled.profiler.table(40 * 108) and "graph replays" in profiled.profiler.table(1)

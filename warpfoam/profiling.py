@@ -1,9 +1,16 @@
 """Where the time of a run goes: a LAMMPS-style breakdown.
 
-Phases: neighbours, contacts, forces, integrate, observables, output, and
-other (the rest of the wall time). Each phase synchronises the device on entry
-and exit so that asynchronous GPU work is charged to the phase that launched
-it; this costs a little, so profiling is off unless asked for.
+Phases: neighbours, contacts, forces, integrate (the steps launched kernel
+by kernel), graph replays and system blocks (steps made inside a replayed
+graph or one launch of system blocks, which host timers cannot split into
+the phases above), observables, output, and other (the rest of the wall
+time: host reads between chunks, the guard's checks, Python). The engine
+profiled is the one that runs, graphs and system blocks as its plan says.
+Each phase synchronises the device on entry and exit so that asynchronous
+GPU work is charged to the phase that launched it; around a launch of many
+steps that costs nothing, around each kernel of a step launched kernel by
+kernel a little, so profiling is off unless asked for. Per-kernel times of
+one step: ``scripts/kernel_times.py`` (GPU) and ``scripts/profile_step.py``.
 """
 
 from __future__ import annotations
@@ -13,7 +20,7 @@ from contextlib import contextmanager
 
 import warp as wp
 
-PHASES = ("neighbours", "contacts", "forces", "integrate", "observables", "output")
+PHASES = ("neighbours", "contacts", "forces", "integrate", "graph replays", "system blocks", "observables", "output")
 
 
 class Profiler:
@@ -42,11 +49,11 @@ class Profiler:
         total = time.perf_counter() - self.started
         rows = dict(self.seconds)
         rows["other"] = max(0.0, total - sum(self.seconds.values()))
-        lines = [f"{'phase':<12} {'seconds':>10} {'%':>6}", "-" * 30]
+        lines = [f"{'phase':<14} {'seconds':>10} {'%':>6}", "-" * 32]
         for name, sec in rows.items():
-            lines.append(f"{name:<12} {sec:10.3f} {100 * sec / total if total else 0:6.1f}")
-        lines.append("-" * 30)
-        lines.append(f"{'total':<12} {total:10.3f} {100.0:6.1f}")
+            lines.append(f"{name:<14} {sec:10.3f} {100 * sec / total if total else 0:6.1f}")
+        lines.append("-" * 32)
+        lines.append(f"{'total':<14} {total:10.3f} {100.0:6.1f}")
         rate = bubble_steps / total if total else 0.0
         lines.append(f"bubble-steps/s: {rate:.4g}")
         return "\n".join(lines)

@@ -2,7 +2,10 @@
 
 Layout: every per-bubble array is flat, bubble ``i`` of system ``b`` at
 index ``b·N + i``; per-system arrays (box length, offset, shear rate, strain)
-have shape (B,). A step is a readable list of launches (see ``_step``).
+have shape (B,). A step is a readable list of launches (``_step_launches``);
+how a stretch of steps is made (graphs, system blocks, who decides the
+list's rebuilds) is a driver's (drivers.py), and which driver, lanes, list
+and so on the engine uses is decided once, by its plan (plan.py).
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from . import box as _box
 from .construction import SizeDistribution, fcc_system, size_distribution, validate_radii
 from .device import resolve_device, resolve_precision, vec3_type
 from .dynamics import dynamics_kernels
-from .blocks import block_step_kernel, block_threads, pack_kernel
+from .blocks import pack_kernel
+from .drivers import NEVER, ChunkedGraphs, DeviceDecided, Eager, SystemBlocks
 from .forces import count_kernel, force_kernel, launch_partners
 from .guard import (CAUSES, GUARD_ALL, GUARD_FINITE, GUARD_OFF, BlowUpError, GuardConfig, overlap_kernel,
                     state_copy_kernel)
@@ -37,11 +41,6 @@ INTEGRATORS = ("heun", "euler")
 DISSIPATIVE_STRESS = ("forces", "fused", "walk")
 #: least partial sums per system for the observables (see forces.py)
 REDUCTION_SLOTS = 64
-#: longest chunk of replayed steps between host checks
-MAX_CHUNK = 256
-#: most steps of one launch of system blocks (each system stops where its list expires)
-MAX_BLOCK_STEPS = 4096
-_NEVER = 2**31 - 1
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -364,11 +363,9 @@ class Simulation:
         self.positions_start = wp.zeros(n, dtype=vec3, device=d)
         self.velocity_start = wp.zeros(n, dtype=vec3, device=d)
         self.nonaffine_start = wp.zeros(n, dtype=vec3, device=d)
-        self._graphs = {}
+        self._graphs = {}  # step key -> captured graph of one step (drivers.step_graph)
         self._capturing = False
-        self._lifetime = 32.0  # expected steps between list builds (learnt as the run goes)
-        self._list_age = 0
-        self._expired_at = wp.full(1, _NEVER, dtype=wp.int32, device=d)
+        self._expired_at = wp.full(1, NEVER, dtype=wp.int32, device=d)
         self._system_expired = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
         self._steps_left = wp.zeros(self.n_systems, dtype=wp.int32, device=d)
         # steps of system blocks whose predicted point was evaluated over every partner
@@ -421,6 +418,9 @@ class Simulation:
         self._diss_sums = wp.zeros(shape + (9,), dtype=wp.float64, device=d)
         self._sums = wp.zeros(shape + (len(SUMS),), dtype=wp.float64, device=d)
         self._histogram = wp.zeros(shape + (HISTOGRAM_BINS,), dtype=wp.int32, device=d)
+        # how stretches of steps are made (drivers.py; ``_driver`` picks one per kind of step)
+        self._eager, self._chunked, self._blocks = Eager(self), ChunkedGraphs(self), SystemBlocks(self)
+        self._decided = DeviceDecided(self, graphs=plan.graphs)
 
     # --- construction ---------------------------------------------------
 
@@ -471,7 +471,10 @@ class Simulation:
         self.launch_counts[name or kernel.key.rsplit("__", 1)[-1]] += 1
 
     def _phase(self, name):
-        return self.profiler.phase(name) if self.profiler is not None else contextlib.nullcontext()
+        # nothing is timed while a graph is captured (a timer synchronises the device)
+        if self.profiler is None or self._capturing:
+            return contextlib.nullcontext()
+        return self.profiler.phase(name)
 
     def _refresh_list(self, expired: bool | None = None):
         """Rebuild the Verlet list if it has expired (always, with skin = 0).
@@ -760,7 +763,7 @@ class Simulation:
         self._guard.zero_()
         # the list in place was built in the failed stretch: the next evaluation rebuilds
         self.neighbour_list.rebuild.fill_(1)
-        self._list_age = 0
+        self._chunked.forget_list()
         _, step, index, code = (int(v) for v in record)
         step += self.steps_done
         user = int(self.bubble_order.host()[index]) if not self.bubble_order.identity else index
@@ -790,167 +793,20 @@ class Simulation:
         self.launch_counts["sort_bubbles"] += 1
 
     def _run_steps(self, n, key):
-        def replay_graph(k):
-            graph = self._graph(key)  # looked up each time: a grown list clears the graphs
-            for _ in range(k):
-                wp.capture_launch(graph)
+        self._driver(key).run(n, key)
 
-        def launch(k):
-            for _ in range(k):
-                self._step_launches(*key)
-
-        graphs = self.plan.graphs and self.profiler is None
-        if self._use_blocks(key):
-            self._block_run(n, key)
-        elif self.device_rebuilds:
-            self._decided_steps(n, replay_graph if graphs else launch)
-        elif graphs:
-            self._chunked_steps(n, key, replay_graph)
-        else:
-            launch(n)
-
-    def _use_blocks(self, key) -> bool:
+    def _driver(self, key):
+        """The driver of steps of kind ``key`` (drivers.py), as the plan says:
+        system blocks for what blocks.py makes (Heun, no displacement cap, no
+        per-bubble observables pass), else the device's decisions where it
+        decides the rebuilds, else replayed graphs, else eager launches."""
         integrator, _, max_displacement, wanted = key
-        if not self.plan.system_blocks or self.profiler is not None:
-            return False
-        # what blocks.py does not do
-        return integrator == "heun" and max_displacement == 0.0 and not (wanted is not None
-                                                                        and wanted.needs_bubble_pass)
-
-    def _block_run(self, n, key):
-        """n Heun steps of every system as system blocks. Each launch runs
-        every system up to its own list expiry or its last step (blocks.py);
-        the list is then rebuilt and each system goes on from where it
-        stopped. Nothing is undone, and a batch's systems never wait for each
-        other's lists."""
-        self._steps_left.fill_(n)
-        left, expired = n, None
-        while True:
-            fresh = self._refresh_list(expired)
-            chunk = int(min(left, MAX_BLOCK_STEPS))
-            self._block_steps(chunk, key, fresh, n)
-            left = int(self._steps_left.numpy().max())
-            if left == 0:
-                return
-            # a system stopped short of the chunk's end only at an expiry; at
-            # the chunk's end, the device's flag says whether the list expired
-            expired = None if chunk == MAX_BLOCK_STEPS else True
-
-    def _block_steps(self, k, key, fresh, run_steps):
-        """Up to k Heun steps of every system in one launch (blocks.py), each
-        system up to its own expiry; no rebuild. ``fresh``: the list was just
-        built (every system can then make a step). ``run_steps``: the steps
-        of the whole ``_block_run`` (the guard numbers steps from its start)."""
-        _, time_step, _, wanted = key
-        nl, dt = self.neighbour_list, self.dtype
-        if self._positions_predicted is None:
-            self._positions_predicted = wp.zeros_like(self.positions)
-        packed = self.packed_blocks
-        points, points_predicted = self.positions, self._positions_predicted
-        if packed:
-            points = self._pack_points()
-            points_predicted = self._points_predicted
-        self._system_expired.zero_()
-        want_stress = int(wanted is not None and wanted.stress)
-        want_energy = int(wanted is not None and wanted.energy)
-        kernel = block_step_kernel(dt, self.law, self.fast_math, packed, self.block_rebuilds, self.config.block_sums,
-                                   self.config.dissipative_stress == "forces", self.plan.tuning.block_warp_totals)
-        wp.launch_tiled(
-            kernel, dim=[self.n_systems], block_dim=block_threads(self.n_per_system, self.device),
-            inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(self.config.drag), nl.neighbours,
-                    nl.neighbour_count, nl.capacity, self.radii, self.box_length, self.box_length64, self.shear_rate,
-                    self.shear_rate64, nl.strain_at_build, self.n_per_system, dt(nl.reach), dt(nl.trigger),
-                    want_stress, want_energy, self.slots],
-            outputs=[self.positions, self.strain, self.offset64, self.offset, nl.displacement,
-                     self._positions_predicted, self.contact_number, self.force, self.velocity_start,
-                     self.nonaffine_start, self.nonaffine, self.velocity, self._pair_sums, self._diss_sums,
-                     nl.rebuild, self._system_expired, self._steps_left,
-                     self.every_partner_steps, points, points_predicted, dt(nl.skin), nl.overflow, nl.build_count,
-                     int(GUARD_ALL if self.config.guard.enabled else GUARD_OFF), dt(self.guard_max_step / time_step),
-                     self._step_count, int(run_steps), self._guard, self._guard_value],
-            device=self.device)
-        self.launch_counts["heun_system_blocks"] += 1
-
-    def _chunked_steps(self, n, key, replay):
-        """n steps in chunks, each chunk run by ``replay(k)`` (k replays of a
-        captured graph of one step).
-
-        A chunk holds no list rebuild. Each chunk starts from a fresh or still
-        valid list; its steps record on the device the first step at which
-        the list expired (``expired_at``). A clean chunk is kept. Otherwise
-        the chunk is undone, replayed (deterministically) up to its last sound
-        step, the list rebuilt, and the run goes on from there.
-        """
-        remaining = n
-        expired = None  # known on the host after a chunk (no flag to read then), else None
-        while remaining > 0:
-            if self._refresh_list(expired):
-                self._list_age = 0
-            # aim the chunk at the list's expected remaining life, so that
-            # few chunks overrun it (an overrun costs the steps past expiry)
-            chunk = int(min(remaining, MAX_CHUNK, max(4, 0.8 * self._lifetime - self._list_age)))
-            self._copy_state(self._state_arrays(), self._backup)
-            self._expired_at.fill_(_NEVER)
-            self._chunk_step.zero_()
-            replay(chunk)
-            code = int(self._expired_at.numpy()[0])
-            if code == _NEVER:
-                remaining -= chunk
-                self._list_age += chunk
-                self._lifetime = max(self._lifetime, self._list_age + 4.0)
-                expired = False
-                continue
-            expired = True
-            sound = code // 2 - 1 + code % 2
-            self._copy_state(self._backup, self._state_arrays())
-            if sound:
-                replay(sound)
-            remaining -= sound
-            self._lifetime = 0.5 * self._lifetime + 0.5 * max(1.0, self._list_age + sound)
-            # the device's rebuild flag is already up: the expiry raised it
-            if sound == 0 and remaining > 0:
-                # the list expired within one step of a fresh build: that step eagerly
-                self._step_launches(*key)
-                remaining -= 1
-                expired = None  # that step may have rebuilt the list, or expired it again
-
-    def _decided_steps(self, n, replay):
-        """n steps whose list builds the device decides (``list_rebuilds``):
-        no host read within a chunk of up to MAX_CHUNK steps, one after it.
-
-        Each chunk starts from a backup of the state. A chunk in which a build
-        outgrew the list or a cell bin is undone, the room grown, and made
-        again from a fresh list: with one thread a bubble a valid list's
-        extent changes no result (the same contacts, summed in the same
-        order), so the run is the one that would have had the room from the
-        start, to the last bit; with several lanes a bubble (small systems on
-        a GPU, where "auto" keeps the host's decisions) the lanes' shares of
-        the partners move with the list, and the redo agrees to round-off."""
-        nl = self.neighbour_list
-        remaining = n
-        while remaining > 0:
-            chunk = int(min(remaining, MAX_CHUNK))
-            self._copy_state(self._state_arrays(), self._backup)
-            replay(chunk)
-            if nl.overflowed():
-                self._copy_state(self._backup, self._state_arrays())
-                nl.grow()  # raises the rebuild flag: the chunk starts from a fresh list
-                self._graphs.clear()  # the graphs hold the old arrays
-                self.launch_counts["chunks_redone"] += 1
-                continue
-            remaining -= chunk
-
-    def _graph(self, key):
-        graph = self._graphs.get(key)
-        if graph is None:
-            self._capturing = True
-            try:
-                with wp.ScopedCapture(device=self.device) as capture:
-                    self._step_launches(*key)
-            finally:
-                self._capturing = False
-            graph = self._graphs[key] = capture.graph
-        return graph
+        if (self.plan.system_blocks and integrator == "heun" and max_displacement == 0.0
+                and not (wanted is not None and wanted.needs_bubble_pass)):
+            return self._blocks
+        if self.device_rebuilds:
+            return self._decided
+        return self._chunked if self.plan.graphs else self._eager
 
     def _state_arrays(self):
         nl = self.neighbour_list
