@@ -7,7 +7,8 @@ from .construction import MONODISPERSE, NARROW, WIDE, SizeDistribution, fcc_syst
 from .laws import ApproximateLaw, HarmonicLaw  # noqa: E402
 from .observables import ObservableSet  # noqa: E402
 from .protocols import equilibrate, shear  # noqa: E402
-from .simulation import EngineConfig, Simulation, SystemSpec  # noqa: E402
+from .config import EngineConfig, SystemSpec  # noqa: E402
+from .simulation import Simulation  # noqa: E402
 
 __all__ = [
     "ApproximateLaw", "BlowUpError", "EngineConfig", "GuardConfig", "HarmonicLaw", "MONODISPERSE", "NARROW", "ObservableSet", "Simulation",

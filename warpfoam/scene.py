@@ -531,11 +531,11 @@ def scene_from_toml(text: str, source: str = "<scene>") -> Scene:
 
 
 def engine_config(scene: Scene, device: str | None = None):
-    """The :class:`~warpfoam.simulation.EngineConfig` a scene asks for."""
+    """The :class:`~warpfoam.config.EngineConfig` a scene asks for."""
     from .guard import GuardConfig
     from .laws import ApproximateLaw, HarmonicLaw
     from .observables import ObservableSet
-    from .simulation import EngineConfig
+    from .config import EngineConfig
 
     law = (ApproximateLaw(n_min=scene.law.n_min, n_max=scene.law.n_max) if scene.law.name == "approximate"
            else HarmonicLaw())
@@ -549,7 +549,7 @@ def engine_config(scene: Scene, device: str | None = None):
 
 
 def system_spec(scene: Scene):
-    from .simulation import SystemSpec
+    from .config import SystemSpec
 
     s = scene.system
     return SystemSpec(n_bubbles=s.n_bubbles, gas_fraction=s.gas_fraction, distribution=s.distribution, seed=s.seed)
