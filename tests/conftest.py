@@ -19,6 +19,18 @@ def _devices():
     return devices
 
 
+#: the longest tests (each a subprocess that builds many kernel variants),
+#: collected first: pytest-xdist's workers then share the many short tests
+#: out around them instead of one worker finishing alone on one of them
+SLOW_FIRST = ("test_every_cuda_kernel_compiles_for_sm90",
+              "test_the_quick_reproduction_draws_every_figure_and_judges_every_claim",
+              "test_thread_blocks_give_the_one_thread_result", "test_every_example_scene_runs_without_a_trip")
+
+
+def pytest_collection_modifyitems(items):
+    items.sort(key=lambda item: getattr(item, "originalname", item.name) not in SLOW_FIRST)  # stable
+
+
 @pytest.fixture(params=_devices())
 def device(request):
     """Every engine test runs on the CPU and, when present, on CUDA."""
