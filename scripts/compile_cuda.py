@@ -60,7 +60,6 @@ def build_all_variants():
                     add(force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True,
                                      with_energy=False), dims)
                 add(dissipative_kernel(dtype, lanes, sum_block), dims)
-                add(dissipative_kernel(dtype, lanes, sum_block, False, False, True), dims)  # with the contacts
                 for packed in (False, True):
                     add(force_kernel(dtype, law, lanes, sum_block, False, packed), dims)
                     # with the dissipative stress; with no sums
@@ -119,7 +118,7 @@ def fast_variants():
             (force_kernel(wp.float32, law, PARTNER_LANES, 0, True, False, True), (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True, True, True, True, True), (256,)),
             (count_kernel(wp.float32, law, 1, True, True), (256,)),
-            (dissipative_kernel(wp.float32, 1, 0, True, True, True), (256,)),
+            (dissipative_kernel(wp.float32, 1, 0, True, True), (256,)),
             (count_kernel(wp.float32, law, PARTNER_LANES, True), (PARTNER_LANES,)),
             (dissipative_kernel(wp.float32, PARTNER_LANES, 0, True), (PARTNER_LANES,)),
             (block_step_kernel(wp.float32, law, True), (256,)),

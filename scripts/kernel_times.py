@@ -61,7 +61,7 @@ def main():
     parser.add_argument("--profile-steps", type=int, default=0,
                         help="then this many steps inside cuProfilerStart/Stop")
     parser.add_argument("--no-block-sums", action="store_true", help="each bubble adds its own per-system sums")
-    parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None,
+    parser.add_argument("--dissipative-stress", choices=("forces", "walk"), default=None,
                         help="how the dissipative stress is reduced (default: the engine's)")
     parser.add_argument("--list-rebuilds", choices=("auto", "host", "device"), default=None,
                         help="who decides the list's rebuilds (default: the engine's)")

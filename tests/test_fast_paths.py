@@ -337,17 +337,21 @@ def test_reduce_every_step_matches_observe(device, path):
 _WALK_RUNS = {}
 
 
-@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
-@pytest.mark.parametrize("path", ["eager", "graph", "system-blocks"])
-@pytest.mark.parametrize("mode", ["forces", "fused"])
+#: (mode, path, packed): every engine but the reference itself ("walk", eager, unpacked)
+DISSIPATIVE_CASES = [(mode, path, packed) for mode in ("forces", "walk") for path in ("eager", "graph", "system-blocks")
+                     for packed in (False, True) if (mode, path, packed) != ("walk", "eager", False)]
+
+
+@pytest.mark.parametrize("mode,path,packed", DISSIPATIVE_CASES,
+                         ids=[f"{m}-{p}-{'packed' if k else 'unpacked'}" for m, p, k in DISSIPATIVE_CASES])
 @pytest.mark.parametrize("law", ["approximate", "harmonic"])
 def test_dissipative_stress_without_its_own_walk_gives_the_walks_sums(device, law, mode, path, packed):
     # Heun with the stress reduced at every step: the dissipative stress at t
-    # from the force walk's moments ("forces") or taken in the walk of the
-    # contacts at the predicted point ("fused"), against a walk of its own in
-    # eager per-step kernels; a thin skin under fast shear makes lists expire
-    # at predicted points (where "fused" takes the stress at t apart, from the
-    # old list, and system blocks evaluate over every partner)
+    # from the force walk's moments ("forces") or from a walk of its own
+    # ("walk"; system blocks take it in the walk of the contacts at the
+    # predicted point), against a walk of its own in eager per-step kernels
+    # without packed points; a thin skin under fast shear makes lists expire
+    # at predicted points (where system blocks evaluate over every partner)
     # the per-bubble sums too where they do not keep the steps off system blocks
     wanted = wf.ObservableSet(stress=True, energy=True, contacts=path != "system-blocks", max_force=False)
 
@@ -373,12 +377,10 @@ def test_dissipative_stress_without_its_own_walk_gives_the_walks_sums(device, la
     if path == "system-blocks":
         assert counts["heun_system_blocks"] > 0
     elif mode == "forces":  # no walk of its own, anywhere
-        assert counts["dissipative_stress"] == counts["dissipative_and_contacts"] == 0, counts
-    elif law == "approximate":  # "fused" needs a count walk to fuse with
-        assert counts["dissipative_and_contacts"] > 0
-        if path == "eager":  # eager steps see the expiries at predicted points
-            assert 0 < counts["dissipative_stress"] < counts["dissipative_and_contacts"], counts
-    assert walk.launch_counts["dissipative_and_contacts"] == 0 and walk.launch_counts["dissipative_stress"] > 0
+        assert counts["dissipative_stress"] == 0, counts
+    elif path == "eager":  # a walk of its own at every step
+        assert counts["dissipative_stress"] == 40, counts
+    assert walk.launch_counts["dissipative_stress"] == 40
     # the same trajectory; the stress's sums in another order ("forces": the
     # pairs' w_j moved into bubble j's own term): equal to float64 round-off
     tol = 0.0 if device == "cpu" else 1e-9
@@ -388,7 +390,7 @@ def test_dissipative_stress_without_its_own_walk_gives_the_walks_sums(device, la
     for a, b in zip(got, ref):
         for key in keys:
             # only the dissipative stress is summed in another order ("forces"); on a GPU every sum may be
-            exact = device == "cpu" and (mode == "fused" or key != "stress_dissipative")
+            exact = device == "cpu" and (mode == "walk" or key != "stress_dissipative")
             atol = 0.0 if exact else 1e-12 * float(np.abs(b[key]).max())
             np.testing.assert_allclose(a[key], b[key], rtol=0, atol=atol, err_msg=key)
 

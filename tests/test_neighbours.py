@@ -196,7 +196,7 @@ def test_list_rebuilds_auto_and_bad_values():
     assert decides(GRAPH_AUTO_MAX + 1, graph=False)
     assert not decides(GRAPH_AUTO_MAX + 1, skin=0.0)
     assert not decides(GRAPH_AUTO_MAX + 1, list_build="grid")
-    assert not decides(GRAPH_AUTO_MAX + 1, dissipative_stress="fused")
+    assert decides(GRAPH_AUTO_MAX + 1, dissipative_stress="walk")
     assert decides(10, cuda=False, list_rebuilds="device")
     assert not decides(GRAPH_AUTO_MAX + 1, list_rebuilds="host")
     with pytest.raises(ValueError, match="list_rebuilds must be one of"):
@@ -205,8 +205,8 @@ def test_list_rebuilds_auto_and_bad_values():
         wf.EngineConfig(list_rebuilds="device", skin=0.0)
     with pytest.raises(ValueError, match="cannot skip a hash-grid build"):
         wf.EngineConfig(list_rebuilds="device", list_build="grid")
-    with pytest.raises(ValueError, match="dissipative_stress 'forces' or 'walk'"):
-        wf.EngineConfig(list_rebuilds="device", dissipative_stress="fused")
+    with pytest.raises(ValueError, match="dissipative_stress must be one of"):
+        wf.EngineConfig(list_rebuilds="device", dissipative_stress="fused")  # no longer a setting
     # a build the device cannot skip is refused where it is asked for
     sim = wf.Simulation.from_specs(wf.SystemSpec(n_bubbles=256, seed=1), wf.EngineConfig(device="cpu",
                                                                                            list_build="grid"))

@@ -69,7 +69,7 @@ def test_other_bad_config():
         wf.EngineConfig(block_sums=1)
     with pytest.raises(ValueError, match="block_rebuilds must be 'auto', True or False, got 1"):
         wf.EngineConfig(block_rebuilds=1)
-    with pytest.raises(ValueError, match=r"dissipative_stress must be one of \('forces', 'fused', 'walk'\), "
+    with pytest.raises(ValueError, match=r"dissipative_stress must be one of \('forces', 'walk'\), "
                                          r"got 'pairs'"):
         wf.EngineConfig(dissipative_stress="pairs")
     with pytest.raises(ValueError, match="partner_lanes must be 'auto' or a power of two"):

@@ -359,9 +359,8 @@ def main(argv=None):
     parser.add_argument("--packed-gathers", action="store_true",
                         help="every walk gathers (x, y, z, R) in one load per partner (default: system blocks on GPUs)")
     parser.add_argument("--no-packed-gathers", action="store_true", help="no walk gathers packed points")
-    parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None,
-                        help="the dissipative stress from the force walk's sums (the default), or a walk of its "
-                             "own fused with the predicted point's contacts, or apart")
+    parser.add_argument("--dissipative-stress", choices=("forces", "walk"), default=None,
+                        help="the dissipative stress from the force walk's sums (the default), or a walk of its own")
     parser.add_argument("--block-rebuilds", action="store_true",
                         help="system blocks rebuild an expired list themselves (the default)")
     parser.add_argument("--no-block-rebuilds", action="store_true",

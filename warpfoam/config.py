@@ -20,7 +20,7 @@ from .plan import Tuning
 
 INTEGRATORS = ("heun", "euler")
 #: how the dissipative stress is reduced (EngineConfig.dissipative_stress)
-DISSIPATIVE_STRESS = ("forces", "fused", "walk")
+DISSIPATIVE_STRESS = ("forces", "walk")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -120,8 +120,7 @@ class EngineConfig:
             results), or "auto" (the device on a GPU above 20 000 bubbles in
             all, with a skin and a build it can skip; else the host). The
             device's way needs
-            skin > 0, list_build "cells", "all-pairs" or "auto", and
-            dissipative_stress other than "fused".
+            skin > 0 and list_build "cells", "all-pairs" or "auto".
         list_layout: how the list is stored (neighbours.py): "rows" (each
             bubble's partners contiguous), "columns" (the m-th partners of
             consecutive bubbles contiguous, so that a warp's threads, one
@@ -144,11 +143,9 @@ class EngineConfig:
             T_i = Σ_j r_ij (r_ij)_y, with which each bubble adds
             b(−2 D_i ⊗ w_i − γ̇ T_i ⊗ x̂) at the end of its walk
             (forces.py, ``dissipative_term``): no walk of its own, in the
-            per-step kernels and in system blocks. "fused": a walk of its
-            own, which per-step Heun takes together with the contacts at the
-            predicted point (system blocks always do). "walk": a walk of its
-            own everywhere in the per-step kernels. The same system sums to
-            round-off.
+            per-step kernels and in system blocks. "walk": a walk of its own
+            (the reference; system blocks take it with the contacts at the
+            predicted point). The same system sums to round-off.
         fast_math: compile the neighbour loops for float32 on a GPU with
             CUDA's fast single-precision math (approximate division, square
             root and powers; denormals flushed to zero), and in system blocks
@@ -239,9 +236,6 @@ class EngineConfig:
             if self.list_build == "grid":
                 raise ValueError("list_rebuilds='device' needs list_build 'cells', 'all-pairs' or 'auto' "
                                  "(the device cannot skip a hash-grid build)")
-            if self.dissipative_stress == "fused":
-                raise ValueError("list_rebuilds='device' needs dissipative_stress 'forces' or 'walk' "
-                                 "(the fused walk is placed by the host, on the host's rebuild decision)")
         if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
                                              or not isinstance(self.partner_lanes, (int, np.integer))
                                              or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):

@@ -83,7 +83,7 @@ class ObservableSet:
 @functools.cache
 def dissipative_funcs(dtype, packed=False):
     """bubble_dissipative, and its walk fused with the contacts at a second
-    set of positions; ``packed``: positions as (x, y, z, R) points
+    set of positions (system blocks' predicted point); ``packed``: positions as (x, y, z, R) points
     (forces.gather_funcs)."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
@@ -186,20 +186,15 @@ def dissipative_funcs(dtype, packed=False):
 
 
 @functools.cache
-def dissipative_kernel(dtype, lanes=1, sum_block=0, fast=False, packed=False, with_contacts=False):
+def dissipative_kernel(dtype, lanes=1, sum_block=0, fast=False, packed=False):
     """``dissipative_stress``: Σ r_ij ⊗ b (v_j − v_i) per system at
     ``positions`` and ``offset``, with the non-affine velocities
-    ``nonaffine``. ``with_contacts`` (for a law that needs contact numbers):
-    the same walk also counts the contacts at ``positions_next`` and
-    ``offset_next`` into ``contact_number`` (Heun's stress at t with the
-    contacts at the predicted point: the same sums, partner by partner, as
-    this kernel and ``forces.count_kernel`` apart); without it those three
-    are not read. ``packed``: positions as (x, y, z, R) points
-    (forces.gather_funcs)."""
+    ``nonaffine`` (``EngineConfig.dissipative_stress`` "walk": the
+    reference the force walk's sums are tested against). ``packed``:
+    positions as (x, y, z, R) points (forces.gather_funcs)."""
     if lanes > 1 and sum_block > 0:
         raise ValueError(f"block sums need one lane per bubble, got lanes={lanes}, sum_block={sum_block}")
     vec3 = vec3_type(dtype)
-    mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
     walks = dissipative_funcs(dtype, packed)
     add_stress_sums = sum_funcs(dtype).add_stress_sums
@@ -213,17 +208,14 @@ def dissipative_kernel(dtype, lanes=1, sum_block=0, fast=False, packed=False, wi
         neighbour_count: wp.array(dtype=wp.int32),
         capacity: int,
         positions: wp.array(dtype=point),
-        positions_next: wp.array(dtype=point),
         radii: wp.array(dtype=dtype),
         box_length: wp.array(dtype=dtype),
         offset: wp.array(dtype=dtype),
-        offset_next: wp.array(dtype=dtype),
         shear_rate: wp.array(dtype=dtype),
         nonaffine: wp.array(dtype=vec3),
         drag: dtype,
         n_per_system: int,
         slots: int,
-        contact_number: wp.array(dtype=wp.int32),
         diss_sums: wp.array3d(dtype=wp.float64),
     ):
         i, lane = int(0), int(0)
@@ -236,19 +228,8 @@ def dissipative_kernel(dtype, lanes=1, sum_block=0, fast=False, packed=False, wi
         if wp.static(sum_block > 0):
             i, valid = padded_bubble(thread, n_total)  # whole blocks, as in pair_forces
         b = i // n_per_system
-        stress = mat33()
-        if wp.static(with_contacts):
-            n = int(0)
-            stress, n = walks.bubble_dissipative_and_contacts(
-                i, lane, lanes, neighbours, neighbour_count, capacity, positions, positions_next, radii,
-                box_length[b], offset[b], offset_next[b], shear_rate[b], nonaffine, drag)
-            if wp.static(lanes > 1):
-                n = wp.tile_sum(wp.tile(n))[0]
-            if lane == 0 and valid:
-                contact_number[i] = n
-        else:
-            stress = walks.bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, positions,
-                                              radii, box_length[b], offset[b], shear_rate[b], nonaffine, drag)
+        stress = walks.bubble_dissipative(i, lane, lanes, neighbours, neighbour_count, capacity, positions, radii,
+                                          box_length[b], offset[b], shear_rate[b], nonaffine, drag)
         # lanes share a bubble's partners, as in the force loop (forces.py)
         if wp.static(lanes > 1):
             stress = block_sum_mat33(stress)

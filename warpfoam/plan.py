@@ -216,7 +216,7 @@ def resolve_plan(config, device, *, n_systems: int, n_per_system: int, box_lengt
         device_decides = config.list_rebuilds == "device"
     else:
         device_decides = (tuning.device_rebuilds and device.is_cuda and config.skin != 0.0
-                          and config.dissipative_stress != "fused" and config.list_build != "grid"
+                          and config.list_build != "grid"
                           and n_total > GRAPH_AUTO_MAX)
     # the per-step kernels step with the device's decisions (system blocks,
     # where they may run, decide in their own way)
@@ -272,5 +272,5 @@ def resolve_plan(config, device, *, n_systems: int, n_per_system: int, box_lengt
         lanes=lanes, sum_block=sum_block, fast_math=fast, skin=skin, list_build=method, list_layout=layout,
         list_rebuilds="device" if device_decides else "host", system_blocks=blocks, block_rebuilds=block_rebuilds,
         graphs=graphs, packed_steps=packed_steps, packed_blocks=packed_blocks,
-        fold_heun=tuning.fold_heun and device_decides and lanes == 1 and config.dissipative_stress != "fused",
+        fold_heun=tuning.fold_heun and device_decides and lanes == 1,
         sort_interval=int(interval), tuning=tuning)

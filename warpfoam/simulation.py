@@ -266,17 +266,10 @@ class Simulation:
                 return True
         return False
 
-    def _evaluate(self, wanted: ObservableSet | None, defer_dissipative: bool = False,
-                  dissipative_start: bool = False, heun: int = 0, time_step: float = 0.0,
+    def _evaluate(self, wanted: ObservableSet | None, heun: int = 0, time_step: float = 0.0,
                   on_build=None, guard=(GUARD_OFF, 0.0, 0)) -> bool:
         """Contacts, forces and velocities at the current positions and offset;
         observables too when ``wanted`` is given. True if the list was rebuilt.
-
-        For Heun with the stress wanted (``_step_launches``): the first
-        evaluation ``defer_dissipative``, and the second, at the predicted
-        point, takes the dissipative stress of the step's start
-        (``dissipative_start``) in the same walk of the list as its contacts,
-        or apart, with the old list, where the list is rebuilt here.
 
         ``heun`` (``_fold_heun``): the evaluation makes its half of a Heun
         step of ``time_step`` in its force walk: 1, at t, the box moved to
@@ -295,15 +288,6 @@ class Simulation:
         nl, dt = self.neighbour_list, self.dtype
         packed = self.packed_steps
         at = self._positions_predicted if heun == 2 else self.positions
-        expired = None
-        if dissipative_start and not self._capturing:
-            expired = nl.skin == 0.0 or bool(nl.rebuild.numpy()[0])
-            if expired:
-                # the stress at t, apart, from the list that covered t
-                with self._phase("observables"):
-                    self._dissipative(self._points if packed else self.positions_start, self._offset_start,
-                                      self.nonaffine_start, packed)
-                dissipative_start = False
         if heun == 2:
             # a list built at r*: its tracking restarts from r* (from v, w of t, still in place)
             on_build = functools.partial(self._restart_tracking, nonaffine_start=self.nonaffine,
@@ -314,13 +298,12 @@ class Simulation:
                                         conditional=self._conditional_nodes(), then=on_build)
             rebuilt = None  # known on the device only
         else:
-            rebuilt = self._refresh_list(expired)
-        # the start's points stay where the fused walk reads them; at r* of a
-        # step whose walks integrate, the walk at t has written them
+            rebuilt = self._refresh_list()
+        # at r* of a step whose walks integrate, the walk at t has written the points
         if packed and heun == 2:
             points = self._points_predicted
         else:
-            points = self._pack_points(dissipative_start) if packed else at
+            points = self._pack_points() if packed else at
         common = [nl.neighbours, nl.neighbour_count, nl.capacity, points, self.radii,
                   self.box_length, self.offset, self.n_per_system]
         want_stress = wanted is not None and wanted.stress
@@ -328,23 +311,17 @@ class Simulation:
         # the dissipative stress from the force walk's own sums (forces.py)
         in_forces = want_stress and self.config.dissipative_stress == "forces"
         # the force walk visits the contacts the count walk found (one lane a bubble)
-        masked = (self.plan.tuning.contact_masks and self.lanes == 1 and self.law.needs_contact_numbers
-                  and not dissipative_start)
-        counted = self.law.needs_contact_numbers and not dissipative_start
+        masked = self.plan.tuning.contact_masks and self.lanes == 1 and self.law.needs_contact_numbers
+        counted = self.law.needs_contact_numbers
         # the count walk adds the moments of the dissipative stress for the force walk
         moments = self.plan.tuning.moments_in_count and masked and in_forces
         if self.law.needs_contact_numbers:
             with self._phase("contacts"):
-                if dissipative_start:
-                    self._dissipative(self._points if packed else self.positions_start, self._offset_start,
-                                      self.nonaffine_start, packed, contacts_at=(points, self.offset))
-                else:
-                    # the count walk zeroes the sums the force walk adds to
-                    self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, masked,
-                                                       moments),
-                                          common + [int(want_stress or want_energy), int(in_forces)],
-                                          [self.contact_number, self._contact_mask, self._pair_sums,
-                                           self._diss_sums, self._moment_d, self._moment_dd])
+                # the count walk zeroes the sums the force walk adds to
+                self._launch_partners(count_kernel(dt, self.law, self.lanes, self.fast_math, packed, masked, moments),
+                                      common + [int(want_stress or want_energy), int(in_forces)],
+                                      [self.contact_number, self._contact_mask, self._pair_sums, self._diss_sums,
+                                       self._moment_d, self._moment_dd])
         if heun == 1:
             # the box moves to t + Δt: the walk at t takes the offset of t from _offset_start
             with self._phase("integrate"):
@@ -378,7 +355,7 @@ class Simulation:
             return rebuilt
         bubble_sums = bubble_sums_kernel(dt)
         with self._phase("observables"):
-            if wanted.stress and not defer_dissipative and not in_forces:
+            if wanted.stress and not in_forces:
                 self._dissipative(points, self.offset, self.nonaffine, packed)
             if wanted.needs_bubble_pass:
                 self._sums.zero_()
@@ -390,28 +367,23 @@ class Simulation:
                              [self._sums, self._histogram])
         return rebuilt
 
-    def _pack_points(self, second: bool = False):
+    def _pack_points(self):
         """(x, y, z, R) of every bubble, packed from the positions and radii
-        for the packed gathers (``EngineConfig.packed_gathers``), into the
-        first or (``second``) the second array of points."""
-        points = self._points_predicted if second else self._points
+        for the packed gathers (``EngineConfig.packed_gathers``)."""
+        points = self._points
         self._launch(pack_kernel(self.dtype), [self.positions, self.radii], [points])
         return points
 
-    def _dissipative(self, positions, offset, nonaffine, packed, contacts_at=None):
+    def _dissipative(self, positions, offset, nonaffine, packed):
         """The dissipative stress at ``positions`` and ``offset`` with the
-        non-affine velocities ``nonaffine``, into the per-system sums; with
-        ``contacts_at`` = (positions, offset) also the contact numbers there,
-        in the same walk of the list (observables.dissipative_kernel)."""
+        non-affine velocities ``nonaffine``, into the per-system sums, from a
+        walk of its own (observables.dissipative_kernel)."""
         nl, dt = self.neighbour_list, self.dtype
-        kernel = dissipative_kernel(dt, self.lanes, self.sum_block, self.fast_math, packed, contacts_at is not None)
-        positions_next, offset_next = contacts_at or (positions, offset)
+        kernel = dissipative_kernel(dt, self.lanes, self.sum_block, self.fast_math, packed)
         self._diss_sums.zero_()
-        self._launch_partners(kernel, [nl.neighbours, nl.neighbour_count, nl.capacity, positions, positions_next,
-                                       self.radii, self.box_length, offset, offset_next, self.shear_rate, nonaffine,
-                                       dt(self.config.drag), self.n_per_system, self.slots],
-                              [self.contact_number, self._diss_sums], self.sum_block,
-                              name="dissipative_and_contacts" if contacts_at is not None else None)
+        self._launch_partners(kernel, [nl.neighbours, nl.neighbour_count, nl.capacity, positions, self.radii,
+                                       self.box_length, offset, self.shear_rate, nonaffine, dt(self.config.drag),
+                                       self.n_per_system, self.slots], [self._diss_sums], self.sum_block)
 
     def _advance_box(self, time_step):
         _box.advance_box(self.shear_rate64, self.box_length64, time_step, self.strain, self.offset64, self.offset,
@@ -442,11 +414,7 @@ class Simulation:
         tracking = [self.strain, nl.strain_at_build]
         limits = [self.dtype(nl.reach), self.dtype(nl.trigger), self.n_per_system, self._chunk_step]
         flags = [nl.rebuild, self._expired_at]
-        # with "fused", Heun's stress at t from the walk that finds the
-        # contacts at the predicted point (one walk of the list fewer)
-        defer = (integrator != "euler" and wanted is not None and wanted.stress
-                 and self.config.dissipative_stress == "fused" and self.law.needs_contact_numbers and nl.skin > 0.0)
-        self._evaluate(wanted, defer_dissipative=defer, guard=(mode, max_speed, 1))
+        self._evaluate(wanted, guard=(mode, max_speed, 1))
         with self._phase("integrate"):
             self._advance_box(time_step)
             if integrator == "euler":
@@ -463,7 +431,7 @@ class Simulation:
             # the device decides, with the build it makes there)
             restart = functools.partial(self._restart_tracking, nonaffine_start=self.nonaffine_start,
                                         velocity_start=self.velocity_start, time_step=time_step)
-            if self._evaluate(None, dissipative_start=defer, on_build=restart, guard=(mode, max_speed, 0)):
+            if self._evaluate(None, on_build=restart, guard=(mode, max_speed, 0)):
                 restart(nl._always)
             with self._phase("integrate"):
                 self._launch(heun_correct, [self.positions_start, self.velocity_start, self.nonaffine_start,

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # One GPU round in one call: the benchmark for the default engine and for the
 # variants in RUNS (by default the
-# dissipative stress from a walk of its own fused with the predicted point's
-# contacts, and the per-system sums without warp sums); the skin at the largest size (SKINS); an earlier engine
+# dissipative stress from a walk of its own, and the per-system sums without
+# warp sums); the skin at the largest size (SKINS); an earlier engine
 # in $BASE (default tmp_old/base: `mkdir -p tmp_old/base && git archive COMMIT | tar -x -C tmp_old/base`,
 # carried to the device) beside them (default and system blocks); the registers and
 # occupancy of the kernels; then the engine tests that exercise the GPU's own
@@ -27,7 +27,7 @@ bench() {  # name, limit, extra flags
   tar czf "$OUT/round.tgz" -C "$WORK" .  # what is done so far survives a timeout
 }
 # RUNS: "name:flags;name:flags", each timed at SIZES and BATCHES
-RUNS=${RUNS:-"default:;diss_fused:--dissipative-stress fused;no_sums:--no-block-sums"}
+RUNS=${RUNS:-"default:;diss_walk:--dissipative-stress walk;no_sums:--no-block-sums"}
 IFS=';' read -ra runs <<< "$RUNS"
 for run in "${runs[@]}"; do
   bench "${run%%:*}" ${RUN_LIMIT:-120} --sizes $SIZES --batches $BATCHES ${run#*:}

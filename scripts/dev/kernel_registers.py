@@ -27,7 +27,7 @@ def main():
     for name in ("packed-gathers", "block-sums", "block-rebuilds"):
         parser.add_argument(f"--{name}", action="store_true")
         parser.add_argument(f"--no-{name}", action="store_true")
-    parser.add_argument("--dissipative-stress", choices=("forces", "fused", "walk"), default=None)
+    parser.add_argument("--dissipative-stress", choices=("forces", "walk"), default=None)
     benchmark.add_tuning_flags(parser)
     args = parser.parse_args()
     benchmark.apply_tuning_flags(args, parser)

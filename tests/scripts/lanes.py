@@ -146,7 +146,7 @@ if "blocks" in PARTS:
         engines = [dict(system_blocks=False), dict(system_blocks=True, list_layout="columns", packed_gathers=True),
                    dict(system_blocks=True, block_rebuilds=True, block_sums=True),
                    # the dissipative stress from a walk of its own, with the contacts at r*
-                   dict(system_blocks=True, dissipative_stress="fused")]
+                   dict(system_blocks=True, dissipative_stress="walk")]
         runs = []
         for engine in engines:
             sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=n) for n in (500, 500)],
@@ -306,10 +306,9 @@ if "block_sums" in PARTS:
     # per-system sums added over warps (warps straddle systems of 500 and of 108;
     # blocks of 128 threads hold up to two systems of 108) against each bubble
     # adding its own: at one state, and in Heun steps that reduce the stress
-    # (the dissipative stress from the force walk, or from its walk with the
-    # contacts at the predicted point)
+    # (the dissipative stress from the force walk, or from a walk of its own)
     # (systems of 256: whole warps, none reaches a second system, and the second sums are skipped)
-    for n, dissipative in ((500, "forces"), (108, "forces"), (108, "fused"), (256, "forces")):
+    for n, dissipative in ((500, "forces"), (108, "forces"), (108, "walk"), (256, "forces")):
         sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=n, gas_fraction=0.9, seed=s) for s in (1, 2, 3)],
                                        wf.EngineConfig(guard=False, device=DEVICE, precision="float64", dt=0.02, skin=0.3,
                                                        graph=False, system_blocks=False, partner_lanes=1,
@@ -328,7 +327,7 @@ if "block_sums" in PARTS:
         single = twin.observe(wanted)
         twin.step(3, reduce=wanted)
         single_step = twin.reduced(wanted)
-        assert (sim.launch_counts["dissipative_and_contacts"] > 0) == (dissipative == "fused"), sim.launch_counts
+        assert (sim.launch_counts["dissipative_stress"] > 0) == (dissipative == "walk"), sim.launch_counts
         out[f"block sums {n} {dissipative}"] = dict(
             capacity=0, positions=float(np.abs(sim.positions_host() - twin.positions_host()).max()), contacts=0,
             max_force=0.0, mean_contacts=0.0,
