@@ -137,6 +137,12 @@ def test_the_plan_is_printed_and_saved_in_the_output(tmp_path):
     assert set(saved) == set(table)
     for key, value in table.items():
         assert str(saved[key]) == value.strip(), key
+    info = subprocess.run([sys.executable, "-m", "warpfoam", "info", str(out / "out.h5md")], capture_output=True,
+                          text=True)
+    assert info.returncode == 0, info.stderr
+    engine = [line for line in info.stdout.splitlines() if line.startswith("engine: ")]
+    assert engine == [f"engine: device cpu, precision float32, lanes 1, skin 0.3, list_build grid, list_rebuilds host, "
+                      f"system_blocks {table['system_blocks'].strip()}, graphs {table['graphs'].strip()}"]
 
 
 @pytest.mark.parametrize("engine", [dict(system_blocks=True), dict(system_blocks=False, graph=True)],

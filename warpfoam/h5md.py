@@ -829,6 +829,12 @@ def summary(path) -> str:
                              f"steps, max|F| = {float(e.get('max_force', float('nan'))):.3g} over the last window "
                              f"(tolerance {float(e.get('tolerance', float('nan'))):g}, relaxation step "
                              f"{float(e.get('time_step', float('nan'))):g})")
+        engine = dict(f["parameters/engine"].attrs) if "parameters/engine" in f else {}
+        if "lanes" in engine:  # the execution plan (files from before it hold the skin alone)
+            shown = ("device", "precision", "lanes", "skin", "list_build", "list_rebuilds", "system_blocks", "graphs")
+            lines.append("engine: " + ", ".join(f"{k} {_attr_value(engine[k])}" for k in shown if k in engine))
+        elif "skin" in engine:
+            lines.append(f"engine: skin {float(engine['skin']):g}")
         name, meaning = _convention_text(shear_stress_entry(f))
         marked = "parameters/conventions" in f
         lines.append(f"shear_stress: {name}, {meaning}"
