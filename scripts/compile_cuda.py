@@ -18,7 +18,7 @@ from warpfoam.dynamics import dynamics_kernels
 from warpfoam.forces import PARTNER_LANES, SUM_BLOCK, count_kernel, force_kernel
 from warpfoam.guard import overlap_kernel, state_copy_kernel
 from warpfoam.laws import contact_law
-from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, cell_kernels, neighbour_kernels
+from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, cell_kernels, decide_build, neighbour_kernels
 from warpfoam.observables import bubble_sums_kernel, dissipative_kernel
 from warpfoam.ordering import _kernels as ordering_kernels
 
@@ -86,6 +86,7 @@ def build_all_variants():
         add(ordering_kernels(dtype))
         add(overlap_kernel(dtype))
         add(state_copy_kernel(dtype))
+    add(decide_build)  # the one kernel written at module level (no variants)
     return built
 
 

@@ -174,3 +174,12 @@ def test_profiling_times_the_engine_that_runs(device, engine):
     tol = 0.0 if device == "cpu" else 1e-6
     np.testing.assert_allclose(profiled.positions_host(), plain.positions_host(), rtol=0, atol=tol)
     assert "system blocks" in profiled.profiler.table(40 * 108) and "graph replays" in profiled.profiler.table(1)
+
+
+def test_the_plan_of_a_scene_the_engine_would_refuse_is_refused_likewise(tmp_path):
+    scene = tmp_path / "tiny.toml"
+    scene.write_text(SCENE.replace("n_bubbles = 108", "n_bubbles = 4"))
+    shown = subprocess.run([sys.executable, "-m", "warpfoam", "run", str(scene), "--plan"], capture_output=True,
+                           text=True)
+    assert shown.returncode == 2 and not shown.stdout
+    assert "box_length is" in shown.stderr and "minimum image needs L > 2(2 R_max + skin)" in shown.stderr

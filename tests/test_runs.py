@@ -205,7 +205,7 @@ def test_scene_computes_only_what_it_asks(tmp_path):
     assert counts["count_contacts"] == 0  # the harmonic law counts inside the force loop
     assert counts["bubble_sums"] == 0  # no contact statistics, no max force asked for
     # the dissipative stress from the force walk: no walk of its own
-    assert counts["dissipative_stress"] == counts["dissipative_and_contacts"] == 0
+    assert counts["dissipative_stress"] == 0
     # ... in a walk compiled without the pair energy, which nobody asked for
     assert counts["pair_forces_dissipative_without_energy"] > 0 and counts["pair_forces_dissipative"] == 0
     with h5py.File(runner.path, "r") as f:

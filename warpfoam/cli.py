@@ -61,9 +61,16 @@ def _print_plan(scene, device) -> int:
     except ValueError as err:
         return _fail(f"--device: {err}" if device is not None else f"{scene.source}: {_one_line(err)}")
     s = scene.system
-    _, radii, box_length = fcc_system(s.n_bubbles, s.gas_fraction, s.distribution, s.seed)
+    try:
+        _, radii, box_length = fcc_system(s.n_bubbles, s.gas_fraction, s.distribution, s.seed)
+    except MemoryError:
+        return _fail(f"{scene.source}: system.n_bubbles = {s.n_bubbles}: out of memory")
     plan = resolve_plan(config, where, n_systems=1, n_per_system=s.n_bubbles, box_lengths=[box_length],
                         radius_max=float(radii.max()))
+    reach = 2.0 * float(radii.max()) + plan.skin
+    if box_length <= 2.0 * reach:  # what the engine would refuse (Simulation)
+        return _fail(f"{scene.source}: box_length is {box_length:.4g}; the minimum image needs L > 2(2 R_max + skin)"
+                     f" = {2 * reach:.4g}: use more bubbles or a narrower size distribution")
     print(plan.table())
     return 0
 

@@ -272,5 +272,5 @@ def resolve_plan(config, device, *, n_systems: int, n_per_system: int, box_lengt
         lanes=lanes, sum_block=sum_block, fast_math=fast, skin=skin, list_build=method, list_layout=layout,
         list_rebuilds="device" if device_decides else "host", system_blocks=blocks, block_rebuilds=block_rebuilds,
         graphs=graphs, packed_steps=packed_steps, packed_blocks=packed_blocks,
-        fold_heun=tuning.fold_heun and device_decides and lanes == 1,
+        fold_heun=tuning.fold_heun and device_decides and lanes == 1 and config.integrator == "heun",
         sort_interval=int(interval), tuning=tuning)

@@ -3,8 +3,8 @@
 Phases: neighbours, contacts, forces, integrate (the steps launched kernel
 by kernel), graph replays and system blocks (steps made inside a replayed
 graph or one launch of system blocks, which host timers cannot split into
-the phases above), observables, output, and other (the rest of the wall
-time: host reads between chunks, the guard's checks, Python). The engine
+the phases above), observables (the guard's checks too), output, and other
+(the rest of the wall time: host reads between chunks, Python). The engine
 profiled is the one that runs, graphs and system blocks as its plan says.
 Each phase synchronises the device on entry and exit so that asynchronous
 GPU work is charged to the phase that launched it; around a launch of many

@@ -122,8 +122,8 @@ class Simulation:
 
         n = self.n_total
         self.contact_number = wp.zeros(n, dtype=wp.int32, device=d)
-        self._contact_mask = wp.zeros(n, dtype=wp.uint32, device=d)  # the count walk's contacts (CONTACT_MASKS)
-        # the count walk's moments of the dissipative stress (MOMENTS_IN_COUNT):
+        self._contact_mask = wp.zeros(n, dtype=wp.uint32, device=d)  # the count walk's contacts (Tuning.contact_masks)
+        # the count walk's moments of the dissipative stress (Tuning.moments_in_count):
         # where a masked count walk may run, else placeholders
         moments = n if self.lanes == 1 and self.law.needs_contact_numbers else 1
         self._moment_d = wp.zeros(moments, dtype=vec3, device=d)
