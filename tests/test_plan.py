@@ -173,7 +173,10 @@ def test_profiling_times_the_engine_that_runs(device, engine):
         assert seconds["forces"] < seconds["graph replays"]  # the eager steps, if any, are the few at expiries
     tol = 0.0 if device == "cpu" else 1e-6
     np.testing.assert_allclose(profiled.positions_host(), plain.positions_host(), rtol=0, atol=tol)
-    assert "system blocks" in profiled.profiler.table(40 * 108) and "graph replays" in profiled.profiler.table(1)
+    # the table prints each phase's seconds: the phase that made the steps is not zero there
+    rows = {line[:14].strip(): line[14:].split() for line in profiled.profiler.table(40 * 108).splitlines()}
+    phase = "system blocks" if engine["system_blocks"] else "graph replays"
+    assert float(rows[phase][0]) == pytest.approx(seconds[phase], abs=1e-3) and float(rows[phase][1]) > 0
 
 
 def test_the_plan_of_a_scene_the_engine_would_refuse_is_refused_likewise(tmp_path):
@@ -182,4 +185,4 @@ def test_the_plan_of_a_scene_the_engine_would_refuse_is_refused_likewise(tmp_pat
     shown = subprocess.run([sys.executable, "-m", "warpfoam", "run", str(scene), "--plan"], capture_output=True,
                            text=True)
     assert shown.returncode == 2 and not shown.stdout
-    assert "box_length is" in shown.stderr and "minimum image needs L > 2(2 R_max + skin)" in shown.stderr
+    assert "box_length of system 0 is" in shown.stderr and "minimum image needs L > 2(2 R_max + skin)" in shown.stderr

@@ -165,6 +165,21 @@ def advance_box(shear_rate, box_length, dt, strain, offset, offset_compute, chun
 
 # --- NumPy versions, for construction and host-side checks -----------------
 
+def check_minimum_image(box_lengths, radius_max, skin):
+    """Raise ValueError unless every box is large enough for the minimum
+    image: L > 2(2 R_max + skin), so that no pair within reach has two
+    images in range. ``box_lengths`` (B,), ``radius_max`` (B,) or scalar,
+    ``skin`` the Verlet skin (all in <R>)."""
+    box_lengths = np.atleast_1d(np.asarray(box_lengths, dtype=np.float64))
+    reach = 2.0 * np.broadcast_to(np.asarray(radius_max, dtype=np.float64), box_lengths.shape) + skin
+    too_small = box_lengths <= 2.0 * reach
+    if too_small.any():
+        b = int(np.argmax(too_small))
+        raise ValueError(
+            f"box_length of system {b} is {box_lengths[b]:.4g}; the minimum image needs L > 2(2 R_max + skin)"
+            f" = {2 * reach[b]:.4g}: use more bubbles or a narrower size distribution")
+
+
 def np_le_min_image(d, box_length, offset):
     """NumPy minimum image of separations ``d`` (…, 3)."""
     d = np.array(d, dtype=np.float64, copy=True)

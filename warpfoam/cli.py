@@ -50,6 +50,7 @@ def _write_png(out, draw, bad_input) -> int:
 def _print_plan(scene, device) -> int:
     """``warpfoam run --plan``: the execution plan the scene would run with
     (plan.py), and nothing run or written."""
+    from .box import check_minimum_image
     from .construction import fcc_system
     from .device import resolve_device
     from .plan import resolve_plan
@@ -67,10 +68,10 @@ def _print_plan(scene, device) -> int:
         return _fail(f"{scene.source}: system.n_bubbles = {s.n_bubbles}: out of memory")
     plan = resolve_plan(config, where, n_systems=1, n_per_system=s.n_bubbles, box_lengths=[box_length],
                         radius_max=float(radii.max()))
-    reach = 2.0 * float(radii.max()) + plan.skin
-    if box_length <= 2.0 * reach:  # what the engine would refuse (Simulation)
-        return _fail(f"{scene.source}: box_length is {box_length:.4g}; the minimum image needs L > 2(2 R_max + skin)"
-                     f" = {2 * reach:.4g}: use more bubbles or a narrower size distribution")
+    try:
+        check_minimum_image(box_length, radii.max(), plan.skin)  # what the engine would refuse
+    except ValueError as err:
+        return _fail(f"{scene.source}: {err}")
     print(plan.table())
     return 0
 

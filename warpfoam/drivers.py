@@ -142,7 +142,7 @@ class ChunkedGraphs:
 class DeviceDecided:
     """n steps whose list builds the device decides (``list_rebuilds``): no
     host read within a chunk of up to ``MAX_CHUNK`` steps, replayed from a
-    graph (``graphs``) or launched.
+    graph where the plan has graphs, else launched.
 
     Each chunk starts from a backup of the state. A chunk in which a build
     outgrew the list or a cell bin is undone, the room grown, and made again
@@ -155,14 +155,13 @@ class DeviceDecided:
     Host reads: the list's and the bins' overflow records after each chunk.
     """
 
-    def __init__(self, sim, graphs):
+    def __init__(self, sim):
         self.sim = sim
-        self.graphs = graphs
 
     def run(self, n, key):
         sim = self.sim
         nl = sim.neighbour_list
-        make = replay if self.graphs else launch
+        make = replay if sim.plan.graphs else launch
         remaining = n
         while remaining > 0:
             chunk = int(min(remaining, MAX_CHUNK))

@@ -79,22 +79,12 @@ class Simulation:
         if not np.all(np.isfinite(box_length) & (box_length > 0)):
             raise ValueError(f"box_length must be finite and > 0, got {box_length}")
         self.box_length_host = box_length
-        # every "auto" decided, once (plan.py); the attributes below are the
-        # plan's working copies
+        # every "auto" decided, once (plan.py); lanes, skin and the rest read it
         self.plan: ExecutionPlan = resolve_plan(self.config, self.device, n_systems=self.n_systems,
                                                 n_per_system=self.n_per_system, box_lengths=box_length,
                                                 radius_max=float(radii.max()))
         plan = self.plan
-        self.lanes, self.fast_math, self.sum_block, self.skin = plan.lanes, plan.fast_math, plan.sum_block, plan.skin
-        self.packed_steps, self.packed_blocks = plan.packed_steps, plan.packed_blocks
-        reach = 2.0 * radii.max(axis=1) + self.skin
-        too_small = box_length <= 2.0 * reach
-        if too_small.any():
-            b = int(np.argmax(too_small))
-            raise ValueError(
-                f"box_length of system {b} is {box_length[b]:.4g}; the minimum image needs L > 2(2 R_max + skin)"
-                f" = {2 * reach[b]:.4g}: use more bubbles or a narrower size distribution"
-            )
+        _box.check_minimum_image(box_length, radii.max(axis=1), self.skin)
         if not np.all(np.isfinite(positions)):
             raise ValueError("positions must be finite")
         strain = self._per_system("strain", strain)
@@ -160,7 +150,6 @@ class Simulation:
         self._step_count = wp.zeros(1, dtype=wp.int32, device=d)
         # the largest |F_i| of each system over the relaxation steps since the last read (relax_window)
         self._window_max_force = wp.zeros(self.n_systems, dtype=wp.float64, device=d)
-        self.device_rebuilds = plan.list_rebuilds == "device"
         self.neighbour_list = NeighbourList(
             n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype, device=d,
             box_lengths=box_length, radius_max=float(radii.max()), skin=self.skin,
@@ -170,7 +159,6 @@ class Simulation:
         assert self.neighbour_list.method == plan.list_build
         if self.device_rebuilds:
             self._positions_predicted = wp.zeros_like(self.positions)  # not where a graph is captured
-        self.block_rebuilds = plan.block_rebuilds
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
         self._guard_backup = [wp.empty_like(a) for a in self._state_arrays()] if self.config.guard.enabled else None
         # a non-affine move of one evaluation past this trips the guard (⟨R⟩): a
@@ -181,7 +169,6 @@ class Simulation:
         self.guard_max_overlap = getattr(self.law, "guard_overlap", None) if overlap is None else overlap
         self.bubble_order = BubbleOrder(n_systems=self.n_systems, n_per_system=self.n_per_system, dtype=self.dtype,
                                         device=d)
-        self.sort_interval = plan.sort_interval
         # enough partial sums that at most ~256 bubbles share one address
         self.slots = min(self.n_per_system, max(REDUCTION_SLOTS, self.n_per_system // 256))
         shape = (self.n_systems, self.slots)
@@ -191,9 +178,21 @@ class Simulation:
         self._histogram = wp.zeros(shape + (HISTOGRAM_BINS,), dtype=wp.int32, device=d)
         # how stretches of steps are made (drivers.py; ``_driver`` picks one per kind of step)
         self._eager, self._chunked, self._blocks = Eager(self), ChunkedGraphs(self), SystemBlocks(self)
-        self._decided = DeviceDecided(self, graphs=plan.graphs)
+        self._decided = DeviceDecided(self)
 
     # --- construction ---------------------------------------------------
+
+    # the plan's decisions, as the engine reads them
+    lanes = property(lambda self: self.plan.lanes, doc="threads per bubble in the per-step neighbour loops")
+    sum_block = property(lambda self: self.plan.sum_block, doc="block of the warp-summed launches (0: none)")
+    fast_math = property(lambda self: self.plan.fast_math, doc="the neighbour loops use CUDA's fast math")
+    skin = property(lambda self: self.plan.skin, doc="the Verlet skin (<R>)")
+    packed_steps = property(lambda self: self.plan.packed_steps, doc="the per-step kernels gather packed points")
+    packed_blocks = property(lambda self: self.plan.packed_blocks, doc="system blocks gather packed points")
+    device_rebuilds = property(lambda self: self.plan.list_rebuilds == "device",
+                               doc="the device decides the list's rebuilds")
+    block_rebuilds = property(lambda self: self.plan.block_rebuilds, doc="system blocks rebuild expired lists")
+    sort_interval = property(lambda self: self.plan.sort_interval, doc="steps between sorts by cell (0: never)")
 
     @classmethod
     def from_specs(cls, specs: SystemSpec | Sequence[SystemSpec], config: EngineConfig | None = None):
@@ -312,7 +311,6 @@ class Simulation:
         in_forces = want_stress and self.config.dissipative_stress == "forces"
         # the force walk visits the contacts the count walk found (one lane a bubble)
         masked = self.plan.tuning.contact_masks and self.lanes == 1 and self.law.needs_contact_numbers
-        counted = self.law.needs_contact_numbers
         # the count walk adds the moments of the dissipative stress for the force walk
         moments = self.plan.tuning.moments_in_count and masked and in_forces
         if self.law.needs_contact_numbers:
@@ -328,7 +326,7 @@ class Simulation:
                 self._advance_box(time_step)
             common[6] = self._offset_start
         with self._phase("forces"):
-            if not counted:
+            if not self.law.needs_contact_numbers:  # no count walk zeroed the sums
                 if want_stress or want_energy:
                     self._pair_sums.zero_()
                 if in_forces:

@@ -9,6 +9,7 @@ against the one-thread result. On the CPU, real multi-thread blocks need
 Prints one JSON line: for each case, the largest differences found.
 """
 
+import dataclasses
 import json
 import sys
 
@@ -323,7 +324,7 @@ if "block_sums" in PARTS:
         sim.step(3, reduce=wanted)
         blocked_step = sim.reduced(wanted)
         twin = Simulation.from_checkpoint_state(state, sim.config)
-        twin.sum_block = 0
+        twin.plan = dataclasses.replace(twin.plan, sum_block=0)  # each bubble adds its own
         single = twin.observe(wanted)
         twin.step(3, reduce=wanted)
         single_step = twin.reduced(wanted)
