@@ -4,6 +4,7 @@ or a worker killed mid-way, then the study again; a run that blows up."""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -306,6 +307,72 @@ def test_ctrl_c_checkpoints_the_runs_under_way_and_the_study_goes_on(tmp_path, r
     for run in stopped:
         assert "resume" in events(folder / run["dir"] / "run.h5md")
     assert_same_study(folder, reference)
+
+
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM-batched"])
+def test_a_signal_to_the_whole_process_group_checkpoints_every_run(tmp_path, reference, how):
+    """Ctrl-C in a terminal, ``timeout`` and batch systems signal the driver
+    and its workers at once: each run still checkpoints where it stopped
+    (the driver's own stop request must not count as a second signal that
+    stops a worker at once, in the middle of its checkpoint)."""
+    sig = signal.SIGINT if how == "SIGINT" else signal.SIGTERM
+    batch = ["--batch", "2"] if how.endswith("batched") else []
+    study = write_study(tmp_path)
+    folder = tmp_path / "out" / "grid"
+    driver = subprocess.Popen([sys.executable, "-m", "warpfoam", "study", str(study), "--out", str(tmp_path / "out"),
+                               "--workers", "2", *batch], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              start_new_session=True)
+    try:
+        wait_for(lambda: mid_run(folder), what="a run under way")
+        os.killpg(driver.pid, sig)
+        out, err = driver.communicate(timeout=120)
+    finally:
+        if driver.poll() is None:
+            os.killpg(driver.pid, signal.SIGKILL)
+            driver.communicate()
+    assert driver.returncode == 128 + sig, err
+    index = index_of(folder)
+    assert index["counts"]["running"] == 0 and index["counts"]["failed"] == 0, index["counts"]
+    stopped = [r for r in index["runs"] if r["state"] == "pending" and (folder / r["dir"] / "run.h5md").exists()]
+    assert stopped, index["runs"]
+    for run in stopped:  # stopped by the signal, with its checkpoint: no work since lost
+        kinds = events(folder / run["dir"] / "run.h5md")
+        assert kinds[-1] == "interrupted", kinds
+    done = warpfoam("study", study, "--out", tmp_path / "out")
+    assert "4 runs: 4 done" in done.stdout
+    if batch:
+        assert_same_study_to_round_off(folder, reference)
+    else:
+        assert_same_study(folder, reference)
+
+
+def test_finished_runs_without_their_checkpoints_are_done_and_not_redone(tmp_path, reference):
+    """A finished run's H5MD file holds every record: with its checkpoint
+    deleted (to save space, or the files copied without them) the run is
+    still done, unless its file is another scene's."""
+    import shutil
+
+    from warpfoam.scene import load_scene
+    from warpfoam.study import run_state
+
+    folder = tmp_path / "out" / "grid"
+    shutil.copytree(reference, folder)
+    study = write_study(tmp_path)
+    warpfoam("study", study, "--out", tmp_path / "out", "--dry-run")
+    before = {}
+    for run in index_of(folder)["runs"]:
+        (folder / run["dir"] / "run.checkpoint.h5").unlink()
+        before[run["dir"]] = (folder / run["dir"] / "run.h5md").read_bytes()
+        scene = load_scene(folder / run["dir"] / "scene.toml")
+        assert run_state(folder / run["dir"], scene)["state"] == "done"
+        text = (folder / run["dir"] / "scene.toml").read_text()
+        (tmp_path / "other.toml").write_text(re.sub(r"shear_rate = \S+", "shear_rate = 0.5", text))
+        other = load_scene(tmp_path / "other.toml")
+        assert run_state(folder / run["dir"], other)["state"] == "pending"
+    done = warpfoam("study", study, "--out", tmp_path / "out")
+    assert "4 runs: 4 done" in done.stdout, done.stderr
+    for rdir, data in before.items():
+        assert (folder / rdir / "run.h5md").read_bytes() == data  # not redone, not rewritten
 
 
 def test_a_run_that_blows_up_is_reported_and_the_others_finish(tmp_path):

@@ -397,8 +397,12 @@ class Batch:
             self._stop = signum
             for m in self.members:
                 m.runner.stop_signal = signum
-        elif signum == signal.SIGINT:
-            raise KeyboardInterrupt
+        elif signum == signal.SIGINT:  # a second Ctrl-C: stop at once, after a write under way
+            writing = [m.runner for m in self.members if m.runner._writing]
+            for runner in writing:
+                runner._abort_pending = True
+            if not writing:
+                raise KeyboardInterrupt
 
     @contextlib.contextmanager
     def _signals(self):

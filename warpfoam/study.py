@@ -595,8 +595,33 @@ def run_state(run_dir, scene) -> dict:
             return out
         out["reason"] = f"interrupted at step {step}; resumes from its checkpoint"
     elif os.path.exists(output):
+        finished = _finished_output(output, sha)
+        if finished is not None:  # its checkpoint deleted (or not copied): the file says it finished
+            out.update(state="done", reason=None, steps=finished)
+            return out
         out["reason"] = "started, no checkpoint yet; starts again"
     return _failure_file(run_dir, sha, out)
+
+
+def _finished_output(path, sha):
+    """The step at which the H5MD file at ``path`` says its run finished, if
+    it is the file of the scene with results hash ``sha`` and its last event
+    is "finished"; else None. A finished run's checkpoint is redundant (the
+    file holds every record), so a study whose checkpoints were deleted to
+    save space, or copied without them, is still done."""
+    import h5py
+
+    from .h5md import read_provenance
+
+    try:
+        with h5py.File(path, "r") as f:
+            prov = read_provenance(f)
+    except Exception:  # noqa: BLE001 - unreadable: not finished
+        return None
+    events = prov.get("events") or []
+    if prov.get("scene_sha256") != sha or not events or events[-1].get("kind") != "finished":
+        return None
+    return int(events[-1].get("step", 0))
 
 
 def _failure_file(run_dir, sha, out):
@@ -1142,7 +1167,10 @@ class ProcessExecutor(Executor):
         for w in self._workers:
             if w.task is not None and w.proc.is_alive():
                 try:
-                    os.kill(w.proc.pid, signal.SIGINT)  # the runner checkpoints at the chunk's end
+                    # SIGTERM: the runs checkpoint at their chunk's end. Not SIGINT: a signal to the whole
+                    # process group (Ctrl-C, timeout, a batch system) has reached the worker already, and
+                    # a second SIGINT would stop it at once, without its checkpoint
+                    os.kill(w.proc.pid, signal.SIGTERM)
                 except ProcessLookupError:
                     pass
 
