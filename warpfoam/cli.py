@@ -246,6 +246,10 @@ def cmd_reproduce(args) -> int:
     except RunError as err:
         print(f"warpfoam: error: {_one_line(err)}", file=sys.stderr)
         return err.exit_code
+    if done.get("interrupted"):
+        print(f"warpfoam: reproduction ({preset.name}) interrupted; run the same command again to go on "
+              f"(the finished runs are kept, the interrupted ones resume from their checkpoints)", file=sys.stderr)
+        return done["interrupted"]
     for name, summary in done["failed"].items():
         print(f"warpfoam: warning: study {name}: {summary['counts']['failed']} failed, "
               f"{summary['counts']['pending']} pending ({summary['folder']})", file=sys.stderr)

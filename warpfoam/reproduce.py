@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import math
 import os
 import sys
@@ -62,6 +63,10 @@ class Preset:
     slow_rate: float = 1e-3
     transient_strain: float = 1.0
     strain_per_record: float = 0.01
+    #: Δt = min(0.02, strain_per_step/γ̇τ_d): 0.02 at γ̇τ_d ≤ 0.5. At γ̇τ_d = 1
+    #: a Δt of 0.02 (0.02 of strain a step) blows up the narrow foam at φ = 0.95
+    #: (seed 3: a bubble moved by 0.33 <R> in one evaluation); 0.01 of strain does not
+    strain_per_step: float = 0.01
     min_every: int = 10
     equilibrate_steps: int = 20000
     precision: str = "float32"
@@ -102,7 +107,7 @@ def _base(p: Preset, n_bubbles=None, distribution="wide") -> dict:
 
 
 def _rules(p: Preset, strain=None) -> dict:
-    out = {"dt": {"max": 0.02, "strain_per_step": 0.02},
+    out = {"dt": {"max": 0.02, "strain_per_step": p.strain_per_step},
            "record": {"strain_per_record": p.strain_per_record, "min_every": p.min_every},
            "warmup_strain": {"default": 0.0}}
     if strain is None:
@@ -248,8 +253,33 @@ def run_reproduction(preset: Preset, out, executor_factory, *, device=None, quie
             continue
         t0 = time.perf_counter()
         summary = run_study(study, out, executor_factory, device=device, quiet=quiet, stream=stream)
-        done[name] = (study, summary["folder"], summary, time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        done[name] = (study, summary["folder"], summary, add_wall(out, name, wall))
+        if summary["exit_code"] >= 128:  # interrupted (a signal): the studies after it wait for the next call
+            break
     return done
+
+
+WALLS_FILE = "walls.json"
+
+
+def add_wall(out, name, wall) -> dict:
+    """Add one call's ``wall`` seconds to study ``name``'s total in
+    ``<out>/walls.json`` (a reproduction run in parts costs the sum of its
+    parts); returns {"wall_s": total, "calls": how many}."""
+    path = os.path.join(out, WALLS_FILE)
+    walls = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            walls = json.load(f)
+    entry = walls.get(name, {"wall_s": 0.0, "calls": 0})
+    entry = {"wall_s": entry["wall_s"] + wall, "calls": entry["calls"] + 1}
+    walls[name] = entry
+    os.makedirs(out, exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump(walls, f, indent=1)
+    os.replace(path + ".tmp", path)
+    return entry
 
 
 # --- the data behind the figures ----------------------------------------------------
@@ -629,8 +659,9 @@ def draw_figures(data: Data, out) -> list[str]:
         fig_startup(data, out, "minus_tau_xy", "−τ_xy [σ/⟨R⟩]", "fig03_startup_shear_stress.png",
                     "Fig. 3: shear stress after the onset of shear (seeds faint, their mean bold)"),
         fig_normal(data, out),
-        fig_startup(data, out, "energy", "excess surface energy per bubble − its unsheared value [σ⟨R⟩²]",
-                    "fig05_startup_energy.png", "Fig. 5: excess surface energy per bubble after the onset of shear",
+        fig_startup(data, out, "energy", "excess energy per bubble [σ⟨R⟩²]",
+                    "fig05_startup_energy.png", "Fig. 5: excess surface energy per bubble after the onset of shear "
+                    "(less its unsheared value)",
                     subtract_start=True),
         fig_flow(data, out, "minus_tau_xy", "−τ_xy [σ/⟨R⟩]", "fig06_flow_curves.png",
                  "Fig. 6: steady shear stress (bars: fluctuations' s.d., thin; standard error, thick; "
@@ -709,29 +740,33 @@ def claims(data: Data) -> list[dict]:
                             f"{_fmt(np.median(pulls) if len(pulls) else math.nan, 2)}"],
                 "verdict": "not shown" if not len(pulls) else "agrees" if within >= 0.9 else "disagrees"})
 
-    # 3-4. tau0 near Mason even at high phi; the maximum stress diverging from it
+    # 3-4. tau0 near Mason even at high phi; the maximum stress diverging from it. The paper's Fig. 8
+    # does not say which distribution it shows: each is judged
     peaks = max_startup_stress(data)
-    lines, ratios_t0, ratios_max = [], [], []
-    for b in sorted((b for b in fits if b["distribution"] == "wide"), key=lambda b: b["gas_fraction"]):
-        mason = float(mason_yield_stress(b["gas_fraction"]))
-        if mason <= 0:
-            continue
-        peak = peaks.get((b["gas_fraction"], "wide"), (math.nan,))[0]
-        ratios_t0.append((b["gas_fraction"], b["tau0"] / mason))
-        ratios_max.append((b["gas_fraction"], peak / mason))
-        lines.append(f"φ = {b['gas_fraction']:g}: Mason {_fmt(mason)}; τ0 = {_fmt(b['tau0'])} "
-                     f"({_fmt(b['tau0'] / mason, 2)}×); maximum start-up stress {_fmt(peak)} ({_fmt(peak / mason, 2)}×)")
-    high = [r for phi, r in ratios_t0 if phi >= 0.85]
-    out.append({"claim": "τ0 follows Mason et al.'s 0.51(φ − 0.62)² even at high φ",
-                "rule": "agrees when τ0/Mason is within 0.5–2 at every φ ≥ 0.85 (wide)",
-                "numbers": lines,
-                "verdict": "not shown" if not high else "agrees" if all(0.5 <= r <= 2 for r in high) else "disagrees"})
-    mx = [(phi, r) for phi, r in ratios_max if np.isfinite(r)]
-    grows = len(mx) >= 3 and mx[-1][1] > mx[len(mx) // 2][1] * 1.2
-    out.append({"claim": "the maximum (yield) stress diverges from Mason's line at high φ",
-                "rule": "agrees when max/Mason grows by > 20 % from the middle φ to the highest",
-                "numbers": [", ".join(f"φ = {phi:g}: {_fmt(r, 2)}×" for phi, r in mx)],
-                "verdict": "not shown" if len(mx) < 3 else "agrees" if grows else "disagrees"})
+    for dist in p.distributions:
+        lines, ratios_t0, ratios_max = [], [], []
+        for b in sorted((b for b in fits if b["distribution"] == dist), key=lambda b: b["gas_fraction"]):
+            mason = float(mason_yield_stress(b["gas_fraction"]))
+            if mason <= 0:
+                continue
+            peak = peaks.get((b["gas_fraction"], dist), (math.nan,))[0]
+            ratios_t0.append((b["gas_fraction"], b["tau0"] / mason))
+            ratios_max.append((b["gas_fraction"], peak / mason))
+            lines.append(f"φ = {b['gas_fraction']:g}: Mason {_fmt(mason)}; τ0 = {_fmt(b['tau0'])} "
+                         f"({_fmt(b['tau0'] / mason, 2)}×); maximum start-up stress {_fmt(peak)} "
+                         f"({_fmt(peak / mason, 2)}×)")
+        high = [r for phi, r in ratios_t0 if phi >= 0.85]
+        out.append({"claim": f"τ0 follows Mason et al.'s 0.51(φ − 0.62)² even at high φ ({dist})",
+                    "rule": "agrees when τ0/Mason is within 0.5–2 at every φ ≥ 0.85",
+                    "numbers": lines,
+                    "verdict": "not shown" if not high else "agrees" if all(0.5 <= r <= 2 for r in high)
+                    else "disagrees"})
+        mx = [(phi, r) for phi, r in ratios_max if np.isfinite(r)]
+        grows = len(mx) >= 3 and mx[-1][1] > mx[len(mx) // 2][1] * 1.2
+        out.append({"claim": f"the maximum (yield) stress diverges from Mason's line at high φ ({dist})",
+                    "rule": "agrees when max/Mason grows by > 20 % from the middle φ to the highest",
+                    "numbers": [", ".join(f"φ = {phi:g}: {_fmt(r, 2)}×" for phi, r in mx)],
+                    "verdict": "not shown" if len(mx) < 3 else "agrees" if grows else "disagrees"})
 
     # 5. yield stress vs steady stress, wide and narrow
     lines, ratio = [], {}
@@ -883,12 +918,15 @@ def claims(data: Data) -> list[dict]:
 
 def write_report(data: Data, path, figures, timings, device_text) -> str:
     lines = [f"# Reproduction report ({data.preset.name})", "",
-             f"Device: {device_text}. N = {data.preset.n_bubbles}, {data.preset.seeds} seeds, precision "
+             f"Devices: {device_text}. N = {data.preset.n_bubbles}, {data.preset.seeds} seeds, precision "
              f"{data.preset.precision}; each run sheared from its relaxed FCC start, the first "
              f"{data.preset.transient_strain:g} of strain the start-up (dropped from the averages).", "",
-             "| study | runs | wall (s) |", "| --- | --- | --- |"]
-    for name, (runs, wall) in timings.items():
-        lines.append(f"| {name} | {runs} | {wall:.1f} |")
+             "| study | runs | wall (s) | calls |", "| --- | --- | --- | --- |"]
+    for name, (runs, wall, calls) in timings.items():
+        lines.append(f"| {name} | {runs} | {wall:.1f} | {calls} |")
+    total = sum(wall for _, wall, _ in timings.values())
+    lines += ["", f"Wall in all: {total:.1f} s (each study's walls summed over the calls that ran it; "
+              f"a study already done costs a call only the time to check it)."]
     lines += ["", "## Claims", ""]
     for c in claims(data):
         lines += [f"### {c['claim']}", "", f"**{c['verdict']}** — rule: {c['rule']}.", ""]
@@ -908,6 +946,9 @@ def reproduce(preset: Preset, out, executor_factory, *, figures_dir=None, device
 
     stream = stream or sys.stderr
     done = run_reproduction(preset, out, executor_factory, device=device, quiet=quiet, stream=stream)
+    stopped = [s["exit_code"] for _, _, s, _ in done.values() if s["exit_code"] >= 128]
+    if stopped:  # interrupted: no figures from studies half done
+        return {"interrupted": stopped[0], "figures": [], "report": None, "failed": {}, "timings": {}}
     failed = {name: s for name, (_, _, s, _) in done.items() if s["exit_code"] != 0}
     folders = {name: folder for name, (_, folder, _, _) in done.items()}
     studies = {name: study for name, (study, _, _, _) in done.items()}
@@ -916,24 +957,36 @@ def reproduce(preset: Preset, out, executor_factory, *, figures_dir=None, device
         write_tables(folder, data.tables[name])
     figures_dir = figures_dir or os.path.join(out, "figures")
     figures = draw_figures(data, figures_dir)
-    device_text = _device_text(device, studies)
-    timings = {name: (s["runs"], wall) for name, (_, _, s, wall) in done.items()}
+    device_text = _device_text(device, folders, studies)
+    timings = {name: (s["runs"], wall["wall_s"], wall["calls"]) for name, (_, _, s, wall) in done.items()}
     report = os.path.join(out, "REPORT.md")
     write_report(data, report, figures, timings, device_text)
     return {"figures": figures, "report": report, "failed": failed, "timings": timings}
 
 
-def _device_text(device, studies):
+def _device_text(device, folders, studies):
+    """Where the runs ran: each done run's device (its file's saved plan),
+    counted, with this call's device named."""
+    import h5py
+
+    counts = {}
+    for name, folder in folders.items():
+        for run in _runs(folder, studies[name]):
+            try:
+                with h5py.File(run["path"], "r") as f:
+                    where = str(f["parameters/engine"].attrs["device"])
+            except (OSError, KeyError):
+                where = "unknown"
+            counts[where] = counts.get(where, 0) + 1
     try:
         from .device import resolve_device
-
-        first = next(iter(studies.values()))
         from .study import expand
 
-        d = resolve_device(device or expand(first)[0].scene.run.device)
-        return f"{d.alias} ({d.name})"
+        here = resolve_device(device or expand(next(iter(studies.values())))[0].scene.run.device)
+        names = {here.alias: f"{here.alias} ({here.name})"}
     except Exception:  # noqa: BLE001 - the report names what it can
-        return str(device or "auto")
+        names = {}
+    return ", ".join(f"{names.get(k, k)}: {n} runs" for k, n in sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
 #: the figures' file names, in draw_figures' order
