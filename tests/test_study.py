@@ -311,38 +311,49 @@ def test_the_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, slots
     assert 0.5 <= min(ratios) and max(ratios) <= 2.0, (min(ratios), max(ratios))
 
 
-def simulate_batch(rng, kinds, replicas, fixed_share, progress_seconds=2.0, chunk=500):
+def simulate_batch(rng, kinds, replicas, fixed_share, end_factor=0.0, compile_share=0.1, progress_seconds=2.0):
     """One batch of a grid as the driver sees it, in simulated time: ``kinds``
     rates, ``replicas`` runs each, N = 256, each run a relaxation of a random
-    length and a shear stretch whose length spans decades over the rates.
-    All its runs advance together (the batch's steps, in chunks of ``chunk``
-    steps); a step costs a + b × (bubbles still stepped), a the share
+    length and a shear stretch whose length spans decades over the rates,
+    recorded about 1100 times (every 10 steps at least). All its runs advance
+    together, in chunks that end at the records of the run that records most
+    often; a step costs a + b × (bubbles still stepped), a the share
     ``fixed_share`` of the first step's cost (0: a cost proportional to the
     bubbles, a CPU; 1: a cost a step that does not fall as runs end, a GPU
-    far from full), each chunk ±10 % at random. The batch fits its cost
-    (batch.StepCost) and writes it, with each run's step, to the progress
-    files every ``progress_seconds``, which is what the driver sees. Yields
-    (time, true seconds left, the driver's ETA) at tenths of the batch's
-    duration."""
+    far from full), and a chunk's end e a member still stepped, e such that
+    the first chunks' ends cost ``end_factor`` times their steps (their
+    records: on a GPU, several times the steps of a 10-step chunk); each
+    chunk ±10 % at random. The first chunk also pays its kernels'
+    compilation, ``compile_share`` of the longest run's stepping. The batch
+    fits its cost (batch.StepCost) and writes it, with each run's step, to
+    the progress files every ``progress_seconds``, which is what the driver
+    sees. Yields (time, true seconds left, the driver's ETA or None, the
+    fraction of the work done) at tenths of the batch's duration."""
     from warpfoam.batch import StepCost
-    from warpfoam.study import batch_seconds, eta_seconds, recent_pace
+    from warpfoam.study import batch_time, eta_seconds
 
     n = 256
     shear = np.repeat(np.geomspace(300, 1.5e6, kinds).astype(int), replicas)
     total = shear + rng.integers(500, 20000, size=shear.size)  # each run's steps, its relaxation included
+    every = np.maximum(10, shear // 1100)
     count = total.size
     first = 1e-4 * rng.uniform(0.5, 2.0)  # seconds of a step of the whole batch
     a, b = fixed_share * first, (1 - fixed_share) * first / (count * n)
+    e = end_factor * first * every.min() / count
+    compile_seconds = compile_share * total.max() * first
     cost = StepCost()
     t = step = 0.0
     written = -1.0
     views = []  # (time, each run's step, the fit) at each write of the progress files
     while step < total.max():
         stepped = total > step
-        steps = min(chunk, int((total[stepped] - step).min()))  # a chunk ends where a run ends
-        seconds = steps * (a + b * stepped.sum() * n) * rng.uniform(0.9, 1.1)
-        cost.add(stepped.sum() * n, steps, seconds)
-        t, step = t + seconds, step + steps
+        grid = every[stepped].min()
+        steps = min(int(grid - step % grid), int((total[stepped] - step).min()))  # to the next record or run's end
+        jitter = rng.uniform(0.9, 1.1)
+        seconds = steps * (a + b * stepped.sum() * n) * jitter + (compile_seconds if step == 0 else 0.0)
+        end = e * stepped.sum() * jitter
+        cost.add(stepped.sum() * n, steps, seconds, members=int(stepped.sum()), end_seconds=end, first=step == 0)
+        t, step = t + seconds + end, step + steps
         if t - written >= progress_seconds:
             views.append((t, np.minimum(total, step), cost.fit()))
             written = t
@@ -359,31 +370,31 @@ def simulate_batch(rng, kinds, replicas, fixed_share, progress_seconds=2.0, chun
             continue  # nothing seen yet: the driver shows no ETA
         at, fit = views[v - 1][0], views[v - 1][2]
         steps_left = total - np.array([s[-1][1] for s in seen])
-        if fit[1] is not None:
-            eta = eta_seconds([], [], [], count, batched=True, batched_runs=count,
-                              batch_times=[batch_seconds([(float(x), n) for x in steps_left], *fit) - (until - at)])
-        else:  # one cohort size seen so far: the two bounds
-            running = []
-            for i in range(count):
-                done, busy = recent_pace(seen[i], n)
-                running.append(("k", float(steps_left[i]) * n, until - at, True, done, busy))
-            eta = eta_seconds([], running, [], count, batched=True)
-        yield until, duration - until, eta
+        done = 1.0 - steps_left.sum() / total.sum()  # the progress bar's fraction (work: all runs are N = 256)
+        if fit is None:  # the first chunk only (compiling): the driver shows no ETA
+            yield until, duration - until, None, done
+            continue
+        left = batch_time([(float(x), n, int(k)) for x, k in zip(steps_left, every)], fit)
+        eta = eta_seconds([], [], [], count, batched=True, batched_runs=count, batch_times=[left - (until - at)])
+        yield until, duration - until, eta, done
 
 
 @pytest.mark.parametrize("fixed_share", [0.0, 0.5, 0.9, 1.0])
-def test_a_batch_s_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, fixed_share):
+@pytest.mark.parametrize("end_factor", [0.0, 5.0])
+def test_a_batch_s_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, fixed_share, end_factor):
     # the paper's grid in one batch: each rate 10x the steps of the next, the
-    # same number of runs at each (replicas: gas fractions x seeds)
+    # same number of runs at each (replicas: gas fractions x seeds); its first
+    # chunk compiles the kernels, its chunks' ends cost as much as their steps or more
     ratios = []
-    for _ in range(60):
+    for _ in range(40):
         grid = simulate_batch(rng, kinds=int(rng.integers(2, 7)), replicas=int(rng.integers(1, 40)),
-                              fixed_share=fixed_share)
-        for t, true_left, eta in grid:
-            if true_left < 10 * 2.0:  # within a few progress files of the end
+                              fixed_share=fixed_share, end_factor=end_factor)
+        for t, true_left, eta, done in grid:
+            if done < 0.1 or true_left < 10 * 2.0:  # before a tenth of the work, or within a few files of the end
                 continue
+            assert eta is not None, (t, done)  # the compilation is long past
             ratios.append(eta / true_left)
-    assert len(ratios) > 200
+    assert len(ratios) > 100
     assert 0.5 <= min(ratios) and max(ratios) <= 2.0, (min(ratios), max(ratios))
 
 
@@ -392,16 +403,21 @@ def test_a_batch_s_cost_fit_recovers_its_two_parts():
 
     cost = StepCost()
     assert cost.fit() is None
-    cost.add(1000, 10, 0.5)
-    assert cost.fit() == pytest.approx((0.05, None))  # one size: its pace alone
+    cost.add(1000, 10, 30.0, first=True)  # a first advance: its kernels' compilation
+    assert cost.fit() is None  # says nothing of the steps to come
+    cost.add(1000, 10, 0.5, members=4, end_seconds=0.2)
+    assert cost.fit() == pytest.approx((0.05, None, 0.05))  # one size: its pace alone; 0.05 s a member's end
     cost = StepCost()
     for n in (256, 2560, 25600):
-        cost.add(n, 100, 100 * (2e-5 + 3e-9 * n))
-    assert cost.fit() == pytest.approx((2e-5, 3e-9))
+        cost.add(n, 100, 100 * (2e-5 + 3e-9 * n), members=n // 256, end_seconds=1e-3 * (n // 256))
+    assert cost.fit() == pytest.approx((2e-5, 3e-9, 1e-3))
     from warpfoam.study import batch_seconds
 
     # two runs: 10 steps of both (2 × 100 bubbles), then 5 of the longer alone
     assert batch_seconds([(15, 100), (10, 100)], 1.0, 0.01) == pytest.approx(10 * 3.0 + 5 * 2.0)
+    # with chunk ends at 0.5 s a member: every 2 steps while both run, every 5 once the one recording often ends
+    assert batch_seconds([(15, 100, 5), (10, 100, 2)], 1.0, 0.01, 0.5) == pytest.approx(
+        10 * 3.0 + 5 * 2.0 + 0.5 * 2 * 10 / 2 + 0.5 * 1 * 5 / 5)
 
 
 def test_batches_take_queued_runs_that_share_an_engine_in_queue_order():

@@ -294,38 +294,60 @@ class SystemView:
 # --- the batch --------------------------------------------------------------------
 
 class StepCost:
-    """A batch's seconds a step as a + b × (bubbles stepped), fitted by least
-    squares to its chunks (their steps, the bubbles of their cohort, their
-    seconds with the members' records and writes), each chunk's misfit
-    weighed by its steps. A batch's cohorts shrink as its runs end, which
-    is what tells a (launches, chunk ends: the cost of a step of few
-    bubbles) from b (the cost a bubble)."""
+    """A batch's cost, for the study's ETA: seconds a step as a + b ×
+    (bubbles stepped), fitted by least squares to its chunks' advances (their
+    steps, the bubbles of their cohort, their seconds), each chunk's misfit
+    weighed by its steps; and e, the seconds of a chunk's end a member (its
+    records and writes), from the same chunks. A batch's cohorts shrink as
+    its runs end, which is what tells a (launches: the cost of a step of few
+    bubbles) from b (the cost a bubble). Chunks end at the records of the
+    member recorded most often, so a batch whose runs record every few steps
+    pays e far more often than one left with its slow runs: the ETA counts
+    chunk ends apart from steps (``study.batch_seconds``).
+
+    The first advance of each cohort in each mode (relaxation, shear) is
+    kept apart: it holds the compilation of that engine's kernels (tens of
+    seconds on a GPU with a cold kernel cache), which later chunks do not
+    pay: the fit waits for a chunk past it."""
 
     def __init__(self):
         self._sums = np.zeros(5)  # Σ steps, Σ steps·n, Σ steps·n², Σ seconds, Σ seconds·n
+        self._ends = np.zeros(2)  # Σ members at chunk ends, Σ seconds of those ends
 
-    def add(self, n_bubbles, steps, seconds):
+    def add(self, n_bubbles, steps, seconds, *, members=0, end_seconds=0.0, first=False):
+        """One chunk: ``steps`` steps of ``n_bubbles`` bubbles in ``seconds``
+        (the advance), then ``end_seconds`` for its ``members``' records and
+        writes; ``first``: the cohort's first advance in this mode."""
         if steps > 0 and seconds > 0:
             n = float(n_bubbles)
-            self._sums += (steps, steps * n, steps * n * n, seconds, seconds * n)
+            if not first:
+                self._sums += (steps, steps * n, steps * n * n, seconds, seconds * n)
+        if members > 0 and end_seconds > 0 and not first:
+            self._ends += (members, end_seconds)
+
+    def end_cost(self) -> float:
+        """Seconds of a chunk's end a member (0 before any is seen)."""
+        return float(self._ends[1] / self._ends[0]) if self._ends[0] > 0 else 0.0
 
     def fit(self):
-        """(a, b) in seconds, or None before a chunk; b is None while every
-        chunk stepped the same bubbles (a is then their pace)."""
+        """(a, b, e) in seconds, or None before a chunk; b is None while every
+        chunk stepped the same bubbles (a is then their pace); e as
+        :meth:`end_cost`."""
         s0, s1, s2, t0, t1 = self._sums
-        if s0 <= 0:
+        if s0 <= 0:  # nothing, or first advances only (their compilation says nothing of the steps to come)
             return None
+        e = self.end_cost()
         # the weighted normal equations of seconds/steps = a + b n
         det = s0 * s2 - s1 * s1
         if det <= 1e-9 * s0 * s2:
-            return (t0 / s0, None)
+            return (t0 / s0, None, e)
         a = (s2 * t0 - s1 * t1) / det
         b = (s0 * t1 - s1 * t0) / det
         if a < 0:  # noise on a narrow spread of sizes: the nearer of the two pure forms
-            return (0.0, float(t0 / s1))
+            return (0.0, float(t0 / s1), e)
         if b < 0:
-            return (float(t0 / s0), 0.0)
-        return (float(a), float(b))
+            return (float(t0 / s0), 0.0, e)
+        return (float(a), float(b), e)
 
 
 class _Member:
@@ -389,6 +411,7 @@ class Batch:
         self.progress_seconds = progress_seconds
         self._progress_written = time.perf_counter()
         self.cost = StepCost()
+        self._advanced = set()  # (cohort, mode) pairs advanced once: StepCost's first advances
         self.batch_id = f"{os.getpid()}-{id(self):x}"
         self._stop = None
 
@@ -479,16 +502,20 @@ class Batch:
                 self.cohorts_built += 1
             self.advances += 1
             _, _, _, _, mode, _, time_step, max_displacement = lead.request
+            first = (id(cohort), mode) not in self._advanced
+            self._advanced.add((id(cohort), mode))
             started = time.perf_counter()
             try:
                 done = cohort.advance(mode, steps, time_step, max_displacement)
             except BlowUpError as err:
                 self._blow_up(cohort, err)
                 continue
+            advanced = time.perf_counter()
             for m in group:
                 m.send(done)
-            # the chunk's cost with its members' records and writes, for the study's ETA
-            self.cost.add(cohort.sim.n_total, done, time.perf_counter() - started)
+            # the chunk's cost, its steps apart from its members' records and writes, for the study's ETA
+            self.cost.add(cohort.sim.n_total, done, advanced - started, members=len(group),
+                          end_seconds=time.perf_counter() - advanced, first=first)
             if time.perf_counter() - self._progress_written >= self.progress_seconds:
                 self._write_progress()
 

@@ -815,8 +815,13 @@ def run_batch_task(run_dirs: list[str], device: str | None = None, fresh=None, l
                 outcomes = [(None, err)] * len(members)
     wall = time.perf_counter() - t0
     terminated = False
-    for (i, runner), (done, err) in zip(members, outcomes):
-        timing = {"wall_s": wall, "batch_size": len(members)}
+    # each run's share of the batch's time, by its bubble-steps (for the ETA: a queued run of the same kind
+    # costs what this one cost within its batch, not the whole batch's wall)
+    work = [done.get("bubble_steps", 0) if err is None else 0 for done, err in outcomes]
+    total = sum(work)
+    for (i, runner), (done, err), mine in zip(members, outcomes, work):
+        timing = {"wall_s": wall, "batch_size": len(members),
+                  "cost_s": wall * mine / total if total > 0 else wall / max(1, len(members))}
         if err is None:
             out[i] = result("done", steps=done["steps"], bubble_steps=done["bubble_steps"], **timing)
         elif isinstance(err, LockedError):
@@ -1463,16 +1468,39 @@ def recent_pace(seen, n_bubbles, window=PACE_WINDOW):
     return float((s1 - s0) * n_bubbles), float(t1 - t0)
 
 
-def batch_seconds(members, a, b) -> float:
-    """Seconds a batch needs to end, its members ``(steps left, bubbles)``,
-    at a + b × (bubbles still stepped) seconds a step: the cohort shrinks as
-    its shorter runs end."""
+def batch_seconds(members, a, b, e=0.0) -> float:
+    """Seconds a batch needs to end, its members ``(steps left, bubbles)`` or
+    ``(steps left, bubbles, steps between records)``, at a + b × (bubbles
+    still stepped) seconds a step and ``e`` seconds a member at each chunk's
+    end: the cohort shrinks as its shorter runs end, and its chunks end at
+    the records of the member that records most often (every step where a
+    member gives no interval)."""
     t = done = 0.0
-    stepped = sum(n for _, n in members)
-    for left, n in sorted(members):
-        t += (left - done) * (a + b * stepped)
+    members = sorted((m[0], m[1], m[2] if len(m) > 2 else 1) for m in members)
+    stepped = sum(m[1] for m in members)
+    for i, (left, n, _) in enumerate(members):
+        segment = left - done
+        if segment > 0:
+            every = max(1, min(m[2] for m in members[i:]))
+            t += segment * (a + b * stepped) + e * (len(members) - i) * segment / every
         done, stepped = left, stepped - n
     return t
+
+
+def batch_time(members, cost) -> float:
+    """Seconds a batch needs to end, its members as :func:`batch_seconds`'s,
+    at ``cost`` = (a, b, e) of its progress files (``batch.StepCost.fit``;
+    (a, b) from files without e). While the batch has stepped one size of
+    cohort only (b None: a is its pace a step), the geometric mean of two
+    bounds: its cost a step does not fall as runs end (a GPU far from full),
+    or falls in proportion to the bubbles stepped (a CPU)."""
+    a, b, e = tuple(cost) + (0.0,) * (3 - len(cost))
+    if b is not None:
+        return batch_seconds(members, a, b, e)
+    bubbles = sum(m[1] for m in members)
+    keep = batch_seconds(members, a, 0.0, e)
+    scale = batch_seconds(members, 0.0, a / bubbles, e) if bubbles > 0 else keep
+    return math.sqrt(keep * scale)
 
 
 def eta_seconds(finished, running, queued, slots: int, *, batched=False, batch_times=(),
@@ -1757,6 +1785,7 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
     session_start = time.time()
     seen_steps = {}  # each run's (time, step) of the positions seen in this session
     batch_cost = {}  # run -> (its batch, that batch's cost model, when written) from its progress file
+    costless = set()  # runs whose batch has no cost model yet: the ETA is unknown until it has one
     progress = StudyProgress(quiet=quiet, stream=stream, interval=progress_interval)
     executor = (executor_factory or ProcessExecutor)()
     slots = max(1, min(executor.slots, len(tasks)))  # at most this many advanced at once: the rate's parallelism
@@ -1786,8 +1815,11 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         live = read_progress(os.path.join(run_dir, PROGRESS_FILE), since=session_start)
         if live is not None and (p is None or live["step"] > p[0]):
             p, seen = (live["step"], live["segment"], live["k"]), live["mtime"]
-            if live["cost"] is not None and live["cost"][1] is not None:
+            if live["cost"] is not None:
                 batch_cost[rid] = (live["batch"], live["cost"], live["mtime"])
+                costless.discard(rid)
+            elif live["batch"] is not None:  # its batch has not yet timed a chunk past its first (compiling)
+                costless.add(rid)
         if p is not None:
             if seen is not None:
                 if seen != seen_time.get(rid):
@@ -1810,7 +1842,9 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         state = res.get("state", "failed")
         e["state"], e["reason"], e["exit_code"] = state, res.get("reason"), res.get("exit_code")
         note_progress(task.run_id)
-        finished_busy[task.run_id] = finished_busy.get(task.run_id, 0.0) + float(res.get("wall_s") or 0.0)
+        # a batched run's share of its batch's wall (its elapsed wall is the whole batch's)
+        busy = res.get("cost_s", res.get("wall_s")) or 0.0
+        finished_busy[task.run_id] = finished_busy.get(task.run_id, 0.0) + float(busy)
         started.pop(task.run_id, None)
         if state == "failed":
             failure = {"scene_sha256": results_hash(load_scene(os.path.join(task.run_dir, SCENE_FILE))),
@@ -1856,7 +1890,8 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                         done_work += work
                         if rid in batch_cost and rid in running:
                             batch, cost, written = batch_cost[rid]
-                            batches[batch].append((left / task.n_bubbles, task.n_bubbles, now - seen_at))
+                            batches[batch].append((left / task.n_bubbles, task.n_bubbles, now - seen_at,
+                                                   works[rid].every))
                             newest_cost[batch] = max(newest_cost.get(batch, (written, cost)), (written, cost))
                             continue
                         done, busy = recent_pace(seen_steps.get(rid, []), task.n_bubbles)
@@ -1867,11 +1902,13 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                         under_way.append((kind, left, now - started[rid], False, 0.0, 0.0))
                 else:
                     queued.append((kind, left))
-        batch_times = [batch_seconds([m[:2] for m in members], *newest_cost[batch][1]) - min(m[2] for m in members)
-                       for batch, members in batches.items()]
+        batch_times = [batch_time([(m[0], m[1], m[3]) for m in members], newest_cost[batch][1])
+                       - min(m[2] for m in members) for batch, members in batches.items()]
         eta = (eta_seconds(finished, under_way, queued, slots, batched=batched, batch_times=batch_times,
                            batched_runs=sum(len(m) for m in batches.values()))
                if (under_way or queued or batch_times) else 0.0)
+        if costless & running:
+            eta = None  # a batch is compiling its kernels, or has stepped only its first chunk
         # this session's bubble-steps over its seconds: finished runs and what the running ones showed
         rate = done_work / (now - session_start) if now > session_start else 0.0
         total_left = (sum(q[1] for q in queued) + sum(r[1] for r in under_way)
@@ -1903,6 +1940,7 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                 stream.write(f"study {study.name}: interrupted; the runs under way checkpoint and stop "
                              f"(again to stop at once)\n")
                 stream.flush()
+            stopping = set(executor.running())
             try:
                 executor.interrupt()
                 deadline = time.monotonic() + 300
@@ -1911,6 +1949,15 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                         apply(task, res)
             except (KeyboardInterrupt, _Stop):
                 executor.kill()
+            # the runs this stopped: what their files say (a pool worker asked to stop leaves with its runs
+            # checkpointed, and says no more), and the signal that stopped them
+            for rid in stopping:
+                e = entries[rid]
+                if e["state"] in ("pending", "running"):
+                    task = by_id[rid]
+                    status = run_state(task.run_dir, load_scene(os.path.join(task.run_dir, SCENE_FILE)))
+                    e["state"], e["exit_code"] = "pending", 128 + int(interrupted)
+                    e["reason"] = status["reason"] or e["reason"]
     finally:
         progress.close()
         try:
