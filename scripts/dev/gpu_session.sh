@@ -43,5 +43,5 @@ for line in sys.stdin:
 echo "reproduce part $PART rc=${PIPESTATUS[0]} wall_s=$(python3 -c "print(round($(date +%s.%N)-$t0,1))")" \
   | tee -a "$OUT/walls.txt"
 tail -4 tmp_gpu/repro.log
-tar -czf "$OUT/repro_$PART.tar.gz" tmp_gpu/repro.log $(ls -d tmp_gpu/repro/REPORT.md tmp_gpu/repro/figures \
+tar -czf "$OUT/repro_$PART.tar.gz" tmp_gpu/repro.log $(ls -d tmp_gpu/repro/REPORT.md tmp_gpu/repro/walls.json tmp_gpu/repro/figures \
   tmp_gpu/repro/*/index.json tmp_gpu/repro/*/results.* tmp_gpu/repro/*/bingham.csv 2>/dev/null)
