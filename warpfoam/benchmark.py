@@ -160,10 +160,10 @@ def time_engine(n_bubbles, n_systems, device, *, steps, repeats=3, relax_steps=3
     assert np.all(np.isfinite(stress)) and np.any(stress != 0), "no finite stress: the benchmark state is broken"
     return {
         "device": str(sim.device), "variant": dict(VARIANT), "shuffled": START["shuffled"],
-        "packed_gathers": sim.config.packed_gathers, "packed_blocks": sim.packed_blocks,
-        "packed_steps": sim.packed_steps, "dissipative_stress": sim.config.dissipative_stress,
+        "packed_gathers": sim.config.tuning.packed_gathers, "packed_blocks": sim.packed_blocks,
+        "packed_steps": sim.packed_steps, "dissipative_stress": sim.config.tuning.dissipative_stress,
         "device_rebuilds": sim.device_rebuilds, "skin": sim.skin,
-        "block_rebuilds": sim.block_rebuilds, "block_sums": sim.config.block_sums,
+        "block_rebuilds": sim.block_rebuilds, "block_sums": sim.config.tuning.block_sums,
         "fast_math": sim.fast_math, "guard": sim.config.guard.enabled,
         "list_build": sim.neighbour_list.method, "list_layout": sim.neighbour_list.layout,
         "grid_dims": sim.neighbour_list.grid_dims, "plan": sim.plan.to_dict(),

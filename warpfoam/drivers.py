@@ -222,8 +222,8 @@ class SystemBlocks:
         sim._system_expired.zero_()
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
-        kernel = block_step_kernel(dt, sim.law, sim.fast_math, packed, sim.block_rebuilds, sim.config.block_sums,
-                                   sim.config.dissipative_stress == "forces", sim.plan.tuning.block_warp_totals)
+        kernel = block_step_kernel(dt, sim.law, sim.fast_math, packed, sim.block_rebuilds, sim.config.tuning.block_sums,
+                                   sim.config.tuning.dissipative_stress == "forces", sim.plan.tuning.block_warp_totals)
         guard = int(GUARD_ALL if sim.config.guard.enabled else GUARD_OFF)
         with sim._phase("system blocks"):
             wp.launch_tiled(

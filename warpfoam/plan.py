@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import warp as wp
 
 from .blocks import BLOCK_THREADS_MAX
 from .device import fast_math_for
 from .forces import SUM_BLOCK, partner_lanes, sum_block_size
-from .neighbours import grid_dimension, list_build_method
+from .neighbours import LIST_BUILDS, LIST_LAYOUTS, LIST_REBUILDS, grid_dimension, list_build_method
 
 #: "auto" replays graphs with the host's decisions up to this many bubbles in
 #: all (and with the device's at every size above, ``Tuning.device_graphs``)
@@ -42,16 +43,117 @@ SORT_INTERVAL_AUTO = 1000
 #: (docs/PERFORMANCE.md)
 SKIN_AUTO = 0.3
 SKIN_AUTO_DEVICE = 0.45
+#: how the dissipative stress is reduced (Tuning.dissipative_stress)
+DISSIPATIVE_STRESS = ("forces", "walk")
+#: the Tuning fields that EngineConfig also takes as keywords
+SPEED_SETTINGS = ("graph", "partner_lanes", "system_blocks", "block_rebuilds", "block_sums", "sort_interval",
+                  "list_build", "list_layout", "list_rebuilds", "packed_gathers", "dissipative_stress", "fast_math")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Tuning:
-    """The engine's implementation choices (not "auto" settings: fixed,
-    each the fastest measured where it applies). A benchmark or a test
-    that measures or checks a choice against its alternative passes
-    ``EngineConfig(tuning=Tuning(...))``.
+    """How the engine runs, apart from what it computes: the speed settings
+    whose "auto" the plan decides, and the implementation choices, each the
+    fastest measured where it applies. None changes a trajectory beyond the
+    order of floating-point sums. A benchmark or a test that measures or
+    checks a choice against its alternative passes
+    ``EngineConfig(tuning=Tuning(...))`` (or the setting as a keyword of
+    ``EngineConfig``).
+
+    The speed settings, "auto" by default (:func:`resolve_plan` decides;
+    ``EngineConfig`` takes each as a keyword too, shorthand for a Tuning
+    with it), then the fixed choices:
 
     Attributes:
+        graph: replay steps from a captured graph (a CUDA graph on GPUs,
+            Warp's C++ replay on the CPU): True, False (launch each kernel
+            from Python) or "auto" (graphs for up to 20 000 bubbles in all,
+            and at every size where the device decides the rebuilds: its
+            builds then sit in conditional nodes, skipped where nothing
+            expired).
+        system_blocks: run Heun steps of systems of up to 2048 bubbles as one
+            launch per chunk of steps, a block of threads per system
+            (blocks.py): True (wherever they apply), False, or "auto" (on
+            the CPU; on a GPU for systems of up to 256 bubbles, one thread
+            each, the sizes where they were measured faster).
+        block_rebuilds: where a system's list expires inside system blocks,
+            its block rebuilds it (every other bubble of the system tested,
+            the all-pairs build with one thread a bubble: the same list) and
+            goes on, instead of stopping for the host to rebuild every list;
+            a block then stops only where a list outgrows its capacity. True
+            or False, or "auto" (the default: where the host builds the
+            list all-pairs too, i.e. small systems on a GPU, list_build
+            "all-pairs", where it was measured faster; where the
+            host builds a grid, as on the CPU, a block's one thread testing
+            every pair of its system would be O(N^2) against O(N)).
+        block_sums: add the per-system sums (stress, energy) over each warp
+            with float64 shuffles before the atomics, one atomic per warp and
+            entry: in system blocks (blocks of at least a warp) and in the
+            per-step kernels with one lane a bubble on a GPU, for systems of
+            at least 32 bubbles (forces.py). True (the default) or False.
+            One-thread CPU blocks always add each bubble's own.
+        partner_lanes: threads that share one bubble's neighbour loop
+            (forces.py): "auto" (32 on a GPU up to 12 000 bubbles in all, else 1) or a power of two
+            from 1 to 64.
+        sort_interval: re-sort the bubbles of each system by cell (Morton
+            order, ordering.py) before the first step and then every this
+            many steps, so that neighbours in space are neighbours in memory:
+            an integer >= 0 (0 never sorts) or "auto" (every 1000 steps for
+            systems of at least 8192 bubbles, else never). Results come back
+            in the given order whatever the storage order.
+        list_build: how the Verlet list is built (neighbours.py): "grid"
+            (a hash grid), "cells" (fixed-capacity cell bins in plain
+            kernels, which the device can skip), "all-pairs" (32 lanes per
+            bubble test every bubble of its system) or "auto" (all-pairs on
+            a GPU where the grid would have at most 3 cells an axis, as for
+            N = 256; else cells where the device decides the rebuilds, the
+            hash grid where the host does). All give the same list (up to
+            pairs within rounding of the listing cut, a skin away from
+            contact).
+        list_rebuilds: who decides, at each evaluation, whether the list has
+            expired and is rebuilt: "host" (reads the device's flag: a wait
+            for the queue to drain, twice a Heun step), "device" (the build's
+            kernels do nothing unless the flag is up: launched at every
+            evaluation, or in a captured CUDA graph held in a conditional
+            node on it; no wait, and a graph can hold the step at any
+            size; an overflow of the list is found after each chunk of up to
+            256 steps, which is then made again with more room: the same
+            results), or "auto" (the device on a GPU above 20 000 bubbles in
+            all, with a skin and a build it can skip; else the host). The
+            device's way needs
+            skin > 0 and list_build "cells", "all-pairs" or "auto".
+        list_layout: how the list is stored (neighbours.py): "rows" (each
+            bubble's partners contiguous), "columns" (the m-th partners of
+            consecutive bubbles contiguous, so that a warp's threads, one
+            bubble each, read one line instead of 32) or "auto" (columns
+            wherever one thread walks a bubble's partners: system blocks and
+            one-lane per-step kernels; rows where the per-step kernels give a
+            bubble several lanes). Same results.
+        packed_gathers: the neighbour walks gather (x, y, z, R) of each
+            partner from one 16-byte point kept beside the positions (packed
+            before each evaluation of the per-step kernels; system blocks
+            write them where they write positions), in one 128-bit load on a
+            GPU in float32 instead of four. True, False, or "auto" (the
+            default: on a GPU, system blocks and the per-step kernels that
+            step with the device's decisions, whose folded Heun step packs
+            once a step: where one pack a step pays; the CPU has no
+            128-bit gather). Same results.
+        dissipative_stress: how the dissipative stress b Σ r_ij ⊗ (v_j − v_i)
+            is reduced where it is wanted. "forces" (the default): from two
+            running sums of the force walk, D_i = Σ_j r_ij and
+            T_i = Σ_j r_ij (r_ij)_y, with which each bubble adds
+            b(−2 D_i ⊗ w_i − γ̇ T_i ⊗ x̂) at the end of its walk
+            (forces.py, ``dissipative_term``): no walk of its own, in the
+            per-step kernels and in system blocks. "walk": a walk of its own
+            (the reference; system blocks take it with the contacts at the
+            predicted point). The same system sums to round-off.
+        fast_math: compile the neighbour loops for float32 on a GPU with
+            CUDA's fast single-precision math (approximate division, square
+            root and powers; denormals flushed to zero), and in system blocks
+            the whole step: "auto" or True (on), or False (IEEE rules).
+            float64 and the CPU are IEEE either way. float32 forces stay as
+            far from float64 with it as without it (measured on a GPU,
+            docs/bench/HISTORY.md, v5).
         device_rebuilds: list_rebuilds "auto" gives the device the decisions
             on a GPU above ``GRAPH_AUTO_MAX`` bubbles in all: no host wait
             twice a step, measured faster at large N (docs/PERFORMANCE.md).
@@ -102,6 +204,18 @@ class Tuning:
             beyond the sphere it needs, in ~n^3 times the cells.
     """
 
+    graph: bool | str = "auto"
+    partner_lanes: int | str = "auto"
+    system_blocks: bool | str = "auto"
+    block_rebuilds: bool | str = "auto"
+    block_sums: bool = True
+    sort_interval: int | str = "auto"
+    list_build: str = "auto"
+    list_layout: str = "auto"
+    list_rebuilds: str = "auto"
+    packed_gathers: bool | str = "auto"
+    dissipative_stress: str = "forces"
+    fast_math: bool | str = "auto"
     device_rebuilds: bool = True
     device_graphs: bool = True
     conditional_builds: bool = True
@@ -120,6 +234,36 @@ class Tuning:
             value = getattr(self, field.name)
             if field.type == "bool" and not isinstance(value, bool):
                 raise ValueError(f"tuning {field.name} must be True or False, got {value!r}")
+        # isinstance, not `in (True, False)`: 1 == True would pass for a boolean
+        for name in ("graph", "system_blocks", "fast_math", "packed_gathers", "block_rebuilds"):
+            value = getattr(self, name)
+            if not (isinstance(value, bool) or value == "auto"):
+                raise ValueError(f"tuning {name} must be 'auto', True or False, got {value!r}")
+        if self.dissipative_stress not in DISSIPATIVE_STRESS:
+            raise ValueError(f"tuning dissipative_stress must be one of {DISSIPATIVE_STRESS}, "
+                             f"got {self.dissipative_stress!r}")
+        if not isinstance(self.block_sums, bool):
+            raise ValueError(f"tuning block_sums must be True or False, got {self.block_sums!r}")
+        if self.sort_interval != "auto" and (isinstance(self.sort_interval, bool)
+                                             or not isinstance(self.sort_interval, (int, np.integer))
+                                             or self.sort_interval < 0):
+            raise ValueError(f"tuning sort_interval must be 'auto' or an integer >= 0 (steps; 0 never sorts), "
+                             f"got {self.sort_interval!r}")
+        if self.list_layout != "auto" and self.list_layout not in LIST_LAYOUTS:
+            raise ValueError(f"tuning list_layout must be 'auto' or one of {LIST_LAYOUTS}, got {self.list_layout!r}")
+        if self.list_build not in LIST_BUILDS:
+            raise ValueError(f"tuning list_build must be one of {LIST_BUILDS}, got {self.list_build!r}")
+        if self.list_rebuilds not in LIST_REBUILDS:
+            raise ValueError(f"tuning list_rebuilds must be one of {LIST_REBUILDS}, got {self.list_rebuilds!r}")
+        if self.list_rebuilds == "device":
+            if self.list_build == "grid":
+                raise ValueError("tuning list_rebuilds='device' needs list_build 'cells', 'all-pairs' or 'auto' "
+                                 "(the device cannot skip a hash-grid build)")
+        if self.partner_lanes != "auto" and (isinstance(self.partner_lanes, bool)
+                                             or not isinstance(self.partner_lanes, (int, np.integer))
+                                             or self.partner_lanes not in (1, 2, 4, 8, 16, 32, 64)):
+            raise ValueError(f"tuning partner_lanes must be 'auto' or a power of two from 1 to 64, "
+                             f"got {self.partner_lanes!r}")
         if self.sum_block_threads not in (64, 128, 256) or isinstance(self.sum_block_threads, bool):
             raise ValueError(f"tuning sum_block_threads must be 64, 128 or 256, got {self.sum_block_threads!r}")
         if isinstance(self.grid_subdivision, bool) or not isinstance(self.grid_subdivision, int) \
@@ -202,21 +346,21 @@ def resolve_plan(config, device, *, n_systems: int, n_per_system: int, box_lengt
     tuning = config.tuning
     dtype = wp.float32 if config.precision == "float32" else wp.float64
     n_total = n_systems * n_per_system
-    lanes = partner_lanes(device, n_total, config.partner_lanes)
-    fast = fast_math_for(config.fast_math, device, dtype)
-    sum_block = sum_block_size(device, lanes, n_per_system, tuning.sum_block_threads) if config.block_sums else 0
+    lanes = partner_lanes(device, n_total, config.tuning.partner_lanes)
+    fast = fast_math_for(config.tuning.fast_math, device, dtype)
+    sum_block = sum_block_size(device, lanes, n_per_system, tuning.sum_block_threads) if config.tuning.block_sums else 0
 
     # system blocks: where they may step these systems at all (per call, a
     # step that blocks.py makes: Heun, no displacement cap, no bubble pass)
-    blocks = bool(config.system_blocks) and config.skin != 0.0 and n_per_system <= SYSTEM_BLOCKS_MAX and (
-        config.system_blocks is True or device.is_cpu or n_per_system <= BLOCK_THREADS_MAX)
+    blocks = bool(config.tuning.system_blocks) and config.skin != 0.0 and n_per_system <= SYSTEM_BLOCKS_MAX and (
+        config.tuning.system_blocks is True or device.is_cpu or n_per_system <= BLOCK_THREADS_MAX)
 
     # who decides the rebuilds, as asked (a hash grid, below, cannot be skipped)
-    if config.list_rebuilds != "auto":
-        device_decides = config.list_rebuilds == "device"
+    if config.tuning.list_rebuilds != "auto":
+        device_decides = config.tuning.list_rebuilds == "device"
     else:
         device_decides = (tuning.device_rebuilds and device.is_cuda and config.skin != 0.0
-                          and config.list_build != "grid"
+                          and config.tuning.list_build != "grid"
                           and n_total > GRAPH_AUTO_MAX)
     # the per-step kernels step with the device's decisions (system blocks,
     # where they may run, decide in their own way)
@@ -233,8 +377,8 @@ def resolve_plan(config, device, *, n_systems: int, n_per_system: int, box_lengt
     # before every evaluation, which costs more than the gathers save
     # (docs/bench/HISTORY.md, v10 and v11)
     folds = (tuning.fold_heun and lanes == 1 and config.integrator == "heun"
-             and config.dissipative_stress == "forces")  # the steps that fold (but relax's)
-    packed = config.packed_gathers
+             and config.tuning.dissipative_stress == "forces")  # the steps that fold (but relax's)
+    packed = config.tuning.packed_gathers
     packed_steps = packed is True or (packed == "auto" and not device.is_cpu and folds and steps_on_device)
     packed_blocks = packed is True or (packed == "auto" and not device.is_cpu and blocks)
 
@@ -242,17 +386,17 @@ def resolve_plan(config, device, *, n_systems: int, n_per_system: int, box_lengt
     # a bubble's partners (system blocks, and the per-step kernels with one
     # lane: a warp's threads then read one line of the list, not 32); by rows
     # where the per-step kernels give a bubble many lanes
-    if config.list_layout != "auto":
-        layout = config.list_layout
+    if config.tuning.list_layout != "auto":
+        layout = config.tuning.list_layout
     else:
         layout = "columns" if lanes == 1 or blocks else "rows"
     method = list_build_method(device, grid_dimension(box_lengths, 2.0 * float(radius_max) + skin),
-                               config.list_build, device_decides)
+                               config.tuning.list_build, device_decides)
     device_decides = device_decides and method in ("cells", "all-pairs")  # "auto" on a hash grid: the host
     # "auto": system blocks rebuild an expired list themselves where the host
     # builds it without a grid too (every other bubble of the system tested:
     # small systems on a GPU)
-    block_rebuilds = (method == "all-pairs") if config.block_rebuilds == "auto" else config.block_rebuilds
+    block_rebuilds = (method == "all-pairs") if config.tuning.block_rebuilds == "auto" else config.tuning.block_rebuilds
 
     # graphs: a list rebuilt at every evaluation (skin 0) is the plain path.
     # "auto": graphs (CUDA graphs; Warp's CPU graphs replay in C++) where
@@ -260,10 +404,10 @@ def resolve_plan(config, device, *, n_systems: int, n_per_system: int, box_lengt
     # all (a large system's list expires every few steps somewhere, and
     # replayed chunks would mostly be undone), and at every size where the
     # device decides: no chunk is then undone but for an overflow
-    graphs = bool(config.graph) and skin != 0.0 and (
-        config.graph is True or n_total <= GRAPH_AUTO_MAX or (device_decides and tuning.device_graphs))
+    graphs = bool(config.tuning.graph) and skin != 0.0 and (
+        config.tuning.graph is True or n_total <= GRAPH_AUTO_MAX or (device_decides and tuning.device_graphs))
 
-    interval = config.sort_interval
+    interval = config.tuning.sort_interval
     if interval == "auto":
         interval = SORT_INTERVAL_AUTO if n_per_system >= SORT_AUTO_MIN else 0
 

@@ -583,6 +583,11 @@ def fig_pn(data: Data, out, phi=0.95, dist="wide"):
         pn = [(int(k[2:]), group[k]) for k in group if k.startswith("P_") and np.isfinite(group[k])]
         ax.bar([k + 0.2 for k, _ in pn], [v for _, v in pn], width=0.4, color=COLOURS[dist],
                label=f"sheared, γ̇τ_d = {rate:g} (time average)")
+    seen = [len(rest[2]) - 1 - np.argmax(np.asarray(rest[2])[::-1] > 0)] if rest is not None else []
+    if group is not None:
+        seen += [k for k, v in pn if v > 0]
+    if seen:  # the histogram's bins run far past the largest n seen
+        ax.set_xlim(-1, max(seen) + 2)
     ax.set_xlabel("contacts n")
     ax.set_ylabel("P(n)")
     ax.set_title(f"Fig. 10: P(n), φ = {phi:g}, distribution (1), N = {data.preset.n_bubbles}", fontsize=9)

@@ -308,7 +308,7 @@ class Simulation:
         want_stress = wanted is not None and wanted.stress
         want_energy = wanted is not None and wanted.energy
         # the dissipative stress from the force walk's own sums (forces.py)
-        in_forces = want_stress and self.config.dissipative_stress == "forces"
+        in_forces = want_stress and self.config.tuning.dissipative_stress == "forces"
         # the force walk visits the contacts the count walk found (one lane a bubble)
         masked = self.plan.tuning.contact_masks and self.lanes == 1 and self.law.needs_contact_numbers
         # the count walk adds the moments of the dissipative stress for the force walk
@@ -394,7 +394,7 @@ class Simulation:
         bubble), the step displaces freely, and the stress, if wanted, comes
         from the force walk."""
         return (self.plan.fold_heun and integrator == "heun" and max_displacement == 0.0
-                and (wanted is None or not wanted.stress or self.config.dissipative_stress == "forces"))
+                and (wanted is None or not wanted.stress or self.config.tuning.dissipative_stress == "forces"))
 
     def _step_launches(self, integrator: str, time_step: float, max_displacement: float = 0.0,
                        wanted: ObservableSet | None = None):
