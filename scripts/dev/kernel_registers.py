@@ -43,7 +43,7 @@ def main():
         benchmark.VARIANT["system_blocks"] = blocks
         sim, wanted = benchmark._prepared(args.n, args.batch, args.device, relax_steps=50, warmup=20)
         packed = sim.packed_steps
-        in_forces = sim.config.dissipative_stress == "forces"
+        in_forces = sim.config.tuning.dissipative_stress == "forces"
         # threads a block: the lanes of one bubble, or whole blocks of one lane a bubble (warp sums)
         threads = sim.lanes if sim.lanes > 1 else (sim.sum_block or 256)
         kernels = {"pair_forces": (force_kernel(sim.dtype, sim.law, sim.lanes, sim.sum_block, sim.fast_math, packed,
@@ -60,7 +60,7 @@ def main():
         packed = sim.packed_blocks
         if blocks:
             kernels = {"heun_system_blocks": (block_step_kernel(sim.dtype, sim.law, sim.fast_math, packed,
-                                                                sim.block_rebuilds, sim.config.block_sums, in_forces,
+                                                                sim.block_rebuilds, sim.config.tuning.block_sums, in_forces,
                                                                 sim.plan.tuning.block_warp_totals),
                                               block_threads(sim.n_per_system, sim.device))}
         if sim.neighbour_list.method == "all-pairs":
