@@ -74,6 +74,13 @@ def build_all_variants():
             add(block_step_kernel(dtype, law, False, False, False, True, True))  # dissipative from the forces
             add(block_step_kernel(dtype, law, False, True))  # packed gathers
             add(block_step_kernel(dtype, law, False, False, True))  # rebuilds inside the blocks
+    # the rigorous law's pair function (its root solve) in a walk of each kind: the walks' source is the
+    # same for every law, so one of each shows that it compiles
+    rigorous = contact_law("rigorous")
+    for dtype in (wp.float32, wp.float64):
+        add(force_kernel(dtype, rigorous, 1, SUM_BLOCK), (SUM_BLOCK,))
+        add(force_kernel(dtype, rigorous, PARTNER_LANES, 0), (PARTNER_LANES,))
+        add(block_step_kernel(dtype, rigorous, False, False, False, True, True))
     for dtype in (wp.float32, wp.float64):
         add(dynamics_kernels(dtype))
         add(neighbour_kernels(dtype))

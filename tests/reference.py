@@ -44,7 +44,7 @@ B_DRAG = 1.0  # b
 N_FIT_MIN = 2  # c(n), alpha(n) are evaluated with n clamped into [2, 20]
 N_FIT_MAX = 20
 
-LAWS = ("approximate", "harmonic")
+LAWS = ("approximate", "rigorous", "harmonic")
 INTEGRATORS = ("euler", "heun")
 
 
@@ -181,12 +181,42 @@ def alpha_fit(n):
     return 1.96 + 5.20e-2 * n - 9.28e-4 * n**2
 
 
+def _face(R, n, x):
+    """Eq. (5)'s magnitude and eq. (4)'s energy of one compressed face."""
+    c, a = c_fit(n), alpha_fit(n)
+    g = x * (3.0 - 3.0 * x + x * x) / (1.0 - x) ** 3  # (1 - x)^-3 - 1 without its cancellation at small x
+    return (12.0 * np.pi * R * F0 * c * a / R_MEAN * g ** (a - 1.0) / (1.0 - x) ** 4,
+            4.0 * np.pi * R**2 * F0 * c / R_MEAN * g**a)
+
+
+def _rigorous(Ri, Rj, ni, nj, xi):
+    """Eqs. (5)-(8), one contact at a time: brentq on the face-force balance
+    F(R_i, n_i, x) = F(R_j, n_j, (S xi - R_i x)/R_j) for x in the bracket
+    where both compressions lie in [0, 1)."""
+    from scipy.optimize import brentq
+
+    F, E = np.zeros(xi.shape), np.zeros(xi.shape)
+    for k in np.ndindex(xi.shape):
+        if xi[k] <= 0.0:
+            continue
+        Ra, Rb, total = float(Ri[k]), float(Rj[k]), float((Ri[k] + Rj[k]) * xi[k])
+        other = lambda x: (total - Ra * x) / Rb  # noqa: E731
+        balance = lambda x: _face(Ra, ni[k], x)[0] - _face(Rb, nj[k], other(x))[0]  # noqa: E731
+        lo, hi = max(0.0, (total - Rb) / Ra), min(1.0, total / Ra)
+        # not the ends themselves: there a face is at 0 (no force) or at 1 (infinite force)
+        lo, hi = lo + 1e-12 * (hi - lo), hi - 1e-12 * (hi - lo)
+        x = brentq(balance, lo, hi, xtol=1e-300, rtol=1e-15, maxiter=500)
+        (fa, ea), (fb, eb) = _face(Ra, ni[k], x), _face(Rb, nj[k], other(x))
+        F[k], E[k] = 0.5 * (fa + fb), ea + eb
+    return F, E
+
+
 def pair_force_energy(law, Ri, Rj, ni, nj, xi):
     """Magnitude of the repulsive pair force and the pair energy.
 
     Parameters (all broadcastable arrays or scalars)
     ----------
-    law : 'approximate' (paper eq. 9) or 'harmonic' (Durian, |F| = F0 xi)
+    law : 'approximate' (paper eq. 9), 'rigorous' (eqs. 5-8: two springs in series,\n          solved per contact by brentq) or 'harmonic' (Durian, |F| = F0 xi)
     Ri, Rj : radii (<R>)
     ni, nj : contact numbers of i and j (used by 'approximate' only; clamped
              into [2, 20] inside c_fit / alpha_fit)
@@ -221,6 +251,8 @@ def pair_force_energy(law, Ri, Rj, ni, nj, xi):
         g = s**3 - 1.0
         F = 6.0 * np.pi * S * F0 * cbar * abar / R_MEAN * g ** (abar - 1.0) * s**4
         E = 2.0 * np.pi * S**2 * F0 * cbar / R_MEAN * g**abar
+    elif law == "rigorous":
+        F, E = _rigorous(Ri, Rj, ni, nj, xc)
     elif law == "harmonic":
         F = F0 * xc
         E = 0.5 * F0 * S * xc**2

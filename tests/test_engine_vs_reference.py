@@ -15,7 +15,7 @@ import reference
 from conftest import random_packing, tolerance
 
 
-@pytest.mark.parametrize("law", ["approximate", "harmonic"])
+@pytest.mark.parametrize("law", ["approximate", "rigorous", "harmonic"])
 @pytest.mark.parametrize("integrator", ["heun", "euler"])
 @pytest.mark.parametrize("gas_fraction,strain", [(0.7, 0.0), (0.9, 0.31), (1.0, 0.5), (0.85, 0.9999)])
 def test_one_step_equals_reference(device, precision, rng, law, integrator, gas_fraction, strain):
@@ -67,7 +67,7 @@ def test_velocities_equal_reference(device, rng):
     np.testing.assert_allclose(sim.velocities()[0], ref["velocity"], rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("law", ["approximate", "harmonic"])
+@pytest.mark.parametrize("law", ["approximate", "rigorous", "harmonic"])
 def test_forces_sum_to_zero(device, precision, rng, law):
     positions, radii, box_length = random_packing(rng, 256, float(rng.uniform(0.7, 1.1)))
     sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(guard=False, law=law, precision=precision, device=device),

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 import warpfoam as wf
-from warpfoam.laws import ApproximateLaw, HarmonicLaw, np_alpha_fit, np_c_fit
+
+import reference
+from warpfoam.laws import ApproximateLaw, HarmonicLaw, RigorousLaw, np_alpha_fit, np_c_fit, np_face_force
 
 OBS = wf.ObservableSet(stress=True, energy=True, contacts=True, max_force=True)
 
@@ -60,7 +62,7 @@ def test_touching_is_not_a_contact(device):
     assert np.all(sim.forces() == 0.0)
 
 
-@pytest.mark.parametrize("law", ["approximate", "harmonic"])
+@pytest.mark.parametrize("law", ["approximate", "rigorous", "harmonic"])
 @pytest.mark.parametrize("distance", [1.7, 1.4, 0.9])
 def test_force_is_minus_energy_gradient(device, law, distance):
     # at fixed contact numbers (both n = 1 throughout), |F| = −dE/d(distance)
@@ -85,6 +87,45 @@ def test_wp_law_matches_numpy_law_on_random_inputs(rng):
     g = (1 - xi) ** -3 - 1
     np.testing.assert_allclose(f, 6 * np.pi * (ri + rj) * c * a * g ** (a - 1) * (1 - xi) ** -4, rtol=1e-9)
     np.testing.assert_allclose(e, 2 * np.pi * (ri + rj) ** 2 * c * g**a, rtol=1e-9)
+
+
+def test_rigorous_law_is_law_9_for_two_alike_bubbles(device, precision):
+    # equal radii and contact numbers: the split is ξ_i = ξ_j = ξ, and (5)-(8) give (9) exactly
+    law = RigorousLaw()
+    n = np.arange(1, 27)
+    xi = np.geomspace(1e-6, 0.7, n.size)
+    for f_r, f_a in zip(law.np_pair(1.3, 1.3, n, n, xi), ApproximateLaw().np_pair(1.3, 1.3, n, n, xi)):
+        np.testing.assert_allclose(f_r, f_a, rtol=1e-13)
+    for distance in (1.9, 1.5):
+        rigorous, obs_r = two_bubbles(distance, 1.0, 1.0, law="rigorous", precision=precision, device=device)
+        approximate, obs_a = two_bubbles(distance, 1.0, 1.0, law="approximate", precision=precision, device=device)
+        rtol = 1e-5 if precision == "float32" else 1e-13
+        np.testing.assert_allclose(rigorous.forces(), approximate.forces(), rtol=rtol)
+        np.testing.assert_allclose(obs_r["energy_per_bubble"], obs_a["energy_per_bubble"], rtol=rtol)
+
+
+def test_rigorous_split_balances_the_two_faces_on_random_pairs(rng):
+    # (6) and (8) hold for unlike bubbles, across sizes, contact numbers (clamped ends too) and
+    # compressions from 1e-6 to 0.7; |F| and E equal an independent brentq solve (tests/reference.py)
+    law = RigorousLaw()
+    m = 400
+    ri, rj = rng.uniform(0.4, 1.8, m), rng.uniform(0.4, 1.8, m)
+    ni, nj = rng.integers(0, 30, m), rng.integers(0, 30, m)
+    xi = np.concatenate([rng.uniform(1e-3, 0.7, m // 2), 10 ** rng.uniform(-6, -3, m - m // 2)])
+    xi_i, xi_j = law.split(ri, rj, ni, nj, xi, iterations=law.iterations)
+    np.testing.assert_allclose(ri * xi_i + rj * xi_j, (ri + rj) * xi, rtol=1e-14)  # (6)
+    fa = np_face_force(ri, law.c(ni), law.alpha(ni), xi_i)[0]
+    fb = np_face_force(rj, law.c(nj), law.alpha(nj), xi_j)[0]
+    np.testing.assert_allclose(fa, fb, rtol=1e-11)  # (8), in the engine's number of iterations
+    assert np.all((xi_i > 0) & (xi_i < 1) & (xi_j > 0) & (xi_j < 1))
+    force, energy = law.np_pair(ri, rj, ni, nj, xi)
+    ref_force, ref_energy = reference.pair_force_energy("rigorous", ri, rj, np.clip(ni, 2, 20), np.clip(nj, 2, 20), xi)
+    np.testing.assert_allclose(force, ref_force, rtol=1e-11)
+    np.testing.assert_allclose(energy, ref_energy, rtol=1e-11)
+    # the larger bubble's face gives more: (5) grows with R at a given ξ, so it is compressed less
+    larger = ri > 1.2 * rj
+    same_n = ni == nj
+    assert np.all(xi_i[larger & same_n] < xi_j[larger & same_n])
 
 
 def test_fits_reproduce_table1_and_the_trap_beyond():

@@ -64,7 +64,7 @@ BAD = [
     ('[system]\nn_bubbles = 200\n[[protocol]]\nkind = "equilibrate"\n', "system.n_bubbles", "4k³"),
     ('[system]\ngas_fraction = 0.0\n[[protocol]]\nkind = "equilibrate"\n', "system.gas_fraction", "(0.0, 2.0]"),
     ('[system]\ndistribution = "bimodal"\n[[protocol]]\nkind = "equilibrate"\n', "system.distribution", "'wide'"),
-    ('[law]\nname = "hertz"\n[[protocol]]\nkind = "equilibrate"\n', "law.name", "'approximate', 'harmonic'"),
+    ('[law]\nname = "hertz"\n[[protocol]]\nkind = "equilibrate"\n', "law.name", "'approximate', 'rigorous', 'harmonic'"),
     ('[law]\nn_max = 40\n[[protocol]]\nkind = "equilibrate"\n', "law.n_max", "[1, 26]"),
     ('[dynamics]\ndt = -0.1\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.dt", "(0.0, 10.0]"),
     ('[dynamics]\nintegrator = "rk4"\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.integrator", "'heun'"),
@@ -94,6 +94,18 @@ def test_bad_scene_names_file_key_and_allowed(tmp_path, text, key, allowed):
     assert message.startswith(f"{path}: {key}: ")
     assert allowed in message
     assert "\n" not in message
+
+
+@pytest.mark.parametrize("name,law", [("approximate", "ApproximateLaw"), ("rigorous", "RigorousLaw"),
+                                      ("harmonic", "HarmonicLaw")])
+def test_the_scene_s_law_is_the_engine_s(name, law):
+    from warpfoam.scene import engine_config
+
+    scene = scene_from_toml(f'[law]\nname = "{name}"\nn_min = 3\nn_max = 18\n[[protocol]]\nkind = "equilibrate"\n')
+    config = engine_config(scene, device="cpu")
+    assert type(config.law).__name__ == law
+    if name != "harmonic":  # the clamp of n reaches the law
+        assert (config.law.n_min, config.law.n_max) == (3, 18)
 
 
 def test_missing_and_malformed_files(tmp_path):

@@ -15,7 +15,10 @@ A law is a small frozen dataclass that knows
 Units: radii in ⟨R⟩, force in F0 = σ⟨R⟩, energy in F0⟨R⟩. ξ is the
 dimensionless compression (7): ξ = (R_i + R_j − |r_ij|)/(R_i + R_j).
 
-New laws plug in by providing the same three members.
+New laws plug in by providing the same three members. The laws here:
+law (9) (:class:`ApproximateLaw`, the paper's default), the rigorous law
+(5)–(8) (:class:`RigorousLaw`, a root solve per contact inside its pair
+function) and Durian's harmonic law (:class:`HarmonicLaw`).
 """
 
 
@@ -151,6 +154,148 @@ def _approximate_funcs(dtype, n_min, n_max):
     return approximate_bubble, approximate_pair
 
 
+def np_face_force(radius, c, alpha, xi):
+    """(5): the force of one compressed face of a bubble of radius R with
+    constants c, α at compression ξ, 12πRcα[(1−ξ)^−3 − 1]^(α−1)(1−ξ)^−4, and
+    its derivative in ξ; float64."""
+    xi = np.asarray(xi, dtype=np.float64)
+    q = 1.0 - xi
+    g = np_compression_term(xi)
+    k = 12.0 * np.pi * np.asarray(radius, dtype=np.float64) * c * alpha
+    force = k * g ** (alpha - 1.0) / q**4
+    slope = k * ((alpha - 1.0) * g ** (alpha - 2.0) * 3.0 / q**8 + 4.0 * g ** (alpha - 1.0) / q**5)
+    return force, slope
+
+
+def np_face_energy(radius, c, alpha, xi):
+    """(4) for one face: 4πR²c[(1−ξ)^−3 − 1]^α; float64."""
+    return 4.0 * np.pi * np.asarray(radius, dtype=np.float64) ** 2 * c * np_compression_term(xi) ** alpha
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RigorousLaw(ApproximateLaw):
+    """The paper's rigorous law (5)–(8): each contact is two springs in
+    series. Bubble i's face is compressed by ξ_i, j's by ξ_j, with
+
+        R_i ξ_i + R_j ξ_j = (R_i + R_j) ξ_ij        (6)
+        F_ξ(R_i, n_i, ξ_i) = F_ξ(R_j, n_j, ξ_j)      (8)
+
+    F_ξ the face force (5) with c(n), α(n) from fits (10)–(11) at n clamped
+    into [``n_min``, ``n_max``] as for law (9). |F_ij| is that common force;
+    E_ij the two faces' energies (4), E_i/n_i + E_j/n_j, whose derivative in
+    the overlap (R_i + R_j)ξ_ij is |F_ij|.
+
+    The split is solved per contact per evaluation: F_ξ(ξ_i) rises and
+    F_ξ(ξ_j(ξ_i)) falls with ξ_i on the bracket where both ξ lie in [0, 1],
+    so a Newton iteration kept inside a shrinking bracket (bisection where a
+    Newton step would leave it) converges from the start ξ_i = ξ_j = ξ_ij,
+    which is the root for two alike bubbles. The pair is solved in a fixed
+    order of its two bubbles (the smaller first), so that i and j get the
+    same force. For two alike bubbles it is law (9) exactly.
+    """
+
+    name = "rigorous"
+    #: Newton–bisection iterations of the split: from the symmetric start, 8 reach float64
+    #: round-off on ξ_i for radii 0.4–1.8⟨R⟩, n 1–26 and ξ from 1e-6 to 0.7 (6 leave 5e-8, 4
+    #: leave 3e-3); tests/test_laws.py checks the engine's against a bracketing solver
+    iterations = 8
+
+    def split(self, radius_i, radius_j, n_i, n_j, xi, iterations=60):
+        """ξ_i, ξ_j of (6)–(8) in float64 (arrays)."""
+        ra, rb, n_i, n_j, xi = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64)
+                                                     for v in (radius_i, radius_j, n_i, n_j, xi)))
+        ca, cb, aa, ab = self.c(n_i), self.c(n_j), self.alpha(n_i), self.alpha(n_j)
+        total = (ra + rb) * xi
+        lo = np.maximum(0.0, (total - rb) / ra)
+        hi = np.minimum(1.0, total / ra)
+        x = np.clip(xi, lo, hi)
+        for _ in range(iterations):
+            y = (total - ra * x) / rb
+            fa, da = np_face_force(ra, ca, aa, x)
+            fb, db = np_face_force(rb, cb, ab, y)
+            g = fa - fb
+            hi = np.where(g > 0, x, hi)
+            lo = np.where(g > 0, lo, x)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = x - g / (da + ra / rb * db)
+            x = np.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
+        return x, (total - ra * x) / rb
+
+    def np_pair(self, radius_i, radius_j, n_i, n_j, xi):
+        """float64 (|F|, E) for contacts with compression ``xi`` (> 0)."""
+        xi_i, xi_j = self.split(radius_i, radius_j, n_i, n_j, xi)
+        fa, _ = np_face_force(radius_i, self.c(n_i), self.alpha(n_i), xi_i)
+        fb, _ = np_face_force(radius_j, self.c(n_j), self.alpha(n_j), xi_j)
+        energy = (np_face_energy(radius_i, self.c(n_i), self.alpha(n_i), xi_i)
+                  + np_face_energy(radius_j, self.c(n_j), self.alpha(n_j), xi_j))
+        return 0.5 * (fa + fb), energy
+
+    def wp_pair(self, dtype):
+        return _rigorous_pair(dtype, self.iterations)
+
+    def wp_bubble(self, dtype):
+        return _approximate_funcs(dtype, self.n_min, self.n_max)[0]
+
+
+@functools.cache
+def _rigorous_pair(dtype, iterations):
+    vec2 = wp.types.vector(2, dtype)
+    vec3 = wp.types.vector(3, dtype)
+    zero, half, one, two, three, four = (dtype(v) for v in (0.0, 0.5, 1.0, 2.0, 3.0, 4.0))
+    twelve_pi, four_pi = dtype(12.0 * math.pi), dtype(4.0 * math.pi)
+
+    @wp.func
+    def face(radius: dtype, c: dtype, a: dtype, x: dtype):
+        # (5), its slope in ξ and (4) for one face: (F, dF/dξ, E)
+        inv_q = one / (one - x)
+        inv_q3 = inv_q * inv_q * inv_q
+        inv_q4 = inv_q3 * inv_q
+        g = x * (three - three * x + x * x) * inv_q3
+        p2 = wp.pow(g, a - two)  # one pow: g^(α−1) = g · g^(α−2), g^α = g² · g^(α−2)
+        p1 = p2 * g
+        k = twelve_pi * radius * c * a
+        return vec3(k * p1 * inv_q4, k * ((a - one) * p2 * three * inv_q4 * inv_q4 + four * p1 * inv_q4 * inv_q),
+                    four_pi * radius * radius * c * p1 * g)
+
+    @wp.func
+    def rigorous_pair(radius_i: dtype, radius_j: dtype, terms_i: vec2, terms_j: vec2, xi: dtype):
+        # the smaller bubble first (then the smaller c, α): i and j solve the same split
+        swap = radius_i > radius_j or (radius_i == radius_j and (terms_i[0] > terms_j[0] or (
+            terms_i[0] == terms_j[0] and terms_i[1] > terms_j[1])))
+        ra = radius_i
+        rb = radius_j
+        ta = terms_i
+        tb = terms_j
+        if swap:
+            ra = radius_j
+            rb = radius_i
+            ta = terms_j
+            tb = terms_i
+        total = (ra + rb) * xi
+        lo = wp.max(zero, (total - rb) / ra)
+        hi = wp.min(one, total / ra)
+        x = wp.clamp(xi, lo, hi)
+        for _ in range(iterations):
+            fa = face(ra, ta[0], ta[1], x)
+            fb = face(rb, tb[0], tb[1], (total - ra * x) / rb)
+            g = fa[0] - fb[0]
+            if g > zero:
+                hi = x
+            else:
+                lo = x
+            slope = fa[1] + ra / rb * fb[1]
+            step = x - g / slope
+            if step >= lo and step <= hi:  # at the root, step == x: keep it
+                x = step
+            else:
+                x = half * (lo + hi)
+        fa = face(ra, ta[0], ta[1], x)
+        fb = face(rb, tb[0], tb[1], (total - ra * x) / rb)
+        return vec2(half * (fa[0] + fb[0]), fa[2] + fb[2])
+
+    return rigorous_pair
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class HarmonicLaw:
     """Durian's harmonic law: |F_ij| = F0 ξ, E_ij = ½ F0 (R_i+R_j) ξ².
@@ -194,12 +339,12 @@ def _harmonic_funcs(dtype):
     return harmonic_bubble, harmonic_pair
 
 
-LAWS = {"approximate": ApproximateLaw, "harmonic": HarmonicLaw}
+LAWS = {"approximate": ApproximateLaw, "rigorous": RigorousLaw, "harmonic": HarmonicLaw}
 
 
 def contact_law(spec):
     """A law from its name or an instance."""
-    if isinstance(spec, (ApproximateLaw, HarmonicLaw)):
+    if isinstance(spec, (ApproximateLaw, RigorousLaw, HarmonicLaw)):
         return spec
     if isinstance(spec, str) and spec in LAWS:
         return LAWS[spec]()

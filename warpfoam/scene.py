@@ -281,7 +281,7 @@ def _system(source, table):
 
 def _law(source, table):
     s = _Section(source, "law", table)
-    name = s.choice("name", LawSection.name, ("approximate", "harmonic"))
+    name = s.choice("name", LawSection.name, ("approximate", "rigorous", "harmonic"))
     n_min = s.number("n_min", LawSection.n_min, low=1, high=26, kind=int)
     n_max = s.number("n_max", LawSection.n_max, low=1, high=26, kind=int)
     if n_min > n_max:
@@ -439,6 +439,8 @@ MAX_STAGE_STEPS = 10**9
 #: 0.075 at γ̇τ_d = 10 — 0.02 is a conservative bound below the trip, not the
 #: largest stable value. Durian's law was stable to Δt = 1 and γ̇Δt = 0.5
 STABLE_STEPS = {"approximate": {"dt": 0.05, "strain_per_step": 0.02},
+                # the same faces' stiffness, split between the two bubbles: not measured apart, law (9)'s bounds
+                "rigorous": {"dt": 0.05, "strain_per_step": 0.02},
                 "harmonic": {"dt": 1.0, "strain_per_step": 0.5}}
 #: a strain of this much per step moves the Lees–Edwards image by a whole box
 #: in a step or two: no law's dynamics can work there
@@ -533,11 +535,12 @@ def scene_from_toml(text: str, source: str = "<scene>") -> Scene:
 def engine_config(scene: Scene, device: str | None = None):
     """The :class:`~warpfoam.config.EngineConfig` a scene asks for."""
     from .guard import GuardConfig
-    from .laws import ApproximateLaw, HarmonicLaw
+    from .laws import ApproximateLaw, HarmonicLaw, RigorousLaw
     from .observables import ObservableSet
     from .config import EngineConfig
 
-    law = (ApproximateLaw(n_min=scene.law.n_min, n_max=scene.law.n_max) if scene.law.name == "approximate"
+    laws = {"approximate": ApproximateLaw, "rigorous": RigorousLaw}
+    law = (laws[scene.law.name](n_min=scene.law.n_min, n_max=scene.law.n_max) if scene.law.name in laws
            else HarmonicLaw())
     wanted = set(scene.record.observables)
     observables = ObservableSet(**{name: name in wanted for name in OBSERVABLE_NAMES})
