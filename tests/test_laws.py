@@ -109,10 +109,11 @@ def test_rigorous_split_balances_the_two_faces_on_random_pairs(rng):
     # compressions from 1e-6 to 0.7; |F| and E equal an independent brentq solve (tests/reference.py)
     law = RigorousLaw()
     m = 400
-    ri, rj = rng.uniform(0.4, 1.8, m), rng.uniform(0.4, 1.8, m)
+    ri = rng.uniform(0.2, 1.8, m)
+    rj = ri * rng.choice([1.0, 2.0, 4.0, 8.0], m) ** rng.choice([-1, 1], m)
     ni, nj = rng.integers(0, 30, m), rng.integers(0, 30, m)
-    xi = np.concatenate([rng.uniform(1e-3, 0.7, m // 2), 10 ** rng.uniform(-6, -3, m - m // 2)])
-    xi_i, xi_j = law.split(ri, rj, ni, nj, xi, iterations=law.iterations)
+    xi = np.concatenate([rng.uniform(1e-3, 0.75, m // 2), 10 ** rng.uniform(-6, -3, m - m // 2)])
+    xi_i, xi_j = law.split(ri, rj, ni, nj, xi)
     np.testing.assert_allclose(ri * xi_i + rj * xi_j, (ri + rj) * xi, rtol=1e-14)  # (6)
     fa = np_face_force(ri, law.c(ni), law.alpha(ni), xi_i)[0]
     fb = np_face_force(rj, law.c(nj), law.alpha(nj), xi_j)[0]
@@ -126,6 +127,53 @@ def test_rigorous_split_balances_the_two_faces_on_random_pairs(rng):
     larger = ri > 1.2 * rj
     same_n = ni == nj
     assert np.all(xi_i[larger & same_n] < xi_j[larger & same_n])
+
+
+def _pair_kernel(law, dtype):
+    """A kernel that evaluates ``law``'s pair function on arrays of contacts, each in both orders."""
+    import warp as wp
+
+    from warpfoam.device import engine_kernel
+
+    pair, bubble = law.wp_pair(dtype), law.wp_bubble(dtype)
+    vec2 = wp.types.vector(2, dtype)
+
+    @engine_kernel()
+    def pair_kernel(ri: wp.array(dtype=dtype), rj: wp.array(dtype=dtype), n_i: wp.array(dtype=int),
+                    n_j: wp.array(dtype=int), x: wp.array(dtype=dtype), out: wp.array(dtype=vec2),
+                    back: wp.array(dtype=vec2)):
+        t = wp.tid()
+        out[t] = pair(ri[t], rj[t], bubble(n_i[t]), bubble(n_j[t]), x[t])
+        back[t] = pair(rj[t], ri[t], bubble(n_j[t]), bubble(n_i[t]), x[t])
+
+    return pair_kernel
+
+
+def test_the_engine_s_rigorous_pair_equals_a_bracketing_solver(device, precision, rng):
+    # the Warp pair function itself, on contacts of radius ratios up to 8 (the wide distribution's
+    # radii span 0.25-1.75), contact numbers past both clamps, compressions from 1e-6 to the guard's 0.75;
+    # each contact evaluated from both sides gives the same force
+    import warp as wp
+
+    law = RigorousLaw()
+    m = 1000
+    ra = rng.uniform(0.2, 1.8, m)
+    rb = ra * rng.choice([1.0, 2.0, 4.0, 8.0], m) ** rng.choice([-1, 1], m)
+    ni, nj = rng.integers(0, 30, m), rng.integers(0, 30, m)
+    xi = np.concatenate([rng.uniform(0.01, 0.75, m // 2), 10 ** rng.uniform(-6, -2, m - m // 2)])
+    ref_force, ref_energy = reference.pair_force_energy("rigorous", ra, rb, np.clip(ni, 2, 20), np.clip(nj, 2, 20), xi)
+    dtype, np_dtype = (wp.float64, np.float64) if precision == "float64" else (wp.float32, np.float32)
+    vec2 = wp.types.vector(2, dtype)
+    arrays = ([wp.array(v.astype(np_dtype), dtype=dtype, device=device) for v in (ra, rb)]
+              + [wp.array(v.astype(np.int32), dtype=int, device=device) for v in (ni, nj)]
+              + [wp.array(xi.astype(np_dtype), dtype=dtype, device=device)])
+    out, back = wp.zeros(m, dtype=vec2, device=device), wp.zeros(m, dtype=vec2, device=device)
+    wp.launch(_pair_kernel(law, dtype), m, inputs=arrays, outputs=[out, back], device=device)
+    got, swapped = out.numpy(), back.numpy()
+    rtol = 1e-12 if precision == "float64" else 2e-5
+    np.testing.assert_allclose(got[:, 0], ref_force, rtol=rtol)
+    np.testing.assert_allclose(got[:, 1], ref_energy, rtol=rtol)
+    assert np.array_equal(got, swapped)  # i and j solve the same split
 
 
 def test_fits_reproduce_table1_and_the_trap_beyond():

@@ -63,7 +63,8 @@ def test_the_quick_reproduction_draws_every_figure_and_judges_every_claim(tmp_pa
             first.communicate()
     assert first.returncode == 128 + signal.SIGTERM, err[-3000:]
     assert "interrupted; run the same command again" in err
-    assert not (out / "REPORT.md").exists() and not (out / "steady_high").exists() and not figures.exists()
+    # stopped in its first study (or, on a slow start, the next): never as far as the last
+    assert not (out / "REPORT.md").exists() and not (out / "size").exists() and not figures.exists()
     assert json.loads((out / "walls.json").read_text())["steady_low"]["calls"] == 1
     done = subprocess.run(cmd, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -4,13 +4,14 @@ __version__ = "0.1.0"
 
 from .guard import BlowUpError, GuardConfig  # noqa: E402
 from .construction import MONODISPERSE, NARROW, WIDE, SizeDistribution, fcc_system  # noqa: E402
-from .laws import ApproximateLaw, HarmonicLaw  # noqa: E402
+from .laws import ApproximateLaw, HarmonicLaw, RigorousLaw  # noqa: E402
 from .observables import ObservableSet  # noqa: E402
 from .protocols import equilibrate, shear  # noqa: E402
 from .config import EngineConfig, SystemSpec  # noqa: E402
 from .simulation import Simulation  # noqa: E402
 
 __all__ = [
-    "ApproximateLaw", "BlowUpError", "EngineConfig", "GuardConfig", "HarmonicLaw", "MONODISPERSE", "NARROW", "ObservableSet", "Simulation",
+    "ApproximateLaw", "BlowUpError", "EngineConfig", "GuardConfig", "HarmonicLaw", "MONODISPERSE", "NARROW", "ObservableSet",
+    "RigorousLaw", "Simulation",
     "SizeDistribution", "SystemSpec", "WIDE", "equilibrate", "fcc_system", "shear",
 ]

@@ -140,6 +140,7 @@ class Cohort:
         self.window = np.concatenate([np.asarray(s["relax_window"], dtype=np.float64).ravel() for s in states])
         self.sim._window_max_force.zero_()
         self.generation = 0
+        self.modes_advanced = set()  # the modes it has advanced in (StepCost's first advances)
         self._cache = {}
         for b, m in enumerate(self.members):
             m.view.bind(self, b)
@@ -411,7 +412,6 @@ class Batch:
         self.progress_seconds = progress_seconds
         self._progress_written = time.perf_counter()
         self.cost = StepCost()
-        self._advanced = set()  # (cohort, mode) pairs advanced once: StepCost's first advances
         self.batch_id = f"{os.getpid()}-{id(self):x}"
         self._stop = None
 
@@ -502,8 +502,8 @@ class Batch:
                 self.cohorts_built += 1
             self.advances += 1
             _, _, _, _, mode, _, time_step, max_displacement = lead.request
-            first = (id(cohort), mode) not in self._advanced
-            self._advanced.add((id(cohort), mode))
+            first = mode not in cohort.modes_advanced
+            cohort.modes_advanced.add(mode)
             started = time.perf_counter()
             try:
                 done = cohort.advance(mode, steps, time_step, max_displacement)

@@ -17,7 +17,7 @@ loops over its system's bubbles) and to round-off on a GPU. A batch of B
 systems is B blocks of one launch.
 
 Each system runs its own count of steps (``steps_left``). With
-``rebuilds`` (``EngineConfig.block_rebuilds``, on GPUs by default) a block
+``rebuilds`` (``Tuning.block_rebuilds``, on GPUs by default) a block
 rebuilds its system's list where it expires, all-pairs (the same list as the
 host's), and goes on; it stops only where a list outgrows its capacity.
 Without, a system stops by itself where its list expires, in the state of

@@ -188,20 +188,23 @@ class RigorousLaw(ApproximateLaw):
     The split is solved per contact per evaluation: F_ξ(ξ_i) rises and
     F_ξ(ξ_j(ξ_i)) falls with ξ_i on the bracket where both ξ lie in [0, 1],
     so a Newton iteration kept inside a shrinking bracket (bisection where a
-    Newton step would leave it) converges from the start ξ_i = ξ_j = ξ_ij,
+    Newton step would leave it or would not halve the step before last, as
+    Numerical Recipes' rtsafe) converges from the start ξ_i = ξ_j = ξ_ij,
     which is the root for two alike bubbles. The pair is solved in a fixed
     order of its two bubbles (the smaller first), so that i and j get the
     same force. For two alike bubbles it is law (9) exactly.
     """
 
     name = "rigorous"
-    #: Newton–bisection iterations of the split: from the symmetric start, 8 reach float64
-    #: round-off on ξ_i for radii 0.4–1.8⟨R⟩, n 1–26 and ξ from 1e-6 to 0.7 (6 leave 5e-8, 4
-    #: leave 3e-3); tests/test_laws.py checks the engine's against a bracketing solver
-    iterations = 8
+    #: most iterations of the split (each at least halves the bracket where Newton's step would
+    #: not: round-off within them from any start); it ends when a step is below 4 ε of ξ_i, after
+    #: 4–8 iterations for most contacts (tests/test_laws.py checks the engine's pair function against
+    #: a bracketing solver, radius ratios to 8)
+    iterations = 64
 
-    def split(self, radius_i, radius_j, n_i, n_j, xi, iterations=60):
-        """ξ_i, ξ_j of (6)–(8) in float64 (arrays)."""
+    def split(self, radius_i, radius_j, n_i, n_j, xi, iterations=100):
+        """ξ_i, ξ_j of (6)–(8) in float64 (arrays), by the same safeguarded
+        Newton iteration as the engine's, run ``iterations`` times."""
         ra, rb, n_i, n_j, xi = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64)
                                                      for v in (radius_i, radius_j, n_i, n_j, xi)))
         ca, cb, aa, ab = self.c(n_i), self.c(n_j), self.alpha(n_i), self.alpha(n_j)
@@ -209,16 +212,21 @@ class RigorousLaw(ApproximateLaw):
         lo = np.maximum(0.0, (total - rb) / ra)
         hi = np.minimum(1.0, total / ra)
         x = np.clip(xi, lo, hi)
+        dx = dx_old = hi - lo
         for _ in range(iterations):
-            y = (total - ra * x) / rb
             fa, da = np_face_force(ra, ca, aa, x)
-            fb, db = np_face_force(rb, cb, ab, y)
-            g = fa - fb
+            fb, db = np_face_force(rb, cb, ab, (total - ra * x) / rb)
+            g, slope = fa - fb, da + ra / rb * db
             hi = np.where(g > 0, x, hi)
             lo = np.where(g > 0, lo, x)
             with np.errstate(divide="ignore", invalid="ignore"):
-                step = x - g / (da + ra / rb * db)
-            x = np.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
+                step = g / slope
+                newton = x - step
+                # Newton where it stays in the bracket and halves the step before last; else bisect
+                take = (newton >= lo) & (newton <= hi) & (np.abs(2.0 * step) <= np.abs(dx_old))
+            dx_old = dx
+            dx = np.where(take, step, x - 0.5 * (lo + hi))
+            x = np.where(take, newton, 0.5 * (lo + hi))
         return x, (total - ra * x) / rb
 
     def np_pair(self, radius_i, radius_j, n_i, n_j, xi):
@@ -243,6 +251,7 @@ def _rigorous_pair(dtype, iterations):
     vec3 = wp.types.vector(3, dtype)
     zero, half, one, two, three, four = (dtype(v) for v in (0.0, 0.5, 1.0, 2.0, 3.0, 4.0))
     twelve_pi, four_pi = dtype(12.0 * math.pi), dtype(4.0 * math.pi)
+    tolerance = dtype(4.0 * float(np.finfo(np.float32 if dtype == wp.float32 else np.float64).eps))
 
     @wp.func
     def face(radius: dtype, c: dtype, a: dtype, x: dtype):
@@ -275,6 +284,8 @@ def _rigorous_pair(dtype, iterations):
         lo = wp.max(zero, (total - rb) / ra)
         hi = wp.min(one, total / ra)
         x = wp.clamp(xi, lo, hi)
+        dx = hi - lo
+        dx_old = dx
         for _ in range(iterations):
             fa = face(ra, ta[0], ta[1], x)
             fb = face(rb, tb[0], tb[1], (total - ra * x) / rb)
@@ -283,12 +294,20 @@ def _rigorous_pair(dtype, iterations):
                 hi = x
             else:
                 lo = x
-            slope = fa[1] + ra / rb * fb[1]
-            step = x - g / slope
-            if step >= lo and step <= hi:  # at the root, step == x: keep it
-                x = step
+            step = g / (fa[1] + ra / rb * fb[1])
+            newton = x - step
+            # Newton where it stays in the bracket and at least halves the step before last (it can creep
+            # in from far on the steep side of a face's force); else bisect: never slower than bisection
+            if newton >= lo and newton <= hi and wp.abs(two * step) <= wp.abs(dx_old):
+                dx_old = dx
+                dx = step
+                x = newton
             else:
+                dx_old = dx
+                dx = x - half * (lo + hi)
                 x = half * (lo + hi)
+            if wp.abs(dx) <= tolerance * x:
+                break
         fa = face(ra, ta[0], ta[1], x)
         fb = face(rb, tb[0], tb[1], (total - ra * x) / rb)
         return vec2(half * (fa[0] + fb[0]), fa[2] + fb[2])

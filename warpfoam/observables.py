@@ -189,7 +189,7 @@ def dissipative_funcs(dtype, packed=False):
 def dissipative_kernel(dtype, lanes=1, sum_block=0, fast=False, packed=False):
     """``dissipative_stress``: Σ r_ij ⊗ b (v_j − v_i) per system at
     ``positions`` and ``offset``, with the non-affine velocities
-    ``nonaffine`` (``EngineConfig.dissipative_stress`` "walk": the
+    ``nonaffine`` (``Tuning.dissipative_stress`` "walk": the
     reference the force walk's sums are tested against). ``packed``:
     positions as (x, y, z, R) points (forces.gather_funcs)."""
     if lanes > 1 and sum_block > 0:

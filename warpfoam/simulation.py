@@ -367,7 +367,7 @@ class Simulation:
 
     def _pack_points(self):
         """(x, y, z, R) of every bubble, packed from the positions and radii
-        for the packed gathers (``EngineConfig.packed_gathers``)."""
+        for the packed gathers (``Tuning.packed_gathers``)."""
         points = self._points
         self._launch(pack_kernel(self.dtype), [self.positions, self.radii], [points])
         return points

@@ -1494,7 +1494,7 @@ def batch_time(members, cost) -> float:
     cohort only (b None: a is its pace a step), the geometric mean of two
     bounds: its cost a step does not fall as runs end (a GPU far from full),
     or falls in proportion to the bubbles stepped (a CPU)."""
-    a, b, e = tuple(cost) + (0.0,) * (3 - len(cost))
+    a, b, e = (tuple(cost) + (0.0,) * 3)[:3]
     if b is not None:
         return batch_seconds(members, a, b, e)
     bubbles = sum(m[1] for m in members)
@@ -1813,11 +1813,11 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                 pass
         # a batch's runs checkpoint seldom; their progress files, of this session, say more
         live = read_progress(os.path.join(run_dir, PROGRESS_FILE), since=session_start)
+        costless.discard(rid)  # only the newest file says whether the run's batch has timed a chunk yet
         if live is not None and (p is None or live["step"] > p[0]):
             p, seen = (live["step"], live["segment"], live["k"]), live["mtime"]
             if live["cost"] is not None:
                 batch_cost[rid] = (live["batch"], live["cost"], live["mtime"])
-                costless.discard(rid)
             elif live["batch"] is not None:  # its batch has not yet timed a chunk past its first (compiling)
                 costless.add(rid)
         if p is not None:
@@ -1846,6 +1846,7 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         busy = res.get("cost_s", res.get("wall_s")) or 0.0
         finished_busy[task.run_id] = finished_busy.get(task.run_id, 0.0) + float(busy)
         started.pop(task.run_id, None)
+        costless.discard(task.run_id)
         if state == "failed":
             failure = {"scene_sha256": results_hash(load_scene(os.path.join(task.run_dir, SCENE_FILE))),
                        "exit_code": e["exit_code"], "reason": e["reason"], "time": e["updated"],
@@ -1892,7 +1893,8 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                             batch, cost, written = batch_cost[rid]
                             batches[batch].append((left / task.n_bubbles, task.n_bubbles, now - seen_at,
                                                    works[rid].every))
-                            newest_cost[batch] = max(newest_cost.get(batch, (written, cost)), (written, cost))
+                            if batch not in newest_cost or written > newest_cost[batch][0]:  # the newest file's
+                                newest_cost[batch] = (written, cost)
                             continue
                         done, busy = recent_pace(seen_steps.get(rid, []), task.n_bubbles)
                         if done <= 0:
@@ -1953,9 +1955,17 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
             # checkpointed, and says no more), and the signal that stopped them
             for rid in stopping:
                 e = entries[rid]
-                if e["state"] in ("pending", "running"):
-                    task = by_id[rid]
+                if e["state"] not in ("pending", "running"):
+                    continue
+                task = by_id[rid]
+                try:
                     status = run_state(task.run_dir, load_scene(os.path.join(task.run_dir, SCENE_FILE)))
+                except Exception:  # noqa: BLE001 - an unreadable scene: the index keeps what it had
+                    continue
+                if status["state"] in ("done", "failed"):  # it ended before the stop reached it
+                    e["state"], e["exit_code"], e["reason"] = status["state"], status["exit_code"], status["reason"]
+                    e["steps"] = status["steps"] or e.get("steps")
+                else:
                     e["state"], e["exit_code"] = "pending", 128 + int(interrupted)
                     e["reason"] = status["reason"] or e["reason"]
     finally:
