@@ -319,11 +319,12 @@ class StepCost:
         """One chunk: ``steps`` steps of ``n_bubbles`` bubbles in ``seconds``
         (the advance), then ``end_seconds`` for its ``members``' records and
         writes; ``first``: the cohort's first advance in this mode."""
+        if first:
+            return
         if steps > 0 and seconds > 0:
             n = float(n_bubbles)
-            if not first:
-                self._sums += (steps, steps * n, steps * n * n, seconds, seconds * n)
-        if members > 0 and end_seconds > 0 and not first:
+            self._sums += (steps, steps * n, steps * n * n, seconds, seconds * n)
+        if members > 0 and end_seconds > 0:
             self._ends += (members, end_seconds)
 
     def end_cost(self) -> float:

@@ -609,15 +609,7 @@ def _finished_output(path, sha):
     is "finished"; else None. A finished run's checkpoint is redundant (the
     file holds every record), so a study whose checkpoints were deleted to
     save space, or copied without them, is still done."""
-    import h5py
-
-    from .h5md import read_provenance
-
-    try:
-        with h5py.File(path, "r") as f:
-            prov = read_provenance(f)
-    except Exception:  # noqa: BLE001 - unreadable: not finished
-        return None
+    prov = _provenance(path)
     events = prov.get("events") or []
     if prov.get("scene_sha256") != sha or not events or events[-1].get("kind") != "finished":
         return None
@@ -635,18 +627,23 @@ def _failure_file(run_dir, sha, out):
     return out
 
 
-def _last_event(path):
+def _provenance(path) -> dict:
+    """The provenance of the H5MD file at ``path`` ({} where it is missing or unreadable: the runner judges it)."""
     import h5py
 
     from .h5md import read_provenance
 
     if not os.path.exists(path):
-        return None
+        return {}
     try:
         with h5py.File(path, "r") as f:
-            events = read_provenance(f).get("events", [])
+            return read_provenance(f)
     except Exception:  # noqa: BLE001 - unreadable: the runner will judge it
-        return None
+        return {}
+
+
+def _last_event(path):
+    events = _provenance(path).get("events", [])
     return events[-1] if events else None
 
 
