@@ -311,113 +311,223 @@ def test_the_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, slots
     assert 0.5 <= min(ratios) and max(ratios) <= 2.0, (min(ratios), max(ratios))
 
 
-def simulate_batch(rng, kinds, replicas, fixed_share, end_factor=0.0, compile_share=0.1, progress_seconds=2.0):
-    """One batch of a grid as the driver sees it, in simulated time: ``kinds``
-    rates, ``replicas`` runs each, N = 256, each run a relaxation of a random
-    length and a shear stretch whose length spans decades over the rates,
-    recorded about 1100 times (every 10 steps at least). All its runs advance
-    together, in chunks that end at the records of the run that records most
-    often; a step costs a + b × (bubbles still stepped), a the share
-    ``fixed_share`` of the first step's cost (0: a cost proportional to the
-    bubbles, a CPU; 1: a cost a step that does not fall as runs end, a GPU
-    far from full), and a chunk's end e a member still stepped, e such that
-    the first chunks' ends cost ``end_factor`` times their steps (their
-    records: on a GPU, several times the steps of a 10-step chunk); each
-    chunk ±10 % at random. The first chunk also pays its kernels'
-    compilation, ``compile_share`` of the longest run's stepping. The batch
-    fits its cost (batch.StepCost) and writes it, with each run's step, to
-    the progress files every ``progress_seconds``, which is what the driver
+def simulate_batch(rng, kinds, replicas, fixed_share, chunk_share, end_factor, finish_factor,
+                   compile_share=0.1, progress_seconds=2.0):
+    """One batch of a grid as its engine would see it, in simulated time:
+    ``kinds`` rates, ``replicas`` runs each, N = 256; each run an
+    equilibration (10-step chunks, a convergence check each; planned 20000
+    steps, a random number taken) and a shear stretch whose length spans
+    decades over the rates, recorded about 1100 times (every 10 steps at
+    least). The batch relaxes every run first, then shears them together,
+    each chunk ending at the records of the run that records most often;
+    the cohort shrinks as runs end. A chunk costs c + steps × (a + b ×
+    bubbles stepped): of a 10-step chunk of the whole batch, the share
+    ``chunk_share`` is c (a launch and host read; most of it on a GPU), the
+    rest steps, of which ``fixed_share`` is a (0: a cost proportional to
+    the bubbles, a CPU; 1: one that does not fall as runs end, a GPU far
+    from full); a relaxation step costs half a shear step. A chunk's end
+    costs e a member, ``end_factor`` times its steps at the first chunk;
+    a run's end ``finish_factor`` such chunks (its last record, checkpoint,
+    plot); a new cohort 5 c. The first chunk of each mode also compiles,
+    ``compile_share`` of the longest run's shear. Each cost ±10 % at
+    random. The batch fits its cost (eta.StepCost) and writes its seconds
+    left (Batch.seconds_left) every ``progress_seconds``: what the driver
     sees. Yields (time, true seconds left, the driver's ETA or None, the
     fraction of the work done) at tenths of the batch's duration."""
-    from warpfoam.batch import StepCost
-    from warpfoam.study import batch_time, eta_seconds
-
-    n = 256
-    shear = np.repeat(np.geomspace(300, 1.5e6, kinds).astype(int), replicas)
-    total = shear + rng.integers(500, 20000, size=shear.size)  # each run's steps, its relaxation included
-    every = np.maximum(10, shear // 1100)
-    count = total.size
-    first = 1e-4 * rng.uniform(0.5, 2.0)  # seconds of a step of the whole batch
-    a, b = fixed_share * first, (1 - fixed_share) * first / (count * n)
-    e = end_factor * first * every.min() / count
-    compile_seconds = compile_share * total.max() * first
-    cost = StepCost()
-    t = step = 0.0
-    written = -1.0
-    views = []  # (time, each run's step, the fit) at each write of the progress files
-    while step < total.max():
-        stepped = total > step
-        grid = every[stepped].min()
-        steps = min(int(grid - step % grid), int((total[stepped] - step).min()))  # to the next record or run's end
-        jitter = rng.uniform(0.9, 1.1)
-        seconds = steps * (a + b * stepped.sum() * n) * jitter + (compile_seconds if step == 0 else 0.0)
-        end = e * stepped.sum() * jitter
-        cost.add(stepped.sum() * n, steps, seconds, members=int(stepped.sum()), end_seconds=end, first=step == 0)
-        t, step = t + seconds + end, step + steps
-        if t - written >= progress_seconds:
-            views.append((t, np.minimum(total, step), cost.fit()))
-            written = t
-    duration = t
-    seen = [[] for _ in range(count)]
-    v = 0
-    for tenth in range(1, 10):
-        until = duration * tenth / 10
-        while v < len(views) and views[v][0] <= until:
-            for i in range(count):
-                seen[i].append((views[v][0], int(views[v][1][i])))
-            v += 1
-        if not seen[0]:
+    seed = int(rng.integers(1 << 62))
+    args = (kinds, replicas, fixed_share, chunk_share, end_factor, finish_factor, compile_share, progress_seconds)
+    # once for the duration and the times of the writes, then again (the same draws) for the driver's views,
+    # the batch's model read only at the writes the driver reads at a tenth (the last before it)
+    duration, writes, _, _ = _batch_in_simulated_time(np.random.default_rng(seed), *args, wanted=())
+    tenths = [duration * k / 10 for k in range(1, 10)]
+    last = {max((i for i, w in enumerate(writes) if w <= x), default=None) for x in tenths} - {None}
+    _, writes, views, planned = _batch_in_simulated_time(np.random.default_rng(seed), *args, wanted=last)
+    count = planned.size
+    for until in tenths:
+        seen = [i for i, w in enumerate(writes) if w <= until]
+        if not seen:
             continue  # nothing seen yet: the driver shows no ETA
-        at, fit = views[v - 1][0], views[v - 1][2]
-        steps_left = total - np.array([s[-1][1] for s in seen])
-        done = 1.0 - steps_left.sum() / total.sum()  # the progress bar's fraction (work: all runs are N = 256)
-        if fit is None:  # the first chunk only (compiling): the driver shows no ETA
+        at, steps, left = views[seen[-1]]
+        done = steps.sum() / planned.sum()  # the progress bar's fraction (work: all runs are N = 256)
+        if left is None:  # compiling, or the shear not yet timed: the driver shows no ETA
             yield until, duration - until, None, done
             continue
-        left = batch_time([(float(x), n, int(k)) for x, k in zip(steps_left, every)], fit)
         eta = eta_seconds([], [], [], count, batched=True, batched_runs=count, batch_times=[left - (until - at)])
         yield until, duration - until, eta, done
 
 
-@pytest.mark.parametrize("fixed_share", [0.0, 0.5, 0.9, 1.0])
-@pytest.mark.parametrize("end_factor", [0.0, 5.0])
-def test_a_batch_s_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, fixed_share, end_factor):
-    # the paper's grid in one batch: each rate 10x the steps of the next, the
-    # same number of runs at each (replicas: gas fractions x seeds); its first
-    # chunk compiles the kernels, its chunks' ends cost as much as their steps or more
+def _batch_in_simulated_time(rng, kinds, replicas, fixed_share, chunk_share, end_factor, finish_factor,
+                             compile_share, progress_seconds, wanted):
+    """simulate_batch's batch: (duration, times of its writes, {write: (time, steps of each run, seconds
+    left)} for the writes ``wanted``, each run's planned steps)."""
+    import types
+
+    from warpfoam.batch import Batch
+    from warpfoam.eta import RunWork, StepCost
+
+    n = 256
+    relax_max, check = 20000, 10
+    shear = np.repeat(np.geomspace(300, 1.5e6, kinds).astype(int), replicas)
+    count = shear.size
+    used = check * rng.integers(50, relax_max // check, size=count)  # each run's relaxation: it converges there
+    every = np.maximum(10, shear // 1100)
+    works = [RunWork((relax_max, int(s)), (True, False), n, every=int(k), chunks=(check, int(k)))
+             for s, k in zip(shear, every)]
+    chunk10 = 1e-2 * rng.uniform(0.5, 2.0)  # seconds of a 10-step shear chunk of the whole batch
+    c = chunk_share * chunk10
+    step = (1 - chunk_share) * chunk10 / 10
+    a, b = fixed_share * step, (1 - fixed_share) * step / (count * n)
+    e = end_factor * chunk10 / count
+    finish, rebuild = finish_factor * chunk10, 5 * c
+    compile_seconds = compile_share * shear.max() * step
+    cost = StepCost()
+    members = [types.SimpleNamespace(work=w, position=(0, 0, 0), active=True) for w in works]
+    batch = types.SimpleNamespace(cost=cost, members=members, _mode=None)
+    t, written, writes, views = 0.0, -1.0, [], {}
+    pos = np.zeros(count, dtype=np.int64)  # each run's steps in its current mode
+    steps_done = np.zeros(count, dtype=np.int64)
+    for mode, length in (("relax", used), ("shear", shear)):
+        pos[:] = 0
+        alive = length > 0
+        compiled, new_cohort = False, False
+        while alive.any():
+            grid = check if mode == "relax" else every[alive].min()
+            steps = int(min(grid - pos[alive].min() % grid, (length[alive] - pos[alive]).min()))
+            stepped = int(alive.sum())
+            jitter = rng.uniform(0.9, 1.1, size=3)
+            seconds = (c + steps * (a + b * stepped * n) * (0.5 if mode == "relax" else 1.0)) * jitter[0]
+            build = rebuild * jitter[2] if new_cohort else 0.0
+            if not compiled:
+                seconds += compile_seconds
+            pos[alive] += steps
+            steps_done[alive] += steps
+            ended = alive & (pos >= length)
+            end = e * stepped * jitter[1] + (finish * ended.sum() if mode == "shear" else 0.0)
+            cost.add(stepped * n, steps, seconds, mode=mode, members=stepped, end_seconds=end,
+                     finished=int(ended.sum()) if mode == "shear" else 0, first=new_cohort,
+                     compiling=not compiled, build_seconds=build)
+            batch._mode = mode
+            compiled, new_cohort = True, bool(ended.any())
+            alive &= ~ended
+            t += seconds + end + build
+            if t - written >= progress_seconds:
+                if len(writes) in wanted:
+                    for i, m in enumerate(members):
+                        relaxing = mode == "relax" and pos[i] < length[i]
+                        m.position = (int(steps_done[i]), 0 if relaxing else 1,
+                                      int(pos[i]) if relaxing or mode == "shear" else 0)
+                        m.active = not (mode == "shear" and pos[i] >= length[i])
+                    views[len(writes)] = (t, steps_done.copy(), Batch.seconds_left(batch))
+                writes.append(t)
+                written = t
+    return t, writes, views, used + shear
+
+
+@pytest.mark.parametrize("fixed_share", [0.0, 0.9, 1.0])
+@pytest.mark.parametrize("chunk_share, end_factor, finish_factor", [(0.0, 0.0, 0.0), (0.2, 5.0, 50.0),
+                                                                     (0.9, 3.0, 500.0)])
+def test_a_batch_s_eta_is_right_within_a_factor_of_two_once_a_tenth_is_done(rng, fixed_share, chunk_share,
+                                                                            end_factor, finish_factor):
+    # the paper's grid in one batch: each rate 10x the steps of the next, the same number of runs at each
+    # (replicas: gas fractions x seeds); its first chunks compile the kernels; its chunks cost mostly
+    # their launches and host reads (a GPU) or their steps (a CPU); its chunks' ends and its runs' ends
+    # (records, checkpoints, plots) cost as much as their steps or far more
     ratios = []
-    for _ in range(40):
+    for _ in range(8):
         grid = simulate_batch(rng, kinds=int(rng.integers(2, 7)), replicas=int(rng.integers(1, 40)),
-                              fixed_share=fixed_share, end_factor=end_factor)
+                              fixed_share=fixed_share, chunk_share=chunk_share, end_factor=end_factor,
+                              finish_factor=finish_factor)
         for t, true_left, eta, done in grid:
             if done < 0.1 or true_left < 10 * 2.0:  # before a tenth of the work, or within a few files of the end
                 continue
-            assert eta is not None, (t, done)  # the compilation is long past
+            assert eta is not None, (t, done)  # the compilation and the relaxations are long past
             ratios.append(eta / true_left)
-    assert len(ratios) > 100
+    assert len(ratios) > 20
     assert 0.5 <= min(ratios) and max(ratios) <= 2.0, (min(ratios), max(ratios))
 
 
-def test_a_batch_s_cost_fit_recovers_its_two_parts():
-    from warpfoam.batch import StepCost
+def test_a_batch_s_cost_fit_recovers_its_parts():
+    from warpfoam.eta import StepCost
 
     cost = StepCost()
     assert cost.fit() is None
-    cost.add(1000, 10, 30.0, first=True)  # a first advance: its kernels' compilation
+    cost.add(1000, 10, 30.0, mode="shear", compiling=True)  # a first advance: its kernels' compilation
     assert cost.fit() is None  # says nothing of the steps to come
-    cost.add(1000, 10, 0.5, members=4, end_seconds=0.2)
-    assert cost.fit() == pytest.approx((0.05, None, 0.05))  # one size: its pace alone; 0.05 s a member's end
+    cost.add(1000, 10, 0.5, mode="shear", members=4, end_seconds=0.2)
+    fit = cost.fit()
+    assert fit["relax"] is None  # not seen, and not guessed from the shear
+    assert fit["shear"] == pytest.approx([0.0, 0.05, None, 0.05, 1000.0])  # one size, one length: the pace a step
     cost = StepCost()
+    c, a, b, e = 2e-3, 2e-5, 3e-9, 1e-3
     for n in (256, 2560, 25600):
-        cost.add(n, 100, 100 * (2e-5 + 3e-9 * n), members=n // 256, end_seconds=1e-3 * (n // 256))
-    assert cost.fit() == pytest.approx((2e-5, 3e-9, 1e-3))
-    from warpfoam.study import batch_seconds
+        for steps in (10, 100, 1000):
+            cost.add(n, steps, c + steps * (a + b * n), mode="relax", members=n // 256, end_seconds=e * (n // 256))
+    # three runs end in a chunk of 10 members: 0.4 s each beyond the others' records
+    cost.add(2560, 100, c + 100 * (a + b * 2560), mode="relax", members=10, end_seconds=7 * e + 3 * 0.4,
+             finished=3)
+    # a new cohort: built in 0.05 s, its first chunk 0.1 s dearer than the fit
+    cost.add(256, 10, c + 10 * (a + b * 256) + 0.1, mode="relax", members=1, first=True, build_seconds=0.05)
+    cost.started(3.0, 10)
+    fit = cost.fit()
+    assert fit["relax"][:4] == pytest.approx([c, a, b, e])
+    assert fit["finish"] == pytest.approx(0.4)
+    assert fit["rebuild"] == pytest.approx(0.15)
+    assert fit["start"] == pytest.approx(0.3)
+    # a later batch in the same process knows a run's end, a cohort's build and the relaxation from the first
+    later = StepCost(prior=fit)
+    later.add(256, 10, 0.01, mode="shear", members=1)
+    assert later.fit()["finish"] == pytest.approx(0.4) and later.fit()["relax"] == fit["relax"]
+    # on a CPU (a chunk's cost mostly its steps'), the shear is priced from the relaxation until timed
+    cpu = StepCost(shear_per_relax=2.0)
+    cpu.add(2560, 10, 0.3, mode="relax", members=10, end_seconds=0.01)
+    assert cpu.fit()["shear"] == pytest.approx([0.0, 0.06, None, 0.001, 2560.0])
+    # negative parts are not fitted: a chunk cost that falls with its steps is read as its mean pace
+    cost = StepCost()
+    cost.add(256, 10, 1.0, mode="shear")
+    cost.add(256, 1000, 0.5, mode="shear")
+    c0, a0, b0, _, _ = cost.fit()["shear"]
+    assert min(c0, a0) >= 0 and b0 is None
 
+
+def test_batch_seconds_plays_the_batch_s_future():
+    from warpfoam.eta import batch_seconds
+
+    model = {"relax": None, "shear": [0.0, 1.0, 0.01, 0.0, 200.0], "finish": 0.0, "rebuild": 0.0, "start": 0.0}
     # two runs: 10 steps of both (2 × 100 bubbles), then 5 of the longer alone
-    assert batch_seconds([(15, 100), (10, 100)], 1.0, 0.01) == pytest.approx(10 * 3.0 + 5 * 2.0)
-    # with chunk ends at 0.5 s a member: every 2 steps while both run, every 5 once the one recording often ends
-    assert batch_seconds([(15, 100, 5), (10, 100, 2)], 1.0, 0.01, 0.5) == pytest.approx(
-        10 * 3.0 + 5 * 2.0 + 0.5 * 2 * 10 / 2 + 0.5 * 1 * 5 / 5)
+    runs = [([("shear", 15, 1)], 100), ([("shear", 10, 1)], 100)]
+    assert batch_seconds(runs, model, under_way="shear") == pytest.approx(10 * 3.0 + 5 * 2.0)
+    # with chunk ends: c = 0.2 s and e = 0.5 s a member every 2 steps while both run, every 5 once alone
+    model["shear"] = [0.2, 1.0, 0.01, 0.5, 200.0]
+    runs = [([("shear", 15, 5)], 100), ([("shear", 10, 2)], 100)]
+    assert batch_seconds(runs, model, under_way="shear") == pytest.approx(
+        10 * 3.0 + 5 * 2.0 + (0.2 + 0.5 * 2) * 10 / 2 + (0.2 + 0.5 * 1) * 5 / 5)
+    # relaxations first: one run relaxes 20 steps (a chunk each 10) while the other waits; then both shear;
+    # each run's end, each new cohort (the relaxation's end, the shear's start), and the batch's start
+    model = {"relax": [0.0, 0.5, 0.0, 0.0, 100.0], "shear": [0.0, 1.0, 0.0, 0.0, 200.0], "finish": 2.0,
+             "rebuild": 3.0, "start": 0.25}
+    runs = [([("relax", 20, 10), ("shear", 4, 4)], 100), ([("shear", 6, 6)], 100)]
+    assert batch_seconds(runs, model) == pytest.approx(20 * 0.5 + 6 * 1.0 + 2 * 2.0 + 3.0 * (1 + 1 + 1) + 0.5)
+    # the cohort under way needs no new build
+    assert batch_seconds(runs, model, under_way="relax") == pytest.approx(10 + 6 + 4 + 3.0 * 2)
+    # a mode the model has not timed: no answer rather than a guess
+    model["shear"] = None
+    assert batch_seconds(runs, model) is None
+    # the bubbles stepped never differed: the geometric mean of a cost a step that stays and one that falls
+    model = {"relax": None, "shear": [0.0, 1.0, None, 0.0, 200.0], "finish": 0.0, "rebuild": 0.0, "start": 0.0}
+    runs = [([("shear", 20, 1)], 100), ([("shear", 10, 1)], 100)]
+    keep, scale = 20 * 1.0, 10 * 1.0 + 10 * 0.5
+    assert batch_seconds(runs, model, under_way="shear") == pytest.approx(math.sqrt(keep * scale))
+
+
+def test_queued_batches_start_on_the_first_lane_free():
+    # one lane: a batch under way for 10 s, then each queued batch after it
+    assert eta_seconds([], [], [], 1, batched=True, batch_times=[10.0], batched_runs=4,
+                       queued_batch_times=[5.0, 3.0], lanes=1) == pytest.approx(18.0)
+    # two lanes: the queued batches share the one that is free
+    assert eta_seconds([], [], [], 2, batched=True, batch_times=[10.0], batched_runs=4,
+                       queued_batch_times=[5.0, 3.0], lanes=2) == pytest.approx(10.0)
+    assert eta_seconds([], [], [], 2, batched=True, batch_times=[1.0, 2.0], batched_runs=4,
+                       queued_batch_times=[5.0, 3.0, 4.0], lanes=2) == pytest.approx(max(1 + 5, 2 + 4 + 3))
 
 
 def test_batches_take_queued_runs_that_share_an_engine_in_queue_order():

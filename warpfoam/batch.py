@@ -39,6 +39,7 @@ import time
 
 import numpy as np
 
+from .eta import RunWork, StepCost, batch_seconds, relax_fraction
 from .guard import BlowUpError
 from .progress import write_progress
 from .simulation import Simulation
@@ -47,6 +48,15 @@ from .simulation import Simulation
 #: keys a batch's runs may differ in: what each system is (its gas fraction,
 #: its radii and their seed), the output's name
 SYSTEM_KEYS = ("gas_fraction", "seed", "distribution")
+#: (engine set-up, mode) pairs this process has advanced a cohort in: the
+#: first such advance compiles the set-up's kernels (Warp keeps them for the
+#: process), which says nothing of the cost of the steps after it
+_ADVANCED_SETUPS = set()
+#: the newest cost fit of a batch in this process: the prior of the next
+#: (eta.StepCost), which would otherwise know nothing of a run's end or of a
+#: mode until it has seen one
+_LAST_FIT = {}
+
 #: batching policies: "rate" batches only runs whose plans are the same step
 #: for step (so, in a study, runs at the same shear rates); "mixed" batches
 #: every run of the same engine set-up, each system at its own rate and
@@ -294,64 +304,6 @@ class SystemView:
 
 # --- the batch --------------------------------------------------------------------
 
-class StepCost:
-    """A batch's cost, for the study's ETA: seconds a step as a + b ×
-    (bubbles stepped), fitted by least squares to its chunks' advances (their
-    steps, the bubbles of their cohort, their seconds), each chunk's misfit
-    weighed by its steps; and e, the seconds of a chunk's end a member (its
-    records and writes), from the same chunks. A batch's cohorts shrink as
-    its runs end, which is what tells a (launches: the cost of a step of few
-    bubbles) from b (the cost a bubble). Chunks end at the records of the
-    member recorded most often, so a batch whose runs record every few steps
-    pays e far more often than one left with its slow runs: the ETA counts
-    chunk ends apart from steps (``study.batch_seconds``).
-
-    The first advance of each cohort in each mode (relaxation, shear) is
-    kept apart: it holds the compilation of that engine's kernels (tens of
-    seconds on a GPU with a cold kernel cache), which later chunks do not
-    pay: the fit waits for a chunk past it."""
-
-    def __init__(self):
-        self._sums = np.zeros(5)  # Σ steps, Σ steps·n, Σ steps·n², Σ seconds, Σ seconds·n
-        self._ends = np.zeros(2)  # Σ members at chunk ends, Σ seconds of those ends
-
-    def add(self, n_bubbles, steps, seconds, *, members=0, end_seconds=0.0, first=False):
-        """One chunk: ``steps`` steps of ``n_bubbles`` bubbles in ``seconds``
-        (the advance), then ``end_seconds`` for its ``members``' records and
-        writes; ``first``: the cohort's first advance in this mode."""
-        if first:
-            return
-        if steps > 0 and seconds > 0:
-            n = float(n_bubbles)
-            self._sums += (steps, steps * n, steps * n * n, seconds, seconds * n)
-        if members > 0 and end_seconds > 0:
-            self._ends += (members, end_seconds)
-
-    def end_cost(self) -> float:
-        """Seconds of a chunk's end a member (0 before any is seen)."""
-        return float(self._ends[1] / self._ends[0]) if self._ends[0] > 0 else 0.0
-
-    def fit(self):
-        """(a, b, e) in seconds, or None before a chunk; b is None while every
-        chunk stepped the same bubbles (a is then their pace); e as
-        :meth:`end_cost`."""
-        s0, s1, s2, t0, t1 = self._sums
-        if s0 <= 0:  # nothing, or first advances only (their compilation says nothing of the steps to come)
-            return None
-        e = self.end_cost()
-        # the weighted normal equations of seconds/steps = a + b n
-        det = s0 * s2 - s1 * s1
-        if det <= 1e-9 * s0 * s2:
-            return (t0 / s0, None, e)
-        a = (s2 * t0 - s1 * t1) / det
-        b = (s0 * t1 - s1 * t0) / det
-        if a < 0:  # noise on a narrow spread of sizes: the nearer of the two pure forms
-            return (0.0, float(t0 / s1), e)
-        if b < 0:
-            return (float(t0 / s0), 0.0, e)
-        return (float(a), float(b), e)
-
-
 class _Member:
     def __init__(self, index, runner):
         self.index = index
@@ -363,14 +315,22 @@ class _Member:
         self.config = None
         self.result = None  # the loop's return value
         self.error = None  # the exception that ended it
+        self.position = None  # (step, segment, k) as of its last request
+        self.work = None  # its plan, for the ETA (study.RunWork)
 
     @property
     def active(self):
         return self.result is None and self.error is None
 
+    def _note_position(self):
+        if self.request is not None and self.request[0] == "advance" and self.view is not None \
+                and self.view.cohort is not None:
+            self.position = (self.view.steps_done, self.request[2], self.request[3])
+
     def send(self, reply=None, error=None):
         try:
             self.request = self.loop.throw(error) if error is not None else self.loop.send(reply)
+            self._note_position()
         except StopIteration as end:
             self.result = end.value if end.value is not None else {}
             self.request = None
@@ -413,6 +373,8 @@ class Batch:
         self.progress_seconds = progress_seconds
         self._progress_written = time.perf_counter()
         self.cost = StepCost()
+        self._mode = None  # the mode of the last advance (its cohort needs no new build)
+        self._setup = None
         self.batch_id = f"{os.getpid()}-{id(self):x}"
         self._stop = None
 
@@ -442,6 +404,7 @@ class Batch:
 
     def run(self):
         with contextlib.ExitStack() as stack, self._signals():
+            t0 = time.perf_counter()
             started = []
             for m in self.members:
                 try:
@@ -464,7 +427,11 @@ class Batch:
                     continue
                 started.append(m)
             self._start(started)
+            self.cost.started(time.perf_counter() - t0, len(started))
             self._drive()
+            fit = self.cost.fit()
+            if fit is not None:
+                _LAST_FIT["fit"] = fit
         return [(m.result, m.error) for m in self.members]
 
     def _start(self, started):
@@ -478,7 +445,16 @@ class Batch:
         for m in started:
             sim = m.request[1]
             m.state, m.config, m.view = sim.checkpoint_state(), sim.config, SystemView(sim)
+            try:
+                m.work = RunWork.of(m.runner.scene)
+            except Exception:  # noqa: BLE001 - the ETA goes without this run's plan
+                m.work = None
         if started:
+            self._setup = repr(configs[0])
+            self.cost.prior = _LAST_FIT.get("fit")
+            if str(started[0].view.device).startswith("cpu"):
+                # a shear step evaluates the forces once a stage of its integrator, a relaxation step once
+                self.cost.shear_per_relax = 2.0 if configs[0].integrator == "heun" else 1.0
             Cohort(started, started[0].config)
             self.cohorts_built += 1
         for m in started:
@@ -498,6 +474,7 @@ class Batch:
             group = [m for m in waiting if _group_key(m.request) == key]
             steps = min(m.request[5] for m in group)
             cohort = group[0].view.cohort
+            building = time.perf_counter()
             if cohort.members != group or any(m.view.cohort is not cohort for m in group):
                 cohort = Cohort(group, group[0].config)
                 self.cohorts_built += 1
@@ -505,6 +482,10 @@ class Batch:
             _, _, _, _, mode, _, time_step, max_displacement = lead.request
             first = mode not in cohort.modes_advanced
             cohort.modes_advanced.add(mode)
+            setup = (self._setup, mode)
+            compiling = setup not in _ADVANCED_SETUPS
+            _ADVANCED_SETUPS.add(setup)
+            self._mode = mode
             started = time.perf_counter()
             try:
                 done = cohort.advance(mode, steps, time_step, max_displacement)
@@ -515,17 +496,34 @@ class Batch:
             for m in group:
                 m.send(done)
             # the chunk's cost, its steps apart from its members' records and writes, for the study's ETA
-            self.cost.add(cohort.sim.n_total, done, advanced - started, members=len(group),
-                          end_seconds=time.perf_counter() - advanced, first=first)
+            self.cost.add(cohort.sim.n_total, done, advanced - started, mode=mode, members=len(group),
+                          end_seconds=time.perf_counter() - advanced, finished=sum(not m.active for m in group),
+                          first=first, compiling=compiling, build_seconds=started - building)
             if time.perf_counter() - self._progress_written >= self.progress_seconds:
                 self._write_progress()
 
+    def seconds_left(self, cost=None):
+        """Seconds until this batch ends, by its cost model (eta.batch_seconds;
+        the relaxations ahead at the share of their planned steps its runs'
+        relaxations took); None while it has work in a mode not yet timed."""
+        cost = self.cost.fit() if cost is None else cost
+        if cost is None:
+            return None
+        seen = [m.work.relax_seen(m.position) for m in self.members if m.work is not None and m.position is not None]
+        fraction = relax_fraction(seen)
+        ahead = [(m.work.pieces(m.position, fraction), m.work.n_bubbles) for m in self.members
+                 if m.active and m.work is not None and m.position is not None]
+        return batch_seconds(ahead, cost, under_way=self._mode)
+
     def _write_progress(self):
         cost = self.cost.fit()
+        if cost is not None:
+            _LAST_FIT["fit"] = cost
+        left = self.seconds_left(cost)
         for m in self.members:
             if m.active and m.request is not None and m.request[0] == "advance":
                 write_progress(m.runner.progress_path, step=m.view.steps_done, segment=m.request[2],
-                               k=m.request[3], batch=self.batch_id, cost=cost)
+                               k=m.request[3], batch=self.batch_id, cost=cost, left=left)
         self._progress_written = time.perf_counter()
 
     def _blow_up(self, cohort, err):

@@ -44,23 +44,24 @@ class Progress:
             self.stream.flush()
 
 
-def write_progress(path, *, step, segment, k, batch=None, cost=None):
+def write_progress(path, *, step, segment, k, batch=None, cost=None, left=None):
     """Where a run stands (its step, and the segment and step within it that
     its checkpoint would hold), in a small JSON file replaced atomically;
     nothing resumes from it (a resume takes the checkpoint). ``batch``: an
-    id shared by the runs of one batch; ``cost``: that batch's seconds a
-    step, (a, b) of a + b × bubbles (``batch.StepCost``)."""
+    id shared by the runs of one batch; ``cost``: that batch's cost model
+    (``eta.StepCost.fit``); ``left``: the seconds it has left by that model,
+    as of this write."""
     tmp = f"{path}.{os.getpid()}.tmp"
     with open(tmp, "w") as f:
         json.dump({"step": int(step), "segment": int(segment), "k": int(k), "batch": batch,
-                   "cost": list(cost) if cost is not None else None}, f)
+                   "cost": cost, "left": None if left is None else float(left)}, f)
     os.replace(tmp, path)
 
 
 def read_progress(path, since=0.0):
     """The progress file at ``path`` written at or after the time ``since``
-    (seconds since the epoch): a dict of step, segment, k, batch, cost and
-    mtime; or None."""
+    (seconds since the epoch): a dict of step, segment, k, batch, cost, left
+    and mtime; or None."""
     try:
         mtime = os.stat(path).st_mtime
         if mtime < since:
@@ -68,7 +69,9 @@ def read_progress(path, since=0.0):
         with open(path) as f:
             p = json.load(f)
         cost = p.get("cost")
+        left = p.get("left")
         return {"step": int(p["step"]), "segment": int(p["segment"]), "k": int(p["k"]), "batch": p.get("batch"),
-                "cost": tuple(cost) if cost else None, "mtime": mtime}
+                "cost": cost if isinstance(cost, dict) else None,
+                "left": float(left) if isinstance(cost, dict) and left is not None else None, "mtime": mtime}
     except (OSError, ValueError, KeyError, TypeError):
         return None

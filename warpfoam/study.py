@@ -40,6 +40,8 @@ import sys
 import threading
 import time
 
+from .eta import (PACE_WINDOW, RunWork, batch_seconds, eta_seconds, recent_pace, relax_fraction,
+                  run_order)
 from .progress import read_progress
 from .scene import (NOT_IN_RESULTS, STAGES, DynamicsSection, Scene, SceneError, load_scene, results_hash,
                     scene_from_dict, stability_warnings)
@@ -1349,225 +1351,6 @@ def _task_failure(err) -> dict:
 
 # --- progress ------------------------------------------------------------------------
 
-@dataclasses.dataclass(frozen=True)
-class RunWork:
-    """A run's plan as the progress model sees it: the planned steps of each
-    segment (runner.plan), which are relaxations (they may end early: an
-    equilibration that converges), N and the record interval. Runs of one
-    ``kind`` (the same plan, N and records: in a grid, one rate) cost alike."""
-
-    segments: tuple
-    relax: tuple
-    n_bubbles: int
-    every: int = 1
-
-    @classmethod
-    def of(cls, scene):
-        from .runner import plan
-
-        segs = plan(scene)
-        return cls(tuple(seg.steps for seg in segs), tuple(seg.mode == "relax" for seg in segs),
-                   scene.system.n_bubbles, scene.record.every)
-
-    @property
-    def kind(self):
-        return (self.segments, self.relax, self.n_bubbles, self.every)
-
-    @property
-    def planned(self) -> int:
-        return sum(self.segments)
-
-    def relax_seen(self, progress):
-        """(planned, used) steps of the relaxations a checkpoint at
-        ``progress`` = (step, segment, k) has passed: steps the plan gave them,
-        and steps they took (the plan's position less the steps done)."""
-        step, segment, k = progress
-        position = sum(self.segments[:segment]) + (k if segment < len(self.segments) else 0)
-        planned = sum(n for n, r in zip(self.segments[:segment], self.relax[:segment]) if r)
-        return planned, max(0, planned - (position - step))
-
-    def left(self, progress, relax_fraction: float) -> float:
-        """Bubble-steps still to do from ``progress`` (None: not started), the
-        relaxations ahead costing ``relax_fraction`` of their planned steps."""
-        step, segment, k = progress or (0, 0, 0)
-        out = 0.0
-        for i in range(segment, len(self.segments)):
-            n = self.segments[i]
-            if self.relax[i]:
-                out += max(0.0, relax_fraction * n - (k if i == segment else 0))
-            else:
-                out += n - (k if i == segment else 0)
-        return out * self.n_bubbles
-
-
-def run_order(runs) -> list:
-    """The order runs are handed out in, from (id, kind, work left) triples:
-    the longest first (a study ends with its longest run), except that the
-    longest run of each kind (in a grid, of each rate) comes before all
-    others, so that what each kind costs (its start-up, its records) is
-    known early, for the ETA."""
-    runs = sorted(runs, key=lambda r: -r[2])
-    firsts, kinds = [], set()
-    for run_id, kind, _ in runs:
-        if kind not in kinds:
-            kinds.add(kind)
-            firsts.append(run_id)
-    chosen = set(firsts)
-    return firsts + [r[0] for r in runs if r[0] not in chosen]
-
-
-def relax_fraction(observations) -> float:
-    """The fraction of their planned steps that relaxations took, over
-    (planned, used) pairs of :meth:`RunWork.relax_seen`; 1 before any has ended."""
-    planned = sum(p for p, _ in observations)
-    return sum(u for _, u in observations) / planned if planned > 0 else 1.0
-
-
-def time_model(finished, running=()):
-    """(a, b): a run takes a + b × work seconds (a: its start-up, end and
-    files; b: seconds a bubble-step), fitted by least squares to the
-    ``finished`` runs of this session, (work, seconds) pairs, once there are
-    3 of them whose work differs by 2× or more (a clamped into [0, the
-    shortest run], b then taken from the totals); before that a = 0 and b
-    from the totals of the finished runs and of the checkpoints of
-    ``running`` ones, (work seen, seconds it took) pairs. None without data."""
-    import numpy as np
-
-    w = np.array([f[0] for f in finished], dtype=float)
-    t = np.array([f[1] for f in finished], dtype=float)
-    if len(w) >= 3 and w.min() > 0 and w.max() >= 2 * w.min():
-        (a, _), *_ = np.linalg.lstsq(np.stack([np.ones_like(w), w], axis=1), t, rcond=None)
-        a = float(min(max(a, 0.0), t.min()))
-        return a, float((t.sum() - a * len(t)) / w.sum())
-    work = w.sum() + sum(r[0] for r in running)
-    seconds = t.sum() + sum(r[1] for r in running)
-    if work <= 0 or seconds <= 0:
-        return None
-    return 0.0, float(seconds / work)
-
-
-#: seconds of a run's recent positions that give its pace (a batch speeds up
-#: as its shorter runs end, and a run's pace since its start lags behind)
-PACE_WINDOW = 30.0
-
-
-def recent_pace(seen, n_bubbles, window=PACE_WINDOW):
-    """(bubble-steps, seconds) between a run's last position seen and its
-    earliest one within ``window`` seconds before it; (0, 0) where there
-    are not two. ``seen``: (time, step) pairs in the order seen."""
-    if len(seen) < 2:
-        return 0.0, 0.0
-    t1, s1 = seen[-1]
-    earlier = [(t, st) for t, st in seen[:-1] if t >= t1 - window and t < t1] or [seen[-2]]
-    t0, s0 = earlier[0]
-    if s1 <= s0 or t1 <= t0:
-        return 0.0, 0.0
-    return float((s1 - s0) * n_bubbles), float(t1 - t0)
-
-
-def batch_seconds(members, a, b, e=0.0) -> float:
-    """Seconds a batch needs to end, its members ``(steps left, bubbles)`` or
-    ``(steps left, bubbles, steps between records)``, at a + b × (bubbles
-    still stepped) seconds a step and ``e`` seconds a member at each chunk's
-    end: the cohort shrinks as its shorter runs end, and its chunks end at
-    the records of the member that records most often (every step where a
-    member gives no interval)."""
-    t = done = 0.0
-    members = sorted((m[0], m[1], m[2] if len(m) > 2 else 1) for m in members)
-    stepped = sum(m[1] for m in members)
-    for i, (left, n, _) in enumerate(members):
-        segment = left - done
-        if segment > 0:
-            every = max(1, min(m[2] for m in members[i:]))
-            t += segment * (a + b * stepped) + e * (len(members) - i) * segment / every
-        done, stepped = left, stepped - n
-    return t
-
-
-def batch_time(members, cost) -> float:
-    """Seconds a batch needs to end, its members as :func:`batch_seconds`'s,
-    at ``cost`` = (a, b, e) of its progress files (``batch.StepCost.fit``;
-    (a, b) from files without e). While the batch has stepped one size of
-    cohort only (b None: a is its pace a step), the geometric mean of two
-    bounds: its cost a step does not fall as runs end (a GPU far from full),
-    or falls in proportion to the bubbles stepped (a CPU)."""
-    a, b, e = (tuple(cost) + (0.0,) * 3)[:3]
-    if b is not None:
-        return batch_seconds(members, a, b, e)
-    bubbles = sum(m[1] for m in members)
-    keep = batch_seconds(members, a, 0.0, e)
-    scale = batch_seconds(members, 0.0, a / bubbles, e) if bubbles > 0 else keep
-    return math.sqrt(keep * scale)
-
-
-def eta_seconds(finished, running, queued, slots: int, *, batched=False, batch_times=(),
-                batched_runs=0) -> float | None:
-    """Seconds left in a study.
-
-    ``finished``: (kind, work, seconds) of the runs finished in this
-    session; ``running``: (kind, left, since, from_checkpoint, done, busy) of
-    each run under way: the work left as of its last position seen in this
-    session (``from_checkpoint``: a checkpoint or a batch's progress file)
-    or of its start, the seconds since then, and the work ``done`` in
-    ``busy`` seconds of the run (its recent pace, :func:`recent_pace`);
-    ``queued``: (kind, left) of each run not started. Work in bubble-steps
-    (:meth:`RunWork.left`), kind :attr:`RunWork.kind`.
-
-    A queued run takes what the finished runs of its kind took, in
-    proportion to its work (start-up, records and all); a run of a kind none
-    of which has finished, a + b × left (:func:`time_model`, over every run).
-    A run under way takes left at its own pace (the seconds per bubble-step
-    its checkpoint shows) less the time since that checkpoint (a + b × left
-    less the time since its start, where none is seen yet). The
-    answer is their sum over all ``slots``, and at least the longest of them
-    (a study ends with its longest run). None before any work is seen.
-
-    ``batched``: the runs under way advance together in batches, so that
-    each run's pace is its batch's, and a batch speeds up as its shorter
-    runs end. Two bounds then hold: the batch keeps its bubble-steps per
-    second (a cost per step proportional to the bubbles stepped: the sum
-    of the times over the runs under way), or it keeps its steps per second
-    (a cost per step that does not fall as runs leave: the longest time).
-    The answer is the geometric mean of the two, within the square root of
-    their ratio of the truth wherever the cost lies between them (a batch's
-    cost per step has a fixed part, launches and chunk ends, and a part
-    that grows with its bubbles, in proportions that differ by device and
-    size). ``batch_times``: the seconds left of each batch under way whose
-    cost model is known (:func:`batch_seconds`; its ``batched_runs`` runs
-    are not in ``running``), which a study's end waits for."""
-    model = time_model([f[1:] for f in finished], [(r[4], r[5]) for r in running if r[4] > 0])
-    if model is None:
-        if not batch_times:
-            return None
-        model = (0.0, 0.0)
-    a, b = model
-    per_kind = {}
-    for kind, work, seconds in finished:
-        w, t = per_kind.get(kind, (0.0, 0.0))
-        per_kind[kind] = (w + work, t + seconds)
-    waiting, under_way = [], []
-    for kind, left in queued:
-        w, t = per_kind.get(kind, (0.0, 0.0))
-        waiting.append(t * left / w if w > 0 and t > 0 else a + b * left)
-    for kind, left, since, from_checkpoint, done, busy in running:
-        own = busy / done if from_checkpoint and done > 0 and busy > 0 else b  # its own pace, where seen
-        under_way.append(max(0.0, (own * left if from_checkpoint else a + b * left) - since))
-    times = waiting + under_way
-    batch_times = [max(0.0, t) for t in batch_times]
-    if not times and not batch_times:
-        return 0.0
-    if batched and (under_way or batch_times):
-        together = len(under_way) + batched_runs  # the runs that advance at once, in one batch or several
-        after = sum(waiting) / together
-        known = max(batch_times, default=0.0) + after
-        if not under_way:
-            return known
-        lower = sum(times) / together
-        upper = max(under_way) + after
-        return max(known, math.sqrt(lower * max(lower, upper)))
-    return max(sum(times) / max(1, slots), max(times))
-
-
 class StudyProgress:
     """One line on stderr: runs done / running / failed, bubble-steps/s, ETA
     (the style of warpfoam.progress)."""
@@ -1783,10 +1566,22 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
     seen_steps = {}  # each run's (time, step) of the positions seen in this session
     batch_cost = {}  # run -> (its batch, that batch's cost model, when written) from its progress file
     costless = set()  # runs whose batch has no cost model yet: the ETA is unknown until it has one
+    last_cost = [0.0, None]  # (when written, the cost model) of the newest batch file seen: prices queued batches
     progress = StudyProgress(quiet=quiet, stream=stream, interval=progress_interval)
     executor = (executor_factory or ProcessExecutor)()
     slots = max(1, min(executor.slots, len(tasks)))  # at most this many advanced at once: the rate's parallelism
     batched = getattr(executor, "batch", 1) > 1
+    lanes = max(1, slots // max(1, getattr(executor, "batch", 1)))  # batches advanced at once
+    batch_keys = {}  # run -> the key of the runs it can share a batch with (queued batches, for the ETA)
+    if batched:
+        from .batch import batch_key
+
+        for rid, task in by_id.items():
+            try:
+                batch_keys[rid] = batch_key(load_scene(os.path.join(task.run_dir, SCENE_FILE)),
+                                            getattr(executor, "batch_by", "mixed"))
+            except SceneError:
+                pass
     if not quiet:
         stream.write(f"study {study.name}: {len(entries)} runs, {len(todo)} to run on {executor.description}; "
                      f"index in {os.path.join(folder, INDEX_FILE)}\n")
@@ -1811,12 +1606,16 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         # a batch's runs checkpoint seldom; their progress files, of this session, say more
         live = read_progress(os.path.join(run_dir, PROGRESS_FILE), since=session_start)
         costless.discard(rid)  # only the newest file says whether the run's batch has timed a chunk yet
-        if live is not None and (p is None or live["step"] > p[0]):
-            p, seen = (live["step"], live["segment"], live["k"]), live["mtime"]
-            if live["cost"] is not None:
-                batch_cost[rid] = (live["batch"], live["cost"], live["mtime"])
+        if live is not None:
+            # the batch's model and seconds left, even where a checkpoint as new gives the position
+            if live["cost"] is not None and live["mtime"] >= last_cost[0]:
+                last_cost[:] = [live["mtime"], live["cost"]]
+            if live["left"] is not None:
+                batch_cost[rid] = (live["batch"], live["cost"], live["mtime"], live["left"])
             elif live["batch"] is not None:  # its batch has not yet timed a chunk past its first (compiling)
                 costless.add(rid)
+            if p is None or live["step"] > p[0]:
+                p, seen = (live["step"], live["segment"], live["k"]), live["mtime"]
         if p is not None:
             if seen is not None:
                 if seen != seen_time.get(rid):
@@ -1869,9 +1668,11 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         fraction_relaxed = relax_fraction([works[rid].relax_seen(p) for rid, p in progress_of.items()
                                            if p is not None])
         finished, under_way, queued = [], [], []
-        batches = collections.defaultdict(list)  # batch id -> (steps left, bubbles, seconds since seen) of its runs
-        newest_cost = {}  # batch id -> (when written, its cost model): the files of one batch differ in age
+        batches = {}  # batch id -> (when its newest file was written, its cost model, its seconds left then)
+        batched_runs = 0
+        to_batch = collections.defaultdict(list)  # batch key -> its runs not yet in a batch with a cost model
         done_work = 0.0
+        total_left = 0.0
         for rid, task in by_id.items():
             step = progress_of[rid][0] if progress_of[rid] else 0
             work = max(0, step - start_steps[rid]) * task.n_bubbles
@@ -1880,38 +1681,57 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
             if rid in finished_busy:
                 finished.append((kind, work, finished_busy[rid]))
                 done_work += work
-            elif state in ("pending", "running"):
-                left = works[rid].left(progress_of[rid], fraction_relaxed)
-                if rid in started:
-                    seen_at = seen_time.get(rid, 0.0)
-                    if seen_at > started[rid]:  # a checkpoint of this session
-                        done_work += work
-                        if rid in batch_cost and rid in running:
-                            batch, cost, written = batch_cost[rid]
-                            batches[batch].append((left / task.n_bubbles, task.n_bubbles, now - seen_at,
-                                                   works[rid].every))
-                            if batch not in newest_cost or written > newest_cost[batch][0]:  # the newest file's
-                                newest_cost[batch] = (written, cost)
-                            continue
-                        done, busy = recent_pace(seen_steps.get(rid, []), task.n_bubbles)
-                        if done <= 0:
-                            done, busy = work, seen_at - started[rid]
-                        under_way.append((kind, left, now - seen_at, True, done, busy))
-                    else:
-                        under_way.append((kind, left, now - started[rid], False, 0.0, 0.0))
+                continue
+            if state not in ("pending", "running"):
+                continue
+            left = works[rid].left(progress_of[rid], fraction_relaxed)
+            total_left += left
+            if rid in started:
+                seen_at = seen_time.get(rid, 0.0)
+                if seen_at > started[rid]:  # a checkpoint of this session
+                    done_work += work
+                    if rid in batch_cost and rid in running:
+                        batch, cost, written, seconds = batch_cost[rid]
+                        batched_runs += 1
+                        if batch not in batches or written > batches[batch][0]:  # the newest file's
+                            batches[batch] = (written, cost, seconds)
+                        continue
+                    if rid in costless and last_cost[1] is not None and rid in batch_keys:
+                        # a new batch, its first chunks not yet timed: priced as the batch before it
+                        to_batch[batch_keys[rid]].append((rid, now - started[rid]))
+                        continue
+                    done, busy = recent_pace(seen_steps.get(rid, []), task.n_bubbles)
+                    if done <= 0:
+                        done, busy = work, seen_at - started[rid]
+                    under_way.append((kind, left, now - seen_at, True, done, busy))
+                elif batched and last_cost[1] is not None and rid in batch_keys:
+                    to_batch[batch_keys[rid]].append((rid, now - started[rid]))
                 else:
-                    queued.append((kind, left))
-        batch_times = [batch_time([(m[0], m[1], m[3]) for m in members], newest_cost[batch][1])
-                       - min(m[2] for m in members) for batch, members in batches.items()]
+                    under_way.append((kind, left, now - started[rid], False, 0.0, 0.0))
+            elif batched and last_cost[1] is not None and rid in batch_keys:
+                to_batch[batch_keys[rid]].append((rid, 0.0))
+            else:
+                queued.append((kind, left))
+        batch_times = [seconds - (now - written) for written, _, seconds in batches.values()]
+        queued_batch_times, unpriced = [], False
+        for runs in to_batch.values():
+            limit = batch_limit(by_id[runs[0][0]].n_bubbles, getattr(executor, "batch", 1))
+            for i in range(0, len(runs), max(1, limit)):
+                group = runs[i:i + max(1, limit)]
+                ahead = [(works[rid].pieces(progress_of[rid], fraction_relaxed), works[rid].n_bubbles)
+                         for rid, _ in group]
+                seconds = batch_seconds(ahead, last_cost[1])
+                if seconds is None:
+                    unpriced = True  # a mode no batch has timed yet
+                    continue
+                queued_batch_times.append(seconds - max(since for _, since in group))
         eta = (eta_seconds(finished, under_way, queued, slots, batched=batched, batch_times=batch_times,
-                           batched_runs=sum(len(m) for m in batches.values()))
-               if (under_way or queued or batch_times) else 0.0)
-        if costless & running:
-            eta = None  # a batch is compiling its kernels, or has stepped only its first chunk
+                           batched_runs=batched_runs, queued_batch_times=queued_batch_times, lanes=lanes)
+               if (under_way or queued or batch_times or queued_batch_times) else 0.0)
+        if unpriced or (costless & running and last_cost[1] is None):
+            eta = None  # a batch is compiling its kernels, or has not yet timed a mode it has work in
         # this session's bubble-steps over its seconds: finished runs and what the running ones showed
         rate = done_work / (now - session_start) if now > session_start else 0.0
-        total_left = (sum(q[1] for q in queued) + sum(r[1] for r in under_way)
-                      + sum(m[0] * m[1] for members in batches.values() for m in members))
         progress.update(name=study.name, counts=driver.counts(), total=len(entries),
                         fraction=done_work / (done_work + total_left) if done_work + total_left > 0 else 1.0,
                         rate=rate, eta=eta, force=force)
