@@ -44,7 +44,12 @@ B_DRAG = 1.0  # b
 N_FIT_MIN = 2  # c(n), alpha(n) are evaluated with n clamped into [2, 20]
 N_FIT_MAX = 20
 
-LAWS = ("approximate", "rigorous", "harmonic")
+LAWS = ("approximate", "table", "rigorous", "harmonic")
+
+# Lacasse et al.'s Table 1 as printed in the paper: (n, c, alpha) per configuration of
+# compressing surfaces; 'table' takes each n's mean and interpolates linearly in n
+TABLE_1 = [(2, 0.007, 2.1), (4, 0.012, 2.1), (4, 0.014, 2.1), (6, 0.021, 2.2), (8, 0.027, 2.3),
+           (12, 0.055, 2.5), (12, 0.054, 2.5), (20, 0.069, 2.6)]
 INTEGRATORS = ("euler", "heun")
 
 
@@ -181,6 +186,16 @@ def alpha_fit(n):
     return 1.96 + 5.20e-2 * n - 9.28e-4 * n**2
 
 
+def table_constants(n):
+    """c(n), alpha(n) from Table 1: rows of equal n averaged, linear in n
+    between them, the end rows' values outside n = 2 ... 20."""
+    ns = sorted({row[0] for row in TABLE_1})
+    c = [np.mean([row[1] for row in TABLE_1 if row[0] == k]) for k in ns]
+    a = [np.mean([row[2] for row in TABLE_1 if row[0] == k]) for k in ns]
+    n = np.asarray(n, dtype=np.float64)
+    return np.interp(n, ns, c), np.interp(n, ns, a)
+
+
 def _face(R, n, x):
     """Eq. (5)'s magnitude and eq. (4)'s energy of one compressed face."""
     c, a = c_fit(n), alpha_fit(n)
@@ -216,7 +231,8 @@ def pair_force_energy(law, Ri, Rj, ni, nj, xi):
 
     Parameters (all broadcastable arrays or scalars)
     ----------
-    law : 'approximate' (paper eq. 9), 'rigorous' (eqs. 5-8: two springs in series,\n          solved per contact by brentq) or 'harmonic' (Durian, |F| = F0 xi)
+    law : 'approximate' (paper eq. 9), 'table' (eq. 9 with c, alpha from Table 1
+          itself, linear in n), 'rigorous' (eqs. 5-8: two springs in series,\n          solved per contact by brentq) or 'harmonic' (Durian, |F| = F0 xi)
     Ri, Rj : radii (<R>)
     ni, nj : contact numbers of i and j (used by 'approximate' only; clamped
              into [2, 20] inside c_fit / alpha_fit)
@@ -244,9 +260,13 @@ def pair_force_energy(law, Ri, Rj, ni, nj, xi):
     S = Ri + Rj
     on = xi > 0.0
     xc = np.where(on, xi, 0.0)
-    if law == "approximate":
-        cbar = 0.5 * (c_fit(ni) + c_fit(nj))
-        abar = 0.5 * (alpha_fit(ni) + alpha_fit(nj))
+    if law in ("approximate", "table"):
+        if law == "table":
+            (ci, ai), (cj, aj) = table_constants(ni), table_constants(nj)
+        else:
+            ci, ai, cj, aj = c_fit(ni), alpha_fit(ni), c_fit(nj), alpha_fit(nj)
+        cbar = 0.5 * (ci + cj)
+        abar = 0.5 * (ai + aj)
         s = 1.0 / (1.0 - xc)
         g = s**3 - 1.0
         F = 6.0 * np.pi * S * F0 * cbar * abar / R_MEAN * g ** (abar - 1.0) * s**4

@@ -57,6 +57,33 @@ def test_one_step_equals_reference(device, precision, rng, law, integrator, gas_
     assert moved.min() >= 0.0 and moved.max() < box_length
 
 
+@pytest.mark.parametrize("gas_fraction,strain", [(0.9, 0.31), (0.85, 0.9999)])
+def test_one_step_with_table_1_equals_reference(device, precision, rng, gas_fraction, strain):
+    # law (9) with c(n), alpha(n) from Table 1 itself, interpolated in n (the reference's own table)
+    positions, radii, box_length = random_packing(rng, 108, gas_fraction)
+    rate, dt = 0.2, 0.01
+    cfg = wf.EngineConfig(guard=False, law=wf.ApproximateLaw(constants="table"), dt=dt, precision=precision,
+                          device=device)
+    sim = wf.Simulation(positions, radii, box_length, cfg, shear_rate=rate, strain=strain)
+    start = sim.positions_host()[0]
+    offset = float(sim.offset64.numpy()[0])
+    obs = sim.observe()
+    ref = reference.step(start, sim.state()["radii"][0], box_length, offset, rate, dt, law="table")
+    tol = tolerance(precision)
+    assert np.sum(sim.contact_numbers()[0] != ref["contact_number"]) <= (0 if precision == "float64" else 2)
+    scale = np.abs(ref["stress_contact"]).max()
+    np.testing.assert_allclose(obs["stress_contact"][0], ref["stress_contact"], rtol=0, atol=10 * tol * scale)
+    np.testing.assert_allclose(obs["energy_per_bubble"][0] * len(radii), ref["energy"], rtol=10 * tol)
+    # Table 1 is not the fits: the same state under law (9)'s fits differs by per cent, far beyond round-off
+    fit = reference.step(start, sim.state()["radii"][0], box_length, offset, rate, dt, law="approximate")
+    assert np.abs(fit["stress_contact"] - ref["stress_contact"]).max() > max(1e-2, 100 * tol) * scale
+    sim.step(1)
+    diff = np_le_min_image(sim.positions_host()[0] - ref["positions"], box_length, float(sim.offset64.numpy()[0]))
+    displacement = np.linalg.norm(ref["positions_unwrapped"] - start, axis=1).max()
+    assert displacement > 1e-4
+    assert np.abs(diff).max() < (1e-5 * box_length if precision == "float32" else 1e-12 * box_length) + tol * displacement
+
+
 def test_velocities_equal_reference(device, rng):
     positions, radii, box_length = random_packing(rng, 108, 0.95)
     sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(guard=False, precision="float64", device=device),

@@ -225,3 +225,56 @@ def test_law_validation():
     with pytest.raises(ValueError, match="contact law"):
         wf.EngineConfig(law="hertz")
     assert HarmonicLaw().needs_contact_numbers is False
+
+
+def test_table_1_itself_interpolated_in_n():
+    # the printed rows at their n; the two n = 4 rows (0.012, 0.014) and the two n = 12 rows (0.055, 0.054)
+    # each taken as their mean; linear in between; the end rows held outside n = 2 ... 20
+    law = ApproximateLaw(constants="table")
+    for n, c, a in [(2, 0.007, 2.1), (4, 0.013, 2.1), (6, 0.021, 2.2), (8, 0.027, 2.3), (12, 0.0545, 2.5),
+                    (20, 0.069, 2.6)]:
+        assert law.c(n) == pytest.approx(c, abs=1e-15) and law.alpha(n) == pytest.approx(a, abs=1e-15)
+    assert law.c(10) == pytest.approx(0.5 * (0.027 + 0.0545)) and law.alpha(16) == pytest.approx(2.55)
+    assert law.c(3) == pytest.approx(0.010) and law.alpha(7) == pytest.approx(2.25)
+    wide = ApproximateLaw(constants="table", n_min=1, n_max=26)
+    assert wide.c(1) == law.c(2) == pytest.approx(0.007) and wide.c(26) == law.c(20) == pytest.approx(0.069)
+    # the clamp still applies first: n_max = 8 holds c at the octahedron's
+    assert ApproximateLaw(constants="table", n_max=8).c(12) == pytest.approx(0.027)
+    # positive and non-decreasing everywhere (the fits turn negative past 27)
+    n = np.arange(0, 27)
+    assert np.all(wide.c(n) > 0) and np.all(np.diff(wide.c(n)) >= 0) and np.all(np.diff(wide.alpha(n)) >= 0)
+    # the table and the fits agree to the fits' accuracy at the nodes, not to round-off
+    nodes = np.array([2, 4, 6, 8, 12, 20])
+    assert np.abs(law.c(nodes) - ApproximateLaw().c(nodes)).max() < 0.006
+    assert np.abs(law.c(nodes) - ApproximateLaw().c(nodes)).max() > 1e-4
+    # the rigorous law takes the same constants
+    assert RigorousLaw(constants="table").c(10) == law.c(10)
+
+
+def test_table_1_in_kernels_equals_its_numpy_form(device, precision):
+    import warp as wp
+
+    dtype = wp.float64 if precision == "float64" else wp.float32
+    for law in (ApproximateLaw(constants="table"), ApproximateLaw(constants="table", n_min=1, n_max=24)):
+        bubble = law.wp_bubble(dtype)
+        vec2 = wp.types.vector(2, dtype)
+
+        @wp.kernel
+        def terms(out: wp.array(dtype=vec2)):
+            i = wp.tid()
+            out[i] = bubble(i)
+
+        out = wp.zeros(30, dtype=vec2, device=device)
+        wp.launch(terms, 30, outputs=[out], device=device)
+        got = out.numpy()
+        n = np.arange(30)
+        rtol = 1e-15 if precision == "float64" else 1e-7
+        np.testing.assert_allclose(got[:, 0], law.c(n), rtol=rtol)
+        np.testing.assert_allclose(got[:, 1], law.alpha(n), rtol=rtol)
+
+
+def test_constants_validation():
+    with pytest.raises(ValueError, match="constants must be one of"):
+        ApproximateLaw(constants="lacasse")
+    with pytest.raises(ValueError, match="constants must be one of"):
+        RigorousLaw(constants="")

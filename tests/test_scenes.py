@@ -66,6 +66,7 @@ BAD = [
     ('[system]\ndistribution = "bimodal"\n[[protocol]]\nkind = "equilibrate"\n', "system.distribution", "'wide'"),
     ('[law]\nname = "hertz"\n[[protocol]]\nkind = "equilibrate"\n', "law.name", "'approximate', 'rigorous', 'harmonic'"),
     ('[law]\nn_max = 40\n[[protocol]]\nkind = "equilibrate"\n', "law.n_max", "[1, 26]"),
+    ('[law]\nconstants = "lacasse"\n[[protocol]]\nkind = "equilibrate"\n', "law.constants", "'fit', 'table'"),
     ('[dynamics]\ndt = -0.1\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.dt", "(0.0, 10.0]"),
     ('[dynamics]\nintegrator = "rk4"\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.integrator", "'heun'"),
     ('[dynamics]\nskin = "wide"\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.skin", "'auto' or a number"),
@@ -106,6 +107,15 @@ def test_the_scene_s_law_is_the_engine_s(name, law):
     assert type(config.law).__name__ == law
     if name != "harmonic":  # the clamp of n reaches the law
         assert (config.law.n_min, config.law.n_max) == (3, 18)
+        assert config.law.constants == "fit"
+        table = scene_from_toml(f'[law]\nname = "{name}"\nconstants = "table"\n[[protocol]]\nkind = "equilibrate"\n')
+        assert engine_config(table, device="cpu").law.constants == "table"
+        # the constants are part of what a run computes (at their default, the key is left out of the hash:
+        # scenes written before it hash as they did)
+        from warpfoam.scene import results_hash
+
+        assert results_hash(table) != results_hash(scene_from_toml(
+            f'[law]\nname = "{name}"\n[[protocol]]\nkind = "equilibrate"\n'))
 
 
 def test_missing_and_malformed_files(tmp_path):

@@ -37,6 +37,32 @@ C_FIT = (1.68e-3, 6.74e-4, 5.52e-4, -2.08e-5)
 ALPHA_FIT = (1.96, 5.20e-2, -9.28e-4)
 TABLE1_RANGE = (2, 20)
 
+#: Table 1 itself, (n, c, α) for each configuration of contacting surfaces:
+#: parallel plates, two pairs of perpendicular plates and a tetrahedron
+#: (both n = 4), a cube, an octahedron, a rhombic and a pentagonal
+#: dodecahedron (both n = 12), an icosahedron
+TABLE1 = ((2, 0.007, 2.1), (4, 0.012, 2.1), (4, 0.014, 2.1), (6, 0.021, 2.2), (8, 0.027, 2.3),
+          (12, 0.055, 2.5), (12, 0.054, 2.5), (20, 0.069, 2.6))
+
+
+def table1_nodes():
+    """(n, c, α) of Table 1 with its two n = 4 rows and its two n = 12 rows
+    each made one, their mean (the two differ by 15 % in c at n = 4, 2 % at
+    n = 12, not at all in α): the nodes of the interpolation in n."""
+    nodes = {}
+    for n, c, a in TABLE1:
+        nodes.setdefault(n, []).append((c, a))
+    return tuple((n, float(np.mean([v[0] for v in rows])), float(np.mean([v[1] for v in rows])))
+                 for n, rows in sorted(nodes.items()))
+
+
+def np_table_constants(n):
+    """c(n), α(n) interpolated linearly in n between Table 1's nodes
+    (:func:`table1_nodes`), held at the end nodes' values outside n = 2 … 20."""
+    nodes = np.array(table1_nodes())
+    n = np.asarray(n, dtype=np.float64)
+    return np.interp(n, nodes[:, 0], nodes[:, 1]), np.interp(n, nodes[:, 0], nodes[:, 2])
+
 
 def np_c_fit(n):
     """Fit (10): c(n), evaluated as written (no clamping)."""
@@ -71,10 +97,16 @@ class ApproximateLaw:
     matters: unclamped, c(n) peaks near n ≈ 18 and turns negative past
     n ≈ 27, which would make a crowded bubble attract its neighbours. Setting
     ``n_min=1, n_max=26`` extends the fits as far as c(n) stays positive.
+
+    ``constants="table"``: c(n), α(n) from Table 1 itself instead of the
+    fits, interpolated linearly in n between its rows (the two n = 4 rows
+    and the two n = 12 rows each taken as their mean) and held at its end
+    rows outside n = 2 … 20 (after the clamp into [``n_min``, ``n_max``]).
     """
 
     n_min: int = TABLE1_RANGE[0]
     n_max: int = TABLE1_RANGE[1]
+    constants: str = "fit"
 
     name = "approximate"
     needs_contact_numbers = True
@@ -88,14 +120,20 @@ class ApproximateLaw:
             raise ValueError(
                 f"need 1 <= n_min <= n_max <= 26 (c(n) > 0 there), got n_min={self.n_min}, n_max={self.n_max}"
             )
+        if self.constants not in CONSTANTS:
+            raise ValueError(f"constants must be one of {CONSTANTS}, got {self.constants!r}")
 
     def clamp(self, n):
         return np.clip(np.asarray(n, dtype=np.float64), self.n_min, self.n_max)
 
     def c(self, n):
+        if self.constants == "table":
+            return np_table_constants(self.clamp(n))[0]
         return np_c_fit(self.clamp(n))
 
     def alpha(self, n):
+        if self.constants == "table":
+            return np_table_constants(self.clamp(n))[1]
         return np_alpha_fit(self.clamp(n))
 
     def np_pair(self, radius_i, radius_j, n_i, n_j, xi):
@@ -113,7 +151,7 @@ class ApproximateLaw:
         return _approximate_funcs(dtype, self.n_min, self.n_max)[1]
 
     def wp_bubble(self, dtype):
-        return _approximate_funcs(dtype, self.n_min, self.n_max)[0]
+        return _bubble_func(dtype, self.n_min, self.n_max, self.constants)
 
 
 @functools.cache
@@ -152,6 +190,30 @@ def _approximate_funcs(dtype, n_min, n_max):
         return vec2(force, energy)
 
     return approximate_bubble, approximate_pair
+
+
+@functools.cache
+def _table_bubble(dtype, n_min, n_max):
+    """(n) -> (c, α) of Table 1, linear in n between its nodes: the clamped n
+    is an integer, so the values are tabulated for n = 0 … 26 once."""
+    vec2 = wp.types.vector(2, dtype)
+    n_all = np.arange(27)
+    c_all, a_all = np_table_constants(np.clip(n_all, n_min, n_max))
+    cs = wp.constant(wp.types.vector(27, dtype)(*(float(v) for v in c_all)))
+    alphas = wp.constant(wp.types.vector(27, dtype)(*(float(v) for v in a_all)))
+
+    @wp.func
+    def table_bubble(n: int):
+        k = wp.clamp(n, 0, 26)
+        return vec2(cs[k], alphas[k])
+
+    return table_bubble
+
+
+def _bubble_func(dtype, n_min, n_max, constants):
+    if constants == "table":
+        return _table_bubble(dtype, n_min, n_max)
+    return _approximate_funcs(dtype, n_min, n_max)[0]
 
 
 def np_face_force(radius, c, alpha, xi):
@@ -242,7 +304,7 @@ class RigorousLaw(ApproximateLaw):
         return _rigorous_pair(dtype, self.iterations)
 
     def wp_bubble(self, dtype):
-        return _approximate_funcs(dtype, self.n_min, self.n_max)[0]
+        return _bubble_func(dtype, self.n_min, self.n_max, self.constants)
 
 
 @functools.cache
@@ -357,6 +419,9 @@ def _harmonic_funcs(dtype):
 
     return harmonic_bubble, harmonic_pair
 
+
+#: where c(n), α(n) come from: fits (10)–(11), or Table 1 interpolated in n
+CONSTANTS = ("fit", "table")
 
 LAWS = {"approximate": ApproximateLaw, "rigorous": RigorousLaw, "harmonic": HarmonicLaw}
 

@@ -51,6 +51,7 @@ class LawSection:
     name: str = "approximate"
     n_min: int = 2
     n_max: int = 20
+    constants: str = "fit"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -160,10 +161,21 @@ NOT_IN_RESULTS = {"run": ("device", "plot"), "dynamics": ("skin",), "record": ("
                   "guard": ("enabled", "max_overlap", "max_step_fraction")}
 
 
+#: keys added after scenes were first hashed, and their defaults: left out of
+#: the hash at their default, so that earlier runs' hashes (their files',
+#: their studies') stay what they were
+ADDED_KEYS = {"law": {"constants": "fit"}}
+
+
 def results_hash(scene: Scene) -> str:
     """sha256 of the resolved scene as canonical JSON, without the keys of
-    :data:`NOT_IN_RESULTS`: two scenes with the same hash compute the same run."""
+    :data:`NOT_IN_RESULTS` (nor those of :data:`ADDED_KEYS` at their
+    defaults): two scenes with the same hash compute the same run."""
     data = scene.to_dict()
+    for section, defaults in ADDED_KEYS.items():
+        for key, default in defaults.items():
+            if data.get(section, {}).get(key, default) == default:
+                data.get(section, {}).pop(key, None)
     for section, keys in NOT_IN_RESULTS.items():
         for key in keys:
             data[section].pop(key, None)
@@ -286,8 +298,9 @@ def _law(source, table):
     n_max = s.number("n_max", LawSection.n_max, low=1, high=26, kind=int)
     if n_min > n_max:
         s.fail("n_max", f"must be >= law.n_min = {n_min}, got {n_max}")
+    constants = s.choice("constants", LawSection.constants, ("fit", "table"))
     s.done()
-    return LawSection(name=name, n_min=n_min, n_max=n_max)
+    return LawSection(name=name, n_min=n_min, n_max=n_max, constants=constants)
 
 
 def _dynamics(source, table):
@@ -540,8 +553,8 @@ def engine_config(scene: Scene, device: str | None = None):
     from .config import EngineConfig
 
     laws = {"approximate": ApproximateLaw, "rigorous": RigorousLaw}
-    law = (laws[scene.law.name](n_min=scene.law.n_min, n_max=scene.law.n_max) if scene.law.name in laws
-           else HarmonicLaw())
+    law = (laws[scene.law.name](n_min=scene.law.n_min, n_max=scene.law.n_max, constants=scene.law.constants)
+           if scene.law.name in laws else HarmonicLaw())
     wanted = set(scene.record.observables)
     observables = ObservableSet(**{name: name in wanted for name in OBSERVABLE_NAMES})
     g = scene.guard
