@@ -9,9 +9,10 @@ from .observables import ObservableSet  # noqa: E402
 from .protocols import equilibrate, shear  # noqa: E402
 from .config import EngineConfig, SystemSpec  # noqa: E402
 from .simulation import Simulation  # noqa: E402
+from .presets import ACCURACY, PRESETS  # noqa: E402
 
 __all__ = [
-    "ApproximateLaw", "BlowUpError", "EngineConfig", "GuardConfig", "HarmonicLaw", "MONODISPERSE", "NARROW", "ObservableSet",
+    "ACCURACY", "PRESETS", "ApproximateLaw", "BlowUpError", "EngineConfig", "GuardConfig", "HarmonicLaw", "MONODISPERSE", "NARROW", "ObservableSet",
     "RigorousLaw", "Simulation",
     "SizeDistribution", "SystemSpec", "WIDE", "equilibrate", "fcc_system", "shear",
 ]

@@ -117,6 +117,16 @@ class EngineConfig:
         if self.tuning.list_rebuilds == "device" and self.skin == 0:
             raise ValueError("list_rebuilds='device' needs skin > 0 (skin = 0 rebuilds at every evaluation)")
 
+    @classmethod
+    def preset(cls, accuracy: str, *, shear_rate: float = 0.0, **overrides):
+        """An engine set up by an accuracy preset (``warpfoam.presets``:
+        "quick", "production", "accurate", "reference"): its law, precision,
+        integrator and Δt for a run whose largest |γ̇τ_d| is ``shear_rate``;
+        ``overrides`` (any other field too) win over the preset's."""
+        from .presets import engine_settings
+
+        return cls(**{**engine_settings(accuracy, shear_rate), **overrides})
+
 
 def _with_speed_keywords(cls):
     """``cls(graph=False, …)`` as shorthand for ``cls(tuning=Tuning(graph=False, …))``

@@ -76,6 +76,7 @@ class RunSection:
     precision: str = "float32"
     output: str = ""
     plot: bool = True
+    accuracy: str = ""  # a preset (warpfoam.presets) that supplied the law, precision, integrator, Δt not given
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -133,6 +134,8 @@ class Scene:
         for name in ("system", "law", "dynamics", "record", "run", "guard"):
             section = dataclasses.asdict(getattr(self, name))
             out[name] = {k: _plain(v) for k, v in section.items()}
+        if not out["run"]["accuracy"]:
+            del out["run"]["accuracy"]  # no preset: the key is not written
         out["protocol"] = [{k: _plain(v) for k, v in dataclasses.asdict(s).items()} for s in self.protocol]
         return out
 
@@ -157,7 +160,7 @@ class Scene:
 #: keys that do not change a run's results, left out of :func:`results_hash`:
 #: where it runs, whether it plots, the Verlet skin (speed only) and how often
 #: it checkpoints
-NOT_IN_RESULTS = {"run": ("device", "plot"), "dynamics": ("skin",), "record": ("checkpoint_every",),
+NOT_IN_RESULTS = {"run": ("device", "plot", "accuracy"), "dynamics": ("skin",), "record": ("checkpoint_every",),
                   "guard": ("enabled", "max_overlap", "max_step_fraction")}
 
 
@@ -354,9 +357,34 @@ def _run(source, table):
     if output and (os.path.isabs(output) or os.sep in output or not output.endswith((".h5md", ".h5"))
                    or output in (".h5md", ".h5") or output.endswith(".checkpoint.h5")):
         s.fail("output", f"must be a file name ending in .h5md or .h5 (placed in --out DIR), got {output!r}")
-    out = RunSection(device=device, precision=precision, output=output, plot=s.get("plot", True, bool))
+    accuracy = ""
+    if "accuracy" in s.table:
+        from .presets import ACCURACY
+
+        accuracy = s.choice("accuracy", "production", ACCURACY)
+    out = RunSection(device=device, precision=precision, output=output, plot=s.get("plot", True, bool),
+                     accuracy=accuracy)
     s.done()
     return out
+
+
+def _with_preset(scene, data):
+    """``scene`` with what its accuracy preset supplies: the law's name, the
+    precision, the integrator and Δt, each where the scene does not give it;
+    Δt for the largest shear rate of its protocol."""
+    from .presets import preset
+
+    p = preset(scene.run.accuracy)
+    rate = max((abs(r) for stage in scene.protocol for r in _stage_rates(stage)), default=0.0)
+    given = {section: set(data.get(section, {}) or {}) for section in ("law", "run", "dynamics")}
+    law = scene.law if "name" in given["law"] else dataclasses.replace(scene.law, name=p.law)
+    run = scene.run if "precision" in given["run"] else dataclasses.replace(scene.run, precision=p.precision)
+    dynamics = scene.dynamics
+    if "integrator" not in given["dynamics"]:
+        dynamics = dataclasses.replace(dynamics, integrator=p.integrator)
+    if "dt" not in given["dynamics"]:
+        dynamics = dataclasses.replace(dynamics, dt=p.dt(rate))
+    return dataclasses.replace(scene, law=law, run=run, dynamics=dynamics)
 
 
 def _guard(source, table):
@@ -433,6 +461,8 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
         protocol=tuple(_stage(source, k, t) for k, t in enumerate(stages)),
         source=source,
     )
+    if scene.run.accuracy:
+        scene = _with_preset(scene, data)
     every = scene.record.checkpoint_every
     if every != "auto" and every and every % scene.record.every:
         raise SceneError(source, "record.checkpoint_every",
