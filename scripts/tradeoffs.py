@@ -2,7 +2,7 @@
 its time averages lie from a reference's, on fixed cases (docs/ACCURACY.md).
 
     python scripts/tradeoffs.py [--device cpu] [--seeds 4] [--fractions 0.8 0.95]
-        [--rates 0.1 3] [--warmup 0.5] [--strain 1.5] [--choices NAME ...]
+        [--rates 1e-3 0.1 3] [--warmup 0.5] [--strain 1.5] [--choices NAME ...]
         [--json FILE] [--plot FILE]
 
 Each case (N = 256, wide, a gas fraction φ, a rate γ̇τ_d) relaxes its seeds
@@ -93,7 +93,7 @@ def shear(state, choice, rate, device, warmup, strain):
         sim = wf.Simulation(positions, radii, box_length, config, shear_rate=rate)
     sim.set_shear_rate(rate)
     dt = config.dt
-    every = max(1, int(round(0.01 / (rate * dt))))
+    every = max(1, int(0.01 / (rate * dt) + 0.5))  # a record each 0.01 of strain, to the nearest step
     try:
         sim.step(int(round(warmup / (rate * dt))))
         sim.observe()

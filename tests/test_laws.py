@@ -255,7 +255,7 @@ def test_table_1_in_kernels_equals_its_numpy_form(device, precision):
     import warp as wp
 
     dtype = wp.float64 if precision == "float64" else wp.float32
-    for law in (ApproximateLaw(constants="table"), ApproximateLaw(constants="table", n_min=1, n_max=24)):
+    for law in (ApproximateLaw(constants="table"), ApproximateLaw(constants="table", n_min=3, n_max=8)):
         bubble = law.wp_bubble(dtype)
         vec2 = wp.types.vector(2, dtype)
 

@@ -67,6 +67,8 @@ BAD = [
     ('[law]\nname = "hertz"\n[[protocol]]\nkind = "equilibrate"\n', "law.name", "'approximate', 'rigorous', 'harmonic'"),
     ('[law]\nn_max = 40\n[[protocol]]\nkind = "equilibrate"\n', "law.n_max", "[1, 26]"),
     ('[law]\nconstants = "lacasse"\n[[protocol]]\nkind = "equilibrate"\n', "law.constants", "'fit', 'table'"),
+    ('[law]\nname = "harmonic"\nconstants = "table"\n[[protocol]]\nkind = "equilibrate"\n', "law.constants",
+     "'harmonic' has none"),
     ('[dynamics]\ndt = -0.1\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.dt", "(0.0, 10.0]"),
     ('[dynamics]\nintegrator = "rk4"\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.integrator", "'heun'"),
     ('[dynamics]\nskin = "wide"\n[[protocol]]\nkind = "equilibrate"\n', "dynamics.skin", "'auto' or a number"),
@@ -116,6 +118,17 @@ def test_the_scene_s_law_is_the_engine_s(name, law):
 
         assert results_hash(table) != results_hash(scene_from_toml(
             f'[law]\nname = "{name}"\n[[protocol]]\nkind = "equilibrate"\n'))
+
+
+def test_a_scene_s_hash_is_what_it_was():
+    # the hash names a run's results (a study's done runs, a file's scene): keys added since keep it, at their
+    # defaults (pinned: this scene hashed so before law.constants and run.accuracy existed)
+    from warpfoam.scene import results_hash
+
+    scene = scene_from_toml('[system]\nn_bubbles = 108\ngas_fraction = 0.85\n[law]\nname = "rigorous"\n'
+                            '[[protocol]]\nkind = "equilibrate"\n[[protocol]]\nkind = "shear"\nshear_rate = 0.1\n'
+                            'strain = 1.0\n')
+    assert results_hash(scene) == "9a462608b001920500f94ff49578b913b924862ceba8ecb3a614c59f24af6f32"
 
 
 def test_missing_and_malformed_files(tmp_path):

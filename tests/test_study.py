@@ -2,6 +2,7 @@
 errors, the statistics (blocking, the Bingham fit, χ²) and the ETA."""
 
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -116,6 +117,19 @@ def test_a_flow_curve_stage_gets_the_largest_strain_its_rates_are_given():
                             source="fc.toml")
     (run,) = expand(study)
     assert run.scene.protocol[0].strain == 10.0 and run.scene.dynamics.dt == pytest.approx(0.02)
+
+
+def test_the_record_rule_takes_the_accuracy_preset_s_time_step():
+    # the base leaves dt to its preset: a record every 0.01 of strain at the preset's Δt for each rate
+    base = dict(BASE, run={"accuracy": "reference"},
+                protocol=[{"kind": "shear", "shear_rate": 0.1, "strain": 1.0}])
+    study = study_from_dict({"base": base, "axes": {"protocol.shear_rate": [0.1, 3.0]},
+                             "study": {"record": {"strain_per_record": 0.01, "min_every": 1}}}, source="p.toml")
+    for run in expand(study):
+        rate = run.scene.protocol[0].shear_rate
+        dt = 0.25 * min(0.02, 0.01 / rate)
+        assert run.scene.dynamics.dt == pytest.approx(dt) and run.scene.law.name == "rigorous"
+        assert run.scene.record.every == round(0.01 / (rate * dt))
 
 
 def test_the_command_refuses_a_bad_study_with_one_line(tmp_path):
@@ -551,3 +565,23 @@ def test_batches_take_queued_runs_that_share_an_engine_in_queue_order():
     for bad in ("0", "-3", "many"):
         with pytest.raises(StudyError, match="--batch: .*must be auto, off or an integer >= 1"):
             resolve_batch(bad, cpu_runs)
+
+
+def test_a_batch_s_progress_file_carries_its_model_and_seconds_left(tmp_path):
+    from warpfoam.eta import StepCost
+    from warpfoam.progress import read_progress, write_progress
+
+    cost = StepCost()
+    cost.add(2560, 100, 0.02, mode="shear", members=10, end_seconds=0.001)
+    path = str(tmp_path / "run.progress.json")
+    write_progress(path, step=1200, segment=1, k=200, batch="b1", cost=cost.fit(), left=42.5)
+    p = read_progress(path)
+    assert (p["step"], p["segment"], p["k"], p["batch"], p["left"]) == (1200, 1, 200, "b1", 42.5)
+    assert p["cost"]["shear"] == pytest.approx(cost.fit()["shear"]) and p["cost"]["relax"] is None
+    # a batch not yet timed: no model, no seconds left; a file of an earlier version (a list): neither
+    write_progress(path, step=10, segment=0, k=10, batch="b2")
+    assert read_progress(path)["cost"] is None and read_progress(path)["left"] is None
+    (tmp_path / "run.progress.json").write_text('{"step": 5, "segment": 0, "k": 5, "batch": "b", "cost": [1e-3, null, 0]}')
+    assert read_progress(path)["cost"] is None and read_progress(path)["left"] is None
+    # only files written since a time count
+    assert read_progress(path, since=os.path.getmtime(path) + 10) is None

@@ -52,9 +52,9 @@ SYSTEM_KEYS = ("gas_fraction", "seed", "distribution")
 #: first such advance compiles the set-up's kernels (Warp keeps them for the
 #: process), which says nothing of the cost of the steps after it
 _ADVANCED_SETUPS = set()
-#: the newest cost fit of a batch in this process: the prior of the next
-#: (eta.StepCost), which would otherwise know nothing of a run's end or of a
-#: mode until it has seen one
+#: the newest cost fit of a batch in this process, by engine set-up (and
+#: under None, of any): the prior of the next (eta.StepCost), which would
+#: otherwise know nothing of a run's end or of a mode until it has seen one
 _LAST_FIT = {}
 
 #: batching policies: "rate" batches only runs whose plans are the same step
@@ -316,7 +316,7 @@ class _Member:
         self.result = None  # the loop's return value
         self.error = None  # the exception that ended it
         self.position = None  # (step, segment, k) as of its last request
-        self.work = None  # its plan, for the ETA (study.RunWork)
+        self.work = None  # its plan, for the ETA (eta.RunWork)
 
     @property
     def active(self):
@@ -431,7 +431,7 @@ class Batch:
             self._drive()
             fit = self.cost.fit()
             if fit is not None:
-                _LAST_FIT["fit"] = fit
+                _LAST_FIT[self._setup] = _LAST_FIT[None] = fit
         return [(m.result, m.error) for m in self.members]
 
     def _start(self, started):
@@ -451,7 +451,7 @@ class Batch:
                 m.work = None
         if started:
             self._setup = repr(configs[0])
-            self.cost.prior = _LAST_FIT.get("fit")
+            self.cost.prior = _LAST_FIT.get(self._setup, _LAST_FIT.get(None))
             if str(started[0].view.device).startswith("cpu"):
                 # a shear step evaluates the forces once a stage of its integrator, a relaxation step once
                 self.cost.shear_per_relax = 2.0 if configs[0].integrator == "heun" else 1.0
@@ -518,7 +518,7 @@ class Batch:
     def _write_progress(self):
         cost = self.cost.fit()
         if cost is not None:
-            _LAST_FIT["fit"] = cost
+            _LAST_FIT[self._setup] = _LAST_FIT[None] = cost
         left = self.seconds_left(cost)
         for m in self.members:
             if m.active and m.request is not None and m.request[0] == "advance":

@@ -339,8 +339,9 @@ def eta_seconds(finished, running, queued, slots: int, *, batched=False, batch_t
     time (worker processes). ``batch_times``: the seconds left of each batch
     under way, from its own cost model (:func:`batch_seconds`; its
     ``batched_runs`` runs are not in ``running``); ``queued_batch_times``:
-    those of the batches still to start, priced by a batch's cost model;
-    each starts on the first lane free. Queued runs not so priced, and
+    those of the batches still to start (or started without a model of
+    their own yet), priced by a batch's cost model; each starts on the
+    first lane free. Queued runs not so priced, and
     batched runs under way without a model, follow the rules above, shared
     over the runs that advance at once; of the two bounds on such a batch —
     it keeps its bubble-steps per second (the sum of its runs' times) or its

@@ -302,6 +302,9 @@ def _law(source, table):
     if n_min > n_max:
         s.fail("n_max", f"must be >= law.n_min = {n_min}, got {n_max}")
     constants = s.choice("constants", LawSection.constants, ("fit", "table"))
+    if constants != "fit" and name == "harmonic":
+        s.fail("constants", f"is c(n), α(n)'s source: law.name = 'harmonic' has none (only 'approximate' and "
+                            f"'rigorous' take it), got {constants!r}")
     s.done()
     return LawSection(name=name, n_min=n_min, n_max=n_max, constants=constants)
 

@@ -480,7 +480,13 @@ def _apply_rules(data: dict, study: Study) -> dict:
         dynamics["dt"] = study.dt.value(fastest)
         derived["dt"] = dynamics["dt"]
     if study.record is not None:
-        dt = dynamics.get("dt", DynamicsSection.dt)
+        accuracy = (data.get("run") or {}).get("accuracy")
+        if "dt" in dynamics or not accuracy:
+            dt = dynamics.get("dt", DynamicsSection.dt)
+        else:  # the scene's preset will give Δt for its fastest rate (scene._with_preset)
+            from .presets import ACCURACY, preset
+
+            dt = preset(accuracy).dt(fastest) if accuracy in ACCURACY else DynamicsSection.dt
         every = study.record.value(fastest, dt) if isinstance(dt, (int, float)) and dt > 0 else None
         if every is not None:
             record = data.setdefault("record", {})
@@ -1564,14 +1570,14 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
     started, seen_time, finished_busy = {}, {}, {}  # when each run was first seen running, its checkpoint's time
     session_start = time.time()
     seen_steps = {}  # each run's (time, step) of the positions seen in this session
-    batch_cost = {}  # run -> (its batch, that batch's cost model, when written) from its progress file
+    batch_cost = {}  # run -> (its batch, its cost model, when written, its seconds left then) from its progress file
     costless = set()  # runs whose batch has no cost model yet: the ETA is unknown until it has one
     last_cost = [0.0, None]  # (when written, the cost model) of the newest batch file seen: prices queued batches
     progress = StudyProgress(quiet=quiet, stream=stream, interval=progress_interval)
     executor = (executor_factory or ProcessExecutor)()
     slots = max(1, min(executor.slots, len(tasks)))  # at most this many advanced at once: the rate's parallelism
     batched = getattr(executor, "batch", 1) > 1
-    lanes = max(1, slots // max(1, getattr(executor, "batch", 1)))  # batches advanced at once
+    lanes = max(1, int(getattr(executor, "workers", 0) or slots // max(1, getattr(executor, "batch", 1))))  # batches at once
     batch_keys = {}  # run -> the key of the runs it can share a batch with (queued batches, for the ETA)
     if batched:
         from .batch import batch_key
@@ -1609,11 +1615,16 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         if live is not None:
             # the batch's model and seconds left, even where a checkpoint as new gives the position
             if live["cost"] is not None and live["mtime"] >= last_cost[0]:
-                last_cost[:] = [live["mtime"], live["cost"]]
+                # the newest of each part of the model: a new batch's first file lacks what it has not timed
+                merged = dict(last_cost[1] or {})
+                merged.update({k: v for k, v in live["cost"].items() if v is not None})
+                last_cost[:] = [live["mtime"], merged]
             if live["left"] is not None:
                 batch_cost[rid] = (live["batch"], live["cost"], live["mtime"], live["left"])
-            elif live["batch"] is not None:  # its batch has not yet timed a chunk past its first (compiling)
-                costless.add(rid)
+            else:
+                batch_cost.pop(rid, None)  # an earlier batch's seconds say nothing of this one
+                if live["batch"] is not None:  # its batch has not yet timed a chunk past its first (compiling)
+                    costless.add(rid)
             if p is None or live["step"] > p[0]:
                 p, seen = (live["step"], live["segment"], live["k"]), live["mtime"]
         if p is not None:
@@ -1643,6 +1654,7 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         finished_busy[task.run_id] = finished_busy.get(task.run_id, 0.0) + float(busy)
         started.pop(task.run_id, None)
         costless.discard(task.run_id)
+        batch_cost.pop(task.run_id, None)
         if state == "failed":
             failure = {"scene_sha256": results_hash(load_scene(os.path.join(task.run_dir, SCENE_FILE))),
                        "exit_code": e["exit_code"], "reason": e["reason"], "time": e["updated"],
@@ -1697,8 +1709,9 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                             batches[batch] = (written, cost, seconds)
                         continue
                     if rid in costless and last_cost[1] is not None and rid in batch_keys:
-                        # a new batch, its first chunks not yet timed: priced as the batch before it
-                        to_batch[batch_keys[rid]].append((rid, now - started[rid]))
+                        # a new batch, its first chunks not yet timed: priced as the batch before it, from the
+                        # position its file gave (the time since that file is the time already spent)
+                        to_batch[batch_keys[rid]].append((rid, now - seen_at))
                         continue
                     done, busy = recent_pace(seen_steps.get(rid, []), task.n_bubbles)
                     if done <= 0:
@@ -1720,7 +1733,11 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                 group = runs[i:i + max(1, limit)]
                 ahead = [(works[rid].pieces(progress_of[rid], fraction_relaxed), works[rid].n_bubbles)
                          for rid, _ in group]
-                seconds = batch_seconds(ahead, last_cost[1])
+                # a batch under way (its runs in it) has started and its cohort is built
+                modes = [works[rid].pieces(progress_of[rid], fraction_relaxed) for rid, _ in group
+                         if rid in running and progress_of[rid] is not None]
+                mode = next((p[0][0] for p in modes if p), None)
+                seconds = batch_seconds(ahead, last_cost[1], under_way=mode)
                 if seconds is None:
                     unpriced = True  # a mode no batch has timed yet
                     continue
