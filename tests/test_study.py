@@ -585,3 +585,46 @@ def test_a_batch_s_progress_file_carries_its_model_and_seconds_left(tmp_path):
     assert read_progress(path)["cost"] is None and read_progress(path)["left"] is None
     # only files written since a time count
     assert read_progress(path, since=os.path.getmtime(path) + 10) is None
+
+
+def test_a_signal_that_lands_inside_a_call_that_swallows_it_still_stops_the_study(tmp_path):
+    # h5py (the driver reads checkpoints every few seconds) can turn an exception raised inside it into another
+    # error, which the caller takes for a file being replaced: the driver notes its signals and acts on them
+    # between polls, so none is lost there
+    import signal
+    import time
+
+    from warpfoam.study import Executor, run_study
+
+    class Swallowing(Executor):
+        polls = 0
+
+        def submit(self, tasks):
+            self.tasks = list(tasks)
+
+        def poll(self, timeout):
+            Swallowing.polls += 1
+            if Swallowing.polls == 2:
+                try:
+                    os.kill(os.getpid(), signal.SIGINT)  # lands here, in a library that swallows everything
+                    time.sleep(0.05)
+                except BaseException:  # noqa: BLE001 - the library's
+                    pass
+            if Swallowing.polls < 20:
+                return []
+            done, self.tasks = self.tasks, []
+            return [(t, {"state": "pending", "wall_s": 0.0}) for t in done]
+
+        def running(self):
+            return {t.run_id for t in self.tasks}
+
+        def outstanding(self):
+            return len(self.tasks)
+
+        def interrupt(self):
+            Swallowing.asked_at = Swallowing.polls
+
+    summary = run_study(make({"system.gas_fraction": [0.8, 0.9]}), tmp_path, Swallowing, quiet=True)
+    assert summary["exit_code"] == 130
+    assert Swallowing.asked_at == 2  # the runs were asked to stop right after that poll, not when they came back
+    assert signal.getsignal(signal.SIGINT) is not None  # the handlers are put back

@@ -1594,11 +1594,22 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         stream.flush()
     last_index = last_poll_files = 0.0
     interrupted = None
-    previous_handler = None
+    previous_handlers = {}
+    # a signal is noted, and acted on between polls: raised where it lands it could be taken for the error of
+    # a file being replaced (an h5py read in checkpoint_progress) and lost; once the runs are being stopped,
+    # another stops them at once
+    caught = {"signal": None, "stopping": False}
     if threading.current_thread() is threading.main_thread():
-        def on_term(signum, frame):
-            raise _Stop(signum)
-        previous_handler = signal.signal(signal.SIGTERM, on_term)
+        def on_signal(signum, frame):
+            if caught["stopping"]:
+                raise KeyboardInterrupt
+            if caught["signal"] is None:
+                caught["signal"] = signum
+        previous_handlers = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def check_signal():
+        if caught["signal"] is not None:
+            raise _Stop(caught["signal"])
 
     def note_progress(rid):
         run_dir = os.path.join(folder, entries[rid]["dir"])
@@ -1757,9 +1768,11 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         try:
             executor.submit(tasks)
             while executor.outstanding():
+                check_signal()
                 got = executor.poll(0.5)
                 for task, res in got:
                     apply(task, res)
+                check_signal()
                 now = time.perf_counter()
                 if now - last_poll_files > 5.0:  # the runs under way, from their checkpoints
                     for rid in executor.running():
@@ -1770,6 +1783,7 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                     driver.write_index()
                     last_index = now
         except (KeyboardInterrupt, _Stop) as stop:
+            caught["stopping"] = True
             interrupted = signal.SIGINT if isinstance(stop, KeyboardInterrupt) else stop.signum
             progress.close()
             if not quiet:
@@ -1807,8 +1821,8 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
         try:
             executor.close()
         finally:
-            if previous_handler is not None:
-                signal.signal(signal.SIGTERM, previous_handler)
+            for sig, handler in previous_handlers.items():
+                signal.signal(sig, handler)
             for e in entries.values():
                 if e["state"] == "running":
                     e["state"] = "pending"
