@@ -194,18 +194,42 @@ def _approximate_funcs(dtype, n_min, n_max):
 
 @functools.cache
 def _table_bubble(dtype, n_min, n_max):
-    """(n) -> (c, α) of Table 1, linear in n between its nodes: the clamped n
-    is an integer, so the values are tabulated for n = 0 … 26 once."""
+    """(n) -> (c, α) of Table 1, linear in n between its six nodes, as
+    arithmetic (a chain of comparisons, no table in memory: the law's terms
+    are evaluated for every partner), in np.interp's order of operations."""
     vec2 = wp.types.vector(2, dtype)
-    n_all = np.arange(27)
-    c_all, a_all = np_table_constants(np.clip(n_all, n_min, n_max))
-    cs = wp.constant(wp.types.vector(27, dtype)(*(float(v) for v in c_all)))
-    alphas = wp.constant(wp.types.vector(27, dtype)(*(float(v) for v in a_all)))
+    nodes = table1_nodes()
+    if len(nodes) != 6:
+        raise AssertionError("Table 1 has six nodes in n")
+    (n0, c0, a0), (n1, c1, a1), (n2, c2, a2), (n3, c3, a3), (n4, c4, a4), (n5, c5, a5) = (
+        (dtype(n), dtype(c), dtype(a)) for n, c, a in nodes)
+    sc = [dtype((nodes[k + 1][1] - nodes[k][1]) / (nodes[k + 1][0] - nodes[k][0])) for k in range(5)]
+    sa = [dtype((nodes[k + 1][2] - nodes[k][2]) / (nodes[k + 1][0] - nodes[k][0])) for k in range(5)]
+    sc0, sc1, sc2, sc3, sc4 = sc
+    sa0, sa1, sa2, sa3, sa4 = sa
+    lo, hi = dtype(n_min), dtype(n_max)
 
     @wp.func
     def table_bubble(n: int):
-        k = wp.clamp(n, 0, 26)
-        return vec2(cs[k], alphas[k])
+        x = wp.clamp(wp.clamp(dtype(n), lo, hi), n0, n5)
+        c = c5
+        a = a5
+        if x < n1:
+            c = sc0 * (x - n0) + c0
+            a = sa0 * (x - n0) + a0
+        elif x < n2:
+            c = sc1 * (x - n1) + c1
+            a = sa1 * (x - n1) + a1
+        elif x < n3:
+            c = sc2 * (x - n2) + c2
+            a = sa2 * (x - n2) + a2
+        elif x < n4:
+            c = sc3 * (x - n3) + c3
+            a = sa3 * (x - n3) + a3
+        elif x < n5:
+            c = sc4 * (x - n4) + c4
+            a = sa4 * (x - n4) + a4
+        return vec2(c, a)
 
     return table_bubble
 
