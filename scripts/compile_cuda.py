@@ -17,7 +17,7 @@ from warpfoam.box import _advance_kernel
 from warpfoam.dynamics import dynamics_kernels
 from warpfoam.forces import PARTNER_LANES, SUM_BLOCK, count_kernel, force_kernel
 from warpfoam.guard import overlap_kernel, state_copy_kernel
-from warpfoam.laws import contact_law
+from warpfoam.laws import ApproximateLaw, contact_law
 from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, cell_kernels, decide_build, neighbour_kernels
 from warpfoam.observables import bubble_sums_kernel, dissipative_kernel
 from warpfoam.ordering import _kernels as ordering_kernels
@@ -81,6 +81,10 @@ def build_all_variants():
         add(force_kernel(dtype, rigorous, 1, SUM_BLOCK), (SUM_BLOCK,))
         add(force_kernel(dtype, rigorous, PARTNER_LANES, 0), (PARTNER_LANES,))
         add(block_step_kernel(dtype, rigorous, False, False, False, True, True))
+    # Table 1's terms (a chain of comparisons) in the walk that evaluates them for every partner
+    table = contact_law(ApproximateLaw(constants="table"))
+    for dtype in (wp.float32, wp.float64):
+        add(force_kernel(dtype, table, PARTNER_LANES, 0), (PARTNER_LANES,))
     for dtype in (wp.float32, wp.float64):
         add(dynamics_kernels(dtype))
         add(neighbour_kernels(dtype))
