@@ -25,7 +25,7 @@ def test_tradeoffs_measures_each_choice_against_the_reference(tmp_path):
     # the reference at a quarter of the rate's Δt, the others at 1 and 2 times it
     assert ref["dt"] == law9["dt"] / 4 and coarse["dt"] == 2 * law9["dt"]
     assert ref["steps"] == 4 * law9["steps"] == 8 * coarse["steps"] > 0  # the same strain recorded
-    # the reference against itself: no difference; law (9) against the rigorous law: one, with its error bar
+    # the reference against itself: no difference; law (9): its paired difference and error bar as defined
     for name, c in ref["compare"].items():
         assert c["diff"] == 0 and c["real"] is False
     values, reference = np.array(law9["values"]), np.array(ref["values"])
