@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import heapq
+import itertools
 import math
 
 import numpy as np
@@ -188,7 +189,7 @@ class StepCost:
         free = [1] + ([0] if smax >= 2 * smin else []) + ([2] if nmax >= 1.2 * nmin else [])
         best, best_x = math.inf, None
         for size in range(1, len(free) + 1):
-            for subset in _subsets(free, size):
+            for subset in itertools.combinations(free, size):
                 idx = list(subset)
                 try:
                     x = np.linalg.solve(gram[np.ix_(idx, idx)], rhs[idx])
@@ -219,21 +220,14 @@ class StepCost:
             c, a, b, e, n = out["relax"]
             k = self.shear_per_relax
             out["shear"] = [c, a * k, None if b is None else b * k, e, n]
-        finish = [(m, going, ended, t) for m, going, ended, t in self._finishes]
-        ended = sum(f[2] for f in finish)
-        spent = sum(t - going * (out[m][3] if out[m] else 0.0) for m, going, _, t in finish)
+        ended = sum(f[2] for f in self._finishes)
+        spent = sum(t - going * (out[m][3] if out[m] else 0.0) for m, going, _, t in self._finishes)
         out["finish"] = max(0.0, spent / ended) if ended else float(prior.get("finish", 0.0))
         extra = [max(0.0, t - _advance_seconds(out[m], s, n)) for m, s, n, t in self._rebuilds if out[m]]
         out["rebuild"] = float(np.mean(extra)) if extra else float(prior.get("rebuild", 0.0))
         out["start"] = (float(self._start[0] / self._start[1]) if self._start[1] > 0
                         else float(prior.get("start", 0.0)))
         return out
-
-
-def _subsets(items, size):
-    import itertools
-
-    return itertools.combinations(items, size)
 
 
 def _advance_seconds(params, steps, bubbles):

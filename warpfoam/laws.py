@@ -210,26 +210,23 @@ def _table_bubble(dtype, n_min, n_max):
     lo, hi = dtype(n_min), dtype(n_max)
 
     @wp.func
+    def on_segment(x: dtype, n_lo: dtype, c_lo: dtype, a_lo: dtype, slope_c: dtype, slope_a: dtype):
+        return vec2(slope_c * (x - n_lo) + c_lo, slope_a * (x - n_lo) + a_lo)
+
+    @wp.func
     def table_bubble(n: int):
         x = wp.clamp(wp.clamp(dtype(n), lo, hi), n0, n5)
-        c = c5
-        a = a5
         if x < n1:
-            c = sc0 * (x - n0) + c0
-            a = sa0 * (x - n0) + a0
-        elif x < n2:
-            c = sc1 * (x - n1) + c1
-            a = sa1 * (x - n1) + a1
-        elif x < n3:
-            c = sc2 * (x - n2) + c2
-            a = sa2 * (x - n2) + a2
-        elif x < n4:
-            c = sc3 * (x - n3) + c3
-            a = sa3 * (x - n3) + a3
-        elif x < n5:
-            c = sc4 * (x - n4) + c4
-            a = sa4 * (x - n4) + a4
-        return vec2(c, a)
+            return on_segment(x, n0, c0, a0, sc0, sa0)
+        if x < n2:
+            return on_segment(x, n1, c1, a1, sc1, sa1)
+        if x < n3:
+            return on_segment(x, n2, c2, a2, sc2, sa2)
+        if x < n4:
+            return on_segment(x, n3, c3, a3, sc3, sa3)
+        if x < n5:
+            return on_segment(x, n4, c4, a4, sc4, sa4)
+        return vec2(c5, a5)
 
     return table_bubble
 

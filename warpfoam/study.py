@@ -1578,16 +1578,9 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
     slots = max(1, min(executor.slots, len(tasks)))  # at most this many advanced at once: the rate's parallelism
     batched = getattr(executor, "batch", 1) > 1
     lanes = max(1, int(getattr(executor, "workers", 0) or slots // max(1, getattr(executor, "batch", 1))))  # batches at once
-    batch_keys = {}  # run -> the key of the runs it can share a batch with (queued batches, for the ETA)
-    if batched:
-        from .batch import batch_key
-
-        for rid, task in by_id.items():
-            try:
-                batch_keys[rid] = batch_key(load_scene(os.path.join(task.run_dir, SCENE_FILE)),
-                                            getattr(executor, "batch_by", "mixed"))
-            except SceneError:
-                pass
+    # run -> the key of the runs it can share a batch with (queued batches, for the ETA)
+    batch_keys = ({t.run_id: t.batch_key for t in with_batch_keys(tasks, getattr(executor, "batch_by", "mixed"))
+                   if t.batch_key is not None} if batched else {})
     if not quiet:
         stream.write(f"study {study.name}: {len(entries)} runs, {len(todo)} to run on {executor.description}; "
                      f"index in {os.path.join(folder, INDEX_FILE)}\n")
@@ -1742,12 +1735,11 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
             limit = batch_limit(by_id[runs[0][0]].n_bubbles, getattr(executor, "batch", 1))
             for i in range(0, len(runs), max(1, limit)):
                 group = runs[i:i + max(1, limit)]
-                ahead = [(works[rid].pieces(progress_of[rid], fraction_relaxed), works[rid].n_bubbles)
-                         for rid, _ in group]
+                pieces = {rid: works[rid].pieces(progress_of[rid], fraction_relaxed) for rid, _ in group}
+                ahead = [(pieces[rid], works[rid].n_bubbles) for rid, _ in group]
                 # a batch under way (its runs in it) has started and its cohort is built
-                modes = [works[rid].pieces(progress_of[rid], fraction_relaxed) for rid, _ in group
-                         if rid in running and progress_of[rid] is not None]
-                mode = next((p[0][0] for p in modes if p), None)
+                mode = next((pieces[rid][0][0] for rid, _ in group
+                             if rid in running and progress_of[rid] is not None and pieces[rid]), None)
                 seconds = batch_seconds(ahead, last_cost[1], under_way=mode)
                 if seconds is None:
                     unpriced = True  # a mode no batch has timed yet

@@ -11,18 +11,5 @@ sed 's/system.seed = "0..3"/system.seed = "0..0"/; s/name = "paper_grid"/name = 
   scenes/studies/paper_grid.toml | sed '/^\[study.warmup_strain\]/{n;s/default = 1.0/default = 0.01/}' > "$OUT/eta_cpu.toml"
 rm -rf "$OUT/study"
 export PYTHONPATH="$PWD/scripts/dev/eta_trace:$PWD" WF_TRACE="$OUT/eta.log.trace"
-script -qfec "$PY -m warpfoam study $OUT/eta_cpu.toml --out $OUT/study --batch 64 --workers 1" /dev/null | $PY -u -c "
-import sys, time
-t0 = time.time(); line = b''
-while True:
-    c = sys.stdin.buffer.read(1)
-    if not c:
-        break
-    if c in (b'\r', b'\n'):
-        if line.strip():
-            sys.stdout.write(f'{time.time():.1f} {time.time() - t0:8.1f} ' + line.decode(errors='replace').strip() + '\n')
-        line = b''
-    else:
-        line += c
-" > "$OUT/eta.log"
+script -qfec "$PY -m warpfoam study $OUT/eta_cpu.toml --out $OUT/study --batch 64 --workers 1" /dev/null | $PY -u scripts/dev/stamp_lines.py > "$OUT/eta.log"
 $PY scripts/dev/eta_log.py "$OUT/eta.log"

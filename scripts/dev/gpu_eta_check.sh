@@ -11,18 +11,5 @@ sed 's/system.seed = "0..3"/system.seed = "0..0"/; s/name = "paper_grid"/name = 
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/eta.name"
 export PYTHONPATH="$PWD/scripts/dev/eta_trace:${PYTHONPATH:-$PWD}" WF_TRACE="$OUT/eta.log.trace"
 script -qfec "timeout ${ETA_LIMIT:-170} python3 -m warpfoam study tmp_gpu/paper_grid_seed0.toml --out tmp_gpu/eta \
-  --device cuda:0" /dev/null | python3 -u -c "
-import sys, time
-t0 = time.time(); line = b''
-while True:
-    c = sys.stdin.buffer.read(1)
-    if not c:
-        break
-    if c in (b'\r', b'\n'):
-        if line.strip():
-            sys.stdout.write(f'{time.time():.1f} {time.time() - t0:8.1f} ' + line.decode(errors='replace').strip() + '\n')
-        line = b''
-    else:
-        line += c
-" > "$OUT/eta.log"
+  --device cuda:0" /dev/null | python3 -u scripts/dev/stamp_lines.py > "$OUT/eta.log"
 python3 scripts/dev/eta_log.py "$OUT/eta.log"
