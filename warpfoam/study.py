@@ -1539,7 +1539,7 @@ def run_study(study: Study, out, executor_factory=None, *, device=None, retry_fa
         lock.release()
 
 
-class _Stop(Exception):
+class _Stop(BaseException):  # not an Exception: an `except Exception` on its way must not take it for an error
     def __init__(self, signum):
         self.signum = signum
 
@@ -1588,9 +1588,9 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
     last_index = last_poll_files = 0.0
     interrupted = None
     previous_handlers = {}
-    # a signal is noted, and acted on between polls: raised where it lands it could be taken for the error of
-    # a file being replaced (an h5py read in checkpoint_progress) and lost; once the runs are being stopped,
-    # another stops them at once
+    # a signal stops the loop where it lands (a wait for a worker included) and is also noted, so that one
+    # swallowed on its way (h5py can turn an exception raised inside it into another error) is acted on at
+    # the next poll; once the runs are being stopped, another stops them at once
     caught = {"signal": None, "stopping": False}
     if threading.current_thread() is threading.main_thread():
         def on_signal(signum, frame):
@@ -1598,6 +1598,7 @@ def _drive(driver, executor_factory, device, quiet, stream, progress_interval):
                 raise KeyboardInterrupt
             if caught["signal"] is None:
                 caught["signal"] = signum
+            raise _Stop(signum)
         previous_handlers = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def check_signal():
