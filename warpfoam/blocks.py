@@ -44,14 +44,14 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .box import box_funcs, strain_offset
+from .box import strain_offset
 from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
 from .guard import guard_funcs
 from .neighbours import all_pairs_func
-from .forces import (WARP, gather_funcs, lane_sum_f64, neighbour_funcs, sum_funcs,
-                     totals_funcs)
+from .forces import WARP, lane_sum_f64, neighbour_funcs, share_func, sum_funcs, totals_funcs
 from .observables import dissipative_funcs
+from .walk import gather_funcs
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -75,11 +75,11 @@ def warp_sum_funcs(dtype):
     total in float64, one atomic per warp and entry instead of one per
     bubble (4864 float64 atomics a step for a system of 256 otherwise)."""
     mat33 = mat33_type(dtype)
-    half = dtype(0.5)
+    pair_share = share_func(dtype)
 
     @wp.func
     def warp_add(sums: wp.array3d(dtype=wp.float64), b: int, slot: int, entry: int, value: dtype, thread: int):
-        total = lane_sum_f64(wp.float64(half * value), thread, WARP)
+        total = lane_sum_f64(pair_share(value), thread, WARP)
         if thread % WARP == 0:
             wp.atomic_add(sums, b, slot, entry, total)
 
@@ -159,10 +159,9 @@ def block_step_kernel(dtype, law, fast=False, packed=False, rebuilds=False, warp
     vec3 = vec3_type(dtype)
     point = gather_funcs(dtype, packed).point
     mat33 = mat33_type(dtype)
-    box = box_funcs(dtype)
     loops = neighbour_funcs(dtype, law, packed=packed, full_rounds=False)
     every = neighbour_funcs(dtype, law, every_partner=True, packed=packed, full_rounds=False)
-    bubble_contacts, bubble_forces, drag_velocity = loops.bubble_contacts, loops.bubble_forces, loops.drag_velocity
+    bubble_contacts, bubble_forces = loops.bubble_contacts, loops.bubble_forces
     settled_contacts, dissipative_term = loops.settled_contacts, loops.dissipative_term
     count_here = loops.count_here
     sums = sum_funcs(dtype)
@@ -170,7 +169,8 @@ def block_step_kernel(dtype, law, fast=False, packed=False, rebuilds=False, warp
     diss = dissipative_funcs(dtype, packed)
     bubble_dissipative, dissipative_and_contacts = diss.bubble_dissipative, diss.bubble_dissipative_and_contacts
     dyn = dynamics_funcs(dtype)
-    list_expired, heun_corrector = dyn.list_expired, dyn.heun_corrector
+    list_expired, heun_predictor, heun_corrector = dyn.list_expired, dyn.heun_predictor, dyn.heun_corrector
+    drag_velocity, velocity_of = dyn.drag_velocity, dyn.velocity
     by_warps = warp_sum_funcs(dtype)
     all_pairs_list = all_pairs_func(dtype)
     check_bubble = guard_funcs(dtype).check_bubble
@@ -319,7 +319,7 @@ def block_step_kernel(dtype, law, fast=False, packed=False, rebuilds=False, warp
                     check_bubble(i, positions[i], f, w0, guard_mode, guard_speed, step_count,
                                  run_steps - todo + done + 1, guard, guard_value)
                     nonaffine_start[i] = w0
-                    v0 = w0 + box.streaming_velocity(positions[i][1], rate)
+                    v0 = velocity_of(w0, positions[i][1], rate)
                     velocity_start[i] = v0
                     if wp.static(dissipative_in_forces):
                         if want_stress != 0:
@@ -328,12 +328,12 @@ def block_step_kernel(dtype, law, fast=False, packed=False, rebuilds=False, warp
                                 add_stress_sums(diss_sums, b, (i - first) % slots, diss)
                     if not by_warp:
                         add_pair_sums(pair_sums, b, (i - first) % slots, want_stress, want_energy, stress, energy)
-                    predicted = box.le_wrap(positions[i] + v0 * dt, L, off_new)
+                    predicted, d_predicted = heun_predictor(positions[i], v0, w0, dt, L, off_new, displacement[i])
                     positions_predicted[i] = predicted
                     if wp.static(packed):
                         points_predicted[i] = point(predicted[0], predicted[1], predicted[2], radii[i])
                     # the predicted point is evaluated with the same list: check it too
-                    if list_expired(displacement[i] + w0 * dt, since_build, reach, trigger):
+                    if list_expired(d_predicted, since_build, reach, trigger):
                         if wp.static(not rebuilds):
                             rebuild[0] = 1
                         system_expired[b] = 2 * (done + 1)
@@ -421,7 +421,7 @@ def block_step_kernel(dtype, law, fast=False, packed=False, rebuilds=False, warp
                                  run_steps - todo + done + 1, guard, guard_value)
                     force[i] = f
                     nonaffine[i] = w1
-                    velocity[i] = w1 + box.streaming_velocity(positions_predicted[i][1], rate)
+                    velocity[i] = velocity_of(w1, positions_predicted[i][1], rate)
                     position, d = heun_corrector(positions[i], velocity_start[i], nonaffine_start[i], w1, rate, dt,
                                                  L, off_new, displacement[i])
                     positions[i] = position

@@ -38,7 +38,7 @@ def dynamics_funcs(dtype):
     """Per-bubble pieces of the integrators and of the list's expiry test."""
     vec3 = vec3_type(dtype)
     box = box_funcs(dtype)
-    half = dtype(0.5)
+    half, zero = dtype(0.5), dtype(0.0)
 
     @wp.func
     def list_expired(d: vec3, strain_since_build: wp.float64, reach: dtype, trigger: dtype):
@@ -62,15 +62,39 @@ def dynamics_funcs(dtype):
         wp.atomic_min(expired_at, 0, 2 * chunk_step[0] + after_update)
 
     @wp.func
+    def drag_velocity(f: vec3, n: int, drag: dtype):
+        """The non-affine velocity w = F / (b n) of (3); zero without contacts."""
+        w = vec3(zero, zero, zero)
+        if n > 0:
+            w = f / (drag * dtype(n))
+        return w
+
+    @wp.func
+    def velocity(w: vec3, y: dtype, rate: dtype):
+        """The velocity (3), v = u(r) + w: the streaming velocity γ̇ y x̂ at
+        height y plus the non-affine part."""
+        return w + box.streaming_velocity(y, rate)
+
+    @wp.func
+    def heun_predictor(p0: vec3, v0: vec3, w0: vec3, dt: dtype, box_length: dtype, offset_new: dtype,
+                       displacement: vec3):
+        """The predicted point r* = r + v Δt (wrapped with the offset at
+        t + Δt) and the displacement since the list's build that it would
+        have (for the list's expiry test: the walk at r* uses the same list)."""
+        return box.le_wrap(p0 + v0 * dt, box_length, offset_new), displacement + w0 * dt
+
+    @wp.func
     def heun_corrector(p0: vec3, v0: vec3, w0: vec3, w1: vec3, rate: dtype, dt: dtype, box_length: dtype,
                        offset_new: dtype, displacement: vec3):
         """The corrected position and the displacement since the list's build."""
         y_predicted = p0[1] + v0[1] * dt  # unwrapped: same image as p0
-        v1 = w1 + box.streaming_velocity(y_predicted, rate)
+        v1 = velocity(w1, y_predicted, rate)
         position = box.le_wrap(p0 + (v0 + v1) * (half * dt), box_length, offset_new)
         return position, displacement + (w0 + w1) * (half * dt)
 
-    return SimpleNamespace(list_expired=list_expired, mark_expired=mark_expired, heun_corrector=heun_corrector)
+    return SimpleNamespace(list_expired=list_expired, mark_expired=mark_expired, drag_velocity=drag_velocity,
+                           velocity=velocity, heun_predictor=heun_predictor,
+                           heun_corrector=heun_corrector)
 
 
 @functools.cache
@@ -78,7 +102,8 @@ def dynamics_kernels(dtype):
     vec3 = vec3_type(dtype)
     box = box_funcs(dtype)
     funcs = dynamics_funcs(dtype)
-    list_expired, mark_expired, heun_corrector = funcs.list_expired, funcs.mark_expired, funcs.heun_corrector
+    list_expired, mark_expired = funcs.list_expired, funcs.mark_expired
+    heun_predictor, heun_corrector = funcs.heun_predictor, funcs.heun_corrector
     half, zero = dtype(0.5), dtype(0.0)
 
     @engine_kernel()
@@ -157,9 +182,10 @@ def dynamics_kernels(dtype):
         positions_start[i] = p
         velocity_start[i] = v
         nonaffine_start[i] = w
-        positions[i] = box.le_wrap(p + v * dt, box_length[b], offset_new[b])
+        predicted, moved = heun_predictor(p, v, w, dt, box_length[b], offset_new[b], displacement[i])
+        positions[i] = predicted
         # the predicted point is evaluated with the same list: check it too
-        if list_expired(displacement[i] + w * dt, strain[b] - strain_at_build[b], reach, trigger):
+        if list_expired(moved, strain[b] - strain_at_build[b], reach, trigger):
             mark_expired(rebuild, expired_at, chunk_step, 0)
 
     @engine_kernel()

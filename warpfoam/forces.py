@@ -1,17 +1,19 @@
 """Contact numbers, pair forces, pair energy and the contact stress.
 
-Two neighbour loops, each a ``@wp.func`` over one bubble's partners (so that
-the per-step kernels here and the one-launch system blocks of blocks.py run
-the very same arithmetic):
+Two sums over one bubble's contacts, each a pair work (walk.PairWork) on the
+one neighbour walk of walk.py, as ``@wp.func`` (so that the per-step kernels
+here and the one-launch system blocks of blocks.py run the very same
+arithmetic):
 
-* ``bubble_contacts``: n_i = #{j : |r_ij| < R_i + R_j}, needed first when
-  the law depends on contact numbers (law (9));
-* ``bubble_forces``: F_i = Σ_j |F_ij| r̂_ij and, when asked for, the pair
+* ``contact_work``: n_i = #{j : |r_ij| < R_i + R_j}, needed first when the
+  law depends on contact numbers (law (9));
+* ``force_work``: F_i = Σ_j |F_ij| r̂_ij and, when asked for, the pair
   energy, the contact stress Σ_j r_ij ⊗ F_ij of bubble i and the two sums
   D_i, T_i from which its term of the dissipative stress follows once w_i
   is known (``dissipative_term``: no walk of its own). For a law that
-  needs no contact numbers the same loop also counts them, so contacts are
-  found once per evaluation.
+  needs no contact numbers the same work also counts them, so contacts are
+  found once per evaluation. The pair law itself is the law's
+  ``wp_pair`` (laws.py): a new law changes nothing here.
 
 The kernels ``count_contacts`` and ``pair_forces`` wrap them; the latter also
 gives the velocity (3) that follows from F_i (v_i = u(r_i) + F_i/(b n_i),
@@ -44,6 +46,7 @@ from .device import engine_kernel, mat33_type, vec3_type
 from .dynamics import dynamics_funcs
 from .guard import guard_funcs
 from .loads import load_func
+from .walk import MASK_BITS, PairWork, gather_funcs, masked_walk_func, walk_func
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -58,21 +61,6 @@ def padded_bubble(thread: int, n_total: int):
 
 #: threads of a warp: per-system sums are added over a warp before the atomics
 WARP = 32
-
-#: list entries of a bubble that its contact mask covers (one bit each)
-MASK_BITS = 32
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    return __ffs((int)x) - 1;
-#else
-    return __builtin_ctz(x);
-#endif
-""")
-def lowest_bit(x: wp.uint32) -> int:
-    """Index of the lowest set bit of x (x != 0)."""
-    ...
 
 # The sum over a group of `lanes` adjacent threads (lanes a power of two up
 # to 32, a whole warp), returned to every thread of the group: a butterfly of warp
@@ -233,6 +221,21 @@ def totals_funcs(dtype):
 
 
 @functools.cache
+def share_func(dtype):
+    """pair_share(x): bubble i's share of a pair's term of a per-system sum,
+    in float64 as every such sum is. Each pair is walked from both of its
+    bubbles, so each adds half (12b: every contacting pair once); the
+    native warp totals (``_WARP_TOTALS``) halve in the same way."""
+    half = dtype(0.5)
+
+    @wp.func
+    def pair_share(x: dtype):
+        return wp.float64(half * x)
+
+    return pair_share
+
+
+@functools.cache
 def lane_funcs(dtype):
     """Block sums over the lanes that share a bubble's partners."""
     vec3 = vec3_type(dtype)
@@ -252,7 +255,7 @@ def lane_funcs(dtype):
                 out[a, c] = t[a, c]
         return out
 
-    half = dtype(0.5)
+    pair_share = share_func(dtype)
     zero64 = wp.float64(0.0)
     add_totals = totals_funcs(dtype).add_totals
 
@@ -298,10 +301,10 @@ def lane_funcs(dtype):
         if want_stress != 0:
             for a in range(3):
                 for c in range(3):
-                    warp_add(sums, b0, slot, 3 * a + c, wp.float64(half * stress[a, c]), first, second, straddles,
+                    warp_add(sums, b0, slot, 3 * a + c, pair_share(stress[a, c]), first, second, straddles,
                              may_straddle, padding, thread)
         if want_energy != 0:
-            warp_add(sums, b0, slot, energy_index, wp.float64(half * energy), first, second, straddles,
+            warp_add(sums, b0, slot, energy_index, pair_share(energy), first, second, straddles,
                      may_straddle, padding, thread)
 
     @wp.func
@@ -324,96 +327,6 @@ def lane_funcs(dtype):
 
 
 @functools.cache
-def partner_funcs(every_partner=False):
-    """(partner_count, partner, four_partners, four_partners_capped): how
-    many partners of bubble i a lane visits, its m-th one, and its m-th to
-    (m + 3)-th — lane l of ``lanes`` takes list entries l, l + lanes, …
-    With ``every_partner`` the "list" is every other bubble of the system in
-    ascending order (``capacity`` then passes N; the list arrays are not read)."""
-    load_entry = load_func(wp.int32, 2)
-
-    @wp.func
-    def partner_count(i: int, lane: int, lanes: int, neighbour_count: wp.array(dtype=wp.int32), capacity: int):
-        if wp.static(every_partner):
-            return (capacity - 1 - lane + lanes - 1) // lanes
-        return (neighbour_count[i] - lane + lanes - 1) // lanes
-
-    @wp.func
-    def partner(i: int, lane: int, lanes: int, m: int, neighbours: wp.array2d(dtype=wp.int32), capacity: int):
-        if wp.static(every_partner):
-            j = i - i % capacity + lane + m * lanes
-            if j >= i:
-                j += 1
-            return j
-        return load_entry(neighbours, i, lane + m * lanes)
-
-    @wp.func
-    def four_partners(i: int, lane: int, lanes: int, m: int, neighbours: wp.array2d(dtype=wp.int32), capacity: int):
-        """Partners m … m + 3 of this lane (m + 3 < its partner count)."""
-        return (partner(i, lane, lanes, m, neighbours, capacity), partner(i, lane, lanes, m + 1, neighbours, capacity),
-                partner(i, lane, lanes, m + 2, neighbours, capacity), partner(i, lane, lanes, m + 3, neighbours, capacity))
-
-    @wp.func
-    def four_partners_capped(i: int, lane: int, lanes: int, m: int, last: int,
-                             neighbours: wp.array2d(dtype=wp.int32), capacity: int):
-        """Partners m … m + 3 of this lane, each index capped at ``last``
-        (its last partner): past the end the last one again, loaded but not
-        counted by the caller."""
-        return (partner(i, lane, lanes, wp.min(m, last), neighbours, capacity),
-                partner(i, lane, lanes, wp.min(m + 1, last), neighbours, capacity),
-                partner(i, lane, lanes, wp.min(m + 2, last), neighbours, capacity),
-                partner(i, lane, lanes, wp.min(m + 3, last), neighbours, capacity))
-
-    return SimpleNamespace(partner_count=partner_count, partner=partner, four_partners=four_partners,
-                           four_partners_capped=four_partners_capped)
-
-
-@functools.cache
-def gather_funcs(dtype, packed=False):
-    """(point, gather, gather_four): ``gather(points, radii, j)`` gives (r_j, R_j)
-    from a vec3 array of positions and an array of radii, or, with
-    ``packed``, from one vec4 array of (x, y, z, R): one 16-byte load per
-    partner instead of four 4-byte ones (``radii`` is then not read);
-    ``gather_position(points, j)`` gives r_j alone."""
-    vec3 = vec3_type(dtype)
-    point = wp.types.vector(4, dtype) if packed else vec3
-
-    # loads without Warp's index arithmetic (loads.py); a float32 point in one 128-bit load
-    load_point = load_func(point)
-    load_radius = load_func(dtype)
-
-    if packed:
-        @wp.func
-        def gather(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j: int):
-            q = load_point(points, j)
-            return vec3(q[0], q[1], q[2]), q[3]
-
-        @wp.func
-        def gather_position(points: wp.array(dtype=point), j: int):
-            q = load_point(points, j)
-            return vec3(q[0], q[1], q[2])
-    else:
-        @wp.func
-        def gather(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j: int):
-            return load_point(points, j), load_radius(radii, j)
-
-        @wp.func
-        def gather_position(points: wp.array(dtype=point), j: int):
-            return load_point(points, j)
-
-    @wp.func
-    def gather_four(points: wp.array(dtype=point), radii: wp.array(dtype=dtype), j0: int, j1: int, j2: int, j3: int):
-        """(r, R) of four partners, their loads issued together."""
-        q0, r0 = gather(points, radii, j0)
-        q1, r1 = gather(points, radii, j1)
-        q2, r2 = gather(points, radii, j2)
-        q3, r3 = gather(points, radii, j3)
-        return q0, r0, q1, r1, q2, r2, q3, r3
-
-    return SimpleNamespace(point=point, gather=gather, gather_four=gather_four, gather_position=gather_position)
-
-
-@functools.cache
 def touching_func(dtype):
     """touching(r_i, R_i, r_j, R_j, L, offset): 1 if the bubbles overlap, else 0."""
     box = box_funcs(dtype)
@@ -429,31 +342,88 @@ def touching_func(dtype):
 
 
 @functools.cache
-def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=True, moments=True):
-    """The per-bubble neighbour loops for ``law`` in precision ``dtype``.
+def contact_work(dtype, packed=False, mask=False):
+    """The pair work (walk.PairWork) of the contact number n_i = #{j : |r_ij| < R_i + R_j}.
 
-    Both take a lane's share of the partners: ``lane``, ``lane + lanes``, …
-    (all of them for lane 0 of 1).
+    With ``mask`` (for one lane a bubble) also the contact mask, bit m set
+    where list entry m < MASK_BITS touches (for ``walk.masked_walk_func``),
+    and the moments of the dissipative stress over the contacts,
+    D_i = Σ_j r_ij and T_i = Σ_j r_ij (r_ij)_y, added as the force work adds
+    them (a caller that drops them pays nothing for them once compiled)."""
+    vec3 = vec3_type(dtype)
+    box = box_funcs(dtype)
+    gathers = gather_funcs(dtype, packed)
+    point, gather = gathers.point, gathers.gather
+    touching = touching_func(dtype)
 
-    ``every_partner``: loop over every other bubble of the system in
-    ascending order instead of the list (``capacity`` then passes N; the list
-    arrays are not read). The contacts, and the order in which they are
-    summed, are those of any valid list, so the sums are the same to the last
-    bit: system blocks use it for a step whose predicted point the list no
-    longer covers.
+    @wp.struct
+    class ContactInputs:
+        positions: wp.array(dtype=point)
+        radii: wp.array(dtype=dtype)
+        box_length: dtype
+        offset: dtype
 
-    ``packed``: the loops take ``positions`` as (x, y, z, R) points
-    (``gather_funcs``); the sums are the same to the last bit.
+    @wp.struct
+    class Sphere:
+        centre: vec3
+        radius: dtype
 
-    ``full_rounds`` False: the partners that do not fill
-    a last round of four are taken one at a time (fewer registers: system
-    blocks, whose 127 would otherwise pass 128 and halve their blocks an
-    SM); the sums are the same to the last bit either way.
+    @wp.struct
+    class ContactSums:
+        n: int
+        mask: wp.uint32
+        sum_d: vec3
+        sum_dd: vec3
 
-    ``moments`` False: the force walks leave D_i, T_i (the moments of the
-    dissipative stress) at zero, for a kernel that takes them from the
-    count walk at the same positions (``bubble_contacts_masked``, which
-    adds them over the same contacts in the same order: the same bits)."""
+    @wp.func
+    def make_inputs(positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), box_length: dtype, offset: dtype):
+        out = ContactInputs()
+        out.positions = positions
+        out.radii = radii
+        out.box_length = box_length
+        out.offset = offset
+        return out
+
+    @wp.func
+    def sphere(inputs: ContactInputs, j: int):
+        out = Sphere()
+        centre, radius = gather(inputs.positions, inputs.radii, j)
+        out.centre = centre
+        out.radius = radius
+        return out
+
+    @wp.func
+    def add(inputs: ContactInputs, here: Sphere, sums: ContactSums, partner: Sphere, entry: int, listed: bool):
+        out = sums
+        if wp.static(not mask):
+            out.n += touching(here.centre, here.radius, partner.centre, partner.radius, inputs.box_length,
+                              inputs.offset) * int(listed)
+        if wp.static(mask):
+            d = box.le_min_image(here.centre - partner.centre, inputs.box_length, inputs.offset)
+            s = here.radius + partner.radius
+            if listed and wp.dot(d, d) < s * s:
+                out.n += 1
+                if entry < wp.static(MASK_BITS):
+                    out.mask = out.mask | (wp.uint32(1) << wp.uint32(entry))
+                out.sum_d += d
+                out.sum_dd += d * d[1]
+        return out
+
+    return PairWork(Inputs=ContactInputs, Here=Sphere, Partner=Sphere, Sums=ContactSums, make_inputs=make_inputs,
+                    start=sphere, gather=sphere, add=add)
+
+
+@functools.cache
+def force_work(dtype, law, packed=False, moments=True):
+    """The pair work (walk.PairWork) of bubble i's force F_i = Σ_j |F_ij| r̂_ij
+    and, as ``want_stress`` and ``want_energy`` ask, its pair energy
+    Σ_j E_ij, its contact stress Σ_j r_ij ⊗ F_ij and the two moments
+    D_i = Σ_j r_ij and T_i = Σ_j r_ij (r_ij)_y from which its term of the
+    dissipative stress follows once w_i is known (``dissipative_term``).
+    For a law that needs no contact numbers it also counts the contacts, so
+    that they are found once per evaluation; a law that does reads n_i and
+    n_j from ``contact_number``. ``moments`` False: D_i, T_i stay zero (a
+    kernel that takes them from the count walk at the same positions)."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     vec2 = wp.types.vector(2, dtype)
@@ -462,23 +432,136 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
     bubble = law.wp_bubble(dtype)
     count_here = not law.needs_contact_numbers
     zero = dtype(0.0)
-    partners = partner_funcs(every_partner)
-    partner_count, partner = partners.partner_count, partners.partner
-    four_partners, four_partners_capped = partners.four_partners, partners.four_partners_capped
     gathers = gather_funcs(dtype, packed)
-    point, gather, gather_four = gathers.point, gathers.gather, gathers.gather_four
-    touching = touching_func(dtype)
+    point, gather = gathers.point, gathers.gather
     load_count = load_func(wp.int32)
 
-    # Each loop takes its partners in rounds of four:
-    # the index loads, then the gathers of their positions and radii, are
-    # issued together, so a thread waits for one round of memory latency per
-    # four partners instead of one per partner (every size is bound by that
-    # latency). The last round is as wide as the others: its indices past the
-    # end repeat the last partner, which is loaded but not counted, so that a
-    # bubble of 11 partners waits for three rounds, not two and then three
-    # one-partner ones. The sums still run over partners in ascending order,
-    # as in a loop of one, to the last bit.
+    @wp.struct
+    class ForceInputs:
+        positions: wp.array(dtype=point)
+        radii: wp.array(dtype=dtype)
+        box_length: dtype
+        offset: dtype
+        contact_number: wp.array(dtype=wp.int32)
+        want_stress: int
+        want_energy: int
+
+    @wp.struct
+    class ForceBubble:
+        centre: vec3
+        radius: dtype
+        terms: vec2  # the law's per-bubble terms at n_i (law.wp_bubble)
+
+    @wp.struct
+    class ForcePartner:
+        centre: vec3
+        radius: dtype
+        n: int
+
+    @wp.struct
+    class ForceSums:
+        force: vec3
+        n: int
+        energy: dtype
+        stress: mat33
+        sum_d: vec3
+        sum_dd: vec3
+
+    @wp.func
+    def make_inputs(positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), box_length: dtype, offset: dtype,
+               contact_number: wp.array(dtype=wp.int32), want_stress: int, want_energy: int):
+        out = ForceInputs()
+        out.positions = positions
+        out.radii = radii
+        out.box_length = box_length
+        out.offset = offset
+        out.contact_number = contact_number
+        out.want_stress = want_stress
+        out.want_energy = want_energy
+        return out
+
+    @wp.func
+    def contacts_of(inputs: ForceInputs, j: int):
+        if wp.static(count_here):
+            return int(0)
+        return load_count(inputs.contact_number, j)
+
+    @wp.func
+    def start(inputs: ForceInputs, i: int):
+        out = ForceBubble()
+        centre, radius = gather(inputs.positions, inputs.radii, i)
+        out.centre = centre
+        out.radius = radius
+        out.terms = bubble(contacts_of(inputs, i))
+        return out
+
+    @wp.func
+    def partner(inputs: ForceInputs, j: int):
+        out = ForcePartner()
+        centre, radius = gather(inputs.positions, inputs.radii, j)
+        out.centre = centre
+        out.radius = radius
+        out.n = contacts_of(inputs, j)
+        return out
+
+    @wp.func
+    def add(inputs: ForceInputs, here: ForceBubble, sums: ForceSums, partner: ForcePartner, entry: int,
+            listed: bool):
+        out = sums
+        d = box.le_min_image(here.centre - partner.centre, inputs.box_length, inputs.offset)
+        s = here.radius + partner.radius
+        dist2 = wp.dot(d, d)
+        if listed and dist2 < s * s:
+            out.n += 1
+            dist = wp.sqrt(dist2)
+            xi = (s - dist) / s
+            fe = pair(here.radius, partner.radius, here.terms, bubble(partner.n), xi)
+            # coincident centres have no direction: no force, energy kept
+            if dist > zero:
+                f_ij = d * (fe[0] / dist)
+                out.force += f_ij
+                if inputs.want_stress != 0:
+                    out.stress += wp.outer(d, f_ij)
+            if wp.static(moments):
+                if inputs.want_stress != 0:
+                    # the moments of the dissipative stress (dissipative_term)
+                    out.sum_d += d
+                    out.sum_dd += d * d[1]
+            if inputs.want_energy != 0:
+                out.energy += fe[1]
+        return out
+
+    return PairWork(Inputs=ForceInputs, Here=ForceBubble, Partner=ForcePartner, Sums=ForceSums, make_inputs=make_inputs,
+                    start=start, gather=partner, add=add, count_here=count_here)
+
+
+def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=True, moments=True):
+    """The per-bubble sums over contacts for ``law`` in precision ``dtype``:
+    the pair works above on walk.py's traversal, as functions of arrays.
+
+    ``bubble_contacts`` and ``bubble_forces`` take a lane's share of the
+    partners: ``lane``, ``lane + lanes``, … (all of them for lane 0 of 1);
+    ``bubble_contacts_masked`` (n_i, its contact mask, D_i, T_i) and
+    ``bubble_forces_masked`` (over the count walk's mask) one lane a bubble.
+
+    ``every_partner``: every other bubble of the system instead of the list
+    (``capacity`` then passes N): the same sums to the last bit, for a step
+    of the system blocks whose predicted point the list no longer covers.
+    ``packed``: ``positions`` as (x, y, z, R) points (``gather_funcs``), the
+    same sums. ``full_rounds`` False: the partners that do not fill a last
+    round of four are taken one at a time (fewer registers: system blocks,
+    whose 127 would otherwise pass 128 and halve their blocks an SM), the
+    same sums. ``moments`` False: the force walks leave D_i, T_i at zero."""
+    vec3 = vec3_type(dtype)
+    zero = dtype(0.0)
+    point = gather_funcs(dtype, packed).point
+    count, count_masked = contact_work(dtype, packed), contact_work(dtype, packed, mask=True)
+    forces = force_work(dtype, law, packed, moments)
+    count_here = forces.count_here
+    count_walk = walk_func(count, every_partner, full_rounds)
+    count_masked_walk = walk_func(count_masked)
+    force_walk = walk_func(forces, every_partner, full_rounds)
+    force_masked_walk = masked_walk_func(forces)
 
     @wp.func
     def bubble_contacts(
@@ -486,153 +569,36 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
         neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
         positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
     ):
-        p, radius_i = gather(positions, radii, i)
-        n = int(0)
-        count = partner_count(i, lane, lanes, neighbour_count, capacity)
-        last = count - 1
-        m = int(0)
-        if wp.static(not full_rounds):
-            while m + 4 <= count:
-                j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
-                q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-                n += touching(p, radius_i, q0, r0, L, off) + touching(p, radius_i, q1, r1, L, off)
-                n += touching(p, radius_i, q2, r2, L, off) + touching(p, radius_i, q3, r3, L, off)
-                m += 4
-            while m < count:
-                j = partner(i, lane, lanes, m, neighbours, capacity)
-                q, radius_j = gather(positions, radii, j)
-                n += touching(p, radius_i, q, radius_j, L, off)
-                m += 1
-        if wp.static(full_rounds):
-            while m < count:
-                j0, j1, j2, j3 = four_partners_capped(i, lane, lanes, m, last, neighbours, capacity)
-                q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-                n += touching(p, radius_i, q0, r0, L, off) + touching(p, radius_i, q1, r1, L, off) * int(m + 1 < count)
-                n += (touching(p, radius_i, q2, r2, L, off) * int(m + 2 < count)
-                      + touching(p, radius_i, q3, r3, L, off) * int(m + 3 < count))
-                m += 4
-        return n
-
-    @wp.func
-    def contact_moments(p: vec3, radius_i: dtype, q: vec3, radius_j: dtype, L: dtype, off: dtype, listed: bool,
-                        sum_d: vec3, sum_dd: vec3):
-        """(1 if partner j touches, else 0; D_i and T_i with r_ij added
-        where it does): the contact test of ``touching``, and the moments
-        as ``add_pair`` adds them."""
-        d = box.le_min_image(p - q, L, off)
-        s = radius_i + radius_j
-        t = int(0)
-        sum_d_out, sum_dd_out = sum_d, sum_dd
-        if listed and wp.dot(d, d) < s * s:
-            t = 1
-            sum_d_out += d
-            sum_dd_out += d * d[1]
-        return t, sum_d_out, sum_dd_out
+        """n_i of this lane's partners."""
+        return count_walk(i, lane, lanes, neighbours, neighbour_count, capacity,
+                          count.make_inputs(positions, radii, L, off)).n
 
     @wp.func
     def bubble_contacts_masked(
         i: int, neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
         positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
     ):
-        """(n_i, the contact mask, D_i, T_i): bubble_contacts of one lane a
-        bubble, with bit m of the mask set where list entry m (m < MASK_BITS)
-        touches, so that a force walk at the same positions can visit the
-        contacts alone (``bubble_forces(masked=True)``), and the moments of
-        the dissipative stress over the contacts, D_i = Σ_j r_ij and
-        T_i = Σ_j r_ij (r_ij)_y, summed as the force walk sums them
-        (``add_pair``); a caller that drops them pays nothing for them once
-        compiled."""
-        p, radius_i = gather(positions, radii, i)
-        n = int(0)
-        mask = wp.uint32(0)
-        sum_d, sum_dd = vec3(zero, zero, zero), vec3(zero, zero, zero)
-        count = partner_count(i, 0, 1, neighbour_count, capacity)
-        last = count - 1
-        m = int(0)
-        while m < count:
-            j0, j1, j2, j3 = four_partners_capped(i, 0, 1, m, last, neighbours, capacity)
-            q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-            t0, sum_d, sum_dd = contact_moments(p, radius_i, q0, r0, L, off, True, sum_d, sum_dd)
-            t1, sum_d, sum_dd = contact_moments(p, radius_i, q1, r1, L, off, m + 1 < count, sum_d, sum_dd)
-            t2, sum_d, sum_dd = contact_moments(p, radius_i, q2, r2, L, off, m + 2 < count, sum_d, sum_dd)
-            t3, sum_d, sum_dd = contact_moments(p, radius_i, q3, r3, L, off, m + 3 < count, sum_d, sum_dd)
-            n += t0 + t1 + t2 + t3
-            if m < wp.static(MASK_BITS):
-                mask = mask | (wp.uint32(t0 | (t1 << 1) | (t2 << 2) | (t3 << 3)) << wp.uint32(m))
-            m += 4
-        return n, mask, sum_d, sum_dd
+        """(n_i, the contact mask, D_i, T_i), one lane a bubble."""
+        s = count_masked_walk(i, 0, 1, neighbours, neighbour_count, capacity,
+                              count_masked.make_inputs(positions, radii, L, off))
+        return s.n, s.mask, s.sum_d, s.sum_dd
 
     @wp.func
-    def add_pair(p: vec3, radius_i: dtype, terms_i: vec2, q: vec3, radius_j: dtype, n_j: int, L: dtype, off: dtype,
-                 want_stress: int, want_energy: int, f_i: vec3, n: int, energy: dtype, stress: mat33,
-                 sum_d: vec3, sum_dd: vec3, listed: bool):
-        """The running sums of bubble_forces with partner j added (unchanged
-        unless ``listed``: an entry past the end of a round)."""
-        f_out, n_out, energy_out, stress_out = f_i, n, energy, stress
-        sum_d_out, sum_dd_out = sum_d, sum_dd
-        d = box.le_min_image(p - q, L, off)
-        s = radius_i + radius_j
-        dist2 = wp.dot(d, d)
-        if listed and dist2 < s * s:
-            n_out += 1
-            dist = wp.sqrt(dist2)
-            xi = (s - dist) / s
-            fe = pair(radius_i, radius_j, terms_i, bubble(n_j), xi)
-            # coincident centres have no direction: no force, energy kept
-            if dist > zero:
-                f_ij = d * (fe[0] / dist)
-                f_out += f_ij
-                if want_stress != 0:
-                    stress_out += wp.outer(d, f_ij)
-            if wp.static(moments):
-                if want_stress != 0:
-                    # the moments of the dissipative stress (dissipative_term)
-                    sum_d_out += d
-                    sum_dd_out += d * d[1]
-            if want_energy != 0:
-                energy_out += fe[1]
-        return f_out, n_out, energy_out, stress_out, sum_d_out, sum_dd_out
-
-    @wp.func
-    def partner_contacts(j: int, contact_number: wp.array(dtype=wp.int32)):
-        if wp.static(count_here):
-            return int(0)
-        return load_count(contact_number, j)
-
-    @wp.func
-    def add_four(p: vec3, radius_i: dtype, terms_i: vec2, j0: int, j1: int, j2: int, j3: int, ok1: bool, ok2: bool,
-                 ok3: bool, positions: wp.array(dtype=point), radii: wp.array(dtype=dtype),
-                 contact_number: wp.array(dtype=wp.int32), L: dtype, off: dtype, want_stress: int, want_energy: int,
-                 f_i: vec3, n: int, energy: dtype, stress: mat33, sum_d: vec3, sum_dd: vec3):
-        """The running sums with partners j0 … j3 added (j1 … j3 only where
-        ok): their gathers issued together, their sums in that order."""
-        q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-        c0, c1 = partner_contacts(j0, contact_number), partner_contacts(j1, contact_number)
-        c2, c3 = partner_contacts(j2, contact_number), partner_contacts(j3, contact_number)
-        f, k, e, st, sd, sdd = add_pair(p, radius_i, terms_i, q0, r0, c0, L, off, want_stress, want_energy, f_i, n,
-                                        energy, stress, sum_d, sum_dd, True)
-        f, k, e, st, sd, sdd = add_pair(p, radius_i, terms_i, q1, r1, c1, L, off, want_stress, want_energy, f, k, e,
-                                        st, sd, sdd, ok1)
-        f, k, e, st, sd, sdd = add_pair(p, radius_i, terms_i, q2, r2, c2, L, off, want_stress, want_energy, f, k, e,
-                                        st, sd, sdd, ok2)
-        f, k, e, st, sd, sdd = add_pair(p, radius_i, terms_i, q3, r3, c3, L, off, want_stress, want_energy, f, k, e,
-                                        st, sd, sdd, ok3)
-        return f, k, e, st, sd, sdd
-
-    @wp.func
-    def walk_start(i: int, positions: wp.array(dtype=point), radii: wp.array(dtype=dtype),
-                   contact_number: wp.array(dtype=wp.int32)):
-        """(r_i, R_i, bubble i's law terms, and the force walk's sums at zero)."""
-        p, radius_i = gather(positions, radii, i)
-        return (p, radius_i, bubble(partner_contacts(i, contact_number)), vec3(zero, zero, zero), int(0), zero,
-                mat33(), vec3(zero, zero, zero), vec3(zero, zero, zero))
-
-    @wp.func
-    def next_contact(mask: wp.uint32, fallback: int):
-        """(the lowest entry of mask, or fallback where it is empty; mask without it)."""
-        if mask == wp.uint32(0):
-            return fallback, mask
-        return lowest_bit(mask), mask & (mask - wp.uint32(1))
+    def bubble_forces(
+        i: int, lane: int, lanes: int,
+        neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
+        positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
+        contact_number: wp.array(dtype=wp.int32), want_stress: int, want_energy: int,
+    ):
+        """(F_i, contacts found, Σ_j E_ij, Σ_j r_ij ⊗ F_ij, D_i, T_i) of this
+        lane's partners; contacts are counted only for a law that needs no
+        contact numbers (0 otherwise)."""
+        s = force_walk(i, lane, lanes, neighbours, neighbour_count, capacity,
+                       forces.make_inputs(positions, radii, L, off, contact_number, want_stress, want_energy))
+        n = s.n
+        if wp.static(not count_here):
+            n = 0
+        return s.force, n, s.energy, s.stress, s.sum_d, s.sum_dd
 
     @wp.func
     def bubble_forces_masked(
@@ -642,79 +608,11 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
         want_energy: int,
     ):
         """bubble_forces of one lane a bubble over the contacts that the
-        count walk at these positions found (``bubble_contacts_masked``):
-        the entries of the mask four a round, then any entries past
-        MASK_BITS as usual. The sums are those of bubble_forces, in the same
-        order (each contact is still tested: a pair that the count walk
-        took for a contact and this walk did not would add nothing)."""
-        p, radius_i, terms_i, f_i, n, energy, stress, sum_d, sum_dd = walk_start(i, positions, radii, contact_number)
-        mask = contact_mask[i]
-        while mask != wp.uint32(0):
-            m0, mask = next_contact(mask, 0)
-            m1, mask = next_contact(mask, m0)
-            ok1 = m1 != m0
-            m2, mask = next_contact(mask, m0)
-            ok2 = m2 != m0
-            m3, mask = next_contact(mask, m0)
-            ok3 = m3 != m0
-            f_i, n, energy, stress, sum_d, sum_dd = add_four(
-                p, radius_i, terms_i, partner(i, 0, 1, m0, neighbours, capacity),
-                partner(i, 0, 1, m1, neighbours, capacity), partner(i, 0, 1, m2, neighbours, capacity),
-                partner(i, 0, 1, m3, neighbours, capacity), ok1, ok2, ok3, positions, radii, contact_number, L, off,
-                want_stress, want_energy, f_i, n, energy, stress, sum_d, sum_dd)
-        count = partner_count(i, 0, 1, neighbour_count, capacity)
-        last = count - 1
-        m = int(wp.static(MASK_BITS))
-        while m < count:
-            j0, j1, j2, j3 = four_partners_capped(i, 0, 1, m, last, neighbours, capacity)
-            f_i, n, energy, stress, sum_d, sum_dd = add_four(
-                p, radius_i, terms_i, j0, j1, j2, j3, m + 1 < count, m + 2 < count, m + 3 < count, positions, radii,
-                contact_number, L, off, want_stress, want_energy, f_i, n, energy, stress, sum_d, sum_dd)
-            m += 4
-        return f_i, energy, stress, sum_d, sum_dd
-
-    @wp.func
-    def bubble_forces(
-        i: int, lane: int, lanes: int,
-        neighbours: wp.array2d(dtype=wp.int32), neighbour_count: wp.array(dtype=wp.int32), capacity: int,
-        positions: wp.array(dtype=point), radii: wp.array(dtype=dtype), L: dtype, off: dtype,
-        contact_number: wp.array(dtype=wp.int32), want_stress: int, want_energy: int,
-    ):
-        """(F_i, contacts found, pair energy Σ_j E_ij, Σ_j r_ij ⊗ F_ij, D_i,
-        T_i) of this lane's partners; contacts are counted only for a law
-        that needs no contact numbers (0 otherwise). With ``want_stress``
-        also the two moments of the dissipative stress over the contacts,
-        D_i = Σ_j r_ij and T_i = Σ_j r_ij (r_ij)_y (``dissipative_term``);
-        a caller that does not use them pays nothing for them once compiled."""
-        p, radius_i, terms_i, f_i, n, energy, stress, sum_d, sum_dd = walk_start(i, positions, radii, contact_number)
-        count = partner_count(i, lane, lanes, neighbour_count, capacity)
-        last = count - 1
-        m = int(0)
-        if wp.static(not full_rounds):
-            while m + 4 <= count:
-                j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
-                f_i, n, energy, stress, sum_d, sum_dd = add_four(
-                    p, radius_i, terms_i, j0, j1, j2, j3, True, True, True, positions, radii, contact_number, L, off,
-                    want_stress, want_energy, f_i, n, energy, stress, sum_d, sum_dd)
-                m += 4
-            while m < count:
-                j = partner(i, lane, lanes, m, neighbours, capacity)
-                q, radius_j = gather(positions, radii, j)
-                f_i, n, energy, stress, sum_d, sum_dd = add_pair(p, radius_i, terms_i, q, radius_j,
-                                                                 partner_contacts(j, contact_number), L, off,
-                                                                 want_stress, want_energy, f_i, n, energy, stress,
-                                                                 sum_d, sum_dd, True)
-                m += 1
-        if wp.static(full_rounds):
-            while m < count:
-                j0, j1, j2, j3 = four_partners_capped(i, lane, lanes, m, last, neighbours, capacity)
-                f_i, n, energy, stress, sum_d, sum_dd = add_four(
-                    p, radius_i, terms_i, j0, j1, j2, j3, m + 1 < count, m + 2 < count, m + 3 < count, positions,
-                    radii, contact_number, L, off, want_stress, want_energy, f_i, n, energy, stress, sum_d, sum_dd)
-                m += 4
-        if wp.static(not count_here):
-            n = 0
-        return f_i, n, energy, stress, sum_d, sum_dd
+        count walk at these positions found (its mask): the same sums in the
+        same order (each contact is still tested)."""
+        s = force_masked_walk(i, neighbours, neighbour_count, capacity, contact_mask,
+                              forces.make_inputs(positions, radii, L, off, contact_number, want_stress, want_energy))
+        return s.force, s.energy, s.stress, s.sum_d, s.sum_dd
 
     @wp.func
     def settled_contacts(i: int, found: int, contact_number: wp.array(dtype=wp.int32)):
@@ -724,14 +622,6 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
             contact_number[i] = found
             return found
         return contact_number[i]
-
-    @wp.func
-    def drag_velocity(f: vec3, n: int, drag: dtype):
-        """The non-affine velocity w = F / (b n) of (3); zero without contacts."""
-        w = vec3(zero, zero, zero)
-        if n > 0:
-            w = f / (drag * dtype(n))
-        return w
 
     @wp.func
     def dissipative_term(sum_d: vec3, sum_dd: vec3, w: vec3, rate: dtype, drag: dtype):
@@ -749,7 +639,7 @@ def neighbour_funcs(dtype, law, every_partner=False, packed=False, full_rounds=T
     return SimpleNamespace(bubble_contacts=bubble_contacts, bubble_forces=bubble_forces,
                            bubble_contacts_masked=bubble_contacts_masked, bubble_forces_masked=bubble_forces_masked,
                            settled_contacts=settled_contacts, dissipative_term=dissipative_term,
-                           drag_velocity=drag_velocity, count_here=count_here)
+                           count_here=count_here)
 
 
 @wp.func
@@ -883,7 +773,6 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     point = gather_funcs(dtype, packed).point
-    box = box_funcs(dtype)
     loops = neighbour_funcs(dtype, law, packed=packed, moments=not moments)
     count_here = loops.count_here
     sums = sum_funcs(dtype)
@@ -908,7 +797,9 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
     if with_sums and not with_energy:
         name = (name or "pair_forces") + "_without_energy"
     motion = dynamics_funcs(dtype)
-    list_expired, mark_expired, heun_corrector = motion.list_expired, motion.mark_expired, motion.heun_corrector
+    list_expired, mark_expired = motion.list_expired, motion.mark_expired
+    heun_predictor, heun_corrector = motion.heun_predictor, motion.heun_corrector
+    drag_velocity, velocity_of = motion.drag_velocity, motion.velocity
     check_bubble = guard_funcs(dtype).check_bubble
 
     @engine_kernel(fast, name=name)
@@ -999,11 +890,11 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
             force[i] = f_i
             n = loops.settled_contacts(i, n, contact_number)
             # velocity (3) with mean-field drag, in the same pass: it needs only F_i and n_i
-            w = loops.drag_velocity(f_i, n, drag)
+            w = drag_velocity(f_i, n, drag)
             q_i = positions[i]
             check_bubble(i, vec3(q_i[0], q_i[1], q_i[2]), f_i, w, guard_mode, guard_speed, step_count, step_offset,
                          guard, guard_value)
-            v = w + box.streaming_velocity(q_i[1], shear_rate[b])
+            v = velocity_of(w, q_i[1], shear_rate[b])
             if wp.static(heun == 2):
                 # the corrector, from this bubble's v, w at t (read before they are overwritten)
                 p_new, d_new = heun_corrector(moved[i], velocity[i], nonaffine[i], w, shear_rate[b], dt,
@@ -1016,12 +907,13 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
             velocity[i] = v
             if wp.static(heun == 1):
                 q = positions[i]
-                predicted = box.le_wrap(vec3(q[0], q[1], q[2]) + v * dt, box_length[b], offset_new[b])
+                predicted, d_predicted = heun_predictor(vec3(q[0], q[1], q[2]), v, w, dt, box_length[b],
+                                                        offset_new[b], displacement[i])
                 moved[i] = predicted
                 if wp.static(packed):
                     moved_points[i] = point(predicted[0], predicted[1], predicted[2], q[3])
                 # the predicted point is evaluated with the same list: check it too
-                if list_expired(displacement[i] + w * dt, strain[b] - strain_at_build[b], reach, trigger):
+                if list_expired(d_predicted, strain[b] - strain_at_build[b], reach, trigger):
                     mark_expired(rebuild, expired_at, chunk_step, 0)
             if wp.static(dissipative):
                 if ws != 0:
@@ -1054,7 +946,7 @@ def force_kernel(dtype, law, lanes=1, sum_block=0, fast=False, packed=False, dis
 @functools.cache
 def sum_funcs(dtype):
     mat33 = mat33_type(dtype)
-    half = dtype(0.5)
+    pair_share = share_func(dtype)
 
     @wp.func
     def add_pair_sums(pair_sums: wp.array3d(dtype=wp.float64), b: int, slot: int, want_stress: int,
@@ -1064,15 +956,15 @@ def sum_funcs(dtype):
         if want_stress != 0:
             for a in range(3):
                 for c in range(3):
-                    wp.atomic_add(pair_sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
+                    wp.atomic_add(pair_sums, b, slot, 3 * a + c, pair_share(stress[a, c]))
         if want_energy != 0:
-            wp.atomic_add(pair_sums, b, slot, 9, wp.float64(half * energy))
+            wp.atomic_add(pair_sums, b, slot, 9, pair_share(energy))
 
     @wp.func
     def add_stress_sums(sums: wp.array3d(dtype=wp.float64), b: int, slot: int, stress: mat33):
         for a in range(3):
             for c in range(3):
-                wp.atomic_add(sums, b, slot, 3 * a + c, wp.float64(half * stress[a, c]))
+                wp.atomic_add(sums, b, slot, 3 * a + c, pair_share(stress[a, c]))
 
     return SimpleNamespace(add_pair_sums=add_pair_sums, add_stress_sums=add_stress_sums)
 

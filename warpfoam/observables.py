@@ -43,8 +43,9 @@ import warp as wp
 
 from .box import box_funcs
 from .device import engine_kernel, mat33_type, vec3_type
-from .forces import gather_funcs, lane_funcs, padded_bubble, partner_funcs, sum_funcs, touching_func
+from .forces import lane_funcs, padded_bubble, sum_funcs, touching_func
 from .loads import load_func
+from .walk import PairWork, gather_funcs, walk_func
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -81,29 +82,100 @@ class ObservableSet:
 
 
 @functools.cache
-def dissipative_funcs(dtype, packed=False):
-    """bubble_dissipative, and its walk fused with the contacts at a second
-    set of positions (system blocks' predicted point); ``packed``: positions as (x, y, z, R) points
-    (forces.gather_funcs)."""
+def dissipative_work(dtype, packed=False, contacts_next=False):
+    """The pair work (walk.PairWork) of Σ_j r_ij ⊗ b (v_j − v_i) over bubble
+    i's contacts, v_j − v_i from the non-affine velocities w and the shear
+    (box.image_relative_velocity). ``contacts_next``: also the contact number
+    at a second set of positions (system blocks take the dissipative stress
+    at r and the contacts at the predicted point in one walk); the same
+    arithmetic, pair by pair, as the two walks apart."""
     vec3 = vec3_type(dtype)
     mat33 = mat33_type(dtype)
     box = box_funcs(dtype)
-    partners = partner_funcs()
-    partner_count, partner, four_partners = partners.partner_count, partners.partner, partners.four_partners
     gathers = gather_funcs(dtype, packed)
-    point, gather, gather_four = gathers.point, gathers.gather, gathers.gather_four
-    gather_position = gathers.gather_position
+    point, gather, gather_position = gathers.point, gathers.gather, gathers.gather_position
     load_velocity = load_func(vec3)
+    touching = touching_func(dtype)
+
+    @wp.struct
+    class DissipativeInputs:
+        positions: wp.array(dtype=point)
+        positions_next: wp.array(dtype=point)
+        radii: wp.array(dtype=dtype)
+        box_length: dtype
+        offset: dtype
+        offset_next: dtype
+        shear_rate: dtype
+        nonaffine: wp.array(dtype=vec3)
+        drag: dtype
+
+    @wp.struct
+    class MovingBubble:
+        centre: vec3
+        centre_next: vec3
+        radius: dtype
+        nonaffine: vec3
+
+    @wp.struct
+    class DissipativeSums:
+        stress: mat33
+        n: int
 
     @wp.func
-    def add_dissipative(p: vec3, radius_i: dtype, w_i: vec3, q: vec3, radius_j: dtype, w_j: vec3, L: dtype,
-                        off: dtype, rate: dtype, drag: dtype, stress: mat33):
-        out = stress
-        d = box.le_min_image(p - q, L, off)
-        s = radius_i + radius_j
-        if wp.dot(d, d) < s * s:
-            out += wp.outer(d, box.image_relative_velocity(w_i, w_j, d, rate) * drag)
+    def make_inputs(positions: wp.array(dtype=point), positions_next: wp.array(dtype=point),
+                    radii: wp.array(dtype=dtype), box_length: dtype, offset: dtype, offset_next: dtype,
+                    shear_rate: dtype, nonaffine: wp.array(dtype=vec3), drag: dtype):
+        out = DissipativeInputs()
+        out.positions = positions
+        out.positions_next = positions_next
+        out.radii = radii
+        out.box_length = box_length
+        out.offset = offset
+        out.offset_next = offset_next
+        out.shear_rate = shear_rate
+        out.nonaffine = nonaffine
+        out.drag = drag
         return out
+
+    @wp.func
+    def moving_bubble(inputs: DissipativeInputs, j: int):
+        out = MovingBubble()
+        centre, radius = gather(inputs.positions, inputs.radii, j)
+        out.centre = centre
+        out.radius = radius
+        if wp.static(contacts_next):
+            out.centre_next = gather_position(inputs.positions_next, j)
+        out.nonaffine = load_velocity(inputs.nonaffine, j)
+        return out
+
+    @wp.func
+    def add(inputs: DissipativeInputs, here: MovingBubble, sums: DissipativeSums, partner: MovingBubble,
+            entry: int, listed: bool):
+        out = sums
+        if listed:
+            d = box.le_min_image(here.centre - partner.centre, inputs.box_length, inputs.offset)
+            s = here.radius + partner.radius
+            if wp.dot(d, d) < s * s:
+                out.stress += wp.outer(d, box.image_relative_velocity(here.nonaffine, partner.nonaffine, d,
+                                                                      inputs.shear_rate) * inputs.drag)
+            if wp.static(contacts_next):
+                out.n += touching(here.centre_next, here.radius, partner.centre_next, partner.radius,
+                                  inputs.box_length, inputs.offset_next)
+        return out
+
+    return PairWork(Inputs=DissipativeInputs, Here=MovingBubble, Partner=MovingBubble, Sums=DissipativeSums,
+                    make_inputs=make_inputs, start=moving_bubble, gather=moving_bubble, add=add)
+
+
+def dissipative_funcs(dtype, packed=False):
+    """bubble_dissipative, and its walk fused with the contacts at a second
+    set of positions (system blocks' predicted point); ``packed``: positions
+    as (x, y, z, R) points (walk.gather_funcs). Both take partners four a
+    round, then one at a time (``walk_func(full_rounds=False)``)."""
+    vec3 = vec3_type(dtype)
+    point = gather_funcs(dtype, packed).point
+    alone, fused = dissipative_work(dtype, packed), dissipative_work(dtype, packed, contacts_next=True)
+    walk_alone, walk_fused = walk_func(alone, full_rounds=False), walk_func(fused, full_rounds=False)
 
     @wp.func
     def bubble_dissipative(
@@ -113,31 +185,8 @@ def dissipative_funcs(dtype, packed=False):
         nonaffine: wp.array(dtype=vec3), drag: dtype,
     ):
         """Σ_j r_ij ⊗ b (v_j − v_i) over bubble i's contacts (this lane's share)."""
-        p, radius_i = gather(positions, radii, i)
-        w_i = nonaffine[i]
-        stress = mat33()
-        # four partners at a time, as in the force loop (forces.py)
-        count = partner_count(i, lane, lanes, neighbour_count, capacity)
-        m = int(0)
-        while m + 4 <= count:
-            j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
-            q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-            u0, u1 = load_velocity(nonaffine, j0), load_velocity(nonaffine, j1)
-            u2, u3 = load_velocity(nonaffine, j2), load_velocity(nonaffine, j3)
-            stress = add_dissipative(p, radius_i, w_i, q0, r0, u0, L, off, rate, drag, stress)
-            stress = add_dissipative(p, radius_i, w_i, q1, r1, u1, L, off, rate, drag, stress)
-            stress = add_dissipative(p, radius_i, w_i, q2, r2, u2, L, off, rate, drag, stress)
-            stress = add_dissipative(p, radius_i, w_i, q3, r3, u3, L, off, rate, drag, stress)
-            m += 4
-        while m < count:
-            j = partner(i, lane, lanes, m, neighbours, capacity)
-            q, radius_j = gather(positions, radii, j)
-            stress = add_dissipative(p, radius_i, w_i, q, radius_j, load_velocity(nonaffine, j), L, off, rate, drag,
-                                     stress)
-            m += 1
-        return stress
-
-    touching = touching_func(dtype)
+        return walk_alone(i, lane, lanes, neighbours, neighbour_count, capacity,
+                          alone.make_inputs(positions, positions, radii, L, off, off, rate, nonaffine, drag)).stress
 
     @wp.func
     def bubble_dissipative_and_contacts(
@@ -147,39 +196,10 @@ def dissipative_funcs(dtype, packed=False):
         L: dtype, off: dtype, off_next: dtype, rate: dtype, nonaffine: wp.array(dtype=vec3), drag: dtype,
     ):
         """(bubble_dissipative at r, the contact number at r_next) in one walk
-        of the list (this lane's share): system blocks take the dissipative stress at
-        r and the contacts at the predicted point together. The same
-        arithmetic, partner by partner, as the two loops apart."""
-        p, radius_i = gather(positions, radii, i)
-        p_next, _ = gather(positions_next, radii, i)
-        w_i = nonaffine[i]
-        stress = mat33()
-        n = int(0)
-        count = partner_count(i, lane, lanes, neighbour_count, capacity)
-        m = int(0)
-        while m + 4 <= count:
-            j0, j1, j2, j3 = four_partners(i, lane, lanes, m, neighbours, capacity)
-            q0, r0, q1, r1, q2, r2, q3, r3 = gather_four(positions, radii, j0, j1, j2, j3)
-            s0, s1 = gather_position(positions_next, j0), gather_position(positions_next, j1)
-            s2, s3 = gather_position(positions_next, j2), gather_position(positions_next, j3)
-            u0, u1 = load_velocity(nonaffine, j0), load_velocity(nonaffine, j1)
-            u2, u3 = load_velocity(nonaffine, j2), load_velocity(nonaffine, j3)
-            stress = add_dissipative(p, radius_i, w_i, q0, r0, u0, L, off, rate, drag, stress)
-            stress = add_dissipative(p, radius_i, w_i, q1, r1, u1, L, off, rate, drag, stress)
-            stress = add_dissipative(p, radius_i, w_i, q2, r2, u2, L, off, rate, drag, stress)
-            stress = add_dissipative(p, radius_i, w_i, q3, r3, u3, L, off, rate, drag, stress)
-            n += touching(p_next, radius_i, s0, r0, L, off_next) + touching(p_next, radius_i, s1, r1, L, off_next)
-            n += touching(p_next, radius_i, s2, r2, L, off_next) + touching(p_next, radius_i, s3, r3, L, off_next)
-            m += 4
-        while m < count:
-            j = partner(i, lane, lanes, m, neighbours, capacity)
-            q, radius_j = gather(positions, radii, j)
-            q_next = gather_position(positions_next, j)
-            stress = add_dissipative(p, radius_i, w_i, q, radius_j, load_velocity(nonaffine, j), L, off, rate, drag,
-                                     stress)
-            n += touching(p_next, radius_i, q_next, radius_j, L, off_next)
-            m += 1
-        return stress, n
+        of the list (this lane's share)."""
+        s = walk_fused(i, lane, lanes, neighbours, neighbour_count, capacity,
+                       fused.make_inputs(positions, positions_next, radii, L, off, off_next, rate, nonaffine, drag))
+        return s.stress, s.n
 
     return SimpleNamespace(bubble_dissipative=bubble_dissipative,
                            bubble_dissipative_and_contacts=bubble_dissipative_and_contacts)
