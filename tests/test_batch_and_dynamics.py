@@ -103,7 +103,7 @@ def test_strain_and_offset_stay_consistent_over_long_shear(device):
         device=device, dt=0.01))
     sim.set_shear_rate(3.0)
     sim.step(500)
-    strain = sim.strain.numpy()[0]
+    strain = sim.systems.strain.numpy()[0]
     assert strain == pytest.approx(3.0 * 0.01 * 500, rel=1e-12)
-    assert sim.offset64.numpy()[0] == pytest.approx(sim.box_length_host[0] * (strain % 1.0), abs=1e-9)
+    assert sim.systems.offset64.numpy()[0] == pytest.approx(sim.box_length_host[0] * (strain % 1.0), abs=1e-9)
 

@@ -24,7 +24,7 @@ def test_numpy_step_is_the_engines_step(rng):
     np.testing.assert_allclose(stress, obs["stress"][0], rtol=1e-10, atol=1e-14)
     sim.step(1)
     np.testing.assert_allclose(pos, sim.positions_host()[0], rtol=0, atol=1e-10)
-    assert strain == sim.strain.numpy()[0]
+    assert strain == sim.systems.strain.numpy()[0]
 
 
 def test_smoke_mode_runs_and_writes_json(tmp_path):

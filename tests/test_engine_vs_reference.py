@@ -25,7 +25,7 @@ def test_one_step_equals_reference(device, precision, rng, law, integrator, gas_
     sim = wf.Simulation(positions, radii, box_length, cfg, shear_rate=rate, strain=strain)
     start = sim.positions_host()[0]
     radii_used = sim.state()["radii"][0]
-    offset = float(sim.offset64.numpy()[0])
+    offset = float(sim.systems.offset64.numpy()[0])
     obs = sim.observe()
     ref = reference.step(start, radii_used, box_length, offset, rate, dt, law=law, integrator=integrator)
     tol = tolerance(precision)
@@ -45,7 +45,7 @@ def test_one_step_equals_reference(device, precision, rng, law, integrator, gas_
     sim.step(1)
     moved = sim.positions_host()[0]
     # positions compared through the minimum image (both are wrapped)
-    new_offset = float(sim.offset64.numpy()[0])
+    new_offset = float(sim.systems.offset64.numpy()[0])
     assert new_offset == pytest.approx(ref["offset"], abs=1e-12)
     diff = np_le_min_image(moved - ref["positions"], box_length, new_offset)
     displacement = np.linalg.norm(ref["positions_unwrapped"] - start, axis=1).max()
@@ -66,7 +66,7 @@ def test_one_step_with_table_1_equals_reference(device, precision, rng, gas_frac
                           device=device)
     sim = wf.Simulation(positions, radii, box_length, cfg, shear_rate=rate, strain=strain)
     start = sim.positions_host()[0]
-    offset = float(sim.offset64.numpy()[0])
+    offset = float(sim.systems.offset64.numpy()[0])
     obs = sim.observe()
     ref = reference.step(start, sim.state()["radii"][0], box_length, offset, rate, dt, law="table")
     tol = tolerance(precision)
@@ -78,7 +78,7 @@ def test_one_step_with_table_1_equals_reference(device, precision, rng, gas_frac
     fit = reference.step(start, sim.state()["radii"][0], box_length, offset, rate, dt, law="approximate")
     assert np.abs(fit["stress_contact"] - ref["stress_contact"]).max() > max(1e-2, 100 * tol) * scale
     sim.step(1)
-    diff = np_le_min_image(sim.positions_host()[0] - ref["positions"], box_length, float(sim.offset64.numpy()[0]))
+    diff = np_le_min_image(sim.positions_host()[0] - ref["positions"], box_length, float(sim.systems.offset64.numpy()[0]))
     displacement = np.linalg.norm(ref["positions_unwrapped"] - start, axis=1).max()
     assert displacement > 1e-4
     assert np.abs(diff).max() < (1e-5 * box_length if precision == "float32" else 1e-12 * box_length) + tol * displacement
@@ -89,7 +89,7 @@ def test_velocities_equal_reference(device, rng):
     sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(guard=False, precision="float64", device=device),
                         shear_rate=0.05, strain=0.77)
     sim.observe()
-    ref = reference.evaluate(sim.positions_host()[0], radii, box_length, float(sim.offset64.numpy()[0]), 0.05)
+    ref = reference.evaluate(sim.positions_host()[0], radii, box_length, float(sim.systems.offset64.numpy()[0]), 0.05)
     np.testing.assert_allclose(sim.forces()[0], ref["force"], rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(sim.velocities()[0], ref["velocity"], rtol=1e-10, atol=1e-12)
 
@@ -114,7 +114,7 @@ def test_multi_step_trajectory_tracks_reference(device, rng):
     sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(guard=False, precision="float64", dt=dt, device=device))
     sim.relax(300, time_step=0.05, max_displacement=0.02)  # a start the dynamics can follow at this Δt
     sim.set_shear_rate(rate)
-    ref_pos, ref_off = sim.positions_host()[0], float(sim.offset64.numpy()[0])
+    ref_pos, ref_off = sim.positions_host()[0], float(sim.systems.offset64.numpy()[0])
     radii = sim.state()["radii"][0]
     for _ in range(40):
         out = reference.step(ref_pos, radii, box_length, ref_off, rate, dt)

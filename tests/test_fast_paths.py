@@ -36,7 +36,7 @@ def plain_sheared(device, law, integrator):
     key = (device, law, integrator)
     if key not in _PLAIN_RUNS:
         sim = sheared(device, "float64", law=law, integrator=integrator, **PLAIN)
-        _PLAIN_RUNS[key] = (float(sim.strain.numpy()[0]), sim.positions_host().copy(),
+        _PLAIN_RUNS[key] = (float(sim.systems.strain.numpy()[0]), sim.positions_host().copy(),
                             {k: np.array(v, copy=True) for k, v in sim.observe().items()})
     return _PLAIN_RUNS[key]
 
@@ -103,7 +103,7 @@ def test_no_contact_is_ever_missed_under_violent_motion(device, integrator, skin
     for _ in range(60):
         sim.step(1)
         pos = sim.positions_host()[0]
-        offset = float(sim.offset64.numpy()[0])
+        offset = float(sim.systems.offset64.numpy()[0])
         # the list as it stands must hold every pair in contact now
         nl = sim.neighbour_list
         lists, counts = nl.partners_host()
@@ -149,7 +149,7 @@ def test_walks_that_integrate_and_visit_the_contacts_alone_give_the_same_steps(d
         sim.launch_counts.clear()
         sim.step(20)  # no sums wanted: the bare walks (at t too)
         sim.step(10, reduce=stress_only)
-        moments = sim._moment_d.numpy().copy()
+        moments = sim.bubbles.moment_d.numpy().copy()
         stress_steps = sim.reduced(stress_only)["stress"]
         sim.step(20, reduce=wanted)
         runs[new] = (sim, sim.reduced(wanted), sim.observe(wanted), stress_steps, moments)
@@ -242,7 +242,7 @@ def test_system_blocks_progress_per_system_and_cover_uncovered_steps(device, law
     assert np.abs(plain.forces()).max() < 50  # a physical state, not a blown-up one
     for rebuilds in (False, True):
         blocks = run(skin=0.01, system_blocks=True, block_rebuilds=rebuilds)
-        covered = blocks.every_partner_steps.numpy()
+        covered = blocks.flags.every_partner_steps.numpy()
         assert covered[0] > 10 and covered[2] > 10 and covered[1] < covered[0]
         # rebuilt inside the blocks: one launch per call of step(), and the
         # host builds only before each
@@ -252,7 +252,7 @@ def test_system_blocks_progress_per_system_and_cover_uncovered_steps(device, law
             assert blocks.launch_counts["build_list"] <= 2 < blocks.neighbour_list.builds - blocks.builds_before
         np.testing.assert_allclose(blocks.positions_host(), plain.positions_host(), rtol=0,
                                    atol=0.0 if device == "cpu" else 1e-9)
-        np.testing.assert_array_equal(blocks.strain.numpy(), plain.strain.numpy())
+        np.testing.assert_array_equal(blocks.systems.strain.numpy(), plain.systems.strain.numpy())
 
 
 def test_system_blocks_grow_a_list_that_overflows_inside_a_block(device):
@@ -518,7 +518,7 @@ def test_auto_packs_points_and_rebuilds_in_blocks_on_gpus_only(device):
     on = wf.Simulation.from_specs(spec, wf.EngineConfig(guard=False, device=device, packed_gathers=True))
     off = wf.Simulation.from_specs(spec, wf.EngineConfig(guard=False, device=device, packed_gathers=False))
     assert (on.packed_blocks, on.packed_steps, off.packed_blocks, off.packed_steps) == (True, True, False, False)
-    assert off._points is None and on._points.shape == (108,)
+    assert off.bubbles.points is None and on.bubbles.points.shape == (108,)
     # the same trajectory whichever walks gather packed points
     for sim in (on, off):
         sim.relax(50, time_step=0.05, max_displacement=0.02)

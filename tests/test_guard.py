@@ -106,9 +106,9 @@ def test_non_finite_force_names_system_and_bubble(device, fast):
     order = sim.bubble_order.host()
     storage = np.empty_like(order)
     storage[order] = np.arange(order.size)  # storage index of each given-order bubble
-    flat = sim.positions.numpy()
+    flat = sim.bubbles.positions.numpy()
     flat[storage[256 + 5], 0] = np.nan
-    sim.positions.assign(flat)
+    sim.bubbles.positions.assign(flat)
     with pytest.raises(wf.BlowUpError, match=r"step 311, system 1, bubble 5: non-finite") as caught:
         sim.step(10)
     assert caught.value.cause == "non-finite" and caught.value.resumed_from == 310
@@ -179,15 +179,24 @@ def test_guard_config_errors():
 @pytest.mark.parametrize("path", list(PATHS))
 def test_guard_changes_no_result(device, path):
     """On a sound run the guarded engine gives the unguarded one's
-    trajectory and observables to the last bit, on every step driver."""
+    trajectory and observables to the last bit, on every step driver. On a
+    GPU the stress is a sum of float64 atomics, whose order (and so its last
+    bits) changes from one run to the next whatever the guard does: there
+    the stress is compared to 1e-12 of its largest entry, the trajectory
+    and max |F| (a maximum: any order) still to the last bit."""
     runs = []
     for guard in (True, False):
         sim = _batch(0.85, 0.02, device=device, precision="float64", guard=guard, **PATHS[path])
         sim.relax(300, time_step=0.1, max_displacement=0.02)
         series = wf.shear(sim, 0.05, steps=60, record_every=20)
-        runs.append((sim.positions_host(), series["stress"], series["max_force"]))
-    for a, b in zip(*runs):
-        np.testing.assert_array_equal(a, b)
+        runs.append((sim.positions_host(), series["max_force"], series["stress"]))
+    (positions, max_force, stress), (positions_off, max_force_off, stress_off) = runs
+    np.testing.assert_array_equal(positions, positions_off)
+    np.testing.assert_array_equal(max_force, max_force_off)
+    if device == "cpu":
+        np.testing.assert_array_equal(stress, stress_off)
+    else:
+        np.testing.assert_allclose(stress, stress_off, rtol=0, atol=1e-12 * np.abs(stress_off).max())
 
 
 # --- scenes and the command ---------------------------------------------------

@@ -61,7 +61,7 @@ def test_neighbour_list_equals_brute_force(device, precision, rng, offset_fracti
                         wf.EngineConfig(precision=precision, device=device, skin=skin, list_build=build,
                                         list_layout=layout, tuning=Tuning(grid_subdivision=subdivision)),
                         strain=offset / box_length)
-    engine_offset = float(sim.offset.numpy()[0])
+    engine_offset = float(sim.systems.offset.numpy()[0])
     sim.observe()
     stored = sim.positions_host()[0]
     # compare on the coordinates the engine holds (after its own wrapping)
@@ -94,7 +94,7 @@ def test_grid_subdivision_gives_the_same_list(device, build, subdivision):
         sim.relax(20, time_step=0.05, max_displacement=0.02)
         sim.set_shear_rate(0.5)
         sim.step(30)
-        sim.neighbour_list.build(sim.positions, sim.radii, sim.box_length, sim.offset, sim.strain)
+        sim.neighbour_list.build(sim.bubbles.positions, sim.bubbles.radii, sim.systems.box_length, sim.systems.offset, sim.systems.strain)
         return sim.neighbour_list
 
     coarse = listed()
@@ -212,7 +212,7 @@ def test_list_rebuilds_auto_and_bad_values():
                                                                                            list_build="grid"))
     nl = sim.neighbour_list
     with pytest.raises(ValueError, match="cannot skip a 'grid' build"):
-        nl.launch_build(sim.positions, sim.radii, sim.box_length, sim.offset, sim.strain, guard=nl.building)
+        nl.launch_build(sim.bubbles.positions, sim.bubbles.radii, sim.systems.box_length, sim.systems.offset, sim.systems.strain, guard=nl.building)
 
 
 def test_list_layout_auto_is_columns_where_one_thread_walks_a_bubble(device):
@@ -281,7 +281,7 @@ def test_against_oracle_contacts(rng):
     positions, radii, box_length = __import__("conftest").random_packing(rng)
     sim = wf.Simulation(positions, radii, box_length, wf.EngineConfig(precision="float64"), strain=0.37)
     sim.observe()
-    ref = reference.evaluate(sim.positions_host()[0], radii, box_length, float(sim.offset64.numpy()[0]), 0.0)
+    ref = reference.evaluate(sim.positions_host()[0], radii, box_length, float(sim.systems.offset64.numpy()[0]), 0.0)
     np.testing.assert_array_equal(sim.contact_numbers()[0], ref["contact_number"])
 
 

@@ -63,7 +63,7 @@ def test_sorting_is_invisible_in_results(device, precision):
     np.testing.assert_array_equal(order // n, np.arange(2 * n) // n)
     assert np.any(order != np.arange(2 * n))
     # … into Morton order: the keys of the storage order never decrease
-    stored = sim.positions.numpy().astype(np.float64)
+    stored = sim.bubbles.positions.numpy().astype(np.float64)
     keys = morton_oracle(stored, sim.box_length_host, n)
     assert np.all(np.diff(keys) >= 0)
     # and nothing a user reads changes: positions bit for bit, forces to round-off
@@ -95,7 +95,7 @@ def test_sorted_run_follows_plain_path_float64(device, path):
     quick = run(skin=0.3, sort_interval=23, **path)
     assert quick.bubble_order.sorts == 1 + (100 + 300 - 1) // 23
     assert plain.bubble_order.sorts == 0
-    assert quick.strain.numpy()[0] == pytest.approx(6.0)
+    assert quick.systems.strain.numpy()[0] == pytest.approx(6.0)
     # the sorted run sums partners in another order: equal to round-off only
     np.testing.assert_allclose(quick.positions_host(), plain.positions_host(), rtol=0, atol=1e-9)
     np.testing.assert_array_equal(quick.contact_numbers(), plain.contact_numbers())
@@ -122,7 +122,7 @@ def test_checkpoint_of_a_sorted_run_continues_bit_for_bit(device, tmp_path):
     twin.set_shear_rate(0.3)
     # restored in the storage order it ran in, read back in the given order
     np.testing.assert_array_equal(twin.bubble_order.host(), sim.bubble_order.host())
-    np.testing.assert_array_equal(twin.positions.numpy(), sim.positions.numpy())
+    np.testing.assert_array_equal(twin.bubbles.positions.numpy(), sim.bubbles.positions.numpy())
     np.testing.assert_array_equal(twin.positions_host(), sim.positions_host())
     np.testing.assert_array_equal(twin.state()["radii"], sim.state()["radii"])
     for s in (sim, twin):

@@ -44,7 +44,7 @@ def test_perfect_crystal_in_affine_motion_closed_form(device, precision, rate):
         obs = sim.observe()
         positions = sim.positions_host()[0]
         box_length = float(sim.box_length_host[0])
-        offset = float(sim.offset64.numpy()[0])
+        offset = float(sim.systems.offset64.numpy()[0])
         expect, n_pairs = _affine_closed_form(positions, sim.state()["radii"][0], box_length, offset, rate)
         if steps == 0:
             assert n_pairs == 256 * 6  # twelve touching neighbours each

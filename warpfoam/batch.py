@@ -148,7 +148,7 @@ class Cohort:
         # the largest |F_i| of each system's relaxation window so far (the
         # engine's own window is read after every advance and kept here)
         self.window = np.concatenate([np.asarray(s["relax_window"], dtype=np.float64).ravel() for s in states])
-        self.sim._window_max_force.zero_()
+        self.sim.flags.window_max_force.zero_()
         self.generation = 0
         self.modes_advanced = set()  # the modes it has advanced in (StepCost's first advances)
         self._cache = {}
@@ -210,16 +210,6 @@ class Cohort:
         return self.sim.steps_done - before
 
 
-class _Column:
-    """One system's entry of a per-system device array, read like the array."""
-
-    def __init__(self, array, b):
-        self._array, self._b = array, b
-
-    def numpy(self):
-        return self._array.numpy()[self._b:self._b + 1].copy()
-
-
 class SystemView:
     """System ``b`` of a cohort, read like a :class:`Simulation` of one system
     (every per-system array of length 1, its own clock). The runner's loop
@@ -263,9 +253,8 @@ class SystemView:
     def box_length_host(self) -> np.ndarray:
         return self.cohort.sim.box_length_host[self.b:self.b + 1].copy()
 
-    @property
-    def offset64(self):
-        return _Column(self.cohort.sim.offset64, self.b)
+    def offsets_host(self) -> np.ndarray:
+        return self.cohort.sim.offsets_host()[self.b:self.b + 1]
 
     # reading
     def _row(self, values):

@@ -28,6 +28,7 @@ import warp as wp
 
 from .blocks import block_step_kernel, block_threads
 from .guard import GUARD_ALL, GUARD_OFF
+from .step import pack_points, step_launches
 
 #: longest chunk of replayed steps between host checks
 MAX_CHUNK = 256
@@ -45,7 +46,7 @@ def step_graph(sim, key):
         sim._capturing = True
         try:
             with wp.ScopedCapture(device=sim.device) as capture:
-                sim._step_launches(*key)
+                step_launches(sim, *key)
         finally:
             sim._capturing = False
         graph = sim._graphs[key] = capture.graph
@@ -63,7 +64,7 @@ def replay(sim, key, k):
 def launch(sim, key, k):
     """k steps of kind ``key``, every kernel launched from Python."""
     for _ in range(k):
-        sim._step_launches(*key)
+        step_launches(sim, *key)
 
 
 class Eager:
@@ -84,7 +85,7 @@ class ChunkedGraphs:
 
     A chunk holds no list rebuild. Each chunk starts from a fresh or still
     valid list; its steps record on the device the first step at which the
-    list expired (``Simulation._expired_at``). A clean chunk is kept.
+    list expired (``StepFlags.expired_at``, state.py). A clean chunk is kept.
     Otherwise the chunk is undone, replayed (deterministically) up to its
     last sound step, the list rebuilt, and the run goes on from there.
 
@@ -112,10 +113,10 @@ class ChunkedGraphs:
             # few chunks overrun it (an overrun costs the steps past expiry)
             chunk = int(min(remaining, MAX_CHUNK, max(4, 0.8 * self.lifetime - self.list_age)))
             sim._copy_state(sim._state_arrays(), sim._backup)
-            sim._expired_at.fill_(NEVER)
-            sim._chunk_step.zero_()
+            sim.flags.expired_at.fill_(NEVER)
+            sim.flags.chunk_step.zero_()
             replay(sim, key, chunk)
-            code = int(sim._expired_at.numpy()[0])
+            code = int(sim.flags.expired_at.numpy()[0])
             if code == NEVER:
                 remaining -= chunk
                 self.list_age += chunk
@@ -134,7 +135,7 @@ class ChunkedGraphs:
             # the device's rebuild flag is already up: the expiry raised it
             if sound == 0 and remaining > 0:
                 # the list expired within one step of a fresh build: that step eagerly
-                sim._step_launches(*key)
+                step_launches(sim, *key)
                 remaining -= 1
                 expired = None  # that step may have rebuilt the list, or expired it again
 
@@ -191,13 +192,13 @@ class SystemBlocks:
 
     def run(self, n, key):
         sim = self.sim
-        sim._steps_left.fill_(n)
+        sim.flags.steps_left.fill_(n)
         left, expired = n, None
         while True:
             fresh = sim._refresh_list(expired)
             chunk = int(min(left, MAX_BLOCK_STEPS))
             self.launch(chunk, key, fresh, n)
-            left = int(sim._steps_left.numpy().max())
+            left = int(sim.flags.steps_left.numpy().max())
             if left == 0:
                 return
             # a system stopped short of the chunk's end only at an expiry; at
@@ -212,32 +213,33 @@ class SystemBlocks:
         sim = self.sim
         _, time_step, _, wanted = key
         nl, dt = sim.neighbour_list, sim.dtype
-        if sim._positions_predicted is None:
-            sim._positions_predicted = wp.zeros_like(sim.positions)
+        if sim.bubbles.positions_predicted is None:
+            sim.bubbles.positions_predicted = wp.zeros_like(sim.bubbles.positions)
         packed = sim.packed_blocks
-        points, points_predicted = sim.positions, sim._positions_predicted
+        points, points_predicted = sim.bubbles.positions, sim.bubbles.positions_predicted
         if packed:
-            points = sim._pack_points()
-            points_predicted = sim._points_predicted
-        sim._system_expired.zero_()
+            points = pack_points(sim)
+            points_predicted = sim.bubbles.points_predicted
+        sim.flags.system_expired.zero_()
         want_stress = int(wanted is not None and wanted.stress)
         want_energy = int(wanted is not None and wanted.energy)
         kernel = block_step_kernel(dt, sim.law, sim.fast_math, packed, sim.block_rebuilds, sim.config.tuning.block_sums,
                                    sim.config.tuning.dissipative_stress == "forces", sim.plan.tuning.block_warp_totals)
         guard = int(GUARD_ALL if sim.config.guard.enabled else GUARD_OFF)
+        systems, bubbles, sums, flags = sim.systems, sim.bubbles, sim.reductions, sim.flags
         with sim._phase("system blocks"):
             wp.launch_tiled(
                 kernel, dim=[sim.n_systems], block_dim=block_threads(sim.n_per_system, sim.device),
                 inputs=[int(k), int(fresh), dt(time_step), wp.float64(time_step), dt(sim.config.drag),
-                        nl.neighbours, nl.neighbour_count, nl.capacity, sim.radii, sim.box_length,
-                        sim.box_length64, sim.shear_rate, sim.shear_rate64, nl.strain_at_build, sim.n_per_system,
-                        dt(nl.reach), dt(nl.trigger), want_stress, want_energy, sim.slots],
-                outputs=[sim.positions, sim.strain, sim.offset64, sim.offset, nl.displacement,
-                         sim._positions_predicted, sim.contact_number, sim.force, sim.velocity_start,
-                         sim.nonaffine_start, sim.nonaffine, sim.velocity, sim._pair_sums, sim._diss_sums,
-                         nl.rebuild, sim._system_expired, sim._steps_left,
-                         sim.every_partner_steps, points, points_predicted, dt(nl.skin), nl.overflow,
+                        nl.neighbours, nl.neighbour_count, nl.capacity, bubbles.radii, systems.box_length,
+                        systems.box_length64, systems.shear_rate, systems.shear_rate64, nl.strain_at_build,
+                        sim.n_per_system, dt(nl.reach), dt(nl.trigger), want_stress, want_energy, sums.slots],
+                outputs=[bubbles.positions, systems.strain, systems.offset64, systems.offset, nl.displacement,
+                         bubbles.positions_predicted, bubbles.contact_number, bubbles.force, bubbles.velocity_start,
+                         bubbles.nonaffine_start, bubbles.nonaffine, bubbles.velocity, sums.pair_sums, sums.diss_sums,
+                         nl.rebuild, flags.system_expired, flags.steps_left,
+                         flags.every_partner_steps, points, points_predicted, dt(nl.skin), nl.overflow,
                          nl.build_count, guard, dt(sim.guard_max_step / time_step),
-                         sim._step_count, int(run_steps), sim._guard, sim._guard_value],
+                         flags.step_count, int(run_steps), flags.guard, flags.guard_value],
                 device=sim.device)
         sim.launch_counts["heun_system_blocks"] += 1

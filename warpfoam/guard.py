@@ -243,3 +243,51 @@ def state_copy_kernel(dtype):
             guard_value_out[i] = guard_value[i]
 
     return copy_state
+
+
+def guarded_run(sim, n, key):
+    """``Simulation._run_steps`` watched by the guard: the state is backed up before
+    (device copies), the contacts' compression tested after (one walk of
+    the list as it stands), and the guard's record read once (one host
+    read). Where it tripped, the state goes back to the backup and
+    :class:`BlowUpError` is raised; the neighbour list is rebuilt at the
+    next evaluation, and ``forces()``, ``velocities()`` and
+    ``contact_numbers()`` hold the failed stretch's values until then."""
+    if not sim.config.guard.enabled:
+        sim._run_steps(n, key)
+        return
+    sim.flags.step_count.zero_()  # steps of this stretch (the host adds steps_done: no wrap)
+    sim._copy_state(sim._state_arrays(), sim._guard_backup)
+    sim._run_steps(n, key)
+    nl = sim.neighbour_list
+    with sim._phase("observables"):
+        if sim.guard_max_overlap is not None:
+            wp.launch(overlap_kernel(sim.dtype), dim=sim.n_total,
+                      inputs=[nl.neighbours, nl.neighbour_count, sim.bubbles.positions, sim.bubbles.radii,
+                              sim.systems.box_length, sim.systems.offset, sim.n_per_system,
+                              sim.dtype(sim.guard_max_overlap), n],
+                      outputs=[sim.flags.guard, sim.flags.guard_value], device=sim.device)
+        record = sim.flags.guard.numpy().copy()  # a view of the array on the CPU
+    if record[0] == 0:
+        return
+    value = float(sim.flags.guard_value.numpy()[0])
+    sim._copy_state(sim._guard_backup, sim._state_arrays())
+    sim.flags.guard.zero_()
+    # the list in place was built in the failed stretch: the next evaluation rebuilds
+    sim.neighbour_list.rebuild.fill_(1)
+    sim._chunked.forget_list()
+    _, step, index, code = (int(v) for v in record)
+    step += sim.steps_done
+    user = int(sim.bubble_order.host()[index]) if not sim.bubble_order.identity else index
+    cause = CAUSES[code]
+    limit = {"non-finite": math.nan, "displacement": sim.guard_max_step,
+             "overlap": sim.guard_max_overlap}[cause]
+    if cause == "displacement":
+        value *= key[1]  # |w| → |w| Δt
+    hint = {"non-finite": "the time step is too long for the contact law, or the state was already broken",
+            "displacement": "shorten the time step (dt) or lower the shear rate",
+            "overlap": "bubbles have passed through each other: shorten the time step or lower the gas "
+                       "fraction"}[cause]
+    raise BlowUpError(step=step, system=user // sim.n_per_system, bubble=user % sim.n_per_system,
+                      cause=cause, value=value, limit=limit, resumed_from=sim.steps_done, hint=hint,
+                      detail={1: "force", 4: "position"}.get(code, ""))

@@ -713,7 +713,7 @@ class Runner:
                     sim.observe(only_contacts)  # n_i of this configuration, not of the step's last evaluation
                     evaluated_at[0] = sim.steps_done
                 frame = {"step": sim.steps_done, "time": sim.time, "positions": sim.positions_engine().reshape(-1, 3),
-                         "box_length": float(sim.box_length_host[0]), "offset": float(sim.offset64.numpy()[0])}
+                         "box_length": float(sim.box_length_host[0]), "offset": float(sim.offsets_host()[0])}
                 if rec.contact_numbers:
                     frame["contact_number"] = sim.contact_numbers()[0]
                 if frames and frames[-1]["step"] == frame["step"]:

@@ -25,14 +25,14 @@ def main():
         sim, wanted = benchmark._prepared(args.n, batch, args.device, relax_steps=3000)
         for reduce in (wanted, None):
             builds, launches = sim.neighbour_list.builds, sim.launch_counts["heun_system_blocks"]
-            every = int(sim.every_partner_steps.numpy().sum())
+            every = int(sim.flags.every_partner_steps.numpy().sum())
             wall, per = timed_steps(sim, args.steps, reduce)
             per = {name: ms / args.steps * 1e3 for name, (ms, _) in per.items()}
             top = sorted(per.items(), key=lambda kv: -kv[1])[:4]
             print(f"N={args.n} B={batch} stress={reduce is not None:d} wall {wall:7.1f} us/step  "
                   f"device {sum(per.values()):7.1f} us/step  builds {(sim.neighbour_list.builds - builds) / 2} "
                   f"launches {(sim.launch_counts['heun_system_blocks'] - launches) / 2} "
-                  f"every-partner {int(sim.every_partner_steps.numpy().sum()) - every} | "
+                  f"every-partner {int(sim.flags.every_partner_steps.numpy().sum()) - every} | "
                   + ", ".join(f"{k} {v:.1f}" for k, v in top), flush=True)
 
 

@@ -50,7 +50,7 @@ def main():
         sim.step(args.every)
         sim.observe(wf.ObservableSet(stress=False, energy=False, contacts=True, max_force=False))
         pos = sim.positions_host()[0]
-        offset = float(sim.offset.numpy()[0])
+        offset = float(sim.systems.offset.numpy()[0])
         engine = sim.contact_numbers()[0]
         reference = contact_numbers_of(pos, radii, L, offset)
         bad = np.nonzero(engine != reference)[0]

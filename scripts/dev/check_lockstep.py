@@ -22,15 +22,15 @@ from warpfoam.box import np_le_min_image
 
 def copy_state(src, dst):
     # positions through the given order: the two may store their bubbles in different orders
-    dst.positions.assign(src.positions_engine().reshape(-1, 3)[dst.bubble_order.host()])
+    dst.bubbles.positions.assign(src.positions_engine().reshape(-1, 3)[dst.bubble_order.host()])
     for name in ("strain", "offset64", "offset"):
-        getattr(dst, name).assign(getattr(src, name).numpy())
+        getattr(dst.systems, name).assign(getattr(src.systems, name).numpy())
     dst.time = src.time
 
 
 def departure(a, b):
     L = a.box_length_host[0]
-    off = float(a.offset64.numpy()[0])
+    off = float(a.systems.offset64.numpy()[0])
     d = np_le_min_image(a.positions_host()[0] - b.positions_host()[0], L, off)
     return float(np.abs(d).max())
 

@@ -200,11 +200,11 @@ if "uncovered" in PARTS:
         a, oa = runs[0]
         assert np.abs(a.forces()).max() < 50, np.abs(a.forces()).max()
         for b, ob in runs[1:]:
-            assert b.every_partner_steps.numpy()[0] > 5, b.every_partner_steps.numpy()
+            assert b.flags.every_partner_steps.numpy()[0] > 5, b.flags.every_partner_steps.numpy()
             out[f"uncovered steps {law} rebuilds {b.block_rebuilds}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
-                strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()),
+                strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()),
                 **{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max()) for k in ("stress", "energy_per_bubble")})
 
 if "end_of_step" in PARTS:
@@ -231,7 +231,7 @@ if "end_of_step" in PARTS:
             probe = make(False)
             probe.step(1)
             target = 255  # the last thread of the block
-            w0, w1 = probe.nonaffine_start.numpy()[target], probe.nonaffine.numpy()[target]
+            w0, w1 = probe.bubbles.nonaffine_start.numpy()[target], probe.bubbles.nonaffine.numpy()[target]
             trigger = probe.neighbour_list.trigger
             u = (w1 - w0) / np.linalg.norm(w1 - w0)
             d = (trigger / 2 - 0.25 * np.linalg.norm(w1 - w0) * 0.02) * u - w0 * 0.02
@@ -245,12 +245,12 @@ if "end_of_step" in PARTS:
                 runs.append(sim)
             a, b = runs
             assert b.launch_counts["heun_system_blocks"] > 0
-            code = b._system_expired.numpy()[target // 256]
-            assert code == 3, b._system_expired.numpy()  # expired at the end of its first step (code 2·1 + 1)
+            code = b.flags.system_expired.numpy()[target // 256]
+            assert code == 3, b.flags.system_expired.numpy()  # expired at the end of its first step (code 2·1 + 1)
             out[f"end-of-step expiry {law} B={n_systems}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,
-                strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
+                strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()))
             # the same expiry with the list rebuilt inside the block, where bubble
             # 0's partners outgrow the capacity: thread 0 finds the overflow first,
             # and every thread must still see the expiry that sent it to rebuild
@@ -270,7 +270,7 @@ if "end_of_step" in PARTS:
             out[f"end-of-step expiry, overflow in the block {law} B={n_systems}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,
-                strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
+                strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()))
 
 if "overflow" in PARTS:
     # a list rebuilt inside real multi-thread blocks that outgrows its capacity:
@@ -301,7 +301,7 @@ if "overflow" in PARTS:
         out[f"overflow in blocks {law}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
-            stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.strain.numpy() - b.strain.numpy()).max()))
+            stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()))
 
 if "block_sums" in PARTS:
     # per-system sums added over warps (warps straddle systems of 500 and of 108;
