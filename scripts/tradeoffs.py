@@ -4,6 +4,7 @@ its time averages lie from a reference's, on fixed cases (docs/ACCURACY.md).
     python scripts/tradeoffs.py [--device cpu] [--seeds 4] [--fractions 0.8 0.95]
         [--rates 1e-3 0.1 3] [--warmup 0.5] [--strain 1.5] [--choices NAME ...]
         [--json FILE] [--plot FILE]
+    python scripts/tradeoffs.py --summary ERRORS.json [COSTS.json ...]
 
 Each case (N = 256, wide, a gas fraction φ, a rate γ̇τ_d) relaxes its seeds
 once (law (9), float64) and shears every choice from that same state, all
@@ -20,6 +21,12 @@ The reference: the rigorous law (5)-(8), float64, Heun, Δt a quarter of the
 default; "reference Δt/2" halves that again, to show that halving it changes
 nothing at the precision the seeds allow. The default Δt of a rate is
 min(0.02, 0.01/γ̇τ_d), as in `warpfoam reproduce`.
+
+``--summary`` measures nothing: it prints docs/ACCURACY.md's table from
+earlier JSON files, a row a choice: its cost ÷ law (9)'s in each file (the
+range over that file's cases), then, from the first file, each time
+average's difference from the reference (the range over the cases, in %
+of the reference's mean, N1's of its −τ_xy) and in how many cases it is real.
 """
 
 from __future__ import annotations
@@ -130,6 +137,52 @@ def compare(values, reference):
     return out
 
 
+def summary(paths) -> str:
+    """The markdown table of ``--summary`` (module docstring)."""
+    files = []
+    for path in paths:
+        with open(path) as f:
+            files.append(json.load(f))
+
+    def rates(results):
+        return ", ".join(f"{r:g}" for r in sorted({c["rate"] for c in results["cases"]}))
+
+    def span(values, fmt):
+        lo, hi = min(values), max(values)
+        return fmt.format(lo) if fmt.format(lo) == fmt.format(hi) else f"{fmt.format(lo)} … {fmt.format(hi)}"
+
+    def cost(results, choice):
+        ratios = [c["choices"][choice]["seconds_per_strain"] / c["choices"]["law (9)"]["seconds_per_strain"]
+                  for c in results["cases"] if choice in c["choices"] and "law (9)" in c["choices"]
+                  and not c["choices"][choice]["failure"]]
+        return span(ratios, "{:.2f}").replace(" … ", "–") if ratios else "—"
+
+    def device(results):
+        name = results["device_name"]
+        return next((card for card in ("H100", "H200") if card in name), name)
+
+    head = ["choice"] + [f"cost ÷ law (9)'s: {device(r)}, γ̇τ_d = {rates(r)}" for r in files]
+    head += [{"minus_tau_xy": "−τ_xy", "n1": "N1 (of −τ_xy)", "mean_contacts": "⟨n⟩", "mu2": "μ2",
+              "energy_per_bubble": "energy"}[o] + " (%)" for o in OBSERVABLES]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    names = [c for c in CHOICES if c != "reference" and any(c in case["choices"] for r in files for case in r["cases"])]
+    for choice in names:
+        row = [choice] + [cost(r, choice) for r in files]
+        compared = [c["choices"][choice]["compare"] for c in files[0]["cases"]
+                    if choice in c["choices"] and c["choices"][choice].get("compare")]
+        for obs in OBSERVABLES:
+            if not compared:
+                row.append("—")
+                continue
+            real = sum(c[obs]["real"] for c in compared)
+            row.append(f"{span([c[obs]['relative'] * 100 for c in compared], '{:+.2f}')} ({real}/{len(compared)})")
+        lines.append("| " + " | ".join(row) + " |")
+    cases = ", ".join(f"φ = {c['gas_fraction']:g} γ̇τ_d = {c['rate']:g}" for c in files[0]["cases"])
+    lines.append(f"\nDifferences from the reference: {device(files[0])} ({paths[0]}; {cases}): the range over the "
+                 "cases, and in how many the difference is real.")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
@@ -141,7 +194,12 @@ def main(argv=None):
     parser.add_argument("--choices", nargs="+", default=list(CHOICES), choices=list(CHOICES), metavar="NAME")
     parser.add_argument("--json", help="write every number here")
     parser.add_argument("--plot", help="draw cost against error per observable here (PNG)")
+    parser.add_argument("--summary", nargs="+", metavar="JSON",
+                        help="print the summary table of earlier runs' JSON files and exit (module docstring)")
     args = parser.parse_args(argv)
+    if args.summary:
+        print(summary(args.summary))
+        return None
     if args.seeds < 2:
         parser.error(f"--seeds must be >= 2 (the error bars are over the seeds), got {args.seeds}")
     choices = ["reference"] + [c for c in args.choices if c != "reference"]

@@ -27,7 +27,7 @@ from .observables import ObservableSet, bubble_sums_kernel, dissipative_kernel
 
 
 def evaluate(sim, wanted: ObservableSet | None, heun: int = 0, time_step: float = 0.0,
-             on_build=None, guard=(GUARD_OFF, 0.0, 0)) -> bool:
+             on_build=None, guard=(GUARD_OFF, 0.0, 0), count: bool = True) -> bool:
     """Contacts, forces and velocities at the current positions and offset;
     observables too when ``wanted`` is given. True if the list was rebuilt
     (None where the device decides).
@@ -45,7 +45,12 @@ def evaluate(sim, wanted: ObservableSet | None, heun: int = 0, time_step: float 
     ``guard`` = (mode, max |w|, step offset): what the force walk checks
     (guard.py; off outside steps) and the number of the step it belongs
     to, the device's step count plus the offset (1 before the box moves
-    to t + Δt, 0 after)."""
+    to t + Δt, 0 after).
+
+    ``count`` False (a law that needs contact numbers, ``wanted`` None):
+    the count walk is skipped and the force walk, over every list entry,
+    takes n_i as the last count left them (quasistatic.py: a minimisation
+    at frozen contact numbers)."""
     nl, dt, law, tuning = sim.neighbour_list, sim.dtype, sim.law, sim.plan.tuning
     systems, bubbles, sums, flags = sim.systems, sim.bubbles, sim.reductions, sim.flags
     packed = sim.packed_steps
@@ -73,10 +78,12 @@ def evaluate(sim, wanted: ObservableSet | None, heun: int = 0, time_step: float 
     # the dissipative stress from the force walk's own sums (forces.py)
     in_forces = want_stress and tuning.dissipative_stress == "forces"
     # the force walk visits the contacts the count walk found (one lane a bubble)
-    masked = tuning.contact_masks and sim.lanes == 1 and law.needs_contact_numbers
+    masked = tuning.contact_masks and sim.lanes == 1 and law.needs_contact_numbers and count
     # the count walk adds the moments of the dissipative stress for the force walk
     moments = tuning.moments_in_count and masked and in_forces
-    if law.needs_contact_numbers:
+    if not count and (wanted is not None or heun):
+        raise ValueError("an evaluation at frozen contact numbers observes nothing and makes no Heun step")
+    if law.needs_contact_numbers and count:
         with sim._phase("contacts"):
             # the count walk zeroes the sums the force walk adds to
             sim._launch_partners(count_kernel(dt, law, sim.lanes, sim.fast_math, packed, masked, moments),

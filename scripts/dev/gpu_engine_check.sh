@@ -15,7 +15,7 @@ BASE=${BASE:-tmp_old/prev}
 mkdir -p "$OUT"
 if [ "${PART:-1}" = 1 ]; then
   RUNS="default:" SIZES="256 702464" BATCHES=512 RUN_LIMIT=170 BASE_LIMIT=170 BASE=$BASE BASE_RUNS="default:" \
-    TEST_LIMIT=200 TEST_K=cuda TESTS="tests/test_fast_paths.py tests/test_batch_and_dynamics.py tests/test_guard.py" \
+    TEST_LIMIT=${TEST_LIMIT:-200} TEST_K=cuda TESTS=${TESTS:-"tests/test_fast_paths.py tests/test_batch_and_dynamics.py tests/test_guard.py"} \
     bash scripts/dev/gpu_round.sh
 else
   nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/part2.txt"
