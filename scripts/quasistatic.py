@@ -68,7 +68,8 @@ def main():
         out["runs"].append({"seed": seed, "protocol": "AQS", "strain": curve[0].tolist(), "stress": curve[1].tolist(),
                             "seconds": seconds, "unconverged": int((~aqs["converged"]).sum()),
                             "fire_steps": int(aqs["fire_steps"].sum()),
-                            "residual_max": float(aqs["max_force"].max())})
+                            "residual_max": float(aqs["max_force"].max()),
+                            "recounted": aqs["recounted"][:, 0].tolist()})
         print(f"seed {seed} AQS: peak {curve[1].max():.4f}, late mean {summarise(*curve, args.strain)[1]:.4f}, "
               f"{out['runs'][-1]['unconverged']} of {len(curve[0])} minima above the tolerance "
               f"(largest residual {out['runs'][-1]['residual_max']:.2g}), {seconds:.0f} s", flush=True)

@@ -44,6 +44,8 @@ def test_fire_reaches_its_tolerance_and_the_oracle_agrees(rng, law, device):
         np.testing.assert_array_equal(oracle["contact_number"], sim.contact_numbers()[b])
         largest = np.linalg.norm(oracle["force"], axis=1).max()
         assert (largest < tolerance) == result.converged[b]
+        # a system left short of the tolerance is a minimum at contact numbers a recount changed
+        assert (result.recounted[b] > 0) == (not result.converged[b])
         np.testing.assert_allclose(largest, result.max_force[b], rtol=1e-6, atol=1e-12)
 
 

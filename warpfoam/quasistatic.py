@@ -81,11 +81,17 @@ class FireConfig:
 @dataclasses.dataclass(frozen=True)
 class FireResult:
     """What ``fire_minimize`` reached, per system (B,): whether
-    max_i |F_i| fell below the tolerance, the force then, the steps taken."""
+    max_i |F_i| fell below the tolerance, the force then, the steps taken,
+    and (laws that depend on contact numbers) the bubbles whose contact
+    number at the end differs from the one the last minimisation held
+    frozen: where it is not zero, the state is a minimum at those frozen
+    numbers and the recount crossed a contact's threshold (its forces at
+    the counted numbers are ``max_force``)."""
 
     converged: np.ndarray
     max_force: np.ndarray
     steps: np.ndarray
+    recounted: np.ndarray
 
 
 @functools.cache
@@ -209,15 +215,15 @@ def fire_minimize(sim, *, force_tolerance: float = 1e-6, max_steps: int = 100_00
     steps = np.zeros(sim.n_systems, dtype=np.int64)
     for _ in range(recounts):
         evaluate(sim, None)  # n_i at these positions
-        counted = sim.bubbles.contact_number.numpy().copy()
+        frozen = sim.bubbles.contact_number.numpy().copy()
         result = _fire(sim, force_tolerance, max_steps - int(steps.max()), config, count=False)
         steps += result.steps
         evaluate(sim, None)
-        unchanged = np.array_equal(sim.bubbles.contact_number.numpy(), counted)
-        if (unchanged and result.converged.all()) or steps.max() >= max_steps:
+        changed = (sim.bubbles.contact_number.numpy() != frozen).reshape(sim.n_systems, -1).sum(axis=1)
+        if (not changed.any() and result.converged.all()) or steps.max() >= max_steps:
             break
     max_force = _max_force(sim)
-    return FireResult(converged=max_force < force_tolerance, max_force=max_force, steps=steps)
+    return FireResult(converged=max_force < force_tolerance, max_force=max_force, steps=steps, recounted=changed)
 
 
 def _max_force(sim):
@@ -249,7 +255,8 @@ def _fire(sim, force_tolerance, max_steps, config, count):
         power, v2, f2, max_force = sums.numpy().T
         converged = max_force < force_tolerance
         if converged.all() or steps.max() >= max_steps:
-            return FireResult(converged=converged, max_force=max_force.copy(), steps=steps)
+            return FireResult(converged=converged, max_force=max_force.copy(), steps=steps,
+                              recounted=np.zeros(sim.n_systems, dtype=np.int64))
         moving = ~converged
         uphill = power <= 0.0
         # P > 0: grow Δt after the delay and shrink α; P <= 0: stop, cut Δt, reset α
@@ -300,8 +307,8 @@ def aqs_shear(sim, *, strain: float, strain_step: float = 1e-3, force_tolerance:
     (the stress is the contact part: the bubbles are at rest, γ̇ = 0).
 
     Returns a dict of arrays with a leading axis of records T: ``strain``
-    (T, B), each observable (T, B, …), and ``fire_steps`` and ``converged``
-    (T, B) of each minimisation. A system whose minimisation reaches
+    (T, B), each observable (T, B, …), and ``fire_steps``, ``converged`` and
+    ``recounted`` (T, B) of each minimisation (FireResult). A system whose minimisation reaches
     ``max_steps`` is recorded as it stands, with ``converged`` False."""
     if not (strain > 0 and math.isfinite(strain)):
         raise ValueError(f"strain must be a finite number > 0, got {strain!r}")
@@ -315,7 +322,8 @@ def aqs_shear(sim, *, strain: float, strain_step: float = 1e-3, force_tolerance:
             affine_strain(sim, strain_step)
         result = fire_minimize(sim, force_tolerance=force_tolerance, max_steps=max_steps, config=config)
         record = sim.observe(observables)
-        record["fire_steps"], record["converged"] = result.steps, result.converged
+        record["fire_steps"], record["converged"], record["recounted"] = (result.steps, result.converged,
+                                                                          result.recounted)
         records.append(record)
     series = {key: np.stack([r[key] for r in records]) for key in records[0] if key != "time"}
     return series
