@@ -186,3 +186,23 @@ def test_the_plan_of_a_scene_the_engine_would_refuse_is_refused_likewise(tmp_pat
                            text=True)
     assert shown.returncode == 2 and not shown.stdout
     assert "box_length of system 0 is" in shown.stderr and "minimum image needs L > 2(2 R_max + skin)" in shown.stderr
+
+
+def test_observation_costs_time_each_observable_and_change_nothing():
+    import re
+
+    from warpfoam.profiling import EXTRAS, Profiler, observation_costs
+
+    sim = wf.Simulation.from_specs([wf.SystemSpec(n_bubbles=108, seed=3)], wf.EngineConfig(device="cpu"))
+    sim.relax(20, time_step=0.05, max_displacement=0.05)
+    sim.profiler = profiler = Profiler(sim.device)
+    before, steps = sim.positions_engine(), sim.steps_done
+    wanted = wf.ObservableSet(stress=True, energy=False, histogram=False)
+    table = observation_costs(sim, wanted, repeats=3)
+    rows = {m.group(1).strip(): float(m.group(2)) for m in re.finditer(r"^(\D+?)\s+([\d.]+)", table, flags=re.M)}
+    expected = {"the scene set", "the scene set again", "without stress", "with energy", "with histogram",
+                "with dissipation", "without max_force"}
+    assert expected <= set(rows) and len(EXTRAS) == 5 and all(v > 0 for v in rows.values())
+    # timing observations advance nothing and are not charged to the run's profile
+    np.testing.assert_array_equal(sim.positions_engine(), before)
+    assert sim.steps_done == steps and sim.profiler is profiler and profiler.seconds["forces"] == 0.0

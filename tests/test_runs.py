@@ -155,6 +155,8 @@ def test_info_plot_and_gsd_export(finished_run, tmp_path):
     for phase in ("neighbours", "contacts", "forces", "integrate", "observables", "output", "other"):
         assert phase in proc.stdout
     assert "bubble-steps/s" in proc.stdout
+    # and what each observable costs an observation
+    assert "observation costs on cpu" in proc.stdout and "without stress" in proc.stdout
     info = warpfoam("info", path).stdout
     assert "N = 108" in info and "equilibrate -> shear" in info and "frames" in info
     png = tmp_path / "again.png"

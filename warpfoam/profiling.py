@@ -15,9 +15,11 @@ one step: ``scripts/kernel_times.py`` (GPU) and ``scripts/profile_step.py``.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from contextlib import contextmanager
 
+import numpy as np
 import warp as wp
 
 PHASES = ("neighbours", "contacts", "forces", "integrate", "graph replays", "system blocks", "observables", "output")
@@ -57,3 +59,46 @@ class Profiler:
         rate = bubble_steps / total if total else 0.0
         lines.append(f"bubble-steps/s: {rate:.4g}")
         return "\n".join(lines)
+
+
+#: the observables whose cost ``observation_costs`` reports, each on or off against the scene's set
+EXTRAS = ("stress", "energy", "histogram", "dissipation", "max_force")
+
+
+def observation_costs(sim, wanted, repeats: int = 20) -> str:
+    """What each observable costs an observation: ``sim.observe`` timed
+    (median of ``repeats``, the device synchronised) for the scene's set
+    ``wanted`` and for that set with each of EXTRAS switched the other way,
+    so that the difference is what it adds (or saves). An observation
+    evaluates the forces at the current state; nothing is advanced. For the
+    end of a profiled run (``warpfoam run --profile``)."""
+    def median_seconds(w):
+        sim.observe(w)  # compiled and the list built before the clock
+        times = []
+        for _ in range(repeats):
+            wp.synchronize_device(sim.device)
+            t0 = time.perf_counter()
+            sim.observe(w)
+            wp.synchronize_device(sim.device)
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times))
+
+    profiler, sim.profiler = sim.profiler, None  # these observations are not the run's
+    try:
+        base = median_seconds(wanted)
+        on = [field.name for field in dataclasses.fields(wanted) if getattr(wanted, field.name)]
+        lines = [f"observation costs on {sim.device} (µs an observation, median of {repeats}; the scene's "
+                 f"set: {', '.join(on) or 'nothing'})",
+                 f"{'the scene set':<22} {base * 1e6:10.1f}"]
+        for name in EXTRAS:
+            state = getattr(wanted, name)
+            other = median_seconds(dataclasses.replace(wanted, **{name: not state}))
+            change = (base - other) if state else (other - base)
+            lines.append(f"{('without ' if state else 'with ') + name:<22} {other * 1e6:10.1f}   "
+                         f"({name} {'costs' if state else 'would cost'} {change * 1e6:+.1f})")
+        again = median_seconds(wanted)
+        lines.append(f"{'the scene set again':<22} {again * 1e6:10.1f}   (differences within "
+                     f"{abs(again - base) * 1e6:.1f} are noise)")
+        return "\n".join(lines)
+    finally:
+        sim.profiler = profiler

@@ -53,7 +53,7 @@ from .h5md import (H5MDWriter, JournalError, create, element_lengths, file_crc, 
                    recover, trim)
 from .observables import ObservableSet
 from .protocols import Equilibration
-from .profiling import Profiler
+from .profiling import Profiler, observation_costs
 from .progress import Progress
 from .scene import Scene, SceneError, engine_config, results_hash, scene_from_dict, scene_from_toml, system_spec
 from .simulation import Simulation
@@ -897,5 +897,6 @@ class Runner:
                                   f"({self.path}); draw it later with: warpfoam plot {self.path}") from None
             result["plot"] = self.plot_path
         if profiler is not None:
-            result["profile"] = profiler.table(result["bubble_steps"])
+            result["profile"] = (profiler.table(result["bubble_steps"]) + "\n\n"
+                                 + observation_costs(sim, config.observables))
         return result
