@@ -114,29 +114,28 @@ def _fire_kernels(dtype):
         wp.atomic_max(sums, b, 3, wp.float64(wp.length(f)))
 
     @engine_kernel()
-    def fire_move(force: wp.array(dtype=vec3), n_per_system: int, step: wp.array(dtype=dtype),
-                  mix: wp.array(dtype=dtype), scale: wp.array(dtype=dtype), max_move: dtype,
+    def fire_move(force: wp.array(dtype=vec3), n_per_system: int, params: wp.array2d(dtype=dtype), max_move: dtype,
                   box_length: wp.array(dtype=dtype), offset: wp.array(dtype=dtype),
                   strain: wp.array(dtype=wp.float64), strain_at_build: wp.array(dtype=wp.float64),
                   reach: dtype, trigger: dtype,
                   velocity: wp.array(dtype=vec3), positions: wp.array(dtype=vec3),
                   displacement: wp.array(dtype=vec3), rebuild: wp.array(dtype=wp.int32)):
-        """One FIRE step of bubble i: v mixed towards F̂ (mix = α; scale =
-        |v|/|F| of its system; a system with step 0 stands still; mix < 0:
-        v zeroed), v += F Δt, r += v Δt capped at max_move, and the list's
-        expiry tested."""
+        """One FIRE step of bubble i, its system's (Δt, α, |v|/|F|) in
+        ``params[b]``: v mixed towards F̂ (α < 0: v zeroed; a system with
+        Δt = 0 stands still), v += F Δt, r += v Δt capped at max_move, and
+        the list's expiry tested."""
         i = wp.tid()
         b = i // n_per_system
-        dt = step[b]
+        dt = params[b, 0]
         if dt == zero:
             return
         f = force[i]
         v = velocity[i]
-        a = mix[b]
+        a = params[b, 1]
         if a < zero:
             v = vec3(zero, zero, zero)
         else:
-            v = (dtype(1.0) - a) * v + a * scale[b] * f
+            v = (dtype(1.0) - a) * v + a * params[b, 2] * f
         v = v + f * dt
         move = v * dt
         length = wp.length(move)
@@ -227,10 +226,8 @@ def fire_minimize(sim, *, force_tolerance: float = 1e-6, max_steps: int = 100_00
 
 
 def _max_force(sim):
-    sums = wp.zeros((sim.n_systems, 4), dtype=wp.float64, device=sim.device)
-    wp.launch(_fire_kernels(sim.dtype)[0], dim=sim.n_total,
-              inputs=[sim.bubbles.force, sim.bubbles.force, sim.n_per_system], outputs=[sums], device=sim.device)
-    return sums.numpy()[:, 3].copy()
+    """max_i |F_i| of each system at the last evaluation, (B,)."""
+    return np.linalg.norm(sim.forces(), axis=2).max(axis=1)
 
 
 def _fire(sim, force_tolerance, max_steps, config, count):
@@ -242,7 +239,7 @@ def _fire(sim, force_tolerance, max_steps, config, count):
     nl = sim.neighbour_list
     velocity = wp.zeros(n, dtype=vec3_type(dtype), device=device)
     sums = wp.zeros((sim.n_systems, 4), dtype=wp.float64, device=device)
-    step_dev, mix_dev, scale_dev = (wp.zeros(sim.n_systems, dtype=dtype, device=device) for _ in range(3))
+    params = wp.zeros((sim.n_systems, 3), dtype=dtype, device=device)  # (Δt, α, |v|/|F|) per system
     dt = np.full(sim.n_systems, config.dt_start)
     alpha = np.full(sim.n_systems, config.alpha_start)
     positive = np.zeros(sim.n_systems, dtype=np.int64)
@@ -268,12 +265,10 @@ def _fire(sim, force_tolerance, max_steps, config, count):
         alpha = np.where(uphill, config.alpha_start, alpha)
         mix = np.where(uphill, -1.0, alpha)
         scale = np.sqrt(v2) / np.where(f2 > 0, np.sqrt(f2), 1.0)
-        step_dev.assign(np.where(moving, dt, 0.0).astype(np_dtype))
-        mix_dev.assign(mix.astype(np_dtype))
-        scale_dev.assign(scale.astype(np_dtype))
+        params.assign(np.stack([np.where(moving, dt, 0.0), mix, scale], axis=1).astype(np_dtype))  # one copy
         steps += moving
         wp.launch(fire_move, dim=n,
-                  inputs=[sim.bubbles.force, sim.n_per_system, step_dev, mix_dev, scale_dev, dtype(config.max_move),
+                  inputs=[sim.bubbles.force, sim.n_per_system, params, dtype(config.max_move),
                           sim.systems.box_length, sim.systems.offset, sim.systems.strain, nl.strain_at_build,
                           dtype(nl.reach), dtype(nl.trigger)],
                   outputs=[velocity, sim.bubbles.positions, nl.displacement, nl.rebuild], device=device)
