@@ -12,6 +12,7 @@ import tempfile
 
 import warp as wp
 
+from warpfoam.adaptive import adaptive_kernels
 from warpfoam.blocks import block_step_kernel, pack_kernel
 from warpfoam.box import _advance_kernel
 from warpfoam.dynamics import dynamics_kernels
@@ -21,13 +22,15 @@ from warpfoam.laws import ApproximateLaw, contact_law
 from warpfoam.neighbours import ALL_PAIRS_LANES, all_pairs_kernel, cell_kernels, decide_build, neighbour_kernels
 from warpfoam.observables import bubble_sums_kernel, dissipative_kernel
 from warpfoam.ordering import _kernels as ordering_kernels
+from warpfoam.quasistatic import _fire_kernels, _offset_kernel
 
 #: Warp's block size where a launch names none
 DEFAULT_BLOCK = 256
 
 #: the engine's modules, whose variants --modules selects
 MODULES = ("warpfoam.forces", "warpfoam.observables", "warpfoam.blocks", "warpfoam.dynamics",
-           "warpfoam.neighbours", "warpfoam.box", "warpfoam.ordering", "warpfoam.guard")
+           "warpfoam.neighbours", "warpfoam.box", "warpfoam.ordering", "warpfoam.guard", "warpfoam.adaptive",
+           "warpfoam.quasistatic")
 
 
 def build_all_variants():
@@ -97,6 +100,9 @@ def build_all_variants():
         add(ordering_kernels(dtype))
         add(overlap_kernel(dtype))
         add(state_copy_kernel(dtype))
+        add(adaptive_kernels(dtype))
+        add(_fire_kernels(dtype))
+    add(_offset_kernel())
     add(decide_build)  # the one kernel written at module level (no variants)
     return built
 

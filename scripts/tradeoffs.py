@@ -40,7 +40,8 @@ import numpy as np
 
 import warpfoam as wf
 
-#: each choice: the engine's law, precision, integrator and Δt (a factor of the rate's default)
+#: each choice: the engine's law, precision, integrator and Δt (a factor of the rate's default; the adaptive
+#: integrator's largest step), and the adaptive integrator's tolerance
 CHOICES = {
     "reference": dict(law="rigorous", precision="float64", integrator="heun", dt_factor=0.25),
     "reference Δt/2": dict(law="rigorous", precision="float64", integrator="heun", dt_factor=0.125),
@@ -55,6 +56,11 @@ CHOICES = {
     "Euler Δt/2": dict(law="approximate", precision="float64", integrator="euler", dt_factor=0.5),
     "Δt × 2": dict(law="approximate", precision="float64", integrator="heun", dt_factor=2.0),
     "Δt / 2": dict(law="approximate", precision="float64", integrator="heun", dt_factor=0.5),
+    # the adaptive integrator: Δt the largest step (and the records' unit)
+    "adaptive 1e-3": dict(law="approximate", precision="float64", integrator="adaptive", dt_factor=4.0,
+                          tolerance=1e-3),
+    "adaptive 1e-4": dict(law="approximate", precision="float64", integrator="adaptive", dt_factor=4.0,
+                          tolerance=1e-4),
 }
 OBSERVABLES = ("minus_tau_xy", "n1", "mean_contacts", "mu2", "energy_per_bubble")
 #: Student's t at 97.5 % for 1-10 degrees of freedom (the 95 % interval's half-width in standard errors)
@@ -78,6 +84,7 @@ def config_of(choice, rate, device):
     c = CHOICES[choice]
     return wf.EngineConfig(law=make_law(c["law"]), precision=c["precision"], integrator=c["integrator"],
                            dt=default_dt(rate) * c["dt_factor"], device=device,
+                           adaptive=wf.config.AdaptiveConfig(tolerance=c.get("tolerance", 1e-4)),
                            observables=wf.ObservableSet(stress=True, contacts=True, energy=True))
 
 
@@ -91,7 +98,8 @@ def relaxed_start(fraction, rate, seeds, device):
 
 
 def shear(state, choice, rate, device, warmup, strain):
-    """(time averages of each system, seconds of the recorded stretch, steps, failure or None)."""
+    """(time averages of each system, seconds of the recorded stretch, steps (the adaptive
+    integrator's: attempts), failure or None)."""
     config = config_of(choice, rate, device)
     exact, (positions, radii, box_length) = state
     if config.precision == "float64":
@@ -106,6 +114,7 @@ def shear(state, choice, rate, device, warmup, strain):
         sim.observe()
         records = int(round(strain / (rate * dt * every)))
         rows = []
+        attempted = sim.adaptive.counts[:, :2].sum(axis=1)  # the adaptive integrator's attempts so far
         t0 = time.perf_counter()
         for _ in range(records):
             sim.step(every)
@@ -115,7 +124,10 @@ def shear(state, choice, rate, device, warmup, strain):
         seconds = time.perf_counter() - t0
     except wf.BlowUpError as err:
         return None, 0.0, 0, str(err).splitlines()[0]
-    return np.mean(np.array(rows), axis=0).T, seconds, records * every, None  # (systems, observables)
+    steps = records * every
+    if config.integrator == "adaptive":  # its steps: the attempts of the batch's slowest system
+        steps = int((sim.adaptive.counts[:, :2].sum(axis=1) - attempted).max())
+    return np.mean(np.array(rows), axis=0).T, seconds, steps, None  # (systems, observables)
 
 
 def compare(values, reference):

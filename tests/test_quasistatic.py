@@ -33,7 +33,9 @@ def test_fire_reaches_its_tolerance_and_the_oracle_agrees(rng, law, device):
         assert result.converged.all()
     assert (result.steps > 0).all()
     end = sim.observe()
-    np.testing.assert_allclose(end["max_force"], result.max_force, rtol=1e-12)
+    # at a minimum |F_i| is a difference of pair forces of order 1: its last bits (~1e-16 absolute) move
+    # with the order of the sums (several lanes a bubble on a GPU)
+    np.testing.assert_allclose(end["max_force"], result.max_force, rtol=1e-12, atol=1e-15)
     # a minimum: the energy is lower than at the start
     assert (end["energy_per_bubble"] < start["energy_per_bubble"]).all()
     state = sim.state()

@@ -107,6 +107,8 @@ def join_states(states: list[dict]) -> dict:
     }
     for key in ("box_length", "strain", "offset64", "offset", "shear_rate", "relax_window"):
         joined[key] = np.concatenate([np.asarray(s[key]).ravel() for s in states])
+    if all("adaptive_dt" in s for s in states):  # each system's next adaptive step
+        joined["adaptive_dt"] = np.concatenate([np.asarray(s["adaptive_dt"]).ravel() for s in states])
     return joined
 
 
@@ -122,8 +124,9 @@ def slice_state(state: dict, b: int, n: int, *, steps_done: int, time: float) ->
         "steps_done": np.int64(steps_done),
         "n_systems": np.int64(1),
     }
-    for key in ("box_length", "strain", "offset64", "offset", "shear_rate", "relax_window"):
-        out[key] = np.asarray(state[key])[b:b + 1].copy()
+    for key in ("box_length", "strain", "offset64", "offset", "shear_rate", "relax_window", "adaptive_dt"):
+        if key in state:
+            out[key] = np.asarray(state[key])[b:b + 1].copy()
     return out
 
 

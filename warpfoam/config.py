@@ -18,7 +18,54 @@ from .laws import ApproximateLaw, contact_law
 from .observables import ObservableSet
 from .plan import SPEED_SETTINGS, Tuning
 
-INTEGRATORS = ("heun", "euler")
+INTEGRATORS = ("heun", "euler", "adaptive")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class AdaptiveConfig:
+    """The step-size control of the adaptive Heun integrator (adaptive.py).
+
+    Each system of a batch takes its own steps Δt_b ≤ ``EngineConfig.dt``.
+    A step's error estimate is the largest difference between Heun's and
+    Euler's position of its bubbles, e_b = max_i ½|v_i* − v_i| Δt_b (⟨R⟩;
+    it costs nothing beyond the step). A step with e_b ≤ ``tolerance`` is
+    kept; the next is Δt_b × ``safety`` √(tolerance / e_b), held within
+    [``shrink``, ``grow``] × Δt_b, and not grown where a contact number
+    changed in the step (its velocities jumped: the estimate then
+    measures the jump, not the smooth error it scales by).
+
+    Attributes:
+        tolerance: the largest error estimate of a kept step (⟨R⟩, > 0).
+        dt_start: the first step of each system (τ_d, > 0; None: dt / 4).
+        dt_min: a step that must fall below this stops the run with
+            :class:`BlowUpError` (cause "step size"; τ_d, > 0).
+        safety: in (0, 1].
+        grow: largest growth of one step (> 1).
+        shrink: largest cut of one step, in (0, 1).
+    """
+
+    tolerance: float = 1e-4
+    dt_start: float | None = None
+    dt_min: float = 1e-6
+    safety: float = 0.9
+    grow: float = 2.0
+    shrink: float = 0.2
+
+    def __post_init__(self):
+        def check(name, ok, allowed):
+            if not ok:
+                raise ValueError(f"AdaptiveConfig.{name} must be {allowed}, got {getattr(self, name)!r}")
+
+        def positive(value):
+            return (not isinstance(value, bool) and isinstance(value, (int, float)) and value > 0
+                    and math.isfinite(value))
+
+        check("tolerance", positive(self.tolerance), "a finite number > 0")
+        check("dt_start", self.dt_start is None or positive(self.dt_start), "None or a finite number > 0")
+        check("dt_min", positive(self.dt_min), "a finite number > 0")
+        check("safety", positive(self.safety) and self.safety <= 1, "in (0, 1]")
+        check("grow", positive(self.grow) and self.grow > 1, "a finite number > 1")
+        check("shrink", positive(self.shrink) and self.shrink < 1, "in (0, 1)")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -46,9 +93,13 @@ class EngineConfig:
 
     Attributes:
         law: "approximate" (eq. 9), "harmonic", or a law object.
-        integrator: "heun" (the paper's trapezoidal predictor–corrector) or
-            "euler".
-        dt: time step in τ_d (> 0).
+        integrator: "heun" (the paper's trapezoidal predictor–corrector),
+            "euler", or "adaptive": Heun with each system's step set from
+            its own error estimate (``adaptive``, adaptive.py).
+        dt: time step in τ_d (> 0). For "adaptive", the largest step, and
+            the unit of ``Simulation.step``: step(n) advances every system
+            by n·dt of time in as many steps as its tolerance needs.
+        adaptive: the adaptive integrator's :class:`AdaptiveConfig`.
         drag: the drag constant b in units of F0 τ_d/⟨R⟩ (> 0; 1 by the
             choice of units).
         skin: extra reach of the Verlet list beyond contact (≥ 0, in ⟨R⟩);
@@ -81,6 +132,7 @@ class EngineConfig:
     law: object = dataclasses.field(default_factory=ApproximateLaw)
     integrator: str = "heun"
     dt: float = 0.01
+    adaptive: AdaptiveConfig = dataclasses.field(default_factory=AdaptiveConfig)
     drag: float = 1.0
     skin: float | str = "auto"
     precision: str = "float32"
@@ -104,6 +156,8 @@ class EngineConfig:
             raise ValueError(f"guard must be a GuardConfig, True or False, got {self.guard!r}")
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
+        if not isinstance(self.adaptive, AdaptiveConfig):
+            raise ValueError(f"adaptive must be a warpfoam.config.AdaptiveConfig, got {self.adaptive!r}")
         for name in ("dt", "drag"):
             value = getattr(self, name)
             if (isinstance(value, bool) or not isinstance(value, (int, float))

@@ -92,9 +92,17 @@ def dynamics_funcs(dtype):
         position = box.le_wrap(p0 + (v0 + v1) * (half * dt), box_length, offset_new)
         return position, displacement + (w0 + w1) * (half * dt)
 
+    @wp.func
+    def displacement_from_prediction(v0: vec3, w0: vec3, rate: dtype, dt: dtype):
+        """The tracked displacement of a list built at the predicted point
+        r* = r0 + v0 Δt: the corrector adds ½(w0 + w*)Δt, so it starts from
+        −w0 Δt + ½γ̇ v0_y Δt² x̂ and the total is the move r' − r* since
+        that build, ½(w* − w0)Δt + ½γ̇ v0_y Δt² x̂."""
+        return vec3(half * rate * v0[1] * dt * dt, zero, zero) - w0 * dt
+
     return SimpleNamespace(list_expired=list_expired, mark_expired=mark_expired, drag_velocity=drag_velocity,
                            velocity=velocity, heun_predictor=heun_predictor,
-                           heun_corrector=heun_corrector)
+                           heun_corrector=heun_corrector, displacement_from_prediction=displacement_from_prediction)
 
 
 @functools.cache
@@ -104,7 +112,8 @@ def dynamics_kernels(dtype):
     funcs = dynamics_funcs(dtype)
     list_expired, mark_expired = funcs.list_expired, funcs.mark_expired
     heun_predictor, heun_corrector = funcs.heun_predictor, funcs.heun_corrector
-    half, zero = dtype(0.5), dtype(0.0)
+    displacement_from_prediction = funcs.displacement_from_prediction
+    zero = dtype(0.0)
 
     @engine_kernel()
     def euler_update(
@@ -229,15 +238,12 @@ def dynamics_kernels(dtype):
         n_per_system: int,
         displacement: wp.array(dtype=vec3),
     ):
-        # A list built at the predicted point r* = r0 + v0Δt: the corrector adds
-        # ½(w0 + w*)Δt, so start from −w0Δt + ½γ̇ v0_y Δt² x̂ and the total is the
-        # move r' − r* = ½(w* − w0)Δt + ½γ̇ v0_y Δt² x̂ since that build.
-        # A no-op unless guard[0] (where the device decided whether it built).
+        # a list built at the predicted point; a no-op unless guard[0] (where
+        # the device decided whether it built)
         i = wp.tid()
         if guard[0] == 0:
             return
-        rate = shear_rate[i // n_per_system]
-        v0 = velocity_start[i]
-        displacement[i] = vec3(half * rate * v0[1] * dt * dt, zero, zero) - nonaffine_start[i] * dt
+        displacement[i] = displacement_from_prediction(velocity_start[i], nonaffine_start[i],
+                                                       shear_rate[i // n_per_system], dt)
 
     return euler_update, heun_predict, heun_correct, restart_tracking_at_prediction

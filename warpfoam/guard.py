@@ -43,9 +43,9 @@ import warp as wp
 from .box import box_funcs
 from .device import engine_kernel, vec3_type
 
-#: cause codes written by the device (0: nothing tripped): 1 a force, 4 a
-#: position that is not finite
-CAUSES = {1: "non-finite", 2: "displacement", 3: "overlap", 4: "non-finite"}
+#: cause codes written by the device (0: nothing tripped): 1 a force that is not finite,
+#: 4 a position that is not finite, 5 an adaptive step that had to fall below its least (adaptive.py)
+CAUSES = {1: "non-finite", 2: "displacement", 3: "overlap", 4: "non-finite", 5: "step size"}
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -89,8 +89,9 @@ class BlowUpError(RuntimeError):
             of the step in which it tripped.
         system: the system of the batch (0-based).
         bubble: the bubble of that system (0-based, in the given order).
-        cause: "non-finite", "displacement" or "overlap".
-        value: the offending value (|F_i| for "non-finite", |w_i| Δt or ξ).
+        cause: "non-finite", "displacement", "overlap" or "step size".
+        value: the offending value (|F_i| for "non-finite", |w_i| Δt, ξ,
+            or the step an adaptive system would have needed, τ_d).
         limit: the limit it passed (nan for "non-finite").
         resumed_from: ``steps_done`` of the state the engine was rolled
             back to (the last state the guard saw as sound).
@@ -107,6 +108,8 @@ class BlowUpError(RuntimeError):
                            else f"its force is not finite (|F| = {self.value:.3g})"),
             "displacement": f"one evaluation moved it by |w| dt = {self.value:.3g} <R> > {self.limit:.3g} <R>",
             "overlap": f"contact compression xi = {self.value:.3g} > {self.limit:.3g}",
+            "step size": (f"its error estimate needs an adaptive step of {self.value:.3g} tau_d < dt_min = "
+                          f"{self.limit:.3g} tau_d"),
         }[cause]
         message = (f"blow-up at step {self.step}, system {self.system}, bubble {self.bubble}: {cause}: {what}"
                    f"; the state is kept at step {self.resumed_from}")
@@ -253,7 +256,8 @@ def guarded_run(sim, n, key):
     :class:`BlowUpError` is raised; the neighbour list is rebuilt at the
     next evaluation, and ``forces()``, ``velocities()`` and
     ``contact_numbers()`` hold the failed stretch's values until then."""
-    if not sim.config.guard.enabled:
+    # an adaptive step's fall below dt_min is watched even with the guard off (adaptive.py)
+    if not (sim.config.guard.enabled or key[0] == "adaptive"):
         sim._run_steps(n, key)
         return
     sim.flags.step_count.zero_()  # steps of this stretch (the host adds steps_done: no wrap)
@@ -261,7 +265,7 @@ def guarded_run(sim, n, key):
     sim._run_steps(n, key)
     nl = sim.neighbour_list
     with sim._phase("observables"):
-        if sim.guard_max_overlap is not None:
+        if sim.config.guard.enabled and sim.guard_max_overlap is not None:
             wp.launch(overlap_kernel(sim.dtype), dim=sim.n_total,
                       inputs=[nl.neighbours, nl.neighbour_count, sim.bubbles.positions, sim.bubbles.radii,
                               sim.systems.box_length, sim.systems.offset, sim.n_per_system,
@@ -281,13 +285,15 @@ def guarded_run(sim, n, key):
     user = int(sim.bubble_order.host()[index]) if not sim.bubble_order.identity else index
     cause = CAUSES[code]
     limit = {"non-finite": math.nan, "displacement": sim.guard_max_step,
-             "overlap": sim.guard_max_overlap}[cause]
+             "overlap": sim.guard_max_overlap, "step size": sim.config.adaptive.dt_min}[cause]
     if cause == "displacement":
         value *= key[1]  # |w| → |w| Δt
     hint = {"non-finite": "the time step is too long for the contact law, or the state was already broken",
             "displacement": "shorten the time step (dt) or lower the shear rate",
             "overlap": "bubbles have passed through each other: shorten the time step or lower the gas "
-                       "fraction"}[cause]
+                       "fraction",
+            "step size": "loosen adaptive.tolerance or lower adaptive.dt_min; a state that needs such steps "
+                         "is likely already broken"}[cause]
     raise BlowUpError(step=step, system=user // sim.n_per_system, bubble=user % sim.n_per_system,
                       cause=cause, value=value, limit=limit, resumed_from=sim.steps_done, hint=hint,
                       detail={1: "force", 4: "position"}.get(code, ""))

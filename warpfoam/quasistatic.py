@@ -34,7 +34,7 @@ from .box import box_funcs, strain_offset
 from .device import engine_kernel, vec3_type
 from .dynamics import dynamics_funcs
 from .observables import ObservableSet
-from .step import evaluate
+from .step import evaluate_with_host_builds
 
 # no adjoints are needed: skipping them halves compile time
 wp.set_module_options({"enable_backward": False})
@@ -213,11 +213,11 @@ def fire_minimize(sim, *, force_tolerance: float = 1e-6, max_steps: int = 100_00
         return _fire(sim, force_tolerance, max_steps, config, count=True)
     steps = np.zeros(sim.n_systems, dtype=np.int64)
     for _ in range(recounts):
-        evaluate(sim, None)  # n_i at these positions
+        evaluate_with_host_builds(sim, None)  # n_i at these positions
         frozen = sim.bubbles.contact_number.numpy().copy()
         result = _fire(sim, force_tolerance, max_steps - int(steps.max()), config, count=False)
         steps += result.steps
-        evaluate(sim, None)
+        evaluate_with_host_builds(sim, None)
         changed = (sim.bubbles.contact_number.numpy() != frozen).reshape(sim.n_systems, -1).sum(axis=1)
         if (not changed.any() and result.converged.all()) or steps.max() >= max_steps:
             break
@@ -245,7 +245,7 @@ def _fire(sim, force_tolerance, max_steps, config, count):
     positive = np.zeros(sim.n_systems, dtype=np.int64)
     steps = np.zeros(sim.n_systems, dtype=np.int64)
     while True:
-        evaluate(sim, None, count=count)
+        evaluate_with_host_builds(sim, None, count=count)
         sums.zero_()
         wp.launch(fire_sums, dim=n, inputs=[sim.bubbles.force, velocity, sim.n_per_system], outputs=[sums],
                   device=device)

@@ -59,6 +59,7 @@ class DynamicsSection:
     integrator: str = "heun"
     dt: float = 0.02
     skin: float | str = "auto"
+    tolerance: float = 1e-4  # the adaptive integrator's (config.AdaptiveConfig), ⟨R⟩ a step
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -136,6 +137,8 @@ class Scene:
             out[name] = {k: _plain(v) for k, v in section.items()}
         if not out["run"]["accuracy"]:
             del out["run"]["accuracy"]  # no preset: the key is not written
+        if out["dynamics"]["integrator"] != "adaptive":
+            del out["dynamics"]["tolerance"]  # the adaptive integrator's alone
         out["protocol"] = [{k: _plain(v) for k, v in dataclasses.asdict(s).items()} for s in self.protocol]
         return out
 
@@ -167,7 +170,7 @@ NOT_IN_RESULTS = {"run": ("device", "plot", "accuracy"), "dynamics": ("skin",), 
 #: keys added after scenes were first hashed, and their defaults: left out of
 #: the hash at their default, so that earlier runs' hashes (their files',
 #: their studies') stay what they were
-ADDED_KEYS = {"law": {"constants": "fit"}}
+ADDED_KEYS = {"law": {"constants": "fit"}, "dynamics": {"tolerance": 1e-4}}
 
 
 def results_hash(scene: Scene) -> str:
@@ -311,10 +314,15 @@ def _law(source, table):
 
 def _dynamics(source, table):
     s = _Section(source, "dynamics", table)
+    integrator = s.choice("integrator", DynamicsSection.integrator, ("heun", "euler", "adaptive"))
+    if "tolerance" in s.table and integrator != "adaptive":
+        s.fail("tolerance", f"is the adaptive integrator's: it needs dynamics.integrator = 'adaptive', got "
+                            f"{integrator!r}")
     out = DynamicsSection(
-        integrator=s.choice("integrator", DynamicsSection.integrator, ("heun", "euler")),
+        integrator=integrator,
         dt=s.number("dt", DynamicsSection.dt, low=0.0, low_open=True, high=10.0),
         skin=s.number_or_auto("skin", DynamicsSection.skin, low=0.0, high=5.0),
+        tolerance=s.number("tolerance", DynamicsSection.tolerance, low=0.0, low_open=True, high=1.0),
     )
     s.done()
     return out
@@ -583,7 +591,7 @@ def engine_config(scene: Scene, device: str | None = None):
     from .guard import GuardConfig
     from .laws import ApproximateLaw, HarmonicLaw, RigorousLaw
     from .observables import ObservableSet
-    from .config import EngineConfig
+    from .config import AdaptiveConfig, EngineConfig
 
     laws = {"approximate": ApproximateLaw, "rigorous": RigorousLaw}
     law = (laws[scene.law.name](n_min=scene.law.n_min, n_max=scene.law.n_max, constants=scene.law.constants)
@@ -593,7 +601,7 @@ def engine_config(scene: Scene, device: str | None = None):
     g = scene.guard
     guard = GuardConfig(enabled=g.enabled, max_overlap=g.max_overlap or None, max_step_fraction=g.max_step_fraction)
     return EngineConfig(law=law, integrator=scene.dynamics.integrator, dt=scene.dynamics.dt,
-                        skin=scene.dynamics.skin, precision=scene.run.precision,
+                        adaptive=AdaptiveConfig(tolerance=scene.dynamics.tolerance), skin=scene.dynamics.skin, precision=scene.run.precision,
                         device=device or scene.run.device, observables=observables, guard=guard)
 
 

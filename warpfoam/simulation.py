@@ -34,6 +34,7 @@ from . import box as _box
 from .config import EngineConfig, SystemSpec
 from .construction import fcc_system, size_distribution, validate_radii
 from .device import resolve_device, resolve_precision
+from .adaptive import AdaptiveHeun
 from .drivers import ChunkedGraphs, DeviceDecided, Eager, SystemBlocks
 from .forces import launch_partners
 from .guard import guarded_run, state_copy_kernel
@@ -131,7 +132,8 @@ class Simulation:
         )
         assert self.neighbour_list.method == plan.list_build
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
-        self._guard_backup = [wp.empty_like(a) for a in self._state_arrays()] if self.config.guard.enabled else None
+        watched = self.config.guard.enabled or self.config.integrator == "adaptive"  # guard.guarded_run
+        self._guard_backup = [wp.empty_like(a) for a in self._state_arrays()] if watched else None
         # a non-affine move of one evaluation past this trips the guard (⟨R⟩): a
         # fraction of the default skin whatever the skin (a speed setting) is
         self.guard_max_step = self.config.guard.max_step_fraction * SKIN_AUTO
@@ -143,6 +145,7 @@ class Simulation:
         # how stretches of steps are made (drivers.py; ``_driver`` picks one per kind of step)
         self._eager, self._chunked, self._blocks = Eager(self), ChunkedGraphs(self), SystemBlocks(self)
         self._decided = DeviceDecided(self)
+        self._adaptive = AdaptiveHeun(self)
 
     # --- construction ---------------------------------------------------
 
@@ -157,6 +160,8 @@ class Simulation:
                                doc="the device decides the list's rebuilds")
     block_rebuilds = property(lambda self: self.plan.block_rebuilds, doc="system blocks rebuild expired lists")
     sort_interval = property(lambda self: self.plan.sort_interval, doc="steps between sorts by cell (0: never)")
+    adaptive = property(lambda self: self._adaptive,
+                        doc="the adaptive integrator (adaptive.AdaptiveHeun): its counts, each system's next step")
 
     @classmethod
     def from_specs(cls, specs: SystemSpec | Sequence[SystemSpec], config: EngineConfig | None = None):
@@ -269,10 +274,12 @@ class Simulation:
 
     def _driver(self, key):
         """The driver of steps of kind ``key`` (drivers.py), as the plan says:
-        system blocks for what blocks.py makes (Heun, no displacement cap, no
+        the adaptive integrator's own (adaptive.py), system blocks for what blocks.py makes (Heun, no displacement cap, no
         per-bubble observables pass), else the device's decisions where it
         decides the rebuilds, else replayed graphs, else eager launches."""
         integrator, _, max_displacement, wanted = key
+        if integrator == "adaptive":
+            return self._adaptive
         if (self.plan.system_blocks and integrator == "heun" and max_displacement == 0.0
                 and not (wanted is not None and wanted.needs_bubble_pass)):
             return self._blocks
@@ -390,6 +397,8 @@ class Simulation:
             "n_systems": np.int64(self.n_systems),
             # a relaxation window under way (its largest |F_i| so far)
             "relax_window": self.flags.window_max_force.numpy().copy(),
+            # each system's next step (the adaptive integrator's)
+            **({"adaptive_dt": self._adaptive.time_steps} if self.config.integrator == "adaptive" else {}),
         }
 
     @classmethod
@@ -419,6 +428,8 @@ class Simulation:
         sim.steps_done = int(state["steps_done"])
         if "relax_window" in state:
             sim.flags.window_max_force.assign(np.asarray(state["relax_window"], dtype=np.float64))
+        if "adaptive_dt" in state and config.integrator == "adaptive":
+            sim._adaptive.set_time_steps(np.asarray(state["adaptive_dt"], dtype=np.float64).ravel())
         return sim
 
     def contact_numbers(self) -> np.ndarray:

@@ -135,6 +135,18 @@ def evaluate(sim, wanted: ObservableSet | None, heun: int = 0, time_step: float 
     return rebuilt
 
 
+def evaluate_with_host_builds(sim, wanted=None, **kwargs):
+    """``step.evaluate`` with the host deciding the list's rebuild first (one
+    flag read): where the plan has the device decide, a build that outgrew
+    the list would otherwise go unseen outside the drivers' chunks. True if
+    the list was rebuilt."""
+    if sim.device_rebuilds:
+        rebuilt = sim._refresh_list()
+        evaluate(sim, wanted, **kwargs)
+        return rebuilt
+    return bool(evaluate(sim, wanted, **kwargs))
+
+
 def pack_points(sim):
     """(x, y, z, R) of every bubble, packed from the positions and radii
     for the packed gathers (``Tuning.packed_gathers``)."""

@@ -8,6 +8,9 @@
 #   PART=2: the kernels' registers and occupancy (this tree and $BASE), and
 #           scripts/tradeoffs.py for law (9) and Table 1 (float64, float32) at
 #           phi = 0.8, gdot tau_d = 0.1 and 3; $OUT/part2.txt, $OUT/tradeoffs_table.json
+#   PART=3: scripts/tradeoffs.py at gdot tau_d = 1e-3 for $FRACTIONS (default 0.95), 4 seeds,
+#           warm-up 0.5 and $STRAIN (default 1.5) recorded, the choices that fit one call;
+#           $OUT/tradeoffs_rate1e-3.json and .txt
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
@@ -17,6 +20,11 @@ if [ "${PART:-1}" = 1 ]; then
   RUNS="default:" SIZES="256 702464" BATCHES=512 RUN_LIMIT=170 BASE_LIMIT=170 BASE=$BASE BASE_RUNS="default:" \
     TEST_LIMIT=${TEST_LIMIT:-200} TEST_K=cuda TESTS=${TESTS:-"tests/test_fast_paths.py tests/test_batch_and_dynamics.py tests/test_guard.py"} \
     bash scripts/dev/gpu_round.sh
+elif [ "${PART}" = 3 ]; then
+  nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/tradeoffs_rate1e-3.txt"
+  timeout ${TRADEOFFS_LIMIT:-560} python3 -u scripts/tradeoffs.py --device cuda:0 --seeds 4 --fractions ${FRACTIONS:-0.95} \
+    --rates 1e-3 --warmup 0.5 --strain ${STRAIN:-1.5} --choices "law (9)" "law (9) float32" "rigorous float32" \
+    "Table 1" "Δt × 2" --json "$OUT/tradeoffs_rate1e-3.json" 2>&1 | grep -v "^Warp\|^   " | tee -a "$OUT/tradeoffs_rate1e-3.txt"
 else
   nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/part2.txt"
   for root in . "$BASE"; do
