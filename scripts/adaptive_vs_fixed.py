@@ -11,8 +11,10 @@ follows a strain of ``--horizon`` with fixed Heun steps (Δt × 2, 1, 1/2,
 1/4, 1/8, 1/16, 1/32) and with the adaptive integrator (largest step ≤ 4 Δt, tolerances
 1e-3 to 3e-6 ⟨R⟩), all seeds in one batch. The error of each: the RMS
 distance of the bubbles from a run of Δt/256, at the end. The cost: force
-evaluations a system (two a Heun step or attempt) and the seconds of the
-stretch (the device named). A choice beats another where it reaches a
+evaluations a system (two a Heun step or attempt; for the adaptive steps
+the mean of the systems' own attempts, what each would make alone — in a
+batch every system is evaluated until the slowest arrives, recorded as
+``batch_evaluations``) and the seconds of the stretch (the device named). A choice beats another where it reaches a
 smaller error for fewer evaluations.
 """
 
@@ -109,12 +111,13 @@ def main(argv=None):
                                                             integrator="adaptive", tolerance=tolerance)
                 counts = np.array(counts)
                 row = {"tolerance": tolerance, "error": rms_error(p, reference, box), "evaluations": evaluations,
+                       "batch_evaluations": 2.0 * float(counts[:, :2].sum(axis=1).max()),
                        "seconds": seconds, "kept": counts[:, 0].tolist(), "undone": counts[:, 1].tolist(),
                        "contacts_changed": counts[:, 2].tolist()}
                 case["adaptive"].append(row)
                 print(f"φ={fraction:<5g} γ̇τ_d={rate:<5g} adaptive tol={tolerance:<7.1g} error {row['error']:.3e}"
                       f"  evaluations {evaluations:7.0f}  {seconds:7.3f} s  undone "
-                      f"{counts[:, 1].sum() / max(1, counts[:, :2].sum()):.0%}, steps with a contact change "
+                      f"{counts[:, 1].sum() / max(1, counts[:, :2].sum()):.0%}, attempts with a contact change "
                       f"{counts[:, 2].sum() / max(1, counts[:, :2].sum()):.0%}", flush=True)
             results["cases"].append(case)
     if args.json:

@@ -47,36 +47,48 @@ def build_all_variants():
             if all(kernel is not k for k, _ in built):
                 built.append((kernel, block_dims))
 
-    for law in ("approximate", "harmonic"):
-        law = contact_law(law)
-        for dtype in (wp.float32, wp.float64):
-            for lanes, sum_block in ((1, 0), (1, SUM_BLOCK), (PARTNER_LANES, 0)):
-                dims = (lanes,) if lanes > 1 else (sum_block or DEFAULT_BLOCK,)
-                add(force_kernel(dtype, law, lanes, sum_block), dims)
-                add(count_kernel(dtype, law, lanes), dims)
-                if lanes == 1 and law.needs_contact_numbers:  # contact masks
-                    add(count_kernel(dtype, law, lanes, masked=True), dims)
-                    add(count_kernel(dtype, law, lanes, masked=True, moments=True), dims)  # with the stress's moments
-                    add(force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True), dims)
-                    add(force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True,
-                            with_energy=False, moments=True), dims)  # the stress alone, the moments given
-                    add(force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True,
-                                     with_energy=False), dims)
-                add(dissipative_kernel(dtype, lanes, sum_block), dims)
-                for packed in (False, True):
-                    add(force_kernel(dtype, law, lanes, sum_block, False, packed), dims)
-                    # with the dissipative stress; with no sums
-                    add(force_kernel(dtype, law, lanes, sum_block, False, packed, True), dims)
-                    add(force_kernel(dtype, law, lanes, sum_block, False, packed, with_sums=False, with_energy=False),
-                        dims)
-                if lanes == 1:  # the walks that make a Heun step's halves
-                    add(force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1), dims)
-                    add(force_kernel(dtype, law, lanes, sum_block, False, False, with_sums=False, heun=2,
-                                     with_energy=False), dims)
-            add(block_step_kernel(dtype, law))
-            add(block_step_kernel(dtype, law, False, False, False, True, True))  # dissipative from the forces
-            add(block_step_kernel(dtype, law, False, True))  # packed gathers
-            add(block_step_kernel(dtype, law, False, False, True))  # rebuilds inside the blocks
+    # every variant of law (9), the default law
+    law = contact_law("approximate")
+    for dtype in (wp.float32, wp.float64):
+        for lanes, sum_block in ((1, 0), (1, SUM_BLOCK), (PARTNER_LANES, 0)):
+            dims = (lanes,) if lanes > 1 else (sum_block or DEFAULT_BLOCK,)
+            add(force_kernel(dtype, law, lanes, sum_block), dims)
+            add(count_kernel(dtype, law, lanes), dims)
+            if lanes == 1:  # contact masks
+                add(count_kernel(dtype, law, lanes, masked=True), dims)
+                add(count_kernel(dtype, law, lanes, masked=True, moments=True), dims)  # with the stress's moments
+                add(force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True), dims)
+                add(force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1, masked=True,
+                        with_energy=False, moments=True), dims)  # the stress alone, the moments given
+                add(force_kernel(dtype, law, lanes, sum_block, False, True, with_sums=False, heun=2, masked=True,
+                                 with_energy=False), dims)
+            add(dissipative_kernel(dtype, lanes, sum_block), dims)
+            for packed in (False, True):
+                add(force_kernel(dtype, law, lanes, sum_block, False, packed), dims)
+                # with the dissipative stress; with no sums
+                add(force_kernel(dtype, law, lanes, sum_block, False, packed, True), dims)
+                add(force_kernel(dtype, law, lanes, sum_block, False, packed, with_sums=False, with_energy=False),
+                    dims)
+            if lanes == 1:  # the walks that make a Heun step's halves
+                add(force_kernel(dtype, law, lanes, sum_block, False, False, True, heun=1), dims)
+                add(force_kernel(dtype, law, lanes, sum_block, False, False, with_sums=False, heun=2,
+                                 with_energy=False), dims)
+        add(block_step_kernel(dtype, law))
+        add(block_step_kernel(dtype, law, False, False, False, True, True))  # dissipative from the forces
+        add(block_step_kernel(dtype, law, False, True))  # packed gathers
+        add(block_step_kernel(dtype, law, False, False, True))  # rebuilds inside the blocks
+    # the harmonic law (no count walk: its force walks count n themselves) in a force walk of each kind
+    # and a system block: the walks' source is the same for every law
+    harmonic = contact_law("harmonic")
+    for dtype in (wp.float32, wp.float64):
+        for lanes, sum_block in ((1, 0), (1, SUM_BLOCK), (PARTNER_LANES, 0)):
+            dims = (lanes,) if lanes > 1 else (sum_block or DEFAULT_BLOCK,)
+            add(force_kernel(dtype, harmonic, lanes, sum_block), dims)
+        add(force_kernel(dtype, harmonic, 1, SUM_BLOCK, False, True, True), (SUM_BLOCK,))  # packed, dissipative
+        add(force_kernel(dtype, harmonic, 1, SUM_BLOCK, False, False, True, heun=1), (SUM_BLOCK,))
+        add(force_kernel(dtype, harmonic, 1, SUM_BLOCK, False, False, with_sums=False, heun=2, with_energy=False),
+            (SUM_BLOCK,))
+        add(block_step_kernel(dtype, harmonic, False, True, False, True, True))  # packed, dissipative from the forces
     # the rigorous law's pair function (its root solve) in a walk of each kind: the walks' source is the
     # same for every law, so one of each shows that it compiles
     rigorous = contact_law("rigorous")

@@ -27,19 +27,21 @@ def _separation(sim):
     return float(np.linalg.norm(p[1] - p[0]))
 
 
-def test_two_bubbles_relax_as_the_closed_form(device):
+@pytest.mark.parametrize("tolerance", [1e-4, 1e-6])
+def test_two_bubbles_relax_as_the_closed_form(device, precision, tolerance):
     """Harmonic law, n = 1 each, b = 1: d(d)/dt = 2ξ = 2 − d, so
     2 − d(t) = (2 − d0) e^(−t). The error estimate is smooth here: the
-    steps grow as the force decays, to the largest (dt), and the error
-    stays within the sum of the kept steps' tolerances."""
-    tolerance = 1e-6
+    steps grow as the force decays, and the error is far below the kept
+    steps' tolerances added up: they bound Euler's local errors, and the
+    kept positions are Heun's (a 50th of the sum: Euler's own steps would
+    err by about their estimates)."""
     first = 1e-3
-    sim = _pair(1.6, device, tolerance=tolerance, dt_start=first)
+    sim = _pair(1.6, device, precision, tolerance=tolerance, dt_start=first)
     sim.step(8)  # t = 4
     kept, undone, changed = sim.adaptive.counts[0]
     assert sim.time == 4.0
     exact = 2.0 - 0.4 * math.exp(-4.0)
-    assert abs(_separation(sim) - exact) <= kept * tolerance
+    assert abs(_separation(sim) - exact) <= 0.02 * kept * tolerance
     assert abs(_separation(sim) - exact) > 0  # an approximation, not a copy of the closed form
     assert changed == 0 and kept > 0
     assert sim.adaptive.time_steps[0] > 10 * first  # grown as the relaxation slowed
@@ -141,15 +143,20 @@ def test_stretches_land_on_n_dt_and_continue_from_a_checkpoint():
 
 def test_a_step_below_dt_min_trips_the_guard_and_rolls_back():
     """A tolerance no step can meet: the run stops with cause "step size",
-    the state that of the start of the stretch — with the guard off too."""
+    the state (and the controller's steps and counts) that of the start of
+    the stretch, the step numbered as a step of dt — with the guard off too."""
     for guard in (True, False):
         sim = _sheared(integrator="adaptive", dt=0.05, guard=guard,
                        adaptive=AdaptiveConfig(tolerance=1e-15, dt_min=1e-3, dt_start=0.01))
-        before = sim.positions_host()
+        before, steps, counts = sim.positions_host(), sim.adaptive.time_steps, sim.adaptive.counts
+        assert steps[0] == 0.01
         with pytest.raises(wf.BlowUpError, match="step size") as err:
             sim.step(2)
         assert err.value.cause == "step size" and err.value.value < 1e-3 and err.value.limit == 1e-3
+        assert err.value.step == 1 and err.value.resumed_from == 0
         np.testing.assert_array_equal(sim.positions_host(), before)
+        np.testing.assert_array_equal(sim.adaptive.time_steps, steps)
+        np.testing.assert_array_equal(sim.adaptive.counts, counts)
         assert sim.time == 0.0
 
 
@@ -166,7 +173,7 @@ def test_observables_reduced_at_the_end_of_the_stretch():
 @pytest.mark.parametrize("field, value, allowed", [
     ("tolerance", 0.0, "a finite number > 0"), ("tolerance", math.inf, "a finite number > 0"),
     ("dt_start", -1.0, "None or a finite number > 0"), ("dt_min", 0.0, "a finite number > 0"),
-    ("safety", 1.5, r"in \(0, 1\]"), ("grow", 1.0, "a finite number > 1"), ("shrink", 1.0, r"in \(0, 1\)"),
+    ("safety", 1.0, r"in \(0, 1\)"), ("grow", 1.0, "a finite number > 1"), ("shrink", 1.0, r"in \(0, 1\)"),
 ])
 def test_bad_adaptive_settings_name_the_field_and_the_range(field, value, allowed):
     with pytest.raises(ValueError, match=f"AdaptiveConfig.{field} must be {allowed}"):
@@ -198,3 +205,82 @@ def test_the_device_deciding_the_list_s_builds_changes_nothing():
     device.step(4)
     np.testing.assert_array_equal(device.adaptive.counts, host.adaptive.counts)
     np.testing.assert_allclose(device.positions_host(), host.positions_host(), rtol=0, atol=1e-12)
+
+
+def test_with_a_tolerance_nothing_fails_it_is_fixed_heun_to_the_last_bit(precision):
+    """Every step kept at Δt = dt (the first one dt, a tolerance no
+    estimate reaches, one step of dt a call): the fixed Heun step of the
+    same engine, eager, bit for bit — predictor, the box at t + Δt, the
+    corrector, the tracking from a list built at r*."""
+    kw = dict(systems=2, fractions=(0.85, 0.9), rates=(0.1, 0.3), precision=precision, dt=0.02, graph=False,
+              system_blocks=False, skin=0.05)
+    fixed = _sheared(integrator="heun", **kw)
+    adaptive = _sheared(integrator="adaptive", adaptive=AdaptiveConfig(tolerance=1e300, dt_start=0.02), **kw)
+    for _ in range(20):
+        fixed.step(1)
+        adaptive.step(1)
+    np.testing.assert_array_equal(adaptive.positions_engine(), fixed.positions_engine())
+    np.testing.assert_array_equal(adaptive.systems.strain.numpy(), fixed.systems.strain.numpy())
+    assert adaptive.neighbour_list.builds > 2  # rebuilds happened along the way
+    np.testing.assert_array_equal(adaptive.adaptive.counts[:, :2], [[20, 0], [20, 0]])
+
+
+def test_a_thin_skin_gives_the_steps_of_a_list_rebuilt_at_every_evaluation():
+    """Skin 0.05 (rebuilds at t and at r*, undone steps after a rebuild at
+    r*) against skin 0 (the list built at every evaluation): the same
+    contacts at every evaluation, so the same steps and trajectories."""
+    kw = dict(systems=3, fractions=(0.85, 0.9, 0.95), rates=(0.1, 0.3, 1.0), integrator="adaptive", dt=0.05,
+              adaptive=AdaptiveConfig(tolerance=3e-5))
+    thin, plain = _sheared(skin=0.05, **kw), _sheared(skin=0.0, **kw)
+    thin.step(6)
+    plain.step(6)
+    assert thin.adaptive.counts[:, 1].sum() > 0  # steps were undone
+    np.testing.assert_array_equal(thin.adaptive.counts, plain.adaptive.counts)
+    np.testing.assert_allclose(thin.positions_host(), plain.positions_host(), rtol=0, atol=1e-12)
+
+
+def _control(error, changed, dt, proposed, time_end=1.0, tolerance=1e-4, dt_min=1e-6, dt_max=0.1):
+    """One launch of the controller on systems given by their (e_b, changed, Δt_b, proposed step)."""
+    import warp as wp
+
+    from warpfoam.adaptive import adaptive_kernels
+
+    control = adaptive_kernels(wp.float64)[3]
+    b = len(error)
+
+    def f64(values):
+        return wp.array(np.asarray(values, dtype=np.float64), dtype=wp.float64, device="cpu")
+
+    out = dict(time=f64(np.zeros(b)), kept=wp.zeros(b, dtype=wp.int32, device="cpu"), dt_next=f64(np.zeros(b)),
+               proposed=f64(proposed), counts=wp.zeros((b, 3), dtype=wp.int32, device="cpu"),
+               strain=f64(np.ones(b)), offset=f64(np.zeros(b)), offset_compute=f64(np.zeros(b)),
+               rebuild=wp.zeros(1, dtype=wp.int32, device="cpu"), guard=wp.zeros(4, dtype=wp.int32, device="cpu"),
+               guard_value=f64([0.0]))
+    wp.launch(control, dim=b, inputs=[f64(error), wp.array(np.asarray(changed, dtype=np.int32), device="cpu"), f64(dt),
+                                      wp.float64(time_end), wp.float64(tolerance), wp.float64(dt_min),
+                                      wp.float64(dt_max), wp.float64(0.9), wp.float64(2.0), wp.float64(0.2), 0,
+                                      f64(np.full(b, 8.0)), f64(np.zeros(b)), 108],
+              outputs=list(out.values()), device="cpu")
+    return {k: v.numpy() for k, v in out.items()}
+
+
+def test_the_controller_grows_cuts_and_holds_as_documented():
+    h, tol = 0.01, 1e-4
+    out = _control(error=[tol / 4, tol / 4, 4 * tol, tol / 10, tol / 4, 0.0, 4 * tol],
+                   changed=[0, 1, 1, 1, 0, 0, 0], dt=[h, h, h, h, h, h, 2e-6], proposed=[h, h, h, 4 * h, h, h, 2e-6])
+    np.testing.assert_array_equal(out["kept"], [1, 1, 0, 1, 1, 1, 0])
+    np.testing.assert_allclose(out["dt_next"][:6], [
+        h * 0.9 * 2.0,  # smooth: 0.9 √(tol/e)
+        h,  # a contact changed: not grown
+        h * 0.9 / 4,  # a contact changed and undone: cut in proportion to e
+        4 * h,  # a step cut short to land, a contact changed: back to the step it was cut from, no further
+        h * 1.8, 2 * h,  # e = 0: grown by the most allowed
+    ], rtol=1e-12)
+    np.testing.assert_allclose(out["time"][:6], [h, h, 0.0, h, h, h], rtol=1e-15)
+    np.testing.assert_array_equal(out["counts"][:, 2], [0, 1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(out["strain"][[2, 6]], [0.0, 0.0])  # undone: the strain of t (strain_start)
+    # the last: undone at a step that would have to fall below dt_min: it stops, and trips the guard
+    assert out["dt_next"][6] == 0.0 and out["guard"][0] == 1 and out["guard"][3] == 5 and out["guard"][2] == 6 * 108
+    # a step cut to land on the end, and the system then waits
+    end = _control(error=[tol / 4], changed=[0], dt=[0.3], proposed=[0.5], time_end=0.3, dt_max=1.0)
+    assert end["time"][0] == 0.3 and end["dt_next"][0] == 0.0 and end["proposed"][0] == pytest.approx(0.54)

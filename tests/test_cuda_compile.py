@@ -14,4 +14,6 @@ def test_every_cuda_kernel_compiles_for_sm90(tmp_path):
     lines = [line for line in done.stdout.splitlines() if "compiled for sm_90" in line]
     assert any(line.startswith("warpfoam.blocks") and "block  256" in line for line in lines), done.stdout
     assert any(line.startswith("warpfoam.forces") and "block   32" in line for line in lines), done.stdout
+    for module in ("warpfoam.adaptive", "warpfoam.quasistatic", "warpfoam.guard", "warpfoam.dynamics"):
+        assert any(line.startswith(module) for line in lines), (module, done.stdout)
     assert len(list(tmp_path.glob("*/*.cubin"))) == len(lines)

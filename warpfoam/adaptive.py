@@ -8,7 +8,10 @@ error of the Euler step, O(Δt²). With its largest value over a system's
 bubbles, e_b, the step is kept where e_b ≤ tol and made again from the same
 state otherwise, and the next step is Δt_b · s √(tol / e_b) (the standard
 controller of an embedded pair of orders 2 and 1; the kept position is
-Heun's, so the error made is smaller than the one estimated). The step
+Heun's, whose error between contact changes is smaller than the one
+estimated). A step whose non-affine move passes the guard's limit
+(``Simulation.guard_max_step``) at t or at r* is undone too: the guard's
+"displacement" test is the controller's here. The step
 never exceeds ``EngineConfig.dt``, never grows more than ``grow`` or
 shrinks more than ``shrink`` at once, and does not grow across a step in
 which a contact number changed: there v jumps (1/n_i, c̄ and ᾱ of law (9)
@@ -19,7 +22,12 @@ trips the blow-up guard (cause "step size").
 ``Simulation.step(n)`` with ``integrator="adaptive"`` advances every system
 by n·dt of time: the systems' last steps are cut to land on it, so the
 observations of a run fall at the same times as with fixed steps of dt. A
-system that has arrived waits (Δt_b = 0) for the others.
+system that has arrived waits (Δt_b = 0) for the others; the next stretch
+starts from the step the last was cut from. So the steps taken depend on
+where the stretches end: the same calls give the same steps (to the last
+bit on the CPU, across checkpoints), other calls (another record
+interval, sort interval, a batch's chunks) a trajectory that differs
+within the tolerance, where fixed steps differ only by the order of sums.
 
 Each attempt: an evaluation at t (forces, contact numbers, velocities); the
 box of each system moved by its Δt_b; the predictor; an evaluation at r*;
@@ -68,7 +76,6 @@ def adaptive_kernels(dtype):
         offset: wp.array(dtype=wp.float64),
         offset_compute: wp.array(dtype=dtype),
         strain_start: wp.array(dtype=wp.float64),
-        step_count: wp.array(dtype=wp.int32),
     ):
         """Each system's box to t + Δt_b: the strain γ̇Δt_b further (kept
         from before in ``strain_start``), the offsets derived from it."""
@@ -80,8 +87,6 @@ def adaptive_kernels(dtype):
         off = strain_offset(s, box_length[b])
         offset[b] = off
         offset_compute[b] = dtype(off)
-        if b == 0:
-            step_count[0] = step_count[0] + 1  # attempts made (the guard's numbering, guard.py)
 
     @engine_kernel()
     def predict(
@@ -125,22 +130,29 @@ def adaptive_kernels(dtype):
         nonaffine_predicted: wp.array(dtype=vec3),
         contact_start: wp.array(dtype=wp.int32),
         contact_number: wp.array(dtype=wp.int32),
+        nonaffine_start: wp.array(dtype=vec3),
         shear_rate: wp.array(dtype=dtype),
         dt: wp.array(dtype=wp.float64),
+        max_step: dtype,
         n_per_system: int,
         error: wp.array(dtype=wp.float64),
         changed: wp.array(dtype=wp.int32),
     ):
         """e_b = max_i ½|v_i* − v_i| Δt_b, the Heun − Euler difference (with
         v* taken at the unwrapped predicted height, as the corrector takes
-        it), and whether any n_i changed between t and r*."""
+        it), and whether any n_i changed between t and r*. A step whose
+        non-affine move |w|Δt_b passes ``max_step`` at t or at r* (the
+        guard's limit, guard.py), or whose velocities are not finite, is
+        never kept: its estimate is ``NOT_FINITE``."""
         i = wp.tid()
         b = i // n_per_system
         h = dtype(dt[b])
         v0 = velocity_start[i]
-        v1 = funcs.velocity(nonaffine_predicted[i], positions_start[i][1] + v0[1] * h, shear_rate[b])
+        w1 = nonaffine_predicted[i]
+        v1 = funcs.velocity(w1, positions_start[i][1] + v0[1] * h, shear_rate[b])
         e = wp.float64(half * wp.length(v1 - v0) * h)
-        if not wp.isfinite(e):
+        far = max_step / wp.max(h, dtype(1e-30))
+        if not wp.isfinite(e) or wp.length(nonaffine_start[i]) > far or wp.length(w1) > far:
             e = wp.float64(NOT_FINITE)
         if e > error[b]:  # an atomic only where it can raise the maximum
             wp.atomic_max(error, b, e)
@@ -163,7 +175,6 @@ def adaptive_kernels(dtype):
         box_length: wp.array(dtype=wp.float64),
         strain_start: wp.array(dtype=wp.float64),
         n_per_system: int,
-        step_count: wp.array(dtype=wp.int32),
         time: wp.array(dtype=wp.float64),
         kept: wp.array(dtype=wp.int32),
         dt_next: wp.array(dtype=wp.float64),
@@ -186,15 +197,17 @@ def adaptive_kernels(dtype):
             dt_next[b] = wp.float64(0.0)
             return
         e = error[b]
-        factor = grow
+        # a step cut short to land on time_end may go back to the one it was cut from
+        cap = wp.max(wp.float64(1.0), proposed[b] / h)
+        factor = wp.max(grow, cap)
         if changed[b] != 0:
             # a jump in v: the estimate scales as Δt, and the step does not grow
             counts[b, CONTACTS_CHANGED] = counts[b, CONTACTS_CHANGED] + 1
-            factor = wp.float64(1.0)
+            factor = cap
             if e > wp.float64(0.0):
-                factor = wp.clamp(safety * tolerance / e, shrink, wp.float64(1.0))
+                factor = wp.clamp(safety * tolerance / e, shrink, cap)
         elif e > wp.float64(0.0):
-            factor = wp.clamp(safety * wp.sqrt(tolerance / e), shrink, grow)
+            factor = wp.clamp(safety * wp.sqrt(tolerance / e), shrink, wp.max(grow, cap))
         t = time[b]
         if e <= tolerance:
             kept[b] = 1
@@ -215,7 +228,8 @@ def adaptive_kernels(dtype):
                 rebuild[0] = 1  # the list was built at r*, which is undone
             if h * factor < dt_min:
                 # the estimate stays above the tolerance down to dt_min: the run has left the model's range
-                trip(b * n_per_system, CAUSE_STEP_SIZE, h * factor, step_count[0], guard, guard_value)
+                # numbered as the step of dt it fell in (the guard adds the steps done before)
+                trip(b * n_per_system, CAUSE_STEP_SIZE, h * factor, int(t / dt_max) + 1, guard, guard_value)
                 dt_next[b] = wp.float64(0.0)
                 return
         step = wp.min(h * factor, dt_max)
@@ -327,10 +341,27 @@ class AdaptiveHeun:
         return self._step.copy()
 
     def set_time_steps(self, dt):
-        """Each system's next step (B,) (a checkpoint's, to continue a run)."""
+        """Each system's next step (B,) (a checkpoint's, to continue a run):
+        finite and > 0, at most ``EngineConfig.dt`` (longer ones are cut)."""
+        dt = np.asarray(dt, dtype=np.float64)
+        b = self.sim.n_systems
+        if dt.shape != (b,) or not np.all(np.isfinite(dt) & (dt > 0)):
+            raise ValueError(f"adaptive time steps must be ({b},) finite numbers > 0, got {dt!r}")
         if self._arrays is None:
             self._allocate()
-        self._step = np.minimum(np.asarray(dt, dtype=np.float64), self.sim.config.dt)
+        self._step = np.minimum(dt, self.sim.config.dt)
+
+    def roll_back(self):
+        """The controller's state (each system's next step, the counts) back
+        to the start of the last ``run`` (the guard rolled the state back)."""
+        step, counts = self._saved
+        self._step = step.copy()
+        self._arrays["counts"].assign(counts)
+
+    def step_of(self, system: int) -> int:
+        """The step of dt (1-based, within the last ``run``) that ``system``
+        was making when it stopped (the guard's numbering)."""
+        return int(self._arrays["time"].numpy()[system] / self.sim.config.dt) + 1
 
     def run(self, n, key):
         """Every system n·Δt further in time (``key``: drivers.py's, its Δt
@@ -341,6 +372,7 @@ class AdaptiveHeun:
         _, duration, _, wanted = key
         a, arr = sim.config.adaptive, self._arrays
         time_end = float(n) * duration
+        self._saved = (self._step.copy(), arr["counts"].numpy().copy())
         arr["time"].zero_()
         arr["dt"].assign(np.minimum(self._step, time_end))
         arr["proposed"].assign(self._step)
@@ -349,7 +381,7 @@ class AdaptiveHeun:
             arr["dt"], arr["dt_next"] = arr["dt_next"], arr["dt"]
             if not arr["dt"].numpy().any():
                 break
-        # the step the controller set last, not the one cut to land on the end
+        # the step the controller set last (where a step was cut to land on the end, from the one it was cut from)
         self._step = arr["proposed"].numpy().copy()
         if wanted is not None:
             evaluate_with_host_builds(sim, wanted)
@@ -363,7 +395,7 @@ class AdaptiveHeun:
         evaluate_with_host_builds(sim, guard=(GUARD_FINITE, 0.0, 1))
         with sim._phase("integrate"):
             wp.launch(move_boxes, dim=sim.n_systems, inputs=[s.shear_rate64, s.box_length64, arr["dt"]],
-                      outputs=[s.strain, s.offset64, s.offset, arr["strain_start"], flags.step_count],
+                      outputs=[s.strain, s.offset64, s.offset, arr["strain_start"]],
                       device=sim.device)
             sim._launch(predict, [b.velocity, b.nonaffine, b.contact_number, arr["dt"], s.box_length, s.offset,
                                   s.strain, nl.strain_at_build, nl.displacement, dt(nl.reach), dt(nl.trigger),
@@ -378,13 +410,14 @@ class AdaptiveHeun:
             arr["error"].zero_()
             arr["changed"].zero_()
             sim._launch(estimate, [b.velocity_start, b.positions_start, b.nonaffine, arr["contact_start"],
-                                   b.contact_number, s.shear_rate, arr["dt"], sim.n_per_system],
+                                   b.contact_number, b.nonaffine_start, s.shear_rate, arr["dt"],
+                                   dt(sim.guard_max_step), sim.n_per_system],
                         [arr["error"], arr["changed"]])
             wp.launch(control, dim=sim.n_systems,
                       inputs=[arr["error"], arr["changed"], arr["dt"], wp.float64(time_end), wp.float64(a.tolerance),
                               wp.float64(a.dt_min), wp.float64(sim.config.dt), wp.float64(a.safety),
                               wp.float64(a.grow), wp.float64(a.shrink), int(rebuilt), s.box_length64,
-                              arr["strain_start"], sim.n_per_system, flags.step_count],
+                              arr["strain_start"], sim.n_per_system],
                       outputs=[arr["time"], arr["kept"], arr["dt_next"], arr["proposed"], arr["counts"], s.strain,
                                s.offset64,
                                s.offset, nl.rebuild, flags.guard, flags.guard_value], device=sim.device)

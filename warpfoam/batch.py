@@ -18,7 +18,9 @@ A run that leaves the group — it converged, finished, or blew up — leaves
 its state in the cohort's engine; the next cohort is built from the states
 of its members (exactly: :meth:`Simulation.checkpoint_state`), so each run
 gets the trajectory it gets alone up to the order of sums over partners
-(the neighbour list is built afresh where a cohort is). Its files — the H5MD
+(the neighbour list is built afresh where a cohort is; with the adaptive
+integrator, within its tolerance, since a batch's chunks end its steps
+where a run alone might not: adaptive.py). Its files — the H5MD
 file, the checkpoint, the plot, the lock — are those it writes alone, so
 that it can be resumed alone or in another batch.
 

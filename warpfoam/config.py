@@ -39,7 +39,7 @@ class AdaptiveConfig:
         dt_start: the first step of each system (τ_d, > 0; None: dt / 4).
         dt_min: a step that must fall below this stops the run with
             :class:`BlowUpError` (cause "step size"; τ_d, > 0).
-        safety: in (0, 1].
+        safety: in (0, 1) (below 1: a step made again is shorter than the one undone).
         grow: largest growth of one step (> 1).
         shrink: largest cut of one step, in (0, 1).
     """
@@ -63,7 +63,7 @@ class AdaptiveConfig:
         check("tolerance", positive(self.tolerance), "a finite number > 0")
         check("dt_start", self.dt_start is None or positive(self.dt_start), "None or a finite number > 0")
         check("dt_min", positive(self.dt_min), "a finite number > 0")
-        check("safety", positive(self.safety) and self.safety <= 1, "in (0, 1]")
+        check("safety", positive(self.safety) and self.safety < 1, "in (0, 1)")
         check("grow", positive(self.grow) and self.grow > 1, "a finite number > 1")
         check("shrink", positive(self.shrink) and self.shrink < 1, "in (0, 1)")
 
@@ -158,6 +158,9 @@ class EngineConfig:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
         if not isinstance(self.adaptive, AdaptiveConfig):
             raise ValueError(f"adaptive must be a warpfoam.config.AdaptiveConfig, got {self.adaptive!r}")
+        if self.integrator == "adaptive" and not self.adaptive.dt_min < self.dt:
+            raise ValueError(f"adaptive.dt_min must be < dt (the largest adaptive step) = {self.dt!r}, got "
+                             f"{self.adaptive.dt_min!r}")
         for name in ("dt", "drag"):
             value = getattr(self, name)
             if (isinstance(value, bool) or not isinstance(value, (int, float))

@@ -3,7 +3,7 @@
 An overdamped step that is too long for the stiffness of the contacts does
 not fail loudly: positions stay finite because they are wrapped into the
 box, while forces, energies and stresses grow without bound. The guard
-watches three things on the device, every step, without a host read of its
+watches these on the device, every step, without a host read of its
 own (the host reads one small flag where it reads already, at the end of
 each ``Simulation.step`` / ``relax`` call):
 
@@ -17,6 +17,9 @@ each ``Simulation.step`` / ``relax`` call):
   docs/engine.md); a step that moves one by a skin's width is far past the
   stiffness of its contacts, and the steps after it run away. Relaxation
   steps, whose moves are capped, are checked for non-finite forces only;
+* ``step size`` (the adaptive integrator, adaptive.py): a system whose
+  error estimate would need a step below ``AdaptiveConfig.dt_min``; there
+  a move past ``max_step`` is not a trip but a step undone and shortened;
 * ``overlap``: a contact whose compression ξ_ij = 1 − |r_ij|/(R_i + R_j)
   exceeds ``GuardConfig.max_overlap`` (by default the law's limit), checked at the end of each call at the
   state reached, over the Verlet list as it stands (one walk, no rebuild). A
@@ -281,6 +284,9 @@ def guarded_run(sim, n, key):
     sim.neighbour_list.rebuild.fill_(1)
     sim._chunked.forget_list()
     _, step, index, code = (int(v) for v in record)
+    if key[0] == "adaptive":  # its steps are not steps of dt: the step of dt the system was making
+        step = sim.adaptive.step_of(index // sim.n_per_system)
+        sim.adaptive.roll_back()
     step += sim.steps_done
     user = int(sim.bubble_order.host()[index]) if not sim.bubble_order.identity else index
     cause = CAUSES[code]

@@ -538,9 +538,10 @@ def _check_step_counts(scene: Scene):
 def stability_warnings(scene: Scene) -> list[str]:
     """One line for each stage whose Δt or γ̇Δt is past what was measured
     stable for the scene's law (``STABLE_STEPS``): the run may still work,
-    and the blow-up guard stops it if it does not."""
+    and the blow-up guard stops it if it does not. None for the adaptive
+    integrator, whose dt is only its largest step (it shortens its own)."""
     limits = STABLE_STEPS.get(scene.law.name)
-    if limits is None:
+    if limits is None or scene.dynamics.integrator == "adaptive":
         return []
     dt = scene.dynamics.dt
     out = []

@@ -341,7 +341,8 @@ class Simulation:
         """The observables last reduced on the device (by :meth:`observe` or by
         ``step(reduce=…)``), without evaluating anything. After
         ``step(n, reduce=…)`` they describe the state at the start of the
-        last step, while ``strain`` and ``time`` are those after it."""
+        last step, while ``strain`` and ``time`` are those after it (for the
+        adaptive integrator, the state at the end of the stretch)."""
         wanted = wanted or self.config.observables
         with self._phase("observables"):
             # only what is wanted leaves the device
