@@ -11,7 +11,10 @@ continues from it along the same chunks and, on the CPU, reproduces the
 uninterrupted run bit for bit. With ``checkpoint_every = "auto"`` (the
 default) a checkpoint is written at the end of the first chunk that ends
 ``checkpoint_seconds`` (30 s) of wall time after the last one: at a chunk's
-end, so on the same fixed grid of steps.
+end, so on the same fixed grid of steps. (The adaptive integrator's steps
+end where chunks end, adaptive.py: its runs and resumes follow the same
+grid, but a numeric ``checkpoint_every`` moves the grid, and so its
+trajectory within its tolerance.)
 
 Output is buffered and written to the H5MD file at checkpoints, at the end and
 every ``flush_seconds`` of wall time, each time in one crash-safe session
