@@ -284,3 +284,82 @@ def test_the_controller_grows_cuts_and_holds_as_documented():
     # a step cut to land on the end, and the system then waits
     end = _control(error=[tol / 4], changed=[0], dt=[0.3], proposed=[0.5], time_end=0.3, dt_max=1.0)
     assert end["time"][0] == 0.3 and end["dt_next"][0] == 0.0 and end["proposed"][0] == pytest.approx(0.54)
+
+
+ADAPTIVE_SCENE = """
+[system]
+n_bubbles = 108
+gas_fraction = 0.9
+seed = 2
+
+[dynamics]
+integrator = "adaptive"
+dt = 0.05
+tolerance = 1e-4
+
+[record]
+every = 2
+checkpoint_every = 20
+
+[run]
+device = "cpu"
+precision = "float64"
+plot = false
+
+[[protocol]]
+kind = "equilibrate"
+tolerance = 1e-3
+max_steps = 100
+
+[[protocol]]
+kind = "shear"
+shear_rate = 0.1
+strain = 1.5
+"""
+
+
+def test_a_run_killed_in_its_adaptive_shear_resumes_bit_for_bit(tmp_path):
+    """`warpfoam run` of an adaptive scene, SIGKILLed once a checkpoint of its
+    shear stage is written, resumed: the same file as the uninterrupted run
+    (its chunks end on the same grid of steps, and the checkpoint holds each
+    system's next step)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import h5py
+
+    from warpfoam.h5md import element_lengths
+
+    scene = tmp_path / "adaptive.toml"
+    scene.write_text(ADAPTIVE_SCENE)
+    run = [sys.executable, "-m", "warpfoam", "run", str(scene), "--quiet", "--out"]
+    done = subprocess.run(run + [str(tmp_path / "ref")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(run + [str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoint, step = killed / "adaptive.checkpoint.h5", 0
+    deadline = time.time() + 600
+    while step < 160 and proc.poll() is None and time.time() < deadline:  # the shear starts by step 100
+        try:
+            with h5py.File(checkpoint, "r") as f:
+                step = int(f.attrs["step"])
+        except (OSError, KeyError):  # not there yet, or replaced as we looked
+            pass
+        time.sleep(0.01)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = subprocess.run(run + [str(killed), "--resume"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+    def elements(path):
+        with h5py.File(path, "r") as f:
+            return {f"{name}/{ds}": f[name][ds][()] for name in element_lengths(f) for ds in ("step", "time", "value")}
+
+    a, b = elements(killed / "adaptive.h5md"), elements(tmp_path / "ref" / "adaptive.h5md")
+    assert a.keys() == b.keys()
+    for key in b:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)  # NaN (viscosity at rest) equal to NaN
