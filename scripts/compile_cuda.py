@@ -114,7 +114,7 @@ def build_all_variants():
         add(state_copy_kernel(dtype))
         add(adaptive_kernels(dtype))
         add(_fire_kernels(dtype))
-    add(_offset_kernel())
+        add(_offset_kernel(dtype))
     add(decide_build)  # the one kernel written at module level (no variants)
     return built
 

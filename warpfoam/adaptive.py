@@ -44,7 +44,7 @@ import functools
 import numpy as np
 import warp as wp
 
-from .box import strain_offset
+from .box import box_funcs
 from .device import engine_kernel, vec3_type
 from .dynamics import dynamics_funcs
 from .guard import GUARD_FINITE, trip
@@ -65,6 +65,7 @@ KEPT, UNDONE, CONTACTS_CHANGED = 0, 1, 2
 def adaptive_kernels(dtype):
     vec3 = vec3_type(dtype)
     funcs = dynamics_funcs(dtype)
+    set_strain = box_funcs(dtype).set_strain
     half = dtype(0.5)
 
     @engine_kernel()
@@ -82,11 +83,7 @@ def adaptive_kernels(dtype):
         b = wp.tid()
         s = strain[b]
         strain_start[b] = s
-        s = s + shear_rate[b] * dt[b]
-        strain[b] = s
-        off = strain_offset(s, box_length[b])
-        offset[b] = off
-        offset_compute[b] = dtype(off)
+        set_strain(b, s + shear_rate[b] * dt[b], box_length, strain, offset, offset_compute)
 
     @engine_kernel()
     def predict(
@@ -219,11 +216,7 @@ def adaptive_kernels(dtype):
         else:
             kept[b] = 0
             counts[b, UNDONE] = counts[b, UNDONE] + 1
-            s = strain_start[b]
-            strain[b] = s
-            off = strain_offset(s, box_length[b])
-            offset[b] = off
-            offset_compute[b] = dtype(off)
+            set_strain(b, strain_start[b], box_length, strain, offset, offset_compute)
             if rebuilt_at_prediction != 0:
                 rebuild[0] = 1  # the list was built at r*, which is undone
             if h * factor < dt_min:
@@ -298,10 +291,16 @@ class AdaptiveHeun:
     Host reads: the list's rebuild flag before each of an attempt's two
     evaluations, and the systems' next Δt_b after it (B floats).
 
+    Watched by the guard even where it is off (``always_watched``): a step
+    that would fall below dt_min trips it; on a trip the guard numbers the
+    failure with ``step_of`` and restores the controller with ``roll_back``.
+
     Attributes:
         counts: (B, 3) int, since the engine was built: steps kept, steps
             undone, steps in which a contact number changed.
     """
+
+    always_watched = True
 
     def __init__(self, sim):
         self.sim = sim

@@ -104,7 +104,19 @@ def box_funcs(dtype):
         """
         return nonaffine_j - nonaffine_i - vec3(shear_rate * d[1], zero, zero)
 
+    @wp.func
+    def set_strain(b: int, s: wp.float64, box_length: wp.array(dtype=wp.float64),
+                   strain: wp.array(dtype=wp.float64), offset: wp.array(dtype=wp.float64),
+                   offset_compute: wp.array(dtype=dtype)):
+        """System b's strain to s, and its offset L·frac(s) derived from it
+        (float64, and in the compute precision)."""
+        strain[b] = s
+        off = strain_offset(s, box_length[b])
+        offset[b] = off
+        offset_compute[b] = dtype(off)
+
     return SimpleNamespace(
+        set_strain=set_strain,
         image_relative_velocity=image_relative_velocity,
         le_min_image=le_min_image,
         periodic_xz=periodic_xz,

@@ -21,6 +21,17 @@ from .plan import SPEED_SETTINGS, Tuning
 INTEGRATORS = ("heun", "euler", "adaptive")
 
 
+def finite_positive(value) -> bool:
+    """A real number (not a bool) that is finite and > 0."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and value > 0 and math.isfinite(value)
+
+
+def require(config, name: str, ok: bool, allowed: str):
+    """Raise ValueError naming ``config``'s class, the field and its allowed range, unless ``ok``."""
+    if not ok:
+        raise ValueError(f"{type(config).__name__}.{name} must be {allowed}, got {getattr(config, name)!r}")
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class AdaptiveConfig:
     """The step-size control of the adaptive Heun integrator (adaptive.py).
@@ -52,20 +63,12 @@ class AdaptiveConfig:
     shrink: float = 0.2
 
     def __post_init__(self):
-        def check(name, ok, allowed):
-            if not ok:
-                raise ValueError(f"AdaptiveConfig.{name} must be {allowed}, got {getattr(self, name)!r}")
-
-        def positive(value):
-            return (not isinstance(value, bool) and isinstance(value, (int, float)) and value > 0
-                    and math.isfinite(value))
-
-        check("tolerance", positive(self.tolerance), "a finite number > 0")
-        check("dt_start", self.dt_start is None or positive(self.dt_start), "None or a finite number > 0")
-        check("dt_min", positive(self.dt_min), "a finite number > 0")
-        check("safety", positive(self.safety) and self.safety < 1, "in (0, 1)")
-        check("grow", positive(self.grow) and self.grow > 1, "a finite number > 1")
-        check("shrink", positive(self.shrink) and self.shrink < 1, "in (0, 1)")
+        require(self, "tolerance", finite_positive(self.tolerance), "a finite number > 0")
+        require(self, "dt_start", self.dt_start is None or finite_positive(self.dt_start), "None or a finite number > 0")
+        require(self, "dt_min", finite_positive(self.dt_min), "a finite number > 0")
+        require(self, "safety", finite_positive(self.safety) and self.safety < 1, "in (0, 1)")
+        require(self, "grow", finite_positive(self.grow) and self.grow > 1, "a finite number > 1")
+        require(self, "shrink", finite_positive(self.shrink) and self.shrink < 1, "in (0, 1)")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -259,10 +259,14 @@ def guarded_run(sim, n, key):
     :class:`BlowUpError` is raised; the neighbour list is rebuilt at the
     next evaluation, and ``forces()``, ``velocities()`` and
     ``contact_numbers()`` hold the failed stretch's values until then."""
-    # an adaptive step's fall below dt_min is watched even with the guard off (adaptive.py)
-    if not (sim.config.guard.enabled or key[0] == "adaptive"):
+    # a driver whose own failures trip the guard is watched even with the guard off
+    # (adaptive.AdaptiveHeun: a step below dt_min); it numbers its steps and restores its own state
+    driver = sim._driver(key)
+    if not (sim.config.guard.enabled or getattr(driver, "always_watched", False)):
         sim._run_steps(n, key)
         return
+    if sim._guard_backup is None:
+        sim._guard_backup = [wp.empty_like(a) for a in sim._state_arrays()]
     sim.flags.step_count.zero_()  # steps of this stretch (the host adds steps_done: no wrap)
     sim._copy_state(sim._state_arrays(), sim._guard_backup)
     sim._run_steps(n, key)
@@ -284,9 +288,9 @@ def guarded_run(sim, n, key):
     sim.neighbour_list.rebuild.fill_(1)
     sim._chunked.forget_list()
     _, step, index, code = (int(v) for v in record)
-    if key[0] == "adaptive":  # its steps are not steps of dt: the step of dt the system was making
-        step = sim.adaptive.step_of(index // sim.n_per_system)
-        sim.adaptive.roll_back()
+    if hasattr(driver, "roll_back"):  # its steps are not steps of dt: the step of dt the system was making
+        step = driver.step_of(index // sim.n_per_system)
+        driver.roll_back()
     step += sim.steps_done
     user = int(sim.bubble_order.host()[index]) if not sim.bubble_order.identity else index
     cause = CAUSES[code]

@@ -30,7 +30,8 @@ import math
 import numpy as np
 import warp as wp
 
-from .box import box_funcs, strain_offset
+from .box import box_funcs
+from .config import finite_positive, require
 from .device import engine_kernel, vec3_type
 from .dynamics import dynamics_funcs
 from .observables import ObservableSet
@@ -65,17 +66,15 @@ class FireConfig:
     max_move: float = 0.05
 
     def __post_init__(self):
-        def check(name, ok, allowed):
-            if not ok:
-                raise ValueError(f"FireConfig.{name} must be {allowed}, got {getattr(self, name)!r}")
-        check("dt_start", self.dt_start > 0 and math.isfinite(self.dt_start), "a finite number > 0")
-        check("dt_max", self.dt_max >= self.dt_start and math.isfinite(self.dt_max), "finite and >= dt_start")
-        check("grow", self.grow > 1 and math.isfinite(self.grow), "a finite number > 1")
-        check("shrink", 0 < self.shrink < 1, "in (0, 1)")
-        check("alpha_start", 0 < self.alpha_start < 1, "in (0, 1)")
-        check("alpha_shrink", 0 < self.alpha_shrink < 1, "in (0, 1)")
-        check("delay", isinstance(self.delay, int) and self.delay >= 0, "an integer >= 0")
-        check("max_move", self.max_move > 0 and math.isfinite(self.max_move), "a finite number > 0")
+        require(self, "dt_start", finite_positive(self.dt_start), "a finite number > 0")
+        require(self, "dt_max", finite_positive(self.dt_max) and self.dt_max >= self.dt_start, "finite and >= dt_start")
+        require(self, "grow", finite_positive(self.grow) and self.grow > 1, "a finite number > 1")
+        require(self, "shrink", finite_positive(self.shrink) and self.shrink < 1, "in (0, 1)")
+        require(self, "alpha_start", finite_positive(self.alpha_start) and self.alpha_start < 1, "in (0, 1)")
+        require(self, "alpha_shrink", finite_positive(self.alpha_shrink) and self.alpha_shrink < 1, "in (0, 1)")
+        require(self, "delay", isinstance(self.delay, int) and not isinstance(self.delay, bool) and self.delay >= 0,
+                "an integer >= 0")
+        require(self, "max_move", finite_positive(self.max_move), "a finite number > 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,14 +166,15 @@ def _fire_kernels(dtype):
 
 
 @functools.cache
-def _offset_kernel():
+def _offset_kernel(dtype):
+    set_strain = box_funcs(dtype).set_strain
+
     @engine_kernel()
     def strain_by(delta: wp.array(dtype=wp.float64), box_length: wp.array(dtype=wp.float64),
-                  strain: wp.array(dtype=wp.float64), offset64: wp.array(dtype=wp.float64)):
+                  strain: wp.array(dtype=wp.float64), offset64: wp.array(dtype=wp.float64),
+                  offset: wp.array(dtype=dtype)):
         b = wp.tid()
-        s = strain[b] + delta[b]
-        strain[b] = s
-        offset64[b] = strain_offset(s, box_length[b])
+        set_strain(b, strain[b] + delta[b], box_length, strain, offset64, offset)
 
     return strain_by
 
@@ -281,10 +281,9 @@ def affine_strain(sim, strain_step):
     delta = sim._per_system("strain_step", strain_step)
     device = sim.device
     np_dtype = np.float32 if sim.dtype == wp.float32 else np.float64
-    wp.launch(_offset_kernel(), dim=sim.n_systems, inputs=[wp.array(delta, dtype=wp.float64, device=device),
-                                                            sim.systems.box_length64],
-              outputs=[sim.systems.strain, sim.systems.offset64], device=device)
-    sim.systems.offset.assign(sim.systems.offset64.numpy().astype(np_dtype))
+    wp.launch(_offset_kernel(sim.dtype), dim=sim.n_systems,
+              inputs=[wp.array(delta, dtype=wp.float64, device=device), sim.systems.box_length64],
+              outputs=[sim.systems.strain, sim.systems.offset64, sim.systems.offset], device=device)
     affine, nl = _fire_kernels(sim.dtype)[2], sim.neighbour_list
     wp.launch(affine, dim=sim.n_total,
               inputs=[wp.array(delta.astype(np_dtype), dtype=sim.dtype, device=device), sim.n_per_system,

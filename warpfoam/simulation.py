@@ -132,8 +132,8 @@ class Simulation:
         )
         assert self.neighbour_list.method == plan.list_build
         self._backup = [wp.empty_like(a) for a in self._state_arrays()]
-        watched = self.config.guard.enabled or self.config.integrator == "adaptive"  # guard.guarded_run
-        self._guard_backup = [wp.empty_like(a) for a in self._state_arrays()] if watched else None
+        # (a driver watched with the guard off allocates it on first use: guard.guarded_run)
+        self._guard_backup = [wp.empty_like(a) for a in self._state_arrays()] if self.config.guard.enabled else None
         # a non-affine move of one evaluation past this trips the guard (⟨R⟩): a
         # fraction of the default skin whatever the skin (a speed setting) is
         self.guard_max_step = self.config.guard.max_step_fraction * SKIN_AUTO
