@@ -2,7 +2,13 @@
 without a GPU (Warp's NVRTC runs on any machine): catches CUDA-only compile
 errors before a GPU is at hand.
 
-    python scripts/compile_cuda.py [--arch 90] [--out /tmp/warpfoam_cubins] [--jobs N]
+    python scripts/compile_cuda.py [--arch 90] [--out /tmp/warpfoam_cuda] [--jobs N] [--cubin]
+
+By default each module is compiled to PTX: NVRTC's whole compile, in which
+every error of the generated CUDA source shows. ``--cubin`` also assembles
+the PTX into the GPU's machine code (ptxas, about a third more time), which
+adds the checks of registers and shared memory against the architecture's
+limits.
 """
 
 import argparse
@@ -156,10 +162,10 @@ def fast_variants():
             (block_step_kernel(wp.float32, law, True, True), (256,))]
 
 
-def compile_module(module, block_dim, arch, target):
+def compile_module(module, block_dim, arch, target, cubin=False):
     module.options["block_dim"] = block_dim
-    wp.compile_aot_module(module, arch=arch, module_dir=target, use_ptx=False)
-    return glob.glob(os.path.join(target, "*.cubin"))
+    wp.compile_aot_module(module, arch=arch, module_dir=target, use_ptx=not cubin)
+    return glob.glob(os.path.join(target, "*.cubin" if cubin else "*.ptx"))
 
 
 def _init_worker():
@@ -168,17 +174,17 @@ def _init_worker():
     build_all_variants()
 
 
-def _compile_task(task, arch, out):
+def _compile_task(task, arch, out, cubin):
     """One (kind, number, block size) of the work list, in a worker process:
     the module of one variant, or of one fast-math variant."""
     kind, number, block_dim = task
     kernel = (build_all_variants() if kind == "variant" else fast_variants())[number][0]
     if kind == "fast":
         assert kernel.module.options["fast_math"], kernel.key
-    cubins = compile_module(kernel.module, block_dim, arch, os.path.join(out, f"{kind}{number}_{block_dim}"))
+    built = compile_module(kernel.module, block_dim, arch, os.path.join(out, f"{kind}{number}_{block_dim}"), cubin)
     label = kernel.func.__module__ if kind == "variant" else "fast math"
     return (f"{label:<22} block {block_dim:4d}: {kernel.key.rsplit('__', 1)[-1]} compiled for sm_{arch} "
-            f"({', '.join(os.path.basename(c) for c in cubins)})")
+            f"({', '.join(os.path.basename(c) for c in built)})")
 
 
 def main(argv=None):
@@ -192,13 +198,15 @@ def main(argv=None):
                         help="the engine modules whose variants to compile (default: all)")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                         help="compiling processes (default: one a core)")
+    parser.add_argument("--cubin", action="store_true",
+                        help="assemble each module into machine code too (ptxas), not PTX alone")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error(f"--jobs must be an integer >= 1, got {args.jobs}")
     wp.config.quiet = True
     wp.init()
     variants = build_all_variants()
-    out = args.out or tempfile.mkdtemp(prefix="warpfoam_cubins_")
+    out = args.out or tempfile.mkdtemp(prefix="warpfoam_cuda_")
     tasks = [("variant", number, block_dim) for number, (kernel, block_dims) in enumerate(variants)
              if kernel.func.__module__ in args.modules for block_dim in block_dims]
     tasks += [("fast", number, block_dim) for number, (_, block_dims) in enumerate(fast_variants())
@@ -207,7 +215,8 @@ def main(argv=None):
     # variants itself
     with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn"),
                                                 initializer=_init_worker) as pool:
-        lines = list(pool.map(_compile_task, tasks, [args.arch] * len(tasks), [out] * len(tasks)))
+        lines = list(pool.map(_compile_task, tasks, [args.arch] * len(tasks), [out] * len(tasks),
+                              [args.cubin] * len(tasks)))
     for line in lines:
         print(line)
     return 0

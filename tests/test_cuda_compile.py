@@ -1,5 +1,8 @@
 """Every CUDA kernel variant compiles, with or without a GPU (Warp's NVRTC
-needs no driver): CUDA-only compile errors show up on the CPU-only CI."""
+needs no driver): CUDA-only compile errors show up on the CPU-only CI. Each
+module is compiled to PTX, the whole of NVRTC's compile (every error of the
+generated source); `scripts/compile_cuda.py --cubin` assembles machine code
+too (ptxas's register and shared-memory limits), a third longer."""
 
 import subprocess
 import sys
@@ -16,4 +19,4 @@ def test_every_cuda_kernel_compiles_for_sm90(tmp_path):
     assert any(line.startswith("warpfoam.forces") and "block   32" in line for line in lines), done.stdout
     for module in ("warpfoam.adaptive", "warpfoam.quasistatic", "warpfoam.guard", "warpfoam.dynamics"):
         assert any(line.startswith(module) for line in lines), (module, done.stdout)
-    assert len(list(tmp_path.glob("*/*.cubin"))) == len(lines)
+    assert len(list(tmp_path.glob("*/*.ptx"))) == len(lines)

@@ -146,7 +146,8 @@ def test_a_run_says_how_its_equilibration_ended(tmp_path):
     import io
 
     stream = io.StringIO()
-    Runner(_write(tmp_path, "cycle", seed=1, max_steps=40000), tmp_path / "a", quiet=True, stream=stream).run()
+    # float32, seed 10: the halvings run out after 24000 steps, max|F| still 0.07
+    Runner(_write(tmp_path, "cycle", seed=10), tmp_path / "a", quiet=True, stream=stream).run()
     (event,) = _events(tmp_path / "a" / "cycle.h5md")
     assert event["status"] == "limit_cycle" and event["max_force"] >= 1e-3 and event["time_step"] < 0.1
     assert "limit cycle" in stream.getvalue() and "not at rest" in stream.getvalue()
@@ -169,7 +170,7 @@ def test_an_interrupted_equilibration_resumes_bit_for_bit(tmp_path, monkeypatch)
     """Stopped between two convergence checks (a checkpoint mid-window, after
     the damped stage has halved the step), the resumed run makes the same
     decisions as the uninterrupted one, to the last bit."""
-    scene = _write(tmp_path)
+    scene = _write(tmp_path, seed=2)  # halved at its 123rd relaxation call of 172
     Runner(scene, tmp_path / "ref", quiet=True).run()
     (ref_event,) = _events(tmp_path / "ref" / "eq.h5md")
     assert ref_event["time_step"] < 0.1  # the case exercises the halving
@@ -178,7 +179,8 @@ def test_an_interrupted_equilibration_resumes_bit_for_bit(tmp_path, monkeypatch)
 
     def relax(self, *args, **kwargs):
         calls[0] += 1
-        if calls[0] == 253:  # well after the halving, between checks
+        if calls[0] == 135:  # well after the halving, between checks
+            assert kwargs["time_step"] < 0.1
             runner.stop_signal = signal.SIGINT
         return real(self, *args, **kwargs)
 

@@ -16,6 +16,10 @@ import pytest
 
 from warpfoam.h5md import element_lengths, read_provenance
 
+# on one pytest-xdist worker (the README's command distributes by group):
+# the module's reference study is then run once, not once a worker
+pytestmark = pytest.mark.xdist_group("study_runs")
+
 STUDY = """
 [study]
 name = "{name}"
@@ -55,7 +59,7 @@ shear_rate = 0.1
 
 [axes]
 system.gas_fraction = {phis}
-protocol.shear_rate = [0.01, 0.015]
+protocol.shear_rate = [0.02, 0.03]
 
 [collect]
 transient_strain = 0.2
@@ -184,7 +188,7 @@ def mid_run(folder):
                 segment, k = int(f.attrs["segment"]), int(f.attrs["k"])
         except Exception:  # noqa: BLE001 - not there yet, or being replaced
             continue
-        if segment == 2 and "pid" in holder and k <= 500:  # recording, at most a quarter of the way (2000 steps)
+        if segment == 2 and "pid" in holder and k <= 250:  # recording, at most a quarter of the way (1000 steps)
             return run_dir, int(holder["pid"])
     return None
 

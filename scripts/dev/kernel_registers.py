@@ -68,7 +68,7 @@ def main():
         for name, (kernel, threads) in kernels.items():
             if not kernel.module.execs:
                 print(f"{name:22s} not loaded at this size (the one-lane walks of large systems: read their "
-                      "registers from scripts/compile_cuda.py's cubins or scripts/dev/gpu_profile.sh)", flush=True)
+                      "registers from scripts/compile_cuda.py --cubin's cubins or scripts/dev/gpu_profile.sh)", flush=True)
             for (_, block_dim), module_exec in kernel.module.execs.items():
                 try:
                     function = ctypes.c_void_p(module_exec.get_kernel_hooks(kernel).forward)
