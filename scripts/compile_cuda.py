@@ -3,13 +3,25 @@ without a GPU (Warp's NVRTC runs on any machine): catches CUDA-only compile
 errors before a GPU is at hand.
 
     python scripts/compile_cuda.py [--arch 90] [--out /tmp/warpfoam_cuda] [--jobs N] [--cubin]
+                                   [--recorded FILE [--sample K]] [--record FILE]
 
 By default each module is compiled to PTX: NVRTC's whole compile, in which
 every error of the generated CUDA source shows. ``--cubin`` also assembles
 the PTX into the GPU's machine code (ptxas, about a third more time), which
 adds the checks of registers and shared memory against the architecture's
 limits.
+
+A module is named by Warp's hash of its generated code and options, so a
+module whose hash compiled once compiles again (the same Warp, the same
+NVRTC, the same input). ``--record FILE`` writes the hashes of every module
+compiled (with the Warp version, the architecture and the target);
+``--recorded FILE`` compiles only the modules whose hashes FILE lacks (every
+module of a kernel changed since, every module when Warp or the arch
+differs) and, with ``--sample K``, K of the recorded ones as well, spread
+over the list: the test suite's check (tests/data/cuda_compiled_sm90.json).
 """
+
+import json
 
 import argparse
 import glob
@@ -187,6 +199,29 @@ def _compile_task(task, arch, out, cubin):
             f"({', '.join(os.path.basename(c) for c in built)})")
 
 
+def module_key(kernel, block_dim):
+    """The name of a variant's module at a block size: Warp's hash of its
+    generated code and options."""
+    kernel.module.options["block_dim"] = block_dim
+    return f"{kernel.module.name}/{block_dim}/{kernel.module.get_module_hash(block_dim).hex()}"
+
+
+def record_header(arch, cubin):
+    return {"warp": wp.__version__, "arch": arch, "target": "cubin" if cubin else "ptx"}
+
+
+def read_record(path, arch, cubin):
+    """The module keys FILE records as compiled for this Warp, architecture
+    and target (a cubin record covers PTX too), else none."""
+    with open(path) as f:
+        record = json.load(f)
+    header = {k: record.get(k) for k in ("warp", "arch", "target")}
+    wanted = record_header(arch, cubin)
+    if header == wanted or (not cubin and header == dict(wanted, target="cubin")):
+        return set(record["modules"])
+    return set()
+
+
 def main(argv=None):
     import concurrent.futures
     import multiprocessing
@@ -200,25 +235,53 @@ def main(argv=None):
                         help="compiling processes (default: one a core)")
     parser.add_argument("--cubin", action="store_true",
                         help="assemble each module into machine code too (ptxas), not PTX alone")
+    parser.add_argument("--recorded", metavar="FILE", default=None,
+                        help="skip the modules FILE records as compiled (same Warp, arch and target)")
+    parser.add_argument("--sample", metavar="K", type=int, default=0,
+                        help="with --recorded: compile K of the recorded modules too")
+    parser.add_argument("--record", metavar="FILE", default=None,
+                        help="write the hashes of the modules compiled (and of those recorded) to FILE")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error(f"--jobs must be an integer >= 1, got {args.jobs}")
+    if args.sample < 0:
+        parser.error(f"--sample must be an integer >= 0, got {args.sample}")
     wp.config.quiet = True
     wp.init()
     variants = build_all_variants()
     out = args.out or tempfile.mkdtemp(prefix="warpfoam_cuda_")
     tasks = [("variant", number, block_dim) for number, (kernel, block_dims) in enumerate(variants)
              if kernel.func.__module__ in args.modules for block_dim in block_dims]
-    tasks += [("fast", number, block_dim) for number, (_, block_dims) in enumerate(fast_variants())
+    fast = fast_variants()
+    tasks += [("fast", number, block_dim) for number, (_, block_dims) in enumerate(fast)
               for block_dim in block_dims]
+    keys = [module_key((variants if kind == "variant" else fast)[number][0], block_dim)
+            for kind, number, block_dim in tasks]
+    recorded = read_record(args.recorded, args.arch, args.cubin) if args.recorded else set()
+    known = [i for i, key in enumerate(keys) if key in recorded]
+    sample = set(known[::max(1, -(-len(known) // args.sample))] if args.sample else [])
+    todo = [i for i, key in enumerate(keys) if key not in recorded or i in sample]
     # the modules are independent: one process a core, each building the
     # variants itself
     with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn"),
                                                 initializer=_init_worker) as pool:
-        lines = list(pool.map(_compile_task, tasks, [args.arch] * len(tasks), [out] * len(tasks),
-                              [args.cubin] * len(tasks)))
-    for line in lines:
-        print(line)
+        compiled = dict(zip(todo, pool.map(_compile_task, [tasks[i] for i in todo], [args.arch] * len(todo),
+                                           [out] * len(todo), [args.cubin] * len(todo))))
+    for i, (kind, number, block_dim) in enumerate(tasks):
+        if i in compiled:
+            print(compiled[i])
+        else:
+            kernel = (variants if kind == "variant" else fast)[number][0]
+            label = kernel.func.__module__ if kind == "variant" else "fast math"
+            print(f"{label:<22} block {block_dim:4d}: {kernel.key.rsplit('__', 1)[-1]} compiled for sm_{args.arch} "
+                  f"earlier (its hash recorded in {args.recorded})")
+    print(f"{len(tasks)} modules: {len(compiled)} compiled now ({len(sample)} of them a sample of the recorded), "
+          f"{len(tasks) - len(compiled)} recorded as compiled (Warp {wp.__version__}, sm_{args.arch}, "
+          f"{'cubin' if args.cubin else 'ptx'})")
+    if args.record:
+        with open(args.record, "w") as f:
+            json.dump(dict(record_header(args.arch, args.cubin), modules=sorted(set(keys))), f, indent=0)
+            f.write("\n")
     return 0
 
 

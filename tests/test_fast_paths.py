@@ -414,8 +414,33 @@ LANES_PARTS = ("lanes", "warp_sums", "fold", "block_totals", "blocks", "uncovere
                "block_sums")
 
 
+@pytest.fixture(scope="module")
+def lanes_results(request):
+    """tests/scripts/lanes.py's cases, every part in one process a device
+    (the variants the parts share compiled once), run on first use."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).parent / "scripts" / "lanes.py"
+    results = {}
+
+    def run(device):
+        if device not in results:
+            # the timeout only stops a hung process: a loaded machine takes minutes
+            done = subprocess.run([sys.executable, str(script), device, ",".join(LANES_PARTS)], capture_output=True,
+                                  text=True, timeout=3600)
+            results[device] = (done.returncode, done.stderr[-3000:],
+                               json.loads(done.stdout.strip().splitlines()[-1]) if done.returncode == 0 else None)
+        return results[device]
+
+    return run
+
+
+@pytest.mark.xdist_group("lanes")  # one worker runs the parts' process, once
 @pytest.mark.parametrize("part", LANES_PARTS)
-def test_thread_blocks_give_the_one_thread_result(device, part):
+def test_thread_blocks_give_the_one_thread_result(device, part, lanes_results):
     # several threads per bubble (the GPU's default for small systems) and
     # system blocks of many threads (500 bubbles: 256 threads, two bubbles
     # each, barriers between phases) against
@@ -423,17 +448,10 @@ def test_thread_blocks_give_the_one_thread_result(device, part):
     # trajectories up to the order of the sums; and per-system sums reduced
     # over blocks of bubbles equal each bubble's own atomics. The CPU runs real
     # multi-thread blocks only with enable_cpu_blocks, set in a fresh process
-    # (tests/scripts/lanes.py, one part of its cases a process).
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    script = Path(__file__).parent / "scripts" / "lanes.py"
-    # the timeout only stops a hung process: a loaded machine takes minutes
-    done = subprocess.run([sys.executable, str(script), device, part], capture_output=True, text=True, timeout=3600)
-    assert done.returncode == 0, done.stderr[-3000:]
-    results = json.loads(done.stdout.strip().splitlines()[-1])
+    # (tests/scripts/lanes.py, every part in one process).
+    code, stderr, parts = lanes_results(device)
+    assert code == 0, stderr
+    results = parts[part]
     assert results, "the part ran no case"
     if part == "lanes":
         assert any(r["capacity"] > 32 for r in results.values())

@@ -39,7 +39,7 @@ seed = 3
 dt = 0.02
 
 [base.record]
-every = 10
+every = 20
 observables = ["stress", "energy", "contacts", "histogram"]
 checkpoint_every = 100
 

@@ -6,7 +6,10 @@ against the one-thread result. On the CPU, real multi-thread blocks need
 
     python tests/scripts/lanes.py DEVICE PART[,PART...]
 
-Prints one JSON line: for each case, the largest differences found.
+Prints one JSON line: for each part, for each of its cases, the largest
+differences found. The parts run in one process where they can: the kernel
+variants they share are compiled once (one precompiled header, one compile
+a variant), where a process a part compiles them again in each.
 """
 
 import dataclasses
@@ -45,7 +48,7 @@ def run(lanes, law, skin):
     obs = sim.observe()
     return sim, obs
 
-out = {}
+out = {part: {} for part in PARTS}  # each part's cases
 
 if "lanes" in PARTS:
     for law in ("approximate", "harmonic"):
@@ -55,7 +58,7 @@ if "lanes" in PARTS:
             capacity = one.neighbour_list.capacity
             for lanes in (4, 32):
                 many, obs_many = run(lanes, law, skin)
-                out[f"{law} {skin} {lanes}"] = dict(
+                out["lanes"][f"{law} {skin} {lanes}"] = dict(
                     capacity=capacity,
                     positions=float(np.abs(many.positions_host() - one.positions_host()).max()),
                     contacts=int(np.abs(many.contact_numbers() - one.contact_numbers()).max()),
@@ -83,7 +86,7 @@ if "warp_sums" in PARTS:
         a, oa = res[0]
         for name, (b, ob) in zip(("butterflies", "totals"), res[1:]):
             assert b.sum_block > 0 and a.sum_block == 0, (a.sum_block, b.sum_block)
-            out[f"warp sums {name} {sizes}"] = dict(
+            out["warp_sums"][f"warp sums {name} {sizes}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
                 **{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
@@ -111,7 +114,7 @@ if "fold" in PARTS:
         (a, oa), (b, ob) = res
         assert b.sum_block > 0 and a.sum_block == 0, (a.sum_block, b.sum_block)
         assert b.launch_counts["count_contacts_moments"] == 10 and a.launch_counts["count_contacts_moments"] == 0
-        out[f"fold masks moments warp sums {sizes}"] = dict(
+        out["fold"][f"fold masks moments warp sums {sizes}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
             **{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
@@ -133,7 +136,7 @@ if "block_totals" in PARTS:
         assert sim.launch_counts["heun_system_blocks"] > 0
         res.append((sim, sim.reduced(wanted)))
     (a, oa), (b, ob) = res
-    out["block warp totals"] = dict(
+    out["block_totals"]["block warp totals"] = dict(
         capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
         contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()),
         **{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
@@ -173,7 +176,7 @@ if "blocks" in PARTS:
             if b.block_rebuilds:  # the lists expired and were rebuilt inside one launch
                 assert b.launch_counts["heun_system_blocks"] == 1 and b.timed_builds > 2, (
                     b.launch_counts, b.timed_builds)
-            out[f"blocks {law} {engine}"] = dict(
+            out["blocks"][f"blocks {law} {engine}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0,
                 mean_contacts=0.0, **{k: float(np.max(np.abs(ob[k] - oa[k]) / (np.abs(oa[k]) + 1e-300)))
@@ -201,7 +204,7 @@ if "uncovered" in PARTS:
         assert np.abs(a.forces()).max() < 50, np.abs(a.forces()).max()
         for b, ob in runs[1:]:
             assert b.flags.every_partner_steps.numpy()[0] > 5, b.flags.every_partner_steps.numpy()
-            out[f"uncovered steps {law} rebuilds {b.block_rebuilds}"] = dict(
+            out["uncovered"][f"uncovered steps {law} rebuilds {b.block_rebuilds}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
                 strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()),
@@ -247,7 +250,7 @@ if "end_of_step" in PARTS:
             assert b.launch_counts["heun_system_blocks"] > 0
             code = b.flags.system_expired.numpy()[target // 256]
             assert code == 3, b.flags.system_expired.numpy()  # expired at the end of its first step (code 2·1 + 1)
-            out[f"end-of-step expiry {law} B={n_systems}"] = dict(
+            out["end_of_step"][f"end-of-step expiry {law} B={n_systems}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,
                 strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()))
@@ -267,7 +270,7 @@ if "end_of_step" in PARTS:
                 runs.append(sim)
             a, b = runs
             assert b.neighbour_list.capacity > small and b.launch_counts["heun_system_blocks"] >= 2
-            out[f"end-of-step expiry, overflow in the block {law} B={n_systems}"] = dict(
+            out["end_of_step"][f"end-of-step expiry, overflow in the block {law} B={n_systems}"] = dict(
                 capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
                 contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,
                 strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()))
@@ -298,7 +301,7 @@ if "overflow" in PARTS:
         (a, _), (b, small) = runs
         assert b.neighbour_list.capacity > small and b.launch_counts["heun_system_blocks"] >= 2, (
             b.neighbour_list.capacity, small, b.launch_counts)
-        out[f"overflow in blocks {law}"] = dict(
+        out["overflow"][f"overflow in blocks {law}"] = dict(
             capacity=0, positions=float(np.abs(a.positions_host() - b.positions_host()).max()),
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
             stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()))
@@ -329,7 +332,7 @@ if "block_sums" in PARTS:
         twin.step(3, reduce=wanted)
         single_step = twin.reduced(wanted)
         assert (sim.launch_counts["dissipative_stress"] > 0) == (dissipative == "walk"), sim.launch_counts
-        out[f"block sums {n} {dissipative}"] = dict(
+        out["block_sums"][f"block sums {n} {dissipative}"] = dict(
             capacity=0, positions=float(np.abs(sim.positions_host() - twin.positions_host()).max()), contacts=0,
             max_force=0.0, mean_contacts=0.0,
             **{k: max(float(np.max(np.abs(blocked[k] - single[k])) / np.abs(single[k]).max()),
