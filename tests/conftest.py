@@ -27,6 +27,24 @@ SLOW_FIRST = ("test_every_cuda_kernel_compiles_for_sm90",
               "test_thread_blocks_give_the_one_thread_result", "test_every_example_scene_runs_without_a_trip")
 
 
+def pytest_configure(config):
+    # under pytest-xdist, the tests that share a module-scoped reference (an
+    # xdist_group mark) run on one worker, so that it is computed once: the
+    # controller schedules by group ("-n" alone means "--dist load") and
+    # tells its workers, which name each test by its group
+    if hasattr(config, "workerinput"):
+        if config.workerinput.get("warpfoam_loadgroup"):
+            config.option.loadgroup = True
+    elif getattr(config.option, "dist", None) == "load":
+        config.option.dist = "loadgroup"
+
+
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's: not there without it
+def pytest_configure_node(node):
+    """pytest-xdist's hook, on the controller, for each worker it starts."""
+    node.workerinput["warpfoam_loadgroup"] = node.config.option.dist == "loadgroup"
+
+
 def pytest_collection_modifyitems(items):
     items.sort(key=lambda item: getattr(item, "originalname", item.name) not in SLOW_FIRST)  # stable
 

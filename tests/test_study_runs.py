@@ -16,7 +16,7 @@ import pytest
 
 from warpfoam.h5md import element_lengths, read_provenance
 
-# on one pytest-xdist worker (the README's command distributes by group):
+# on one pytest-xdist worker (tests/conftest.py schedules by group):
 # the module's reference study is then run once, not once a worker
 pytestmark = pytest.mark.xdist_group("study_runs")
 
