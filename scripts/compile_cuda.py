@@ -17,15 +17,16 @@ NVRTC, the same input). ``--record FILE`` writes the hashes of every module
 compiled (with the Warp version, the architecture and the target);
 ``--recorded FILE`` compiles only the modules whose hashes FILE lacks (every
 module of a kernel changed since, every module when Warp or the arch
-differs) and, with ``--sample K``, K of the recorded ones as well, spread
-over the list: the test suite's check (tests/data/cuda_compiled_sm90.json).
+differs) and, with ``--sample K``, K of the recorded ones as well, drawn at
+random (``--seed``): the test suite's check (tests/data/cuda_compiled_sm90.json,
+recorded with ``--cubin``, which covers PTX as well).
 """
-
-import json
 
 import argparse
 import glob
+import json
 import os
+import random
 import tempfile
 
 import warp as wp
@@ -238,7 +239,9 @@ def main(argv=None):
     parser.add_argument("--recorded", metavar="FILE", default=None,
                         help="skip the modules FILE records as compiled (same Warp, arch and target)")
     parser.add_argument("--sample", metavar="K", type=int, default=0,
-                        help="with --recorded: compile K of the recorded modules too")
+                        help="with --recorded: compile K of the recorded modules too, drawn at random")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="the sample's seed (default: a fresh one, printed)")
     parser.add_argument("--record", metavar="FILE", default=None,
                         help="write the hashes of the modules compiled (and of those recorded) to FILE")
     args = parser.parse_args(argv)
@@ -259,7 +262,8 @@ def main(argv=None):
             for kind, number, block_dim in tasks]
     recorded = read_record(args.recorded, args.arch, args.cubin) if args.recorded else set()
     known = [i for i, key in enumerate(keys) if key in recorded]
-    sample = set(known[::max(1, -(-len(known) // args.sample))] if args.sample else [])
+    seed = args.seed if args.seed is not None else random.SystemRandom().randrange(1 << 31)
+    sample = set(random.Random(seed).sample(known, min(args.sample, len(known))))
     todo = [i for i, key in enumerate(keys) if key not in recorded or i in sample]
     # the modules are independent: one process a core, each building the
     # variants itself
@@ -275,7 +279,8 @@ def main(argv=None):
             label = kernel.func.__module__ if kind == "variant" else "fast math"
             print(f"{label:<22} block {block_dim:4d}: {kernel.key.rsplit('__', 1)[-1]} compiled for sm_{args.arch} "
                   f"earlier (its hash recorded in {args.recorded})")
-    print(f"{len(tasks)} modules: {len(compiled)} compiled now ({len(sample)} of them a sample of the recorded), "
+    print(f"{len(tasks)} modules: {len(compiled)} compiled now ({len(sample)} of them a sample of the recorded, "
+          f"seed {seed}), "
           f"{len(tasks) - len(compiled)} recorded as compiled (Warp {wp.__version__}, sm_{args.arch}, "
           f"{'cubin' if args.cubin else 'ptx'})")
     if args.record:

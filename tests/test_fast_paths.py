@@ -452,6 +452,7 @@ def test_thread_blocks_give_the_one_thread_result(device, part, lanes_results):
     code, stderr, parts = lanes_results(device)
     assert code == 0, stderr
     results = parts[part]
+    assert "error" not in results, results.get("error")  # the part's traceback
     assert results, "the part ran no case"
     if part == "lanes":
         assert any(r["capacity"] > 32 for r in results.values())

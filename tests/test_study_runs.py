@@ -59,7 +59,7 @@ shear_rate = 0.1
 
 [axes]
 system.gas_fraction = {phis}
-protocol.shear_rate = [0.02, 0.03]
+protocol.shear_rate = [0.015, 0.02]
 
 [collect]
 transient_strain = 0.2
@@ -188,7 +188,7 @@ def mid_run(folder):
                 segment, k = int(f.attrs["segment"]), int(f.attrs["k"])
         except Exception:  # noqa: BLE001 - not there yet, or being replaced
             continue
-        if segment == 2 and "pid" in holder and k <= 250:  # recording, at most a quarter of the way (1000 steps)
+        if segment == 2 and "pid" in holder and k <= 300:  # recording, at most a fifth of the way (1500 steps)
             return run_dir, int(holder["pid"])
     return None
 

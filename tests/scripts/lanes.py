@@ -7,7 +7,7 @@ against the one-thread result. On the CPU, real multi-thread blocks need
     python tests/scripts/lanes.py DEVICE PART[,PART...]
 
 Prints one JSON line: for each part, for each of its cases, the largest
-differences found. The parts run in one process where they can: the kernel
+differences found (a part that failed: {"error": its traceback}). The parts run in one process where they can: the kernel
 variants they share are compiled once (one precompiled header, one compile
 a variant), where a process a part compiles them again in each.
 """
@@ -15,6 +15,7 @@ a variant), where a process a part compiles them again in each.
 import dataclasses
 import json
 import sys
+import traceback
 
 import numpy as np
 import warp as wp
@@ -50,7 +51,7 @@ def run(lanes, law, skin):
 
 out = {part: {} for part in PARTS}  # each part's cases
 
-if "lanes" in PARTS:
+def part_lanes():
     for law in ("approximate", "harmonic"):
         # skin 1.5 lists hold more than 32 partners: lanes then take several each
         for skin in (0.3, 1.5):
@@ -65,7 +66,7 @@ if "lanes" in PARTS:
                     **{k: float(np.max(np.abs(obs_many[k] - obs_one[k]) / (np.abs(obs_one[k]) + 1e-300)))
                        for k in ("stress", "energy_per_bubble", "mean_contacts", "max_force")})
 
-if "warp_sums" in PARTS:
+def part_warp_sums():
     # the per-step kernels' per-system sums over warps against each bubble's own
     # atomics: a butterfly per entry, and transposed warp totals where no warp
     # reaches a second system (one system; systems of whole warps; where warps
@@ -92,7 +93,7 @@ if "warp_sums" in PARTS:
                 **{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
                    for k in ("stress_contact", "stress_dissipative", "energy_per_bubble")})
 
-if "fold" in PARTS:
+def part_fold():
     # the folded Heun step (the device's decisions) over the contact masks, with
     # the dissipative stress's moments from the count walk and a walk without the
     # energy (a stress-only reduction), its sums over warps of blocks of 128,
@@ -120,7 +121,7 @@ if "fold" in PARTS:
             **{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
                for k in ("stress_contact", "stress_dissipative")})
 
-if "block_totals" in PARTS:
+def part_block_totals():
     # system blocks' sums of the force walk in one transposed butterfly against a
     # butterfly per entry (Tuning.block_warp_totals)
     res = []
@@ -142,7 +143,7 @@ if "block_totals" in PARTS:
         **{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max())
            for k in ("stress_contact", "stress_dissipative", "energy_per_bubble")})
 
-if "blocks" in PARTS:
+def part_blocks():
     # system blocks with real multi-thread blocks (barriers between phases), one
     # thread a bubble (the 500 bubbles take two rounds of 256 threads)
     for law in ("approximate", "harmonic"):
@@ -183,7 +184,7 @@ if "blocks" in PARTS:
                                       for k in ("stress", "energy_per_bubble")},
                 dissipative_vs_walk=float(np.abs(ob["stress_dissipative"] - ow).max() / np.abs(ow).max()))
 
-if "uncovered" in PARTS:
+def part_uncovered():
     # violent motion: predicted points the list does not cover, evaluated over every
     # partner by many threads, and systems that progress each at its own pace
     for law in ("approximate", "harmonic"):
@@ -210,7 +211,7 @@ if "uncovered" in PARTS:
                 strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()),
                 **{k: float(np.max(np.abs(ob[k] - oa[k])) / np.abs(oa[k]).max()) for k in ("stress", "energy_per_bubble")})
 
-if "end_of_step" in PARTS:
+def part_end_of_step():
     # a list that expires only at the end of a step (code 2m + 1): every thread of a
     # system block must finish that step, the box included. One bubble's recorded
     # displacement is set so that its end-of-step test alone trips.
@@ -275,7 +276,7 @@ if "end_of_step" in PARTS:
                 contacts=0, max_force=0.0, mean_contacts=0.0, stress=0.0, energy_per_bubble=0.0,
                 strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()))
 
-if "overflow" in PARTS:
+def part_overflow():
     # a list rebuilt inside real multi-thread blocks that outgrows its capacity:
     # the block stops there for the host to grow the list (lists expire at the
     # ends of steps as well as at predicted points under this shear)
@@ -306,7 +307,7 @@ if "overflow" in PARTS:
             contacts=int(np.abs(a.contact_numbers() - b.contact_numbers()).max()), max_force=0.0, mean_contacts=0.0,
             stress=0.0, energy_per_bubble=0.0, strain=float(np.abs(a.systems.strain.numpy() - b.systems.strain.numpy()).max()))
 
-if "block_sums" in PARTS:
+def part_block_sums():
     # per-system sums added over warps (warps straddle systems of 500 and of 108;
     # blocks of 128 threads hold up to two systems of 108) against each bubble
     # adding its own: at one state, and in Heun steps that reduce the stress
@@ -338,5 +339,12 @@ if "block_sums" in PARTS:
             **{k: max(float(np.max(np.abs(blocked[k] - single[k])) / np.abs(single[k]).max()),
                        float(np.max(np.abs(blocked_step[k] - single_step[k])) / np.abs(single_step[k]).max()))
                for k in ("stress", "energy_per_bubble")})
+
+# each part alone: one that fails reports its traceback, the others still run
+for part in PARTS:
+    try:
+        globals()[f"part_{part}"]()
+    except Exception:  # noqa: BLE001 - reported, with the traceback, in the part's results
+        out[part] = {"error": traceback.format_exc()}
 
 print(json.dumps(out))
