@@ -450,6 +450,39 @@ def test_a_batched_study_gives_each_run_its_result_alone(tmp_path, reference, ex
         assert log.count("--- ") == 1
 
 
+def test_one_worker_a_gpu_each_pinned_to_its_card(tmp_path, reference):
+    """--gpus: a Dask cluster of one single-threaded worker a card, each
+    seeing its card alone (CUDA_VISIBLE_DEVICES, set before the worker
+    starts) and holding the resource GPU=1, which batches ask for. Shown here
+    on the CPU (two cards named, the runs on the CPU): the same files and
+    tables as `warpfoam run`; on a machine with GPUs each worker's cuda:0 is
+    its card."""
+    from warpfoam.study import DaskExecutor, StudyError, gpu_cluster
+
+    executor = DaskExecutor(gpu_cards=["0", "1"], batch=2)
+    try:
+        # (a function that reads the worker's own environment: os.environ.get would carry this process's)
+        seen = executor.client.run(lambda: __import__("os").environ.get("CUDA_VISIBLE_DEVICES"))
+        assert sorted(seen.values()) == ["0", "1"], seen
+        workers = executor.client.scheduler_info()["workers"].values()
+        assert [w["nthreads"] for w in workers] == [1, 1]
+        assert all(w["resources"] == {"GPU": 1} for w in workers) and executor._gpu_resources() == {"GPU": 1}
+        assert "one worker a GPU (cards 0, 1)" in executor.description
+    finally:
+        executor.close()
+    with pytest.raises(StudyError, match="name each card once"):
+        gpu_cluster(["0", "0"])
+    study = write_study(tmp_path)
+    done = warpfoam("study", study, "--out", tmp_path / "out", "--gpus", "0,1", "--device", "cpu", "--batch", "2")
+    assert "one worker a GPU (cards 0, 1)" in done.stderr, done.stderr
+    assert "4 runs: 4 done, 0 failed, 0 pending" in done.stdout
+    assert_same_study_to_round_off(tmp_path / "out" / "grid", reference)
+    for bad, message in ((["--gpus", "0,,1"], "--gpus: 0,,1: must be all or name each card once"),
+                         (["--gpus", "0", "--workers", "2"], "--workers and --gpus exclude each other")):
+        refused = warpfoam("study", study, "--out", tmp_path / "again", *bad, check=False)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+
+
 def test_collected_contact_distributions_are_probabilities(reference):
     """P(n) of every run and group sums to 1 (the file holds P(n) itself)."""
     with h5py.File(reference / "results.h5", "r") as f:

@@ -206,14 +206,41 @@ def _executor_factory(args, runs):
         return lambda: DaskExecutor(scheduler=args.scheduler, batch=batch, batch_by=args.batch_by)
     if args.local_cluster is not None:
         return lambda: DaskExecutor(local_workers=args.local_cluster, batch=batch, batch_by=args.batch_by)
+    if getattr(args, "gpus", None) is not None:
+        cards = _gpu_cards(args.gpus)
+        return lambda: DaskExecutor(gpu_cards=cards, batch=batch, batch_by=args.batch_by)
     # batches share one GPU: one worker unless told otherwise
     workers = args.workers if args.workers is not None else (1 if batch > 1 else None)
     return lambda: ProcessExecutor(workers, batch=batch, batch_by=args.batch_by)
 
 
+def _gpu_cards(spec: str) -> list[str]:
+    """--gpus: "all" (every card this process sees: those CUDA_VISIBLE_DEVICES
+    names where it is set, else each CUDA device) or a comma-separated list."""
+    from .study import StudyError
+
+    if spec.strip() == "all":
+        visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+        if visible is not None:
+            cards = [c.strip() for c in visible.split(",") if c.strip()]
+        else:
+            import warp as wp
+
+            cards = [str(i) for i in range(wp.get_cuda_device_count())]
+        if not cards:
+            raise StudyError("--gpus", "all", "this machine shows no CUDA device")
+        return cards
+    cards = [c.strip() for c in spec.split(",")]
+    if any(not c for c in cards) or len(set(cards)) != len(cards):
+        raise StudyError("--gpus", spec, "must be all or name each card once, as CUDA_VISIBLE_DEVICES does "
+                                         "(indices or UUIDs, comma-separated: 0,1)")
+    return cards
+
+
 def _exclusive_executors(args):
     chosen = [name for name, value in (("--workers", args.workers), ("--scheduler", args.scheduler),
-                                       ("--local-cluster", args.local_cluster)) if value is not None]
+                                       ("--local-cluster", args.local_cluster),
+                                       ("--gpus", getattr(args, "gpus", None))) if value is not None]
     if len(chosen) > 1:
         return f"{' and '.join(chosen)} exclude each other"
     for name, value in (("--workers", args.workers), ("--local-cluster", args.local_cluster)):
@@ -387,6 +414,9 @@ def build_parser():
     study.add_argument("--scheduler", default=None, help="address of a dask.distributed scheduler")
     study.add_argument("--local-cluster", type=int, default=None, metavar="N",
                        help="start a Dask LocalCluster of N single-threaded worker processes")
+    study.add_argument("--gpus", default=None, metavar="CARDS",
+                       help="start a Dask cluster of one worker a GPU, each pinned to its card: all, or a list "
+                            "such as 0,1 (with --device cuda: each worker's card is its cuda:0)")
     study.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto for every run (overrides the scenes)")
     study.add_argument("--batch", default="auto", metavar="N",
                        help="most runs in one engine (batch.py): auto (the default: batches on a GPU, "

@@ -1213,6 +1213,26 @@ class ProcessExecutor(Executor):
         self._workers = []
 
 
+def gpu_cluster(cards):
+    """A Dask cluster here of one single-threaded worker process a GPU card:
+    worker ``gpu-<card>`` sees only its card (``CUDA_VISIBLE_DEVICES=<card>``,
+    set before the process starts, so its ``cuda:0`` is that card) and has the
+    Dask resource ``GPU=1`` (batch tasks ask for it). ``cards``: the cards'
+    indices or UUIDs, as ``CUDA_VISIBLE_DEVICES`` names them."""
+    import logging
+
+    from dask.distributed import Nanny, Scheduler, SpecCluster
+
+    cards = [str(c).strip() for c in cards]
+    if not cards or any(not c for c in cards) or len(set(cards)) != len(cards):
+        raise StudyError("--gpus", "cards", f"must name each card once (indices or UUIDs), got {cards}")
+    workers = {f"gpu-{card}": {"cls": Nanny, "options": {"nthreads": 1, "resources": {"GPU": 1},
+                                                          "env": {"CUDA_VISIBLE_DEVICES": card}}}
+               for card in cards}
+    return SpecCluster(workers=workers, scheduler={"cls": Scheduler, "options": {"dashboard_address": None}},
+                       silence_logs=logging.ERROR)
+
+
 class DaskExecutor(Executor):
     """Runs on a ``dask.distributed`` cluster: one task a run, keyed
     ``warpfoam-run-<id>``, the longest first (Dask priorities). The workers
@@ -1225,7 +1245,10 @@ class DaskExecutor(Executor):
 
     ``scheduler``: the address of a running scheduler (tcp://host:8786), or
     a ``distributed.Client``; ``local_workers``: start a LocalCluster of that
-    many single-threaded worker processes here instead.
+    many single-threaded worker processes here instead; ``gpu_cards``: start
+    one single-threaded worker process a card here instead, each pinned to
+    its card (``CUDA_VISIBLE_DEVICES``: the card is its ``cuda:0``) and a GPU
+    worker (the resource ``GPU=1``), see :func:`gpu_cluster`.
 
     With ``batch`` > 1, runs that can share an engine go as batch tasks
     (:func:`run_batch_task`, keyed ``warpfoam-batch-<hash of the run ids>``,
@@ -1237,7 +1260,7 @@ class DaskExecutor(Executor):
     """
 
     def __init__(self, scheduler=None, local_workers: int | None = None, *, batch: int | None = None,
-                 batch_by: str = "mixed"):
+                 batch_by: str = "mixed", gpu_cards=None):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
@@ -1249,6 +1272,9 @@ class DaskExecutor(Executor):
             self.client, self._own_client = scheduler, False
         elif scheduler is not None:
             self.client = Client(scheduler)
+        elif gpu_cards is not None:
+            self.cluster = gpu_cluster(gpu_cards)
+            self.client = Client(self.cluster)
         else:
             import logging
 
@@ -1259,6 +1285,8 @@ class DaskExecutor(Executor):
         self.batch, self.batch_by = _check_batch(batch, batch_by), batch_by
         self.slots = threads * self.batch  # runs advanced at once (the ETA's): a batch's runs advance together
         where = "a local cluster" if self.cluster is not None else f"the scheduler {self.client.scheduler.address}"
+        if gpu_cards is not None:
+            where = f"a local cluster of one worker a GPU (cards {', '.join(map(str, gpu_cards))})"
         self.description = f"Dask on {where} ({threads} worker thread{'s' if threads != 1 else ''})"
         if self.batch > 1:
             self.description += f", batches of up to {self.batch} runs ({batch_by})"
