@@ -195,9 +195,13 @@ def _compile_task(task, arch, out, cubin):
     if kind == "fast":
         assert kernel.module.options["fast_math"], kernel.key
     built = compile_module(kernel.module, block_dim, arch, os.path.join(out, f"{kind}{number}_{block_dim}"), cubin)
+    return f"{_line(kind, kernel, block_dim, arch)} ({', '.join(os.path.basename(c) for c in built)})"
+
+
+def _line(kind, kernel, block_dim, arch):
+    """The start of a variant's line of output: its module, block size and kernel."""
     label = kernel.func.__module__ if kind == "variant" else "fast math"
-    return (f"{label:<22} block {block_dim:4d}: {kernel.key.rsplit('__', 1)[-1]} compiled for sm_{arch} "
-            f"({', '.join(os.path.basename(c) for c in built)})")
+    return f"{label:<22} block {block_dim:4d}: {kernel.key.rsplit('__', 1)[-1]} compiled for sm_{arch}"
 
 
 def module_key(kernel, block_dim):
@@ -276,9 +280,7 @@ def main(argv=None):
             print(compiled[i])
         else:
             kernel = (variants if kind == "variant" else fast)[number][0]
-            label = kernel.func.__module__ if kind == "variant" else "fast math"
-            print(f"{label:<22} block {block_dim:4d}: {kernel.key.rsplit('__', 1)[-1]} compiled for sm_{args.arch} "
-                  f"earlier (its hash recorded in {args.recorded})")
+            print(f"{_line(kind, kernel, block_dim, args.arch)} earlier (its hash recorded in {args.recorded})")
     print(f"{len(tasks)} modules: {len(compiled)} compiled now ({len(sample)} of them a sample of the recorded, "
           f"seed {seed}), "
           f"{len(tasks) - len(compiled)} recorded as compiled (Warp {wp.__version__}, sm_{args.arch}, "

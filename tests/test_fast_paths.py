@@ -415,7 +415,7 @@ LANES_PARTS = ("lanes", "warp_sums", "fold", "block_totals", "blocks", "uncovere
 
 
 @pytest.fixture(scope="module")
-def lanes_results(request):
+def lanes_results():
     """tests/scripts/lanes.py's cases, every part in one process a device
     (the variants the parts share compiled once), run on first use."""
     import json

@@ -217,7 +217,7 @@ def _executor_factory(args, runs):
 def _gpu_cards(spec: str) -> list[str]:
     """--gpus: "all" (every card this process sees: those CUDA_VISIBLE_DEVICES
     names where it is set, else each CUDA device) or a comma-separated list."""
-    from .study import StudyError
+    from .study import StudyError, check_cards
 
     if spec.strip() == "all":
         visible = os.environ.get("CUDA_VISIBLE_DEVICES")
@@ -230,11 +230,7 @@ def _gpu_cards(spec: str) -> list[str]:
         if not cards:
             raise StudyError("--gpus", "all", "this machine shows no CUDA device")
         return cards
-    cards = [c.strip() for c in spec.split(",")]
-    if any(not c for c in cards) or len(set(cards)) != len(cards):
-        raise StudyError("--gpus", spec, "must be all or name each card once, as CUDA_VISIBLE_DEVICES does "
-                                         "(indices or UUIDs, comma-separated: 0,1)")
-    return cards
+    return check_cards(spec.split(","))
 
 
 def _exclusive_executors(args):

@@ -1213,6 +1213,16 @@ class ProcessExecutor(Executor):
         self._workers = []
 
 
+def check_cards(cards) -> list[str]:
+    """The GPU cards of ``--gpus`` (indices or UUIDs, as CUDA_VISIBLE_DEVICES
+    names them), each once, else a StudyError naming them."""
+    cards = [str(c).strip() for c in cards]
+    if not cards or any(not c for c in cards) or len(set(cards)) != len(cards):
+        raise StudyError("--gpus", ",".join(cards), "must be all or name each card once, as CUDA_VISIBLE_DEVICES "
+                                                    "does (indices or UUIDs, comma-separated: 0,1)")
+    return cards
+
+
 def gpu_cluster(cards):
     """A Dask cluster here of one single-threaded worker process a GPU card:
     worker ``gpu-<card>`` sees only its card (``CUDA_VISIBLE_DEVICES=<card>``,
@@ -1223,9 +1233,7 @@ def gpu_cluster(cards):
 
     from dask.distributed import Nanny, Scheduler, SpecCluster
 
-    cards = [str(c).strip() for c in cards]
-    if not cards or any(not c for c in cards) or len(set(cards)) != len(cards):
-        raise StudyError("--gpus", "cards", f"must name each card once (indices or UUIDs), got {cards}")
+    cards = check_cards(cards)
     workers = {f"gpu-{card}": {"cls": Nanny, "options": {"nthreads": 1, "resources": {"GPU": 1},
                                                           "env": {"CUDA_VISIBLE_DEVICES": card}}}
                for card in cards}
